@@ -1,0 +1,190 @@
+"""ActionHierarchy: the one place that knows which action dim belongs to which body part.
+
+A hierarchy is an ordered list of named, disjoint groups of action indices (levels). HVD's
+critic predicts one Q value per level (Q_i sees levels 1..i, DESIGN.md "The method", item 2) and
+the policy loss weights every action dim by the weight of its level (Eq. 8). The order of the
+levels is the decomposition order (paper Table 15), so a re-ordering is just another hierarchy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+
+class HierarchyError(ValueError):
+    """A hierarchy that does not fit the action space it is used with."""
+
+
+def _parse_indices(spec: object, name: str) -> tuple[int, ...]:
+    """Accept [start, stop) as "0:3", a (start, stop) pair written as {"start":..,"stop":..},
+    an explicit list of ints, or "0-2" (inclusive, as the paper writes the BEHAVIOR groups)."""
+    if isinstance(spec, str):
+        text = spec.strip()
+        if ":" in text:
+            lo, hi = text.split(":", 1)
+            return tuple(range(int(lo), int(hi)))
+        if "-" in text:
+            lo, hi = text.split("-", 1)
+            return tuple(range(int(lo), int(hi) + 1))
+        raise HierarchyError(
+            f"level {name!r}: cannot read indices {spec!r}; write 'start:stop' (stop excluded), "
+            "'first-last' (both included) or a list of ints"
+        )
+    if isinstance(spec, range):
+        return tuple(spec)
+    if isinstance(spec, Mapping):
+        return tuple(range(int(spec["start"]), int(spec["stop"])))
+    if isinstance(spec, Iterable):
+        out = []
+        for item in spec:
+            if isinstance(item, bool) or not isinstance(item, int):
+                raise HierarchyError(f"level {name!r}: index {item!r} is not an int")
+            out.append(item)
+        return tuple(out)
+    raise HierarchyError(f"level {name!r}: cannot read indices {spec!r}")
+
+
+@dataclass(frozen=True)
+class Level:
+    name: str
+    dims: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class ActionHierarchy:
+    """Ordered, named, disjoint groups of action dims.
+
+    `ignored` lists dims that belong to no level (e.g. padding); they get weight 1 in the
+    policy loss (they are still imitated) but no critic token.
+    """
+
+    levels: tuple[Level, ...]
+    ignored: tuple[int, ...] = field(default=())
+
+    @classmethod
+    def from_groups(
+        cls, groups: Mapping[str, object] | Sequence[tuple[str, object]], ignored: object = ()
+    ) -> ActionHierarchy:
+        items = groups.items() if isinstance(groups, Mapping) else groups
+        levels = tuple(Level(str(name), _parse_indices(spec, str(name))) for name, spec in items)
+        ignored_dims = _parse_indices(ignored, "ignored") if ignored else ()
+        if not levels:
+            raise HierarchyError("a hierarchy needs at least one level")
+        names = [lvl.name for lvl in levels]
+        if len(set(names)) != len(names):
+            raise HierarchyError(f"level names repeat: {names}")
+        for lvl in levels:
+            if not lvl.dims:
+                raise HierarchyError(f"level {lvl.name!r} holds no action dims")
+        seen: dict[int, str] = {}
+        for lvl in levels:
+            for d in lvl.dims:
+                if d in seen:
+                    raise HierarchyError(
+                        f"action dim {d} is in both level {seen[d]!r} and level {lvl.name!r}; "
+                        "each dim must belong to exactly one level"
+                    )
+                seen[d] = lvl.name
+        for d in ignored_dims:
+            if d in seen:
+                raise HierarchyError(f"action dim {d} is both ignored and in level {seen[d]!r}")
+        return cls(levels=levels, ignored=tuple(ignored_dims))
+
+    @classmethod
+    def flat(cls, action_dim: int, name: str = "all") -> ActionHierarchy:
+        """One level holding every dim: the paper's "HVD w/o hierarchy" (Table 2)."""
+        return cls.from_groups({name: range(action_dim)})
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(lvl.name for lvl in self.levels)
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.levels)
+
+    @property
+    def action_dim(self) -> int:
+        dims = [d for lvl in self.levels for d in lvl.dims] + list(self.ignored)
+        return max(dims) + 1
+
+    def validate(self, action_dim: int) -> ActionHierarchy:
+        """Every index in [0, action_dim) covered exactly once (by a level or `ignored`)."""
+        covered = [d for lvl in self.levels for d in lvl.dims] + list(self.ignored)
+        over = sorted(d for d in covered if d < 0 or d >= action_dim)
+        if over:
+            raise HierarchyError(
+                f"hierarchy uses action dims {over} but the action has {action_dim} dims "
+                f"(valid: 0..{action_dim - 1}); fix the level ranges or pick another preset"
+            )
+        missing = sorted(set(range(action_dim)) - set(covered))
+        if missing:
+            raise HierarchyError(
+                f"action dims {missing} belong to no level; add them to a level or list them "
+                "under 'ignored'"
+            )
+        return self
+
+    def reordered(self, order: Sequence[str]) -> ActionHierarchy:
+        """The same groups in another decomposition order (paper Table 15)."""
+        by_name = {lvl.name: lvl for lvl in self.levels}
+        if sorted(order) != sorted(by_name):
+            raise HierarchyError(
+                f"order {list(order)} must name each level once; levels are {list(by_name)}"
+            )
+        return ActionHierarchy(levels=tuple(by_name[n] for n in order), ignored=self.ignored)
+
+    def level_of_dim(self, action_dim: int) -> torch.Tensor:
+        """Long tensor [action_dim]: the level index of every dim, -1 for ignored dims."""
+        out = torch.full((action_dim,), -1, dtype=torch.long)
+        for i, lvl in enumerate(self.levels):
+            out[list(lvl.dims)] = i
+        return out
+
+    def to_dict(self) -> dict:
+        return {
+            "levels": [{"name": lvl.name, "dims": list(lvl.dims)} for lvl in self.levels],
+            "ignored": list(self.ignored),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> ActionHierarchy:
+        if "levels" not in data:
+            raise HierarchyError("a hierarchy needs a 'levels' list of {name, dims}")
+        return cls.from_groups(
+            [(lvl["name"], lvl["dims"]) for lvl in data["levels"]], data.get("ignored", ())
+        )
+
+
+PRESETS: dict[str, ActionHierarchy] = {
+    # Galaxea R1 as in WB-50 and our simulator: holonomic base, 4-joint torso, two 6-DoF arms
+    # with grippers.
+    "r1_21dof": ActionHierarchy.from_groups({"base": "0:3", "torso": "3:7", "arms": "7:21"}),
+    # BEHAVIOR-1K's R1 action layout (paper App. D.6): 23 dims.
+    "behavior_r1_23": ActionHierarchy.from_groups({"base": "0-2", "torso": "3-6", "arms": "7-22"}),
+}
+
+
+def resolve_hierarchy(spec: object, action_dim: int) -> ActionHierarchy:
+    """A preset name, "flat", a mapping {name: indices}, a dict from `to_dict`, or an
+    ActionHierarchy; always validated against `action_dim`."""
+    if isinstance(spec, ActionHierarchy):
+        hierarchy = spec
+    elif spec is None or spec == "flat":
+        hierarchy = ActionHierarchy.flat(action_dim)
+    elif isinstance(spec, str):
+        if spec not in PRESETS:
+            raise HierarchyError(
+                f"unknown hierarchy preset {spec!r}; known: {sorted(PRESETS)} or 'flat'"
+            )
+        hierarchy = PRESETS[spec]
+    elif isinstance(spec, Mapping) and "levels" in spec:
+        hierarchy = ActionHierarchy.from_dict(spec)
+    elif isinstance(spec, Mapping):
+        hierarchy = ActionHierarchy.from_groups(spec)
+    else:
+        raise HierarchyError(f"cannot read a hierarchy from {spec!r}")
+    return hierarchy.validate(action_dim)

@@ -1,0 +1,49 @@
+"""Diffusion Policy presets: the paper's Table 8 (full) and a small CPU preset (tests, benchmarks).
+
+Each preset is a dict of LeRobot `DiffusionConfig` fields; recipe options override any of them.
+"""
+
+from __future__ import annotations
+
+PRESETS: dict[str, dict] = {
+    # Paper Table 8: chunk 20, history 2, DDPM with 20 diffusion steps, U-Net [256, 1024, 4096],
+    # ResNet-18 image encoder, AdamW lr 1e-4, betas (0.9, 0.95), weight decay 1e-4, cosine.
+    "full": {
+        "n_obs_steps": 2,
+        "horizon": 20,
+        "n_action_steps": 8,
+        "down_dims": (256, 1024, 4096),
+        "num_train_timesteps": 20,
+        "noise_scheduler_type": "DDPM",
+        "vision_backbone": "resnet18",
+    },
+    # A 1-2 M-parameter U-Net that trains in seconds on two CPU cores.
+    "cpu": {
+        "n_obs_steps": 2,
+        "horizon": 16,
+        "n_action_steps": 8,
+        "down_dims": (64, 128, 256),
+        "diffusion_step_embed_dim": 64,
+        "num_train_timesteps": 20,
+        "noise_scheduler_type": "DDPM",
+        "spatial_softmax_num_keypoints": 16,
+        "use_group_norm": True,  # random-init ResNet: GroupNorm, as LeRobot advises
+    },
+    # The contract suite's size: the smallest network LeRobot accepts.
+    "tiny": {
+        "n_obs_steps": 2,
+        "horizon": 8,
+        "n_action_steps": 4,
+        "down_dims": (16, 32),
+        "diffusion_step_embed_dim": 16,
+        "n_groups": 4,
+        "num_train_timesteps": 10,
+        "noise_scheduler_type": "DDPM",
+        "spatial_softmax_num_keypoints": 4,
+        "use_group_norm": True,
+    },
+}
+
+# Paper Table 8's optimiser; warm-up as LeRobot's diffusion default.
+OPTIMIZER = {"lr": 1e-4, "betas": (0.9, 0.95), "eps": 1e-8, "weight_decay": 1e-4,
+             "warmup_steps": 500, "min_lr": 0.0}
