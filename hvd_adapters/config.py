@@ -1,0 +1,117 @@
+"""HVDConfig: every setting of an HVD run, with the paper's defaults (DESIGN.md, Table 10).
+
+A recipe or `--set key=value` fills it; unknown keys and wrong types are refused with the
+allowed values, before any work starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, get_type_hints
+
+METHODS = ("hvd", "il_expert", "il_all")
+ADVANTAGE_NORMALIZATION = ("none", "std")
+STATS_FROM = ("expert", "all")
+
+
+class ConfigError(ValueError):
+    """A setting that does not exist or has the wrong type or value."""
+
+
+@dataclass
+class HVDConfig:
+    # --- method (DESIGN.md "The method, precisely"; variants of item 7) ---
+    method: str = "hvd"  # hvd | il_expert (weights 1, expert data only) | il_all (weights 1, all)
+    hierarchy: Any = "r1_21dof"  # preset name, "flat", or {level: indices}; see hierarchy.py
+    level_order: list[str] | None = None  # a decomposition order (Table 15); None keeps it
+    chunk_size: int = 20  # k: the critic's action chunk (paper: 20)
+    gamma: float = 1.0  # discount (paper: 1)
+    alpha: float = 1.0  # temperature of Eq. 6 and Eq. 7 (paper: 1)
+    beta: float = 1.0  # weight of L_BC in Eq. 10 (paper: 1)
+    w_max: float = 100.0  # clip of the Eq. 7 weights
+    advantage_normalization: str = "none"  # "std": divide u_i by its dataset std before Eq. 7
+    tau: float = 0.005  # EMA rate of the target Q copy
+    stats_from: str = "expert"  # normalisation statistics from the expert subset or all data
+    # --- phase 1: critics ---
+    critic_preset: str = "paper"  # paper (Table 10) | cpu | tiny
+    critic: dict = field(default_factory=dict)  # CriticConfig overrides
+    critic_steps: int = 30_000  # paper: 30k
+    critic_batch_size: int = 32
+    critic_lr: float = 1e-4
+    critic_weight_decay: float = 1e-4
+    # --- phase 2: policy ---
+    policy_options: dict = field(default_factory=dict)  # the adapter's own options (preset ...)
+    policy_steps: int = 50_000
+    policy_batch_size: int = 32
+    policy_lr: float | None = None  # None: the adapter's default (the paper's table for it)
+    policy_weight_decay: float | None = None
+    warmup_steps: int | None = None
+    # --- run ---
+    seed: int = 0
+    device: str = "cpu"
+    log_every: int = 50
+    save_every: int = 0  # 0: only at the end of each phase
+    progress: bool = True
+
+    def validate(self) -> HVDConfig:
+        if self.method not in METHODS:
+            raise ConfigError(f"method {self.method!r} is not one of {METHODS}")
+        if self.advantage_normalization not in ADVANTAGE_NORMALIZATION:
+            raise ConfigError(
+                f"advantage_normalization {self.advantage_normalization!r} is not one of "
+                f"{ADVANTAGE_NORMALIZATION}"
+            )
+        if self.stats_from not in STATS_FROM:
+            raise ConfigError(f"stats_from {self.stats_from!r} is not one of {STATS_FROM}")
+        for name in ("chunk_size", "critic_batch_size", "policy_batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("critic_steps", "policy_steps", "log_every", "save_every"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.alpha <= 0:
+            raise ConfigError(f"alpha must be > 0, got {self.alpha}")
+        if not 0 < self.tau <= 1:
+            raise ConfigError(f"tau must be in (0, 1], got {self.tau}")
+        if not 0 < self.gamma <= 1:
+            raise ConfigError(f"gamma must be in (0, 1], got {self.gamma}")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "config") -> HVDConfig:
+        hints = get_type_hints(cls)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(
+                f"{where}: unknown setting(s) {unknown}; allowed: {sorted(known)}"
+            )
+        values = {}
+        for key, value in data.items():
+            values[key] = _check_type(key, value, hints[key], where)
+        return cls(**values).validate()
+
+
+def _check_type(key: str, value: Any, hint: Any, where: str) -> Any:
+    """Accept a value when it fits the field's annotation (ints for floats too)."""
+    text = str(hint)
+    if hint is Any:
+        return value
+    allowed: list[type] = []
+    for name, typ in (("int", int), ("float", float), ("str", str), ("bool", bool),
+                      ("dict", dict), ("list", list)):
+        if name in text:
+            allowed.append(typ)
+    if value is None and "None" in text:
+        return None
+    if float in allowed and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(value, bool) and bool not in allowed:
+        raise ConfigError(f"{where}: {key} must be {text}, got {value!r}")
+    if not any(isinstance(value, t) for t in allowed):
+        raise ConfigError(f"{where}: {key} must be {text}, got {value!r} ({type(value).__name__})")
+    return value

@@ -1,0 +1,225 @@
+"""A LeRobotDataset v3, read once from a local root into memory, as HVD trains on it.
+
+LeRobot's per-item loader decodes and collates every sample on each step (measured 0.22 s of a
+0.47 s DP step here, DESIGN.md). HVD reads the numeric columns once into contiguous tensors and
+gathers batches by index, so the data share of a training step is a few index operations.
+Images are decoded once too (uint8, kept as is until a batch is gathered).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hvd_adapters.adapter import DatasetFeatures
+
+SOURCE_NAMES = {0: "expert", 1: "imperfect", 2: "rollout"}
+SOURCE_IDS = {name: idx for idx, name in SOURCE_NAMES.items()}
+
+STATE = "observation.state"
+ACTION = "action"
+REWARD = "next.reward"
+DONE = "next.done"
+POINT_CLOUD = "observation.point_cloud"
+IMAGE_PREFIX = "observation.images."
+
+
+class DatasetError(ValueError):
+    """A dataset that HVD cannot train on, with what to fix."""
+
+
+@dataclass
+class OfflineData:
+    """Every frame of a dataset, in memory. N frames, E episodes.
+
+    `episode_start[e]` .. `episode_end[e]` (exclusive) are episode e's frame rows.
+    """
+
+    state: torch.Tensor  # float [N, S]
+    action: torch.Tensor  # float [N, D]
+    reward: torch.Tensor  # float [N]
+    done: torch.Tensor  # bool [N]
+    episode: torch.Tensor  # long [N] (0 .. E-1, our own numbering)
+    source: torch.Tensor  # long [N] (0 expert, 1 imperfect, 2 rollout)
+    task_index: torch.Tensor  # long [N]
+    tasks: list[str]
+    episode_start: torch.Tensor  # long [E]
+    episode_end: torch.Tensor  # long [E]
+    stage: torch.Tensor | None = None  # long [N] where annotated
+    images: dict[str, torch.Tensor] = field(default_factory=dict)  # key -> uint8 [N, 3, H, W]
+    point_cloud: torch.Tensor | None = None  # float [N, P, 6]
+    fps: float = 10.0
+    root: str = ""
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.state.shape[0])
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.episode_start.shape[0])
+
+    @property
+    def is_expert(self) -> torch.Tensor:
+        return self.source == SOURCE_IDS["expert"]
+
+    def features(self) -> DatasetFeatures:
+        return DatasetFeatures(
+            action_dim=int(self.action.shape[1]),
+            state_dim=int(self.state.shape[1]),
+            image_shapes={k: tuple(v.shape[1:]) for k, v in self.images.items()},
+            point_cloud_shape=(
+                tuple(self.point_cloud.shape[1:]) if self.point_cloud is not None else None
+            ),
+            tasks=list(self.tasks),
+            fps=float(self.fps),
+        )
+
+    def composition(self) -> dict[str, dict[str, float]]:
+        """Frames and episodes per source, and the share of frames."""
+        out = {}
+        ep_source = self.source[self.episode_start]
+        for idx, name in SOURCE_NAMES.items():
+            frames = int((self.source == idx).sum())
+            out[name] = {
+                "frames": frames,
+                "episodes": int((ep_source == idx).sum()),
+                "frame_share": frames / max(self.num_frames, 1),
+            }
+        return out
+
+    def select_episodes(self, keep: torch.Tensor) -> OfflineData:
+        """A copy holding only the episodes where `keep` [E] is True (renumbered)."""
+        rows = torch.cat([
+            torch.arange(int(s), int(e))
+            for s, e, k in zip(self.episode_start, self.episode_end, keep, strict=True) if k
+        ]) if bool(keep.any()) else torch.zeros(0, dtype=torch.long)
+        lengths = (self.episode_end - self.episode_start)[keep]
+        end = torch.cumsum(lengths, 0)
+        new_episode = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
+        return OfflineData(
+            state=self.state[rows], action=self.action[rows], reward=self.reward[rows],
+            done=self.done[rows], episode=new_episode, source=self.source[rows],
+            task_index=self.task_index[rows], tasks=self.tasks,
+            episode_start=end - lengths, episode_end=end,
+            stage=self.stage[rows] if self.stage is not None else None,
+            images={k: v[rows] for k, v in self.images.items()},
+            point_cloud=self.point_cloud[rows] if self.point_cloud is not None else None,
+            fps=self.fps, root=self.root,
+        )
+
+
+def _column(hf, name: str) -> np.ndarray:
+    return np.asarray(hf.with_format("numpy", columns=[name])[:][name])
+
+
+def load_lerobot_dataset(
+    root: str | Path,
+    expert_episodes: list[int] | None = None,
+    load_images: bool = True,
+) -> OfflineData:
+    """Read a LeRobotDataset v3 from a local folder (never the hub).
+
+    Needs `observation.state`, `action` and `next.reward`; `next.done` (default: False, i.e.
+    every episode end is a truncation), `source` (or `expert_episodes`, the indices of the
+    expert episodes, for the "optimal dataset + mixed dataset" set-up), `stage`, images and
+    `observation.point_cloud` are read where present.
+    """
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise DatasetError(
+            f"{root} is not a LeRobotDataset v3 folder (meta/info.json is missing); "
+            "pass the dataset's root folder, or make one with `hvd-wrap make-dataset`"
+        )
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root)
+    feats = dataset.meta.features
+    for key in (STATE, ACTION):
+        if key not in feats:
+            raise DatasetError(f"{root}: the dataset has no {key!r} feature; HVD needs it")
+    if REWARD not in feats:
+        raise DatasetError(
+            f"{root}: the dataset has no {REWARD!r} feature; label its rewards first with "
+            "`hvd-wrap label DATASET --annotations FILE`"
+        )
+    hf = dataset.hf_dataset
+    raw_episode = _column(hf, "episode_index").reshape(-1)
+    order = np.lexsort((_column(hf, "frame_index").reshape(-1), raw_episode))
+
+    def col(name: str, dtype) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(_column(hf, name)[order]).astype(dtype))
+
+    state = col(STATE, np.float32)
+    action = col(ACTION, np.float32)
+    reward = col(REWARD, np.float32).reshape(-1)
+    done = (col(DONE, np.bool_).reshape(-1) if DONE in feats
+            else torch.zeros(len(order), dtype=torch.bool))
+    raw_episode = raw_episode[order]
+    _, episode = np.unique(raw_episode, return_inverse=True)
+    episode = torch.from_numpy(episode.astype(np.int64))
+    lengths = torch.bincount(episode)
+    episode_end = torch.cumsum(lengths, 0)
+    episode_start = episode_end - lengths
+    if "source" in feats:
+        source = col("source", np.int64).reshape(-1)
+    elif expert_episodes is not None:
+        is_expert = torch.from_numpy(np.isin(raw_episode, np.asarray(expert_episodes)))
+        source = torch.where(is_expert, 0, 1).long()
+    else:
+        raise DatasetError(
+            f"{root}: no 'source' column says which episodes are expert demos; add one "
+            "(0 expert, 1 imperfect, 2 rollout) or name the expert episodes (--expert-episodes)"
+        )
+    stage = col("stage", np.int64).reshape(-1) if "stage" in feats else None
+    tasks_table = dataset.meta.tasks
+    tasks = [""] * len(tasks_table)
+    for task, row in tasks_table.iterrows():
+        tasks[int(row["task_index"])] = str(task)
+
+    images = {}
+    if load_images:
+        for key, spec in feats.items():
+            if key.startswith(IMAGE_PREFIX) and spec["dtype"] in ("image", "video"):
+                images[key] = _decode_frames(dataset, key, order)
+    point_cloud = col(POINT_CLOUD, np.float32) if POINT_CLOUD in feats else None
+
+    data = OfflineData(
+        state=state, action=action, reward=reward, done=done, episode=episode, source=source,
+        task_index=col("task_index", np.int64).reshape(-1), tasks=tasks,
+        episode_start=episode_start, episode_end=episode_end, stage=stage, images=images,
+        point_cloud=point_cloud, fps=float(dataset.meta.fps), root=str(root),
+    )
+    validate(data)
+    return data
+
+
+def _decode_frames(dataset, key: str, order: np.ndarray) -> torch.Tensor:
+    """uint8 [N, 3, H, W] for one camera, decoded once through LeRobot's own reader."""
+    frames = []
+    for row in order:
+        image = dataset[int(row)][key]  # float [3, H, W] in [0, 1]
+        frames.append((image * 255).round().to(torch.uint8))
+    return torch.stack(frames)
+
+
+def validate(data: OfflineData) -> None:
+    """Refuse data that would silently corrupt training."""
+    root = data.root or "the dataset"
+    for name, tensor in (("observation.state", data.state), ("action", data.action),
+                         ("next.reward", data.reward)):
+        bad = ~torch.isfinite(tensor)
+        if bad.any():
+            row = int(bad.reshape(bad.shape[0], -1).any(dim=1).nonzero()[0])
+            raise DatasetError(
+                f"{root}: {name} holds NaN or inf (first at frame row {row}, episode "
+                f"{int(data.episode[row])}); clean or drop that episode"
+            )
+    unknown = set(data.source.unique().tolist()) - set(SOURCE_NAMES)
+    if unknown:
+        raise DatasetError(
+            f"{root}: 'source' holds {sorted(unknown)}; allowed: 0 expert, 1 imperfect, 2 rollout"
+        )

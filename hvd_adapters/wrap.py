@@ -1,0 +1,314 @@
+"""wrap_policy(...) -> HVDPolicy: an IL policy plus HVD's critics and reweighter.
+
+    policy = wrap_policy("dp", hierarchy="r1_21dof", critic="cpu", critic_steps=2000)
+    data = load_lerobot_dataset("path/to/lerobot_v3_root")
+    policy.fit(data, run_dir="runs/dp-hvd")       # phase 1 then phase 2
+    action = policy.select_action(obs)            # the backbone's own inference, unchanged
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hvd_adapters import checkpoint as ckpt
+from hvd_adapters.adapter import BackboneAdapter, build_adapter, get_adapter_class
+from hvd_adapters.config import HVDConfig
+from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
+from hvd_adapters.data.normalize import Normalizer
+from hvd_adapters.data.offline import OfflineData, load_lerobot_dataset
+from hvd_adapters.data.windows import BatchMaker, build_chunk_windows
+from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
+from hvd_adapters.objectives import per_element_weights
+from hvd_adapters import train
+
+CHECKPOINT_FORMAT = 1
+
+
+class HVDPolicy:
+    """A backbone adapter with HVD's hierarchical critics, trained in two phases."""
+
+    def __init__(self, adapter: BackboneAdapter | str, config: HVDConfig):
+        self.config = config.validate()
+        self.adapter_name = adapter if isinstance(adapter, str) else adapter.name
+        self.adapter: BackboneAdapter | None = None if isinstance(adapter, str) else adapter
+        if isinstance(adapter, str):
+            get_adapter_class(adapter)  # fail now on an unknown name, not after loading data
+        self.hierarchy: ActionHierarchy | None = None
+        self.normalizer: Normalizer | None = None
+        self.q: HierarchicalQNetwork | None = None
+        self.q_target: HierarchicalQNetwork | None = None
+        self.v: ValueNetwork | None = None
+        self.advantages: torch.Tensor | None = None  # [N, L], cached for phase 2
+        self.weight_stats: dict = {}
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self._obs_history: deque | None = None
+        self._action_queue: deque = deque()
+
+    # ---- set-up from data --------------------------------------------------------------
+    def _prepare(self, data: OfflineData) -> None:
+        features = data.features()
+        cfg = self.config
+        if self.adapter is None:
+            torch.manual_seed(cfg.seed)
+            self.adapter = build_adapter(self.adapter_name, features, cfg.policy_options)
+        spec = self.adapter.spec
+        if spec.action_dim != features.action_dim or spec.state_dim != features.state_dim:
+            raise ValueError(
+                f"the {self.adapter_name!r} policy expects action dim {spec.action_dim} and state "
+                f"dim {spec.state_dim}, but the dataset has {features.action_dim} and "
+                f"{features.state_dim}; use a policy built for this robot"
+            )
+        if self.hierarchy is None:
+            hierarchy = resolve_hierarchy(cfg.hierarchy, features.action_dim)
+            if cfg.level_order:
+                hierarchy = hierarchy.reordered(cfg.level_order)
+            self.hierarchy = hierarchy
+        if self.normalizer is None:
+            rows = data.is_expert if cfg.stats_from == "expert" else torch.ones_like(data.is_expert)
+            if not rows.any():
+                raise ValueError(
+                    "stats_from='expert' but the dataset has no expert frames (source 0); "
+                    "set stats_from=all or mark the expert episodes"
+                )
+            self.normalizer = Normalizer.fit(
+                {"observation.state": data.state[rows], "action": data.action[rows]},
+                spec.normalization)
+        self.adapter.to(cfg.device)
+
+    def _batches(self, data: OfflineData) -> BatchMaker:
+        windows = build_chunk_windows(data, self.config.chunk_size, self.config.gamma)
+        return BatchMaker(data, self.normalizer, windows, self.adapter.spec, self.config.device)
+
+    def _build_critics(self, data: OfflineData) -> None:
+        cfg = self.config
+        ccfg = critic_config(cfg.critic_preset, **cfg.critic)
+        torch.manual_seed(cfg.seed + 1)
+        features = data.features()
+        self.q = HierarchicalQNetwork(features, self.hierarchy, cfg.chunk_size, ccfg).to(cfg.device)
+        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
+        self.v = ValueNetwork(features, ccfg).to(cfg.device)
+
+    # ---- phase 1 -----------------------------------------------------------------------
+    def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None) -> None:
+        data = _as_data(data)
+        self._prepare(data)
+        cfg = self.config
+        if cfg.method != "hvd":
+            return  # the IL baselines have no critics
+        if self.q is None:
+            self._build_critics(data)
+        batches = self._batches(data)
+        params = list(self.q.parameters()) + list(self.v.parameters())
+        optimizer = train.make_optimizer(params, cfg.critic_lr, cfg.critic_weight_decay)
+        scheduler = train.cosine_schedule(optimizer, 0, cfg.critic_steps, 0.1)
+        run = Path(run_dir) if run_dir is not None else None
+        log = train.RunLog(run)
+        train.fit_critics(self.q, self.q_target, self.v, batches, cfg, log, optimizer, scheduler,
+                          self.generator)
+        self.advantages = train.compute_advantages(self.q_target, self.v, batches)
+        weights, clip_stats = train.advantage_weights(self.advantages, cfg)
+        self.weight_stats = train.weight_diagnostics(
+            self.advantages, weights, data.source, self.hierarchy.names, clip_stats)
+        log.log({"phase": "weights", "step": cfg.critic_steps,
+                 **_flatten("w", self.weight_stats)})
+        if run is not None:
+            self.save_checkpoint(run, "critics", cfg.critic_steps)
+
+    # ---- phase 2 -----------------------------------------------------------------------
+    def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None) -> None:
+        data = _as_data(data)
+        self._prepare(data)
+        cfg = self.config
+        batches = self._batches(data)
+        spec = self.adapter.spec
+        if cfg.method == "hvd":
+            if self.advantages is None:
+                raise RuntimeError("fit_critics must run before fit_policy for method 'hvd'")
+            if self.advantages.shape[0] != data.num_frames:
+                raise ValueError("fit_policy got another dataset than the critics were fitted on")
+            weights, _ = train.advantage_weights(self.advantages, cfg)
+            pool, beta = torch.arange(data.num_frames), cfg.beta
+        else:
+            weights = torch.ones(data.num_frames, self.hierarchy.num_levels)
+            pool = (data.is_expert.nonzero().squeeze(1) if cfg.method == "il_expert"
+                    else torch.arange(data.num_frames))
+            beta = 0.0  # plain IL: the mean loss over the pool
+            if len(pool) == 0:
+                raise ValueError("method il_expert needs expert episodes (source 0); none found")
+        level_of_dim = self.hierarchy.level_of_dim(spec.action_dim)
+
+        def element_weights_of(idx: torch.Tensor) -> torch.Tensor:
+            return per_element_weights(weights[idx], level_of_dim, spec.horizon)
+
+        opt = self.adapter.default_optimizer()
+        lr = cfg.policy_lr if cfg.policy_lr is not None else opt["lr"]
+        wd = cfg.policy_weight_decay if cfg.policy_weight_decay is not None else opt["weight_decay"]
+        warmup = cfg.warmup_steps if cfg.warmup_steps is not None else opt["warmup_steps"]
+        warmup = min(warmup, cfg.policy_steps // 10)
+        optimizer = train.make_optimizer(self.adapter.trainable_parameters(), lr, wd,
+                                         opt["betas"], opt["eps"])
+        scheduler = train.cosine_schedule(optimizer, warmup, cfg.policy_steps,
+                                          opt["min_lr"] / lr if lr else 0.0)
+        run = Path(run_dir) if run_dir is not None else None
+        log = train.RunLog(run)
+        train.fit_policy(self.adapter, batches, pool, element_weights_of, data.is_expert, cfg,
+                         beta, log, optimizer, scheduler, self.generator)
+        if run is not None:
+            self.save_checkpoint(run, "policy", cfg.policy_steps)
+
+    def fit(self, data: OfflineData | str | Path, run_dir: str | Path | None = None) -> None:
+        data = _as_data(data)
+        self.fit_critics(data, run_dir)
+        self.fit_policy(data, run_dir)
+
+    # ---- inference: the backbone's own -------------------------------------------------
+    def reset(self) -> None:
+        self._obs_history = None
+        self._action_queue.clear()
+        if self.adapter is not None:
+            self.adapter.reset()
+
+    @torch.no_grad()
+    def select_action(self, obs: dict[str, Any]) -> np.ndarray:
+        """One environment step: obs holds "observation.state" [S] (and images HxWx3 uint8,
+        a point cloud [P, 6], "task" str where used); returns the action [D] (float32)."""
+        if not self._action_queue:
+            frame = self._frame(obs)
+            spec = self.adapter.spec
+            if self._obs_history is None:
+                self._obs_history = deque([frame] * spec.n_obs_steps, maxlen=spec.n_obs_steps)
+            self._obs_history.append(frame)
+            batch = {k: torch.stack([f[k] for f in self._obs_history]).unsqueeze(0)
+                     for k in frame if k not in ("task", "task_index")}
+            batch["task"] = [frame["task"]]
+            batch["task_index"] = torch.zeros(1, dtype=torch.long)
+            self.adapter.eval()
+            actions = self.adapter.sample_actions(batch)[0]  # [n_action_steps, D]
+            actions = self.normalizer.unnormalize("action", actions.float().cpu())
+            self._action_queue.extend(actions.numpy().astype(np.float32))
+        else:
+            # Keep the observation history current between replanning steps.
+            if self._obs_history is not None:
+                self._obs_history.append(self._frame(obs))
+        return self._action_queue.popleft()
+
+    def _frame(self, obs: dict[str, Any]) -> dict[str, Any]:
+        device = self.config.device
+        state = torch.as_tensor(np.asarray(obs["observation.state"]), dtype=torch.float32)
+        frame: dict[str, Any] = {
+            "observation.state": self.normalizer.normalize("observation.state", state).to(device),
+            "task": str(obs.get("task", self.adapter.features.tasks[0]
+                                if self.adapter.features.tasks else "")),
+        }
+        for key in self.adapter.spec.image_keys:
+            image = torch.as_tensor(np.asarray(obs[key]))
+            if image.shape[-1] == 3:  # HWC uint8 from a camera -> CHW float
+                image = image.permute(2, 0, 1)
+            frame[key] = (image.float() / 255.0 if image.dtype == torch.uint8 else image).to(device)
+        if self.adapter.spec.use_point_cloud and "observation.point_cloud" in obs:
+            frame["observation.point_cloud"] = torch.as_tensor(
+                np.asarray(obs["observation.point_cloud"]), dtype=torch.float32).to(device)
+        return frame
+
+    # ---- persistence -------------------------------------------------------------------
+    def save_checkpoint(self, run_dir: Path, phase: str, step: int) -> Path:
+        checkpoints = Path(run_dir) / "checkpoints"
+        name = f"{phase}-{step:06d}"
+        path = ckpt.atomic_dir(checkpoints / name, self._write)
+        ckpt.point_last(checkpoints, name)
+        return path
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        return ckpt.atomic_dir(Path(directory), self._write)
+
+    def _write(self, directory: Path) -> None:
+        self.adapter.save_pretrained(directory / "pretrained_model")
+        algo = directory / "algorithm"
+        algo.mkdir()
+        ckpt.write_json(algo / "hvd.json", {
+            "format_version": CHECKPOINT_FORMAT,
+            "adapter": self.adapter_name,
+            "config": self.config.to_dict(),
+            "hierarchy": self.hierarchy.to_dict(),
+            "normalizer": self.normalizer.to_dict(),
+            "weight_stats": self.weight_stats,
+            "has_critics": self.q is not None,
+        })
+        if self.q is not None:
+            ckpt.save_tensors(algo / "q.safetensors", self.q.state_dict())
+            ckpt.save_tensors(algo / "q_target.safetensors", self.q_target.state_dict())
+            ckpt.save_tensors(algo / "v.safetensors", self.v.state_dict())
+            ckpt.save_tensors(algo / "advantages.safetensors", {"advantages": self.advantages})
+        state = directory / "training_state"
+        state.mkdir()
+        ckpt.save_tensors(state / "rng.safetensors", {
+            "torch": torch.get_rng_state(), "generator": self.generator.get_state()})
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> HVDPolicy:
+        directory = Path(directory)
+        if (directory / "checkpoints" / "last").is_file():
+            directory = ckpt.last_checkpoint(directory) or directory
+        meta = ckpt.read_json(directory / "algorithm" / "hvd.json")
+        if meta.get("format_version") != CHECKPOINT_FORMAT:
+            raise ckpt.CheckpointError(
+                f"{directory} has checkpoint format {meta.get('format_version')}; this version "
+                f"reads {CHECKPOINT_FORMAT}")
+        adapter_cls = get_adapter_class(meta["adapter"])
+        adapter = adapter_cls.from_pretrained(directory / "pretrained_model")
+        policy = cls(adapter, HVDConfig.from_dict(meta["config"], where=str(directory)))
+        policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
+        policy.normalizer = Normalizer.from_dict(meta["normalizer"])
+        policy.weight_stats = meta.get("weight_stats", {})
+        if meta["has_critics"]:
+            algo = directory / "algorithm"
+            ccfg = critic_config(policy.config.critic_preset, **policy.config.critic)
+            features = adapter.features
+            policy.q = HierarchicalQNetwork(features, policy.hierarchy, policy.config.chunk_size, ccfg)
+            policy.q.load_state_dict(ckpt.load_tensors(algo / "q.safetensors"))
+            policy.q_target = copy.deepcopy(policy.q).requires_grad_(False)
+            policy.q_target.load_state_dict(ckpt.load_tensors(algo / "q_target.safetensors"))
+            policy.v = ValueNetwork(features, ccfg)
+            policy.v.load_state_dict(ckpt.load_tensors(algo / "v.safetensors"))
+            policy.advantages = ckpt.load_tensors(algo / "advantages.safetensors")["advantages"]
+        return policy
+
+
+def _as_data(data: OfflineData | str | Path) -> OfflineData:
+    return data if isinstance(data, OfflineData) else load_lerobot_dataset(data)
+
+
+def _flatten(prefix: str, tree: dict) -> dict:
+    out = {}
+    for key, value in tree.items():
+        name = f"{prefix}_{key}"
+        if isinstance(value, dict):
+            out.update(_flatten(name, value))
+        else:
+            out[name] = value
+    return out
+
+
+def wrap_policy(policy_or_adapter: BackboneAdapter | str, hierarchy: Any = "r1_21dof",
+                critic: str = "paper", **hvd: Any) -> HVDPolicy:
+    """Wrap a backbone (an adapter instance or a registered name) with HVD.
+
+    `hierarchy`: a preset, "flat" or {level: indices}; `critic`: a critic preset; any other
+    HVDConfig field as a keyword (critic_steps=..., alpha=..., method="il_expert", ...).
+    """
+    config = HVDConfig.from_dict({"hierarchy": hierarchy, "critic_preset": critic, **hvd},
+                                 where="wrap_policy")
+    return HVDPolicy(policy_or_adapter, config)
+
+
+def load_policy_for_rollout(path: str | Path) -> HVDPolicy:
+    """A trained policy from a run folder or checkpoint, ready for reset()/select_action()."""
+    policy = HVDPolicy.from_pretrained(path)
+    policy.reset()
+    return policy
