@@ -98,7 +98,7 @@ class HVDConfig:
 
 def _check_type(key: str, value: Any, hint: Any, where: str) -> Any:
     """Accept a value when it fits the field's annotation (ints for floats too)."""
-    text = str(hint)
+    text = hint.__name__ if isinstance(hint, type) else str(hint)
     if hint is Any:
         return value
     allowed: list[type] = []

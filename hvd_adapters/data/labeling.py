@@ -1,0 +1,100 @@
+"""`hvd-wrap label`: a labelled copy of a LeRobot dataset, rewards from subtask annotations.
+
+Annotations are JSON: {"<episode_index>": {"stage_end_frames": [...], "stage_scores": [...],
+"terminal": optional bool}}, frames counted from the episode's start. Every episode must be
+annotated. `next.done` is set on an episode's last frame when it is terminal (default: every
+stage scored 1, i.e. the task succeeded). The copy is written with LeRobot's own writer into a
+temporary folder and renamed into place, so a bad annotation never leaves half a dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from hvd_adapters.data.offline import DONE, REWARD, DatasetError
+from hvd_adapters.data.rewards import label_rewards
+
+SKIP = {"timestamp", "frame_index", "episode_index", "index", "task_index", REWARD, DONE}
+
+
+def read_annotations(path: str | Path) -> dict[int, dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"annotations file {path} does not exist")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"annotations file {path} is not valid JSON: {err}") from err
+    out = {}
+    for key, entry in raw.items():
+        if not {"stage_end_frames", "stage_scores"} <= set(entry):
+            raise DatasetError(
+                f"{path}: episode {key} needs 'stage_end_frames' and 'stage_scores' lists"
+            )
+        out[int(key)] = entry
+    return out
+
+
+def label_dataset(root: str | Path, annotations: str | Path, out: str | Path) -> Path:
+    import datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    datasets.disable_progress_bars()
+    root, out = Path(root), Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} exists; choose a new folder for the labelled copy")
+    notes = read_annotations(annotations)
+    source = LeRobotDataset(repo_id=f"local/{root.name}", root=root)
+    episodes = sorted(set(np.asarray(source.hf_dataset.with_format("numpy")["episode_index"])
+                          .reshape(-1).tolist()))
+    missing = [e for e in episodes if e not in notes]
+    if missing:
+        raise DatasetError(f"{annotations}: episodes {missing[:10]} have no annotation")
+    lengths = {e: int(n) for e, n in zip(*np.unique(
+        np.asarray(source.hf_dataset.with_format("numpy")["episode_index"]).reshape(-1),
+        return_counts=True), strict=True)}
+    rewards = {e: label_rewards(lengths[e], notes[e]["stage_end_frames"], notes[e]["stage_scores"])
+               for e in episodes}  # validates every annotation before anything is written
+    features = {k: v for k, v in source.meta.features.items() if k not in SKIP}
+    features[REWARD] = {"dtype": "float32", "shape": (1,), "names": None}
+    features[DONE] = {"dtype": "bool", "shape": (1,), "names": None}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        staging = tmp / "dataset"
+        target = LeRobotDataset.create(repo_id=f"local/{out.name}", fps=source.meta.fps,
+                                       features=features, root=staging, use_videos=False)
+        current, t = None, 0
+        for i in range(len(source)):
+            item = source[i]
+            ep = int(item["episode_index"])
+            if current is not None and ep != current:
+                target.save_episode()
+            t = 0 if ep != current else t + 1
+            current = ep
+            frame = {"task": item["task"]}
+            for key, spec in features.items():
+                if key in (REWARD, DONE):
+                    continue
+                value = item[key].numpy()
+                if spec["dtype"] in ("image", "video"):
+                    value = (np.moveaxis(value, 0, -1) * 255).round().astype(np.uint8)
+                frame[key] = value.reshape(spec["shape"]).astype(
+                    np.float32 if spec["dtype"] == "float32" else value.dtype)
+            note = notes[ep]
+            terminal = note.get("terminal", all(s == 1.0 for s in note["stage_scores"]))
+            frame[REWARD] = rewards[ep][t:t + 1]
+            frame[DONE] = np.array([bool(terminal) and t == lengths[ep] - 1])
+            target.add_frame(frame)
+        if current is not None:
+            target.save_episode()
+        target.finalize()
+        staging.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out

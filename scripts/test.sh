@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The test suite (fast tests; slow end-to-end runs are marked and need -m slow).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/env.sh
+export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=1
+.venv/bin/python -m pytest -q "$@"

@@ -1,0 +1,25 @@
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+
+
+@pytest.fixture(scope="session")
+def toy_root(tmp_path_factory):
+    """A small mixed-quality dataset written with LeRobot's own LeRobotDataset.create."""
+    from hvd_adapters.data.toy import make_toy_dataset
+
+    return make_toy_dataset(tmp_path_factory.mktemp("data") / "toy", episodes=(6, 3, 6), seed=0)
+
+
+@pytest.fixture(scope="session")
+def toy_data(toy_root):
+    from hvd_adapters.data.offline import load_lerobot_dataset
+
+    return load_lerobot_dataset(toy_root)

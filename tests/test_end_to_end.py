@@ -1,0 +1,108 @@
+"""DP + HVD end to end on a dataset written with LeRobot's own LeRobotDataset.create."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hvd_adapters.cli import main
+from hvd_adapters.wrap import HVDPolicy, wrap_policy
+
+FAST = dict(critic="tiny", critic_steps=12, policy_steps=6, chunk_size=4, log_every=3,
+            critic_batch_size=16, policy_batch_size=8, policy_options={"preset": "tiny"},
+            progress=False)
+
+
+def test_wrap_policy_trains_both_phases_and_round_trips(toy_data, tmp_path):
+    policy = wrap_policy("dp", **FAST)
+    policy.fit(toy_data, run_dir=tmp_path / "run")
+    ckpts = tmp_path / "run" / "checkpoints"
+    assert (ckpts / "last").read_text().strip() == "policy-000006"
+    final = ckpts / "policy-000006"
+    for rel in ("pretrained_model/config.json", "pretrained_model/model.safetensors",
+                "algorithm/hvd.json", "algorithm/q.safetensors", "algorithm/v.safetensors",
+                "algorithm/q_target.safetensors", "training_state/rng.safetensors"):
+        assert (final / rel).is_file(), rel
+    assert not list(ckpts.glob(".*tmp*"))  # no half-written checkpoint left over
+    stats = policy.weight_stats
+    assert set(stats["levels"]) == {"base", "torso", "arms"}
+    assert set(stats["levels"]["arms"]["weight_mean_by_source"]) == {"expert", "imperfect", "rollout"}
+    metrics = [json.loads(x) for x in (tmp_path / "run/logs/metrics.jsonl").read_text().splitlines()]
+    phases = [m["phase"] for m in metrics]
+    assert phases.count("critics") == 4 and phases.count("policy") == 2 and "weights" in phases
+    assert all(np.isfinite(m["loss_q"]) for m in metrics if m["phase"] == "critics")
+
+    restored = HVDPolicy.from_pretrained(tmp_path / "run")
+    obs = {"observation.state": toy_data.state[3].numpy()}
+    for p in (policy, restored):
+        p.reset()
+    torch.manual_seed(0)
+    a = [policy.select_action(obs) for _ in range(5)]
+    torch.manual_seed(0)
+    b = [restored.select_action(obs) for _ in range(5)]
+    assert np.allclose(np.stack(a), np.stack(b))
+    assert a[0].shape == (21,) and a[0].dtype == np.float32
+    assert torch.allclose(restored.advantages, policy.advantages)
+
+
+def test_critics_learn_the_chunk_return(toy_data):
+    """After training, Q of the last level tracks the chunk TD target better than at init."""
+    policy = wrap_policy("dp", **{**FAST, "critic_steps": 150, "policy_steps": 0})
+    policy._prepare(toy_data)
+    policy._build_critics(toy_data)
+    from hvd_adapters.train import critic_losses
+
+    batches = policy._batches(toy_data)
+    batch = batches.critic_batch(torch.arange(toy_data.num_frames))
+    before, _ = critic_losses(policy.q, policy.q_target, policy.v, batch, policy.config)
+    policy.fit_critics(toy_data)
+    after, _ = critic_losses(policy.q, policy.q_target, policy.v, batch, policy.config)
+    assert after.item() < 0.5 * before.item()
+
+
+def test_il_expert_baseline_uses_expert_data_only(toy_data):
+    policy = wrap_policy("dp", method="il_expert", **FAST)
+    policy.fit(toy_data)
+    assert policy.q is None and policy.weight_stats == {}
+
+
+def test_cli_main_form_writes_run_folder(toy_root, tmp_path, capsys):
+    out = tmp_path / "cli-run"
+    code = main(["--policy", "dp", "--dataset", str(toy_root), "--out", str(out),
+                 "--set", "critic_preset=tiny", "--set", "critic_steps=6", "--set",
+                 "policy_steps=4", "--set", "chunk_size=4", "--set", "log_every=2",
+                 "--set", "policy_options={preset: tiny}", "--set", "progress=false"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["method"] == "hvd" and summary["policy_steps"] == 4
+    assert (out / "summary.md").read_text().startswith("# HVD run: dp / hvd")
+    assert json.loads((out / "config.json").read_text())["critic_steps"] == 6
+    assert "weights (clipped" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--policy", "nope"], "unknown policy 'nope'; registered adapters: "),
+    (["--policy", "dp", "--set", "critc_steps=3"], "unknown setting(s) ['critc_steps']"),
+    (["--policy", "dp", "--set", "alpha=abc"], "alpha must be float"),
+    (["--policy", "dp", "--set", "hierarchy={a: '0:3'}"], "belong to no level"),
+])
+def test_cli_bad_input_exits_2_and_writes_nothing(toy_root, tmp_path, capsys, args, message):
+    out = tmp_path / "never"
+    code = main([*args, "--dataset", str(toy_root), "--out", str(out)])
+    assert code == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_unknown_dataset_names_the_fix(tmp_path, capsys):
+    code = main(["--policy", "dp", "--dataset", "wb50", "--out", str(tmp_path / "x")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "WB-50 is not on this machine" in err and "wb50-sim" in err
+
+
+def test_cli_list(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "dp" in out and "r1_21dof" in out and "paper" in out
