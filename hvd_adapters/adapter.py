@@ -169,7 +169,9 @@ class BackboneAdapter(torch.nn.Module, ABC):
                 f"{directory} holds a {config['adapter']!r} checkpoint, not {cls.name!r}; "
                 f"load it with --policy {config['adapter']}"
             )
-        adapter_cls = cls if cls.name else get_adapter_class(config["adapter"])
+        if not cls.name:  # called on the base class: let the named adapter load itself
+            return get_adapter_class(config["adapter"]).from_pretrained(directory)
+        adapter_cls = cls
         features = DatasetFeatures.from_dict(config["features"])
         adapter = adapter_cls.build(features, config["options"])
         weights = directory / WEIGHTS_NAME

@@ -26,8 +26,9 @@ def point_mlp(in_dim: int, hidden_dim: int, hidden_depth: int, out_dim: int) -> 
 class PointNet(nn.Module):
     """Per-point MLP + max-pool: [..., N, in_dim] -> [..., out_dim]."""
 
-    def __init__(self, in_dim: int = 6, hidden_dim: int = 256, hidden_depth: int = 2,
-                 out_dim: int = 256):
+    def __init__(
+        self, in_dim: int = 6, hidden_dim: int = 256, hidden_depth: int = 2, out_dim: int = 256
+    ):
         super().__init__()
         self.in_dim = in_dim
         self.mlp = point_mlp(in_dim, hidden_dim, hidden_depth, out_dim)

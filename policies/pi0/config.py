@@ -8,9 +8,6 @@ is the base instead of the preset.
 
 from __future__ import annotations
 
-# Fields every preset shares: no hub download at run time, no torch.compile.
-COMMON: dict = {"compile_model": False}
-
 PRESETS: dict[str, dict] = {
     # The released pi0 (PaliGemma gemma_2b + gemma_300m action expert, SigLIP 224), paper
     # Table 9's chunk of 20 actions, all executed before the next call (LeRobot's pi0 convention).

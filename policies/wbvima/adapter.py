@@ -35,8 +35,14 @@ def decoding_parts(hierarchy: ActionHierarchy) -> list[tuple[str, list[int]]]:
 class WBVIMAAdapter(BackboneAdapter):
     name = "wbvima"
 
-    def __init__(self, model: WBVIMA, hierarchy: ActionHierarchy, spec: AdapterSpec,
-                 features: DatasetFeatures, options: dict[str, Any]):
+    def __init__(
+        self,
+        model: WBVIMA,
+        hierarchy: ActionHierarchy,
+        spec: AdapterSpec,
+        features: DatasetFeatures,
+        options: dict[str, Any],
+    ):
         super().__init__(spec, features, options)
         self.model = model
         self.hierarchy = hierarchy
@@ -44,8 +50,12 @@ class WBVIMAAdapter(BackboneAdapter):
     @classmethod
     def contract_features(cls) -> DatasetFeatures:
         """The contract suite's inputs: the 21-dof robot with a 64-point xyz+rgb cloud."""
-        return DatasetFeatures(action_dim=21, state_dim=24, point_cloud_shape=(64, 6),
-                               tasks=["insert the pen into the holder"])
+        return DatasetFeatures(
+            action_dim=21,
+            state_dim=24,
+            point_cloud_shape=(64, 6),
+            tasks=["insert the pen into the holder"],
+        )
 
     @classmethod
     def build(cls, features: DatasetFeatures, options: dict[str, Any] | None = None):
@@ -55,8 +65,9 @@ class WBVIMAAdapter(BackboneAdapter):
             raise AdapterError(f"unknown wbvima preset {preset!r}; known: {sorted(PRESETS)}")
         default_hierarchy = "r1_21dof" if features.action_dim == 21 else "flat"
         try:
-            hierarchy = resolve_hierarchy(options.pop("hierarchy", default_hierarchy),
-                                          features.action_dim)
+            hierarchy = resolve_hierarchy(
+                options.pop("hierarchy", default_hierarchy), features.action_dim
+            )
         except HierarchyError as err:
             raise AdapterError(f"wbvima: {err}") from err
         unknown = sorted(set(options) - set(WBVIMAConfig.field_names()))
@@ -112,8 +123,9 @@ class WBVIMAAdapter(BackboneAdapter):
 
     def native_loss(self, batch: dict[str, Any]) -> torch.Tensor:
         point_cloud = batch.get(POINT_CLOUD) if self.spec.use_point_cloud else None
-        return self.model.compute_loss(batch[STATE], point_cloud, batch["action"],
-                                       self._valid_steps(batch))
+        return self.model.compute_loss(
+            batch[STATE], point_cloud, batch["action"], self._valid_steps(batch)
+        )
 
     @torch.no_grad()
     def sample_actions(self, obs: dict[str, Any]) -> torch.Tensor:

@@ -61,7 +61,9 @@ class WBVIMAConfig:
         self.head_channels = tuple(self.head_channels)
         problems = []
         if not 1 <= self.n_action_steps <= self.horizon:
-            problems.append(f"n_action_steps={self.n_action_steps} must be in 1..horizon={self.horizon}")
+            problems.append(
+                f"n_action_steps={self.n_action_steps} must be in 1..horizon={self.horizon}"
+            )
         if self.n_embd % self.n_head:
             problems.append(f"n_embd={self.n_embd} does not divide by n_head={self.n_head}")
         if self.diffusion_step_embed_dim % 2:
@@ -138,5 +140,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 # Paper Table 7: AdamW lr 1e-4, weight decay 0.1, 1000 warm-up steps, cosine decay (over 300k
 # steps in the paper) to 5e-6. Table 7 gives no betas or epsilon: AdamW's defaults.
-OPTIMIZER: dict[str, Any] = {"lr": 1e-4, "betas": (0.9, 0.999), "eps": 1e-8, "weight_decay": 0.1,
-                             "warmup_steps": 1000, "min_lr": 5e-6}
+OPTIMIZER: dict[str, Any] = {
+    "lr": 1e-4,
+    "betas": (0.9, 0.999),
+    "eps": 1e-8,
+    "weight_decay": 0.1,
+    "warmup_steps": 1000,
+    "min_lr": 5e-6,
+}

@@ -56,7 +56,9 @@ class SelfAttention(nn.Module):
         b, length, e = x.shape
         q, k, v = self.qkv(x).split(e, dim=-1)
         # [B, L, E] -> [B, heads, L, E / heads]
-        q, k, v = (z.view(b, length, self.n_head, e // self.n_head).transpose(1, 2) for z in (q, k, v))
+        q, k, v = (
+            z.view(b, length, self.n_head, e // self.n_head).transpose(1, 2) for z in (q, k, v)
+        )
         y = F.scaled_dot_product_attention(
             q, k, v, attn_mask=allowed, dropout_p=self.dropout if self.training else 0.0
         )
@@ -100,12 +102,14 @@ class GPT(nn.Module):
         self.pos_emb = nn.Embedding(n_positions, e)
         self.drop = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(
-            Block(e, config.n_head, config.mlp_ratio * e, config.dropout) for _ in range(config.n_layer)
+            Block(e, config.n_head, config.mlp_ratio * e, config.dropout)
+            for _ in range(config.n_layer)
         )
         self.ln_f = nn.LayerNorm(e)
 
-    def forward(self, tokens: torch.Tensor, position_ids: torch.Tensor,
-                allowed: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, tokens: torch.Tensor, position_ids: torch.Tensor, allowed: torch.Tensor
+    ) -> torch.Tensor:
         x = self.drop(tokens + self.pos_emb(position_ids))
         for block in self.blocks:
             x = block(x, allowed)
@@ -183,20 +187,30 @@ class WBVIMA(nn.Module):
     parts: (name, action dims) in decoding order, covering every action dim exactly once.
     """
 
-    def __init__(self, config: WBVIMAConfig, state_dim: int,
-                 parts: Sequence[tuple[str, Sequence[int]]], use_point_cloud: bool):
+    def __init__(
+        self,
+        config: WBVIMAConfig,
+        state_dim: int,
+        parts: Sequence[tuple[str, Sequence[int]]],
+        use_point_cloud: bool,
+    ):
         super().__init__()
         self.config = config
         self.parts = [(name, list(dims)) for name, dims in parts]
         self.action_dim = sum(len(dims) for _, dims in self.parts)
         e = config.n_embd
-        self.state_mlp = relu_mlp(state_dim, config.prop_hidden_dim, config.prop_hidden_depth,
-                                  config.prop_output_dim)
+        self.state_mlp = relu_mlp(
+            state_dim, config.prop_hidden_dim, config.prop_hidden_depth, config.prop_output_dim
+        )
         self.state_proj = nn.Linear(config.prop_output_dim, e)
         self.pointnet = None
         if use_point_cloud:
-            self.pointnet = PointNet(6, config.pointnet_hidden_dim, config.pointnet_hidden_depth,
-                                     config.pointnet_output_dim)
+            self.pointnet = PointNet(
+                6,
+                config.pointnet_hidden_dim,
+                config.pointnet_hidden_depth,
+                config.pointnet_output_dim,
+            )
             self.point_proj = nn.Linear(config.pointnet_output_dim, e)
         self.readout = nn.Parameter(torch.zeros(e))
         self.tokens_per_step = 3 if use_point_cloud else 2
@@ -205,7 +219,10 @@ class WBVIMA(nn.Module):
         # A token sees tokens up to itself, never a readout token (readouts only read).
         n_obs = self.tokens_per_step - 1
         length = config.n_obs_steps * self.tokens_per_step
-        step, slot = torch.arange(length) // self.tokens_per_step, torch.arange(length) % self.tokens_per_step
+        step, slot = (
+            torch.arange(length) // self.tokens_per_step,
+            torch.arange(length) % self.tokens_per_step,
+        )
         is_readout = slot == n_obs
         causal = torch.ones(length, length, dtype=torch.bool).tril()
         self.register_buffer("position_ids", 2 * step + is_readout.long(), persistent=False)
@@ -216,10 +233,14 @@ class WBVIMA(nn.Module):
         for name, dims in self.parts:
             self.heads[name] = PartDenoiser(len(dims), e + config.horizon * earlier, config)
             earlier += len(dims)
-        schedule = {"num_train_timesteps": config.num_train_timesteps,
-                    "beta_schedule": config.beta_schedule, "beta_start": config.beta_start,
-                    "beta_end": config.beta_end, "clip_sample": config.clip_sample,
-                    "prediction_type": "epsilon"}
+        schedule = {
+            "num_train_timesteps": config.num_train_timesteps,
+            "beta_schedule": config.beta_schedule,
+            "beta_start": config.beta_start,
+            "beta_end": config.beta_end,
+            "clip_sample": config.clip_sample,
+            "prediction_type": "epsilon",
+        }
         self.train_scheduler = DDPMScheduler(**schedule)
         self.sample_scheduler = DDIMScheduler(**schedule, set_alpha_to_one=True, steps_offset=0)
 
@@ -236,7 +257,9 @@ class WBVIMA(nn.Module):
             if point_cloud is None:
                 raise ValueError("this WB-VIMA reads observation.point_cloud; the batch has none")
             if point_cloud.shape[-2] > self.config.num_points:
-                point_cloud = downsample(point_cloud, self.config.num_points, self.config.downsample)
+                point_cloud = downsample(
+                    point_cloud, self.config.num_points, self.config.downsample
+                )
             tokens.append(self.point_proj(self.pointnet(point_cloud)))
         tokens.append(self.readout.expand(b, n, -1))
         seq = torch.stack(tokens, dim=2).reshape(b, n * self.tokens_per_step, -1)
@@ -255,8 +278,9 @@ class WBVIMA(nn.Module):
         for name, dims in self.parts:
             target = action[..., dims]
             noise = torch.randn_like(target)
-            t = torch.randint(0, self.config.num_train_timesteps, (action.shape[0],),
-                              device=action.device)
+            t = torch.randint(
+                0, self.config.num_train_timesteps, (action.shape[0],), device=action.device
+            )
             noisy = self.train_scheduler.add_noise(target, noise, t)
             pred = self.heads[name](noisy, t, self._condition(feature, earlier))
             errors[name] = (pred - noise).pow(2)
@@ -271,8 +295,13 @@ class WBVIMA(nn.Module):
             out[..., dims] = per_part[name]
         return out
 
-    def compute_loss(self, state: torch.Tensor, point_cloud: torch.Tensor | None,
-                     action: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    def compute_loss(
+        self,
+        state: torch.Tensor,
+        point_cloud: torch.Tensor | None,
+        action: torch.Tensor,
+        valid: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """WB-VIMA's training loss: every head's epsilon-MSE over its own dims, the parts
         combined by their share of the dims (= the mean over all elements).
 
@@ -294,8 +323,13 @@ class WBVIMA(nn.Module):
         decoded: dict[str, torch.Tensor] = {}
         for name, dims in self.parts:
             cond = self._condition(feature, list(decoded.values()))
-            x = torch.randn(feature.shape[0], self.config.horizon, len(dims),
-                            device=feature.device, dtype=feature.dtype)
+            x = torch.randn(
+                feature.shape[0],
+                self.config.horizon,
+                len(dims),
+                device=feature.device,
+                dtype=feature.dtype,
+            )
             for t in scheduler.timesteps:
                 eps = self.heads[name](x, t.expand(feature.shape[0]).to(feature.device), cond)
                 x = scheduler.step(eps, t, x).prev_sample

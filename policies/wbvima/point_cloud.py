@@ -26,8 +26,9 @@ def _check(points: torch.Tensor, num_points: int) -> None:
         raise ValueError(f"num_points must be positive, got {num_points}")
 
 
-def random_sample(points: torch.Tensor, num_points: int,
-                  generator: torch.Generator | None = None) -> torch.Tensor:
+def random_sample(
+    points: torch.Tensor, num_points: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """`num_points` points drawn uniformly without replacement, independently per cloud.
 
     A cloud with fewer points keeps all of them and repeats randomly chosen ones to fill up.
@@ -39,8 +40,7 @@ def random_sample(points: torch.Tensor, num_points: int,
     order = keys.argsort(dim=-1)  # a random permutation per cloud
     if num_points <= n:
         return _gather(points, order[..., :num_points])
-    extra = torch.randint(0, n, (*batch, num_points - n), generator=generator,
-                          device=points.device)
+    extra = torch.randint(0, n, (*batch, num_points - n), generator=generator, device=points.device)
     return _gather(points, torch.cat([order, extra], dim=-1))
 
 
@@ -79,18 +79,23 @@ def farthest_point_sample(points: torch.Tensor, num_points: int) -> torch.Tensor
     return _gather(points, farthest_point_indices(points[..., :3], num_points))
 
 
-def workspace_mask(points: torch.Tensor, low: Sequence[float], high: Sequence[float]) -> torch.Tensor:
+def workspace_mask(
+    points: torch.Tensor, low: Sequence[float], high: Sequence[float]
+) -> torch.Tensor:
     """bool [..., N]: the points whose xyz lie in the box low <= xyz <= high (both inclusive)."""
     lo = torch.as_tensor(low, dtype=points.dtype, device=points.device)
     hi = torch.as_tensor(high, dtype=points.dtype, device=points.device)
     if lo.shape != (3,) or hi.shape != (3,) or bool((lo > hi).any()):
-        raise ValueError(f"workspace bounds must be two xyz triples with low <= high, got {low}, {high}")
+        raise ValueError(
+            f"workspace bounds must be two xyz triples with low <= high, got {low}, {high}"
+        )
     xyz = points[..., :3]
     return ((xyz >= lo) & (xyz <= hi)).all(dim=-1)
 
 
-def crop_to_workspace(points: torch.Tensor, low: Sequence[float],
-                      high: Sequence[float]) -> torch.Tensor:
+def crop_to_workspace(
+    points: torch.Tensor, low: Sequence[float], high: Sequence[float]
+) -> torch.Tensor:
     """One cloud [N, C] cut to the robot's workspace box: [M, C], M <= N, order kept."""
     if points.dim() != 2:
         raise ValueError(
