@@ -220,8 +220,21 @@ def registered_adapters() -> dict[str, Any]:
     return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
 
 
+def family_adapter_class(name: str) -> type[BackboneAdapter] | None:
+    """`<family>:<argument>` (e.g. `lerobot:act`, `lerobot:/path/to/checkpoint`): the class that
+    the entry point `<family>` of the group `hvd_adapters.families` binds to `<argument>` with its
+    `bind` classmethod; None when `name` names no installed family."""
+    family, sep, argument = name.partition(":")
+    found = [ep for ep in entry_points(group="hvd_adapters.families") if ep.name == family]
+    if not sep or not argument or not found:
+        return None
+    return found[0].load().bind(argument)
+
+
 def get_adapter_class(name: str) -> type[BackboneAdapter]:
     known = registered_adapters()
+    if name not in known and (bound := family_adapter_class(name)) is not None:
+        return bound
     if name not in known:
         raise AdapterError(
             f"unknown policy {name!r}; registered adapters: {sorted(known) or 'none'} "

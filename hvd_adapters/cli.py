@@ -14,25 +14,28 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import sys
 import time
 from pathlib import Path
 
-import yaml
-
 from hvd_adapters.adapter import AdapterError, registered_adapters
-from hvd_adapters.config import ConfigError, HVDConfig
+from hvd_adapters.config import ConfigError
 from hvd_adapters.critics.networks import CRITIC_PRESETS
 from hvd_adapters.data.offline import DatasetError, load_lerobot_dataset
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
 from hvd_adapters.hierarchy import HierarchyError
+from hvd_adapters.recipes import resolve_settings
+from hvd_adapters.report import summary_text, write_summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 DATA_HOME = Path(os.environ.get("HVD_DATA_HOME", Path.home() / ".cache" / "hvd_adapters"))
+from hvd_adapters.checkpoint import CheckpointError  # noqa: E402
+
 BAD_INPUT = (ConfigError, DatasetError, HierarchyError, AdapterError, FileExistsError,
-             FileNotFoundError)
-SUBCOMMANDS = ("train", "list", "label", "demo", "make-dataset", "eval", "stats")
+             FileNotFoundError, CheckpointError)
+SUBCOMMANDS = ("train", "list", "label", "demo", "explain", "export", "make-dataset", "eval",
+               "stats")
+RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 
 
 def resolve_dataset(name: str) -> Path:
@@ -60,47 +63,13 @@ def resolve_dataset(name: str) -> Path:
             from hvd_adapters.sim.dataset import resolve_sim_dataset
         except ImportError as err:
             raise DatasetError(f"{name}: the simulator is not installed ({err})") from err
-        return resolve_sim_dataset(name, DATA_HOME)
+        try:
+            return resolve_sim_dataset(name, DATA_HOME)
+        except ValueError as err:
+            raise DatasetError(str(err)) from err
     raise DatasetError(
         f"dataset {name!r} is neither a folder nor a known name (wb50, wb50-sim, toy)"
     )
-
-
-def load_recipe(path: str | None) -> dict:
-    if path is None:
-        return {}
-    file = Path(path)
-    if not file.is_file():
-        raise ConfigError(f"recipe {path} does not exist")
-    try:
-        data = yaml.safe_load(file.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ConfigError(f"recipe {path} is not valid YAML: {err}") from err
-    if not isinstance(data, dict):
-        raise ConfigError(f"recipe {path} must be a mapping of settings, got {type(data).__name__}")
-    return data
-
-
-def parse_overrides(items: list[str]) -> dict:
-    """--set key=value (value parsed as YAML: numbers, bools, lists, dicts)."""
-    out: dict = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: write key=value")
-        key, value = item.split("=", 1)
-        target = out
-        parts = key.split(".")
-        for part in parts[:-1]:
-            target = target.setdefault(part, {})
-        target[parts[-1]] = yaml.safe_load(value)
-    return out
-
-
-def _merge(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for key, value in extra.items():
-        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-    return out
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,102 +81,165 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="run folder (default runs/<policy>-<method>-<time>)")
     parser.add_argument("--expert-episodes", help="comma-separated expert episode indices, for "
                         "datasets without a 'source' column")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from its checkpoints/last (settings, "
+                        "policy and dataset come from the run folder)")
+    parser.add_argument("--short-episodes", choices=("skip", "refuse"), default="skip",
+                        help="episodes shorter than one chunk (chunk_size frames): skip them "
+                        "(counted in the summary) or refuse the dataset (default: skip)")
 
 
-def build_config(args) -> tuple[str, str, HVDConfig, dict]:
-    recipe = load_recipe(args.recipe)
-    settings = _merge(recipe, parse_overrides(args.overrides))
-    policy = args.policy or settings.pop("policy", None)
-    settings.pop("policy", None)
-    dataset = args.dataset or settings.pop("dataset", None)
-    settings.pop("dataset", None)
-    if not policy:
-        raise ConfigError(f"no policy given; pass --policy, one of {sorted(registered_adapters())}")
-    if policy not in registered_adapters():
-        raise AdapterError(
-            f"unknown policy {policy!r}; registered adapters: {sorted(registered_adapters())}"
-        )
-    if not dataset:
-        raise ConfigError("no dataset given; pass --dataset PATH (or wb50, wb50-sim, toy)")
-    config = HVDConfig.from_dict(settings, where=args.recipe or "settings")
-    return policy, dataset, config, settings
+def _resume_settings(args) -> tuple[str, str, object, dict]:
+    """policy, dataset, config and the saved run settings of `--out RUN --resume`."""
+    from hvd_adapters.checkpoint import CheckpointError
+
+    if not args.out:
+        raise ConfigError("--resume needs --out RUN, the run folder to continue")
+    saved_path = Path(args.out) / "config.json"
+    if not saved_path.is_file():
+        raise CheckpointError(f"{saved_path} is missing: {args.out} is not an hvd-wrap run "
+                              "folder to resume (drop --resume to start a new run)")
+    saved = json.loads(saved_path.read_text())
+    policy_name, dataset_name = saved.pop("policy"), saved.pop("dataset")
+    run_flags = {k: saved.pop(k) for k in ("expert_episodes", "short_episodes") if k in saved}
+    for flag, given, kept in (("--policy", args.policy, policy_name),
+                              ("--dataset", args.dataset, dataset_name)):
+        if given and given != kept and Path(given).resolve() != Path(kept).resolve():
+            raise ConfigError(f"--resume: {flag} {given!r} differs from the run's {kept!r} "
+                              f"({saved_path}); drop {flag} or start a new run")
+    from hvd_adapters.config import HVDConfig
+    from hvd_adapters.recipes import load_recipe, merge_settings, parse_overrides
+
+    given = merge_settings(load_recipe(args.recipe), parse_overrides(args.overrides))
+    given.pop("policy", None)
+    given.pop("dataset", None)
+    config = HVDConfig.from_dict(merge_settings(saved, given), where=args.recipe or "settings")
+    new = config.to_dict()
+    changed = sorted(k for k in new if k != "progress" and new[k] != saved.get(k))
+    if changed:
+        raise ConfigError(f"--resume: settings {changed} differ from the run's "
+                          f"({saved_path}); a resumed run keeps its settings")
+    return policy_name, dataset_name, config, run_flags
 
 
 def run_training(args) -> int:
+    import shutil
+
+    from hvd_adapters import train
+    from hvd_adapters.data.offline import drop_short_episodes
     from hvd_adapters.wrap import HVDPolicy
 
     started = time.perf_counter()
-    policy_name, dataset_name, config, settings = build_config(args)
-    experts = ([int(x) for x in args.expert_episodes.split(",")] if args.expert_episodes else None)
-    root = resolve_dataset(dataset_name)
+    rank, world = _init_distributed()
+    main_rank = rank == 0
+    args.resume = getattr(args, "resume", False)
+    run_flags = {"expert_episodes": args.expert_episodes,
+                 "short_episodes": getattr(args, "short_episodes", "skip")}
+    if args.resume:
+        policy_name, dataset_name, config, saved_flags = _resume_settings(args)
+        run_flags.update(saved_flags)
+    else:
+        policy_name, dataset_name, config, _ = resolve_settings(
+            args.recipe, args.overrides, args.policy, args.dataset)
+    if world > 1:
+        for name in ("critic_batch_size", "policy_batch_size"):
+            if getattr(config, name) % world:
+                raise ConfigError(f"{name}={getattr(config, name)} is the global batch; under "
+                                  f"{world} processes it must be a multiple of {world}")
+    experts = ([int(x) for x in run_flags["expert_episodes"].split(",")]
+               if run_flags["expert_episodes"] else None)
+    root = resolve_dataset(dataset_name).resolve()
+    if not root.is_dir():
+        raise DatasetError(f"dataset {dataset_name!r} resolves to {root}, which is not a folder; "
+                           "pass a LeRobot v3 dataset root folder")
     data = load_lerobot_dataset(root, expert_episodes=experts)
-    policy = HVDPolicy(policy_name, config)
-    policy._prepare(data)  # every check (dims, hierarchy) before anything is written
+    data, data_report = drop_short_episodes(data, config.chunk_size, run_flags["short_episodes"])
     out = Path(args.out or f"runs/{policy_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"run folder {out} is not empty; choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(
-        {"policy": policy_name, "dataset": str(root), **config.to_dict()}, indent=2))
-    policy.fit(data, run_dir=out)
+    resume = None
+    from hvd_adapters.checkpoint import last_checkpoint
+
+    restart = args.resume and last_checkpoint(out) is None  # killed before its first checkpoint
+    if args.resume and not restart:
+        policy, resume = HVDPolicy.resume(out, expect_adapter=policy_name)
+        if policy.config.to_dict() != {**config.to_dict(), "progress": policy.config.progress}:
+            raise ConfigError(f"--resume: {resume['checkpoint']} was written with other settings "
+                              f"than {out / 'config.json'}; the run folder is inconsistent")
+        policy.config.progress = config.progress
+    else:
+        policy = HVDPolicy(policy_name, config)
+    policy.data_report = data_report
+    policy._prepare(data)  # every check (dims, hierarchy) before anything is written
+    if not args.resume and out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"run folder {out} is not empty; choose another --out "
+                              "(or add --resume to continue the run in it)")
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()  # every rank passed every check before rank 0 writes
+    if main_rank and restart:
+        print(f"hvd-wrap: {out} has no complete checkpoint yet; restarting the run from step 0")
+        shutil.rmtree(out / "logs", ignore_errors=True)
+    if main_rank and not args.resume:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(
+            {"policy": policy_name, "dataset": str(root), **run_flags, **config.to_dict()},
+            indent=2))
+    try:
+        with train.stop_on_sigint():
+            policy.fit(data, run_dir=out, resume=resume)
+    except train.Interrupted as err:
+        print(f"hvd-wrap: {err}", file=sys.stderr)
+        return 130
+    except train.NonFiniteLoss as err:
+        print(f"hvd-wrap: training stopped: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        if world > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+    if not main_rank:
+        return EXIT_OK
     summary = write_summary(out, policy, data, policy_name, root, time.perf_counter() - started)
+    if "data_report" not in summary:
+        summary["data_report"] = data_report
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(summary_text(summary))
+    if data_report["episodes_skipped"]:
+        print(f"- skipped {data_report['episodes_skipped']} episodes shorter than one chunk "
+              f"({data_report['frames_skipped']} frames; --short-episodes refuse to stop instead)")
     return EXIT_OK
 
 
-def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds: float) -> dict:
-    logs = out / "logs" / "metrics.jsonl"
-    records = [json.loads(line) for line in logs.read_text().splitlines()] if logs.exists() else []
-    last = {}
-    for record in records:
-        last[record["phase"]] = record
-    summary = {
-        "policy": policy_name, "dataset": str(root), "method": policy.config.method,
-        "hierarchy": policy.hierarchy.to_dict(),
-        "frames": data.num_frames, "episodes": data.num_episodes,
-        "composition": data.composition(),
-        "critic_steps": policy.config.critic_steps if policy.config.method == "hvd" else 0,
-        "policy_steps": policy.config.policy_steps,
-        "last_critic_log": last.get("critics"), "last_policy_log": last.get("policy"),
-        "weights": policy.weight_stats,
-        "seconds": round(seconds, 1),
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "checkpoint": str(out / "checkpoints"),
-    }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    (out / "summary.md").write_text(summary_text(summary) + "\n")
-    return summary
+def _init_distributed() -> tuple[int, int]:
+    """Join the process group torchrun / accelerate launch set up (WORLD_SIZE > 1)."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return 0, 1
+    import torch
+    import torch.distributed as dist
 
-
-def summary_text(s: dict) -> str:
-    lines = [f"# HVD run: {s['policy']} / {s['method']}", "",
-             f"- dataset: {s['dataset']} ({s['frames']} frames, {s['episodes']} episodes)"]
-    for source, c in s["composition"].items():
-        lines.append(f"  - {source}: {c['episodes']} episodes, {c['frame_share']:.1%} of frames")
-    lines.append(f"- steps: critics {s['critic_steps']}, policy {s['policy_steps']}")
-    if s["last_critic_log"]:
-        c = s["last_critic_log"]
-        lines.append(f"- critics: L_Q {c['loss_q']:.4f}, L_V {c['loss_v']:.4f}, "
-                     f"{c['samples_per_s']:.0f} samples/s")
-    if s["weights"]:
-        lines.append(f"- weights (clipped {s['weights']['fraction_clipped']:.1%}):")
-        for name, lvl in s["weights"]["levels"].items():
-            by = ", ".join(f"{k} {v:.3f}" for k, v in lvl["weight_mean_by_source"].items())
-            lines.append(f"  - {name}: mean {lvl['weight_mean']:.3f} +- {lvl['weight_std']:.3f} "
-                         f"(by source: {by})")
-    if s["last_policy_log"]:
-        p = s["last_policy_log"]
-        lines.append(f"- policy: loss {p['loss']:.4f} (L_RL {p['loss_rl']:.4f}, L_BC "
-                     f"{p['loss_bc']:.4f}), {p['samples_per_s']:.0f} samples/s")
-    lines.append(f"- time {s['seconds']} s, peak memory {s['peak_rss_mb']} MB")
-    lines.append(f"- checkpoints: {s['checkpoint']}")
-    return "\n".join(lines)
+    if not dist.is_initialized():
+        if torch.cuda.is_available():
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), dist.get_world_size()
 
 
 def run_list(_args) -> int:
     print("adapters:", ", ".join(sorted(registered_adapters())))
     print("hierarchy presets:", ", ".join([*sorted(HIERARCHY_PRESETS), "flat"]))
     print("critic presets:", ", ".join(sorted(CRITIC_PRESETS)))
+    recipes = sorted(str(p.relative_to(RECIPES)) for p in RECIPES.rglob("*.yaml"))
+    if recipes:
+        print(f"recipes ({RECIPES}):", ", ".join(recipes))
+    return EXIT_OK
+
+
+def run_explain(args) -> int:
+    from hvd_adapters.explain import explain
+
+    out = explain(args.run, args.episode, args.compare)
+    print(f"wrote {out}/episode_{args.episode}.png, episode_{args.episode}.csv, stage_weights.csv")
     return EXIT_OK
 
 
@@ -254,11 +286,19 @@ def build_parser() -> argparse.ArgumentParser:
                          help="JSON: {episode_index: {stage_end_frames: [...], stage_scores: [...]}}")
     label_p.add_argument("--out", required=True, help="folder for the labelled copy")
     label_p.set_defaults(func=run_label)
+    explain_p = sub.add_parser("explain", help="per-level weights over an episode (Fig. 5, Table 11)")
+    explain_p.add_argument("run", help="an HVD run folder")
+    explain_p.add_argument("--episode", type=int, default=0, help="episode index in the run's data")
+    explain_p.add_argument("--compare", help="a flat-critic run on the same data, drawn beside")
+    explain_p.set_defaults(func=run_explain)
     demo_p = sub.add_parser("demo", help="the main job: IL vs HVD with DP on the embedded dataset")
     demo_p.add_argument("--out", default="runs/demo")
     demo_p.add_argument("--critic-steps", type=int, default=400)
     demo_p.add_argument("--policy-steps", type=int, default=400)
     demo_p.set_defaults(func=run_demo)
+    from hvd_adapters.export import register as register_export
+
+    register_export(sub)
     try:
         from hvd_adapters.sim.commands import register as register_sim
     except ImportError:

@@ -13,6 +13,7 @@ from typing import Any, get_type_hints
 METHODS = ("hvd", "il_expert", "il_all")
 ADVANTAGE_NORMALIZATION = ("none", "std")
 STATS_FROM = ("expert", "all")
+LOGGERS = ("tensorboard", "wandb")
 
 
 class ConfigError(ValueError):
@@ -33,6 +34,8 @@ class HVDConfig:
     advantage_normalization: str = "none"  # "std": divide u_i by its dataset std before Eq. 7
     tau: float = 0.005  # EMA rate of the target Q copy
     stats_from: str = "expert"  # normalisation statistics from the expert subset or all data
+    tasks: list | None = None  # train on these tasks (prompts or task indices); None: all
+    #   (all tasks = one language-conditioned critic and policy: multi-task, Table 3)
     # --- phase 1: critics ---
     critic_preset: str = "paper"  # paper (Table 10) | cpu | tiny
     critic: dict = field(default_factory=dict)  # CriticConfig overrides
@@ -53,6 +56,7 @@ class HVDConfig:
     log_every: int = 50
     save_every: int = 0  # 0: only at the end of each phase
     progress: bool = True
+    loggers: list[str] = field(default_factory=list)  # "tensorboard", "wandb" (CSV/JSONL always)
 
     def validate(self) -> HVDConfig:
         if self.method not in METHODS:
@@ -70,6 +74,11 @@ class HVDConfig:
         for name in ("critic_steps", "policy_steps", "log_every", "save_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if isinstance(self.loggers, str):
+            self.loggers = [self.loggers]
+        unknown_loggers = set(self.loggers) - set(LOGGERS)
+        if unknown_loggers:
+            raise ConfigError(f"loggers {sorted(unknown_loggers)} unknown; allowed: {LOGGERS}")
         if self.alpha <= 0:
             raise ConfigError(f"alpha must be > 0, got {self.alpha}")
         if not 0 < self.tau <= 1:

@@ -6,10 +6,14 @@ policy with the reweighted loss. Each step is one short function over a gathered
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
+import os
+import signal
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -26,10 +30,30 @@ class RunLog:
     """Metrics to `logs/metrics.jsonl` and `logs/metrics.csv` (one CSV per phase)."""
 
     def __init__(self, run_dir: Path | None):
-        self.dir = run_dir / "logs" if run_dir is not None else None
+        self.dir = run_dir / "logs" if run_dir is not None and is_main_process() else None
         if self.dir is not None:
             self.dir.mkdir(parents=True, exist_ok=True)
         self.history: list[dict] = []
+
+    def truncate_after(self, phase: str, step: int) -> None:
+        """On resume: drop the records a killed run wrote after its last checkpoint."""
+        if self.dir is None or not (self.dir / "metrics.jsonl").is_file():
+            return
+        order = {name: i for i, name in enumerate(PHASE_ORDER)}
+        limit = (order[phase], step)
+        lines = (self.dir / "metrics.jsonl").read_text().splitlines()
+        records = [json.loads(x) for x in lines if x]
+        keep = [r for r in records if (order.get(r["phase"], 0), r["step"]) <= limit]
+        (self.dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in keep))
+        for name in PHASE_ORDER:
+            path = self.dir / f"{name}.csv"
+            path.unlink(missing_ok=True)
+            rows = [r for r in keep if r["phase"] == name]
+            if rows:
+                with open(path, "w", newline="") as f:
+                    writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                    writer.writeheader()
+                    writer.writerows(rows)
 
     def log(self, record: dict) -> None:
         record = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in record.items()}
@@ -64,19 +88,201 @@ def cosine_schedule(optimizer: torch.optim.Optimizer, warmup: int, total: int,
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-def sample_indices(pool: torch.Tensor, batch_size: int, generator: torch.Generator) -> Iterator[torch.Tensor]:
-    """Endless shuffled epochs over `pool` (indices of the samples a phase trains on)."""
+PHASE_ORDER = ("critics", "weights", "policy")
+
+
+# ---- stopping: SIGINT, a non-finite loss, and the test-only kill switch --------------------
+class TrainingStopped(RuntimeError):
+    """Training stopped before the end of a phase; a checkpoint of `step` was written."""
+
+    def __init__(self, message: str, phase: str, step: int, checkpoint: Path | None = None):
+        super().__init__(message)
+        self.phase, self.step, self.checkpoint = phase, step, checkpoint
+
+
+class Interrupted(TrainingStopped):
+    """SIGINT: the state after the last completed step was saved; `--resume` continues."""
+
+
+class NonFiniteLoss(TrainingStopped):
+    """A NaN/inf loss or gradient: the last good state was saved, the bad step not applied."""
+
+
+_STOP = {"requested": False}
+
+
+@contextmanager
+def stop_on_sigint():
+    """While active, SIGINT asks the training loop to save a checkpoint and stop (a second
+    SIGINT interrupts at once)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGINT)
+
+    def handler(signum, frame):
+        if _STOP["requested"]:
+            raise KeyboardInterrupt
+        _STOP["requested"] = True
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        _STOP["requested"] = False
+
+
+def _stop_after() -> tuple[str, int] | None:
+    """HVD_STOP_AFTER_STEP=phase:step (tests only): die like SIGKILL after that step."""
+    value = os.environ.get("HVD_STOP_AFTER_STEP")
+    if not value:
+        return None
+    phase, step = value.split(":")
+    return phase, int(step)
+
+
+# ---- distributed (torchrun / accelerate launch; gloo on CPU) ------------------------------
+def dist_info() -> tuple[int, int]:
+    """(rank, world size); (0, 1) outside torch.distributed."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def is_main_process() -> bool:
+    return dist_info()[0] == 0
+
+
+def shard(idx: torch.Tensor) -> torch.Tensor:
+    """This rank's contiguous share of a global batch (the whole batch on one process)."""
+    rank, world = dist_info()
+    if world == 1:
+        return idx
+    return torch.tensor_split(idx, world)[rank]
+
+
+def _all_reduce_sum(values: torch.Tensor) -> torch.Tensor:
+    import torch.distributed as dist
+
+    out = values.detach().clone().double()
+    dist.all_reduce(out)
+    return out
+
+
+def _rank_rng(seed: int, phase: str, step: int) -> None:
+    """Under DDP each rank draws its own noise, from an RNG reseeded every step from
+    (seed, phase, rank, step): a resumed DDP run draws what the uninterrupted one drew."""
+    rank, world = dist_info()
+    if world > 1:
+        torch.manual_seed(stream_seed(seed, f"{phase}-rank{rank}", step))
+
+
+# ---- the sample stream: a pure function of (seed, phase, step) ----------------------------
+def stream_seed(seed: int, phase: str, epoch: int) -> int:
+    digest = hashlib.sha256(f"hvd:{seed}:{phase}:{epoch}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
+
+
+def sample_indices(pool: torch.Tensor, batch_size: int, seed: int, phase: str,
+                   start_step: int = 0) -> Iterator[torch.Tensor]:
+    """Endless shuffled epochs over `pool` (indices of the samples a phase trains on).
+
+    Epoch e's order is a permutation drawn from a generator seeded by (seed, phase, e), so the
+    batch of step s depends on (seed, phase, s) only: a resumed run at step s re-creates
+    exactly the batches an uninterrupted run would have drawn. An epoch is
+    max(len(pool) // batch_size, 1) batches (the remainder is dropped; a pool smaller than
+    one batch is yielded whole).
+    """
+    n = len(pool)
+    per_epoch = max(n // batch_size, 1)
+    epoch, position = divmod(start_step, per_epoch)
     while True:
-        order = pool[torch.randperm(len(pool), generator=generator)]
-        for start in range(0, len(order) - batch_size + 1, batch_size):
-            yield order[start:start + batch_size]
-        if len(order) < batch_size:
-            yield order
+        gen = torch.Generator().manual_seed(stream_seed(seed, phase, epoch))
+        order = pool[torch.randperm(n, generator=gen)]
+        for b in range(position, per_epoch):
+            yield order if n < batch_size else order[b * batch_size:(b + 1) * batch_size]
+        position, epoch = 0, epoch + 1
+
+
+def _grad_norm(params) -> torch.Tensor:
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    return torch.nn.utils.get_total_norm(grads)
+
+
+def _finish_step(phase: str, done: int, total: int, cfg: HVDConfig, on_save,
+                 stop_after) -> None:
+    """After a step: checkpoint every save_every steps, honour SIGINT, the test kill switch."""
+    if on_save is not None and cfg.save_every and done % cfg.save_every == 0 and done < total:
+        on_save(phase, done)
+    rank, world = dist_info()
+    stop = _STOP["requested"]
+    if world > 1:  # every rank stops at the same step
+        stop = bool(_all_reduce_sum(torch.tensor([float(stop)]))[0] > 0)
+    if stop and done < total:
+        path = on_save(phase, done) if on_save is not None else None
+        raise Interrupted(f"interrupted at {phase} step {done}; a checkpoint was saved"
+                          + (f" at {path}; continue with --resume" if path else ""),
+                          phase, done, path)
+    if stop_after == (phase, done):
+        os._exit(137)
+
+
+def _non_finite(phase: str, step: int, what: str, stats: dict, on_save,
+                rng_before: torch.Tensor) -> None:
+    torch.set_rng_state(rng_before)  # the checkpoint is the state before the bad step
+    path = on_save(phase, step) if on_save is not None and step > 0 else None
+    shown = {k: v for k, v in stats.items() if k.startswith("loss")}
+    raise NonFiniteLoss(
+        f"{phase} step {step + 1}: the {what} is not finite ({shown}); the step was not applied"
+        + (f"; the last good state (step {step}) is saved at {path}" if path else "")
+        + ". Check the data for outliers, lower the learning rate, or lower alpha/w_max",
+        phase, step, path)
+
+
+class CriticLoss(torch.nn.Module):
+    """Q and V as one module whose forward is the phase-1 loss (so DDP hooks fire)."""
+
+    def __init__(self, q: HierarchicalQNetwork, v: ValueNetwork):
+        super().__init__()
+        self.q, self.v = q, v
+
+    def forward(self, q_target, batch: dict, cfg: HVDConfig):
+        return critic_losses(self.q, q_target, self.v, batch, cfg)
+
+
+class PolicyLoss(torch.nn.Module):
+    """The adapter as a module whose forward is per_element_loss (so DDP hooks fire)."""
+
+    def __init__(self, adapter):
+        super().__init__()
+        self.adapter = adapter
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        return self.adapter.per_element_loss(batch)
+
+
+def _ddp(module: torch.nn.Module, find_unused: bool) -> torch.nn.Module:
+    if dist_info()[1] == 1:
+        return module
+    from torch.nn.parallel import DistributedDataParallel
+
+    return DistributedDataParallel(module, find_unused_parameters=find_unused)
 
 
 def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: ValueNetwork,
                   batch: dict, cfg: HVDConfig) -> tuple[torch.Tensor, dict]:
-    """L_Q (Eq. 5) against the chunk target (Eq. 4) + L_V (Eq. 6) against the target copy."""
+    """L_Q (Eq. 5) against the chunk target (Eq. 4) + L_V (Eq. 6) against the target copy.
+
+    `u_clipped` is the share of alpha*u above objectives.U_CLIP, where Eq. 6 continues as its
+    tangent (the overflow guard) instead of the exponential.
+    """
     with torch.no_grad():
         next_value = v(batch["next_obs"])
         target = objectives.chunk_td_target(batch["chunk_return"], next_value,
@@ -86,8 +292,10 @@ def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Va
     value = v(batch["obs"])
     loss_q = objectives.q_loss(q_values, target)
     loss_v = objectives.value_loss(q_tgt, value, cfg.alpha)
+    u = q_tgt - value.detach().unsqueeze(-1)
     stats = {"loss_q": loss_q.item(), "loss_v": loss_v.item(), "target_mean": target.mean().item(),
-             "v_mean": value.mean().item()}
+             "v_mean": value.mean().item(),
+             "u_clipped": (cfg.alpha * u > objectives.U_CLIP).float().mean().item()}
     for i, name in enumerate(q.hierarchy.names):
         stats[f"q_{name}_mean"] = q_values[:, i].mean().item()
         stats[f"adv_{name}_mean"] = (q_tgt[:, i] - value).mean().item()
@@ -95,19 +303,42 @@ def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Va
 
 
 def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog,
-                optimizer: torch.optim.Optimizer, scheduler, generator: torch.Generator,
-                start_step: int = 0, on_save=None) -> None:
+                optimizer: torch.optim.Optimizer, scheduler, start_step: int = 0,
+                on_save=None) -> None:
+    """Phase 1. `on_save(phase, step) -> Path` writes a checkpoint (every save_every steps, on
+    SIGINT, and of the last good state on a non-finite loss). Under torch.distributed each
+    rank trains on its shard of every global batch and DDP averages the gradients."""
     q.train()
     v.train()
+    _, world = dist_info()
+    model = _ddp(CriticLoss(q, v), find_unused=False)
     pool = torch.arange(batches.data.num_frames)
-    stream = sample_indices(pool, cfg.critic_batch_size, generator)
+    stream = sample_indices(pool, cfg.critic_batch_size, cfg.seed, "critics", start_step)
+    params = list(q.parameters()) + list(v.parameters())
+    stop_after = _stop_after()
     bar = tqdm(range(start_step, cfg.critic_steps), desc="phase 1: critics", unit="step",
-               disable=not cfg.progress, initial=start_step, total=cfg.critic_steps)
+               disable=not cfg.progress or not is_main_process(), initial=start_step,
+               total=cfg.critic_steps)
     started = time.perf_counter()
     for step in bar:
-        loss, stats = critic_losses(q, q_target, v, batches.critic_batch(next(stream)), cfg)
+        _rank_rng(cfg.seed, "critics", step)
+        rng_before = torch.get_rng_state()
+        loss, stats = model(q_target, batches.critic_batch(shard(next(stream))), cfg)
+        loss_value = loss.detach()
+        stats["loss"] = loss_value.item()
+        if world > 1:  # every stat is a mean over an equal shard: average them for the log
+            names = sorted(stats)
+            means = _all_reduce_sum(torch.tensor([stats[k] for k in names])) / world
+            stats = dict(zip(names, means.tolist(), strict=True))
+            loss_value = torch.tensor(stats["loss"])
+        if not torch.isfinite(loss_value):
+            _non_finite("critics", step, "critic loss", stats, on_save, rng_before)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        grad_norm = _grad_norm(params)
+        if not torch.isfinite(grad_norm):
+            _non_finite("critics", step, "critic gradient", {"loss": loss_value.item()},
+                        on_save, rng_before)
         optimizer.step()
         scheduler.step()
         objectives.ema_update(q_target, q, cfg.tau)
@@ -116,10 +347,9 @@ def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog
             elapsed = time.perf_counter() - started
             log.log({"phase": "critics", "step": done, "lr": scheduler.get_last_lr()[0],
                      "samples_per_s": (done - start_step) * cfg.critic_batch_size / elapsed,
-                     **stats})
+                     "grad_norm": grad_norm.item(), **stats})
             bar.set_postfix(loss_q=f"{stats['loss_q']:.4f}", loss_v=f"{stats['loss_v']:.4f}")
-        if on_save is not None and cfg.save_every and done % cfg.save_every == 0:
-            on_save("critics", done)
+        _finish_step("critics", done, cfg.critic_steps, cfg, on_save, stop_after)
 
 
 @torch.no_grad()
@@ -165,36 +395,60 @@ def weight_diagnostics(advantages: torch.Tensor, weights: torch.Tensor, source: 
 
 def fit_policy(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights_of, is_expert,
                cfg: HVDConfig, beta: float, log: RunLog, optimizer, scheduler,
-               generator: torch.Generator, start_step: int = 0, on_save=None) -> None:
+               start_step: int = 0, on_save=None) -> None:
     """Phase 2: L = L_RL + beta L_BC (Eq. 8-10) over the samples in `pool`.
 
     `element_weights_of(idx)` gives W [B, T, D] for samples idx (cached Eq. 7 weights, or ones
-    for the IL baselines); `is_expert` [N] bool marks D^E.
+    for the IL baselines); `is_expert` [N] bool marks D^E. Under torch.distributed each rank
+    takes its shard of every global batch; both means of Eq. 10 are rescaled to the global
+    batch's element counts, so the averaged gradient is the single-process one.
     """
     adapter.train()
-    stream = sample_indices(pool, cfg.policy_batch_size, generator)
+    _, world = dist_info()
+    model = _ddp(PolicyLoss(adapter), find_unused=True)
+    stream = sample_indices(pool, cfg.policy_batch_size, cfg.seed, "policy", start_step)
+    stop_after = _stop_after()
     bar = tqdm(range(start_step, cfg.policy_steps), desc="phase 2: policy", unit="step",
-               disable=not cfg.progress, initial=start_step, total=cfg.policy_steps)
+               disable=not cfg.progress or not is_main_process(), initial=start_step,
+               total=cfg.policy_steps)
     started = time.perf_counter()
     params = list(adapter.trainable_parameters())
     for step in bar:
-        idx = next(stream)
+        _rank_rng(cfg.seed, "policy", step)
+        rng_before = torch.get_rng_state()
+        idx = shard(next(stream))
         batch = batches.policy_batch(idx)
-        elements = adapter.per_element_loss(batch)
+        elements = model(batch)
+        mask = adapter.loss_mask(batch)
+        expert = is_expert[idx].to(elements.device)
         loss, l_rl, l_bc = objectives.policy_loss(
-            elements, element_weights_of(idx).to(elements.device),
-            is_expert[idx].to(elements.device), beta, adapter.loss_mask(batch))
+            elements, element_weights_of(idx).to(elements.device), expert, beta, mask)
+        if world > 1:
+            m = (mask if mask is not None else torch.ones_like(elements)).to(elements.dtype)
+            local = torch.stack([m.sum(), (m * expert.to(m.dtype).view(-1, 1, 1)).sum()])
+            total = _all_reduce_sum(local).to(elements.dtype).clamp(min=1)
+            scale = local * world / total
+            l_rl, l_bc = l_rl * scale[0], l_bc * scale[1]
+            loss = l_rl + beta * l_bc
+            logged = _all_reduce_sum(torch.stack([loss.detach(), l_rl.detach(), l_bc.detach()]))
+            logged = (logged / world).float()
+        else:
+            logged = torch.stack([loss.detach(), l_rl.detach(), l_bc.detach()])
+        stats = {"loss": logged[0].item(), "loss_rl": logged[1].item(), "loss_bc": logged[2].item()}
+        if not torch.isfinite(logged).all():
+            _non_finite("policy", step, "policy loss", stats, on_save, rng_before)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 10.0)
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, 10.0)
+        if not torch.isfinite(grad_norm):
+            _non_finite("policy", step, "policy gradient", stats, on_save, rng_before)
         optimizer.step()
         scheduler.step()
         done = step + 1
         if done % cfg.log_every == 0 or done == cfg.policy_steps:
             elapsed = time.perf_counter() - started
-            log.log({"phase": "policy", "step": done, "lr": scheduler.get_last_lr()[0],
-                     "loss": loss.item(), "loss_rl": l_rl.item(), "loss_bc": l_bc.item(),
+            log.log({"phase": "policy", "step": done, "lr": scheduler.get_last_lr()[0], **stats,
+                     "grad_norm": grad_norm.item(),
                      "samples_per_s": (done - start_step) * cfg.policy_batch_size / elapsed})
-            bar.set_postfix(loss=f"{loss.item():.4f}")
-        if on_save is not None and cfg.save_every and done % cfg.save_every == 0:
-            on_save("policy", done)
+            bar.set_postfix(loss=f"{stats['loss']:.4f}")
+        _finish_step("policy", done, cfg.policy_steps, cfg, on_save, stop_after)

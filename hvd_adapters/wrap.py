@@ -17,15 +17,15 @@ import numpy as np
 import torch
 
 from hvd_adapters import checkpoint as ckpt
-from hvd_adapters.adapter import BackboneAdapter, build_adapter, get_adapter_class
+from hvd_adapters import train
+from hvd_adapters.adapter import AdapterError, BackboneAdapter, build_adapter, get_adapter_class
 from hvd_adapters.config import HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.normalize import Normalizer
-from hvd_adapters.data.offline import OfflineData, load_lerobot_dataset
+from hvd_adapters.data.offline import DatasetError, OfflineData, load_lerobot_dataset
 from hvd_adapters.data.windows import BatchMaker, build_chunk_windows
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
 from hvd_adapters.objectives import per_element_weights
-from hvd_adapters import train
 
 CHECKPOINT_FORMAT = 1
 
@@ -47,6 +47,9 @@ class HVDPolicy:
         self.advantages: torch.Tensor | None = None  # [N, L], cached for phase 2
         self.weight_stats: dict = {}
         self.generator = torch.Generator().manual_seed(config.seed)
+        self.data_report: dict | None = None  # what loading skipped (short episodes ...)
+        self._active = None  # (phase, optimizer, scheduler) while a phase trains
+        self._checkpoint_state: dict | None = None
         self._obs_history: deque | None = None
         self._action_queue: deque = deque()
 
@@ -59,10 +62,12 @@ class HVDPolicy:
             self.adapter = build_adapter(self.adapter_name, features, cfg.policy_options)
         spec = self.adapter.spec
         if spec.action_dim != features.action_dim or spec.state_dim != features.state_dim:
-            raise ValueError(
+            raise AdapterError(
                 f"the {self.adapter_name!r} policy expects action dim {spec.action_dim} and state "
-                f"dim {spec.state_dim}, but the dataset has {features.action_dim} and "
-                f"{features.state_dim}; use a policy built for this robot"
+                f"dim {spec.state_dim}, but the dataset {data.root or ''} has "
+                f"{features.action_dim} (feature 'action') and {features.state_dim} (feature "
+                "'observation.state'); use a policy built for this robot, or a checkpoint "
+                "trained on this dataset"
             )
         if self.hierarchy is None:
             hierarchy = resolve_hierarchy(cfg.hierarchy, features.action_dim)
@@ -72,9 +77,9 @@ class HVDPolicy:
         if self.normalizer is None:
             rows = data.is_expert if cfg.stats_from == "expert" else torch.ones_like(data.is_expert)
             if not rows.any():
-                raise ValueError(
-                    "stats_from='expert' but the dataset has no expert frames (source 0); "
-                    "set stats_from=all or mark the expert episodes"
+                raise DatasetError(
+                    f"{data.root or 'the dataset'}: stats_from='expert' but the dataset has no "
+                    "expert frames (source 0); set stats_from=all or mark the expert episodes"
                 )
             self.normalizer = Normalizer.fit(
                 {"observation.state": data.state[rows], "action": data.action[rows]},
@@ -95,12 +100,16 @@ class HVDPolicy:
         self.v = ValueNetwork(features, ccfg).to(cfg.device)
 
     # ---- phase 1 -----------------------------------------------------------------------
-    def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None) -> None:
+    def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
+                    resume: dict | None = None) -> None:
+        """Phase 1. `resume`: the training state of a checkpoint (see `HVDPolicy.resume`)."""
         data = _as_data(data)
         self._prepare(data)
         cfg = self.config
         if cfg.method != "hvd":
             return  # the IL baselines have no critics
+        if resume is not None and (resume["phase"] != "critics" or resume["complete"]):
+            return  # phase 1 finished before the checkpoint
         if self.q is None:
             self._build_critics(data)
         batches = self._batches(data)
@@ -109,8 +118,13 @@ class HVDPolicy:
         scheduler = train.cosine_schedule(optimizer, 0, cfg.critic_steps, 0.1)
         run = Path(run_dir) if run_dir is not None else None
         log = train.RunLog(run)
-        train.fit_critics(self.q, self.q_target, self.v, batches, cfg, log, optimizer, scheduler,
-                          self.generator)
+        start = self._restore_phase(resume, optimizer, scheduler, log)
+        self._active = ("critics", optimizer, scheduler)
+        try:
+            train.fit_critics(self.q, self.q_target, self.v, batches, cfg, log, optimizer,
+                              scheduler, start_step=start, on_save=self._saver(run))
+        finally:
+            self._active = None
         self.advantages = train.compute_advantages(self.q_target, self.v, batches)
         weights, clip_stats = train.advantage_weights(self.advantages, cfg)
         self.weight_stats = train.weight_diagnostics(
@@ -118,13 +132,47 @@ class HVDPolicy:
         log.log({"phase": "weights", "step": cfg.critic_steps,
                  **_flatten("w", self.weight_stats)})
         if run is not None:
-            self.save_checkpoint(run, "critics", cfg.critic_steps)
+            self.save_checkpoint(run, "critics", cfg.critic_steps, complete=True)
+
+    def _restore_phase(self, resume: dict | None, optimizer, scheduler, log) -> int:
+        """Load a checkpoint's optimiser, schedule and RNG into this phase; its start step."""
+        if resume is None:
+            return 0
+        done_phase = "weights" if resume["phase"] == "critics" and resume["complete"] else None
+        log.truncate_after(done_phase or resume["phase"], resume["step"])
+        if resume["complete"]:  # the previous phase finished: this one starts from step 0
+            torch.set_rng_state(resume["rng"]["torch"])
+            self.generator.set_state(resume["rng"]["generator"])
+            return 0
+        optimizer.load_state_dict(ckpt.optimizer_from_files(resume["optimizer"],
+                                                            resume["optimizer_tensors"]))
+        scheduler.load_state_dict(resume["scheduler"])
+        torch.set_rng_state(resume["rng"]["torch"])
+        self.generator.set_state(resume["rng"]["generator"])
+        return int(resume["step"])
+
+    def _saver(self, run: Path | None):
+        if run is None:
+            return None
+
+        def on_save(phase: str, step: int) -> Path | None:
+            return self.save_checkpoint(run, phase, step)
+        return on_save
 
     # ---- phase 2 -----------------------------------------------------------------------
-    def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None) -> None:
+    def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
+                   resume: dict | None = None) -> None:
         data = _as_data(data)
         self._prepare(data)
         cfg = self.config
+        if resume is not None and resume["phase"] == "policy" and resume["complete"]:
+            return  # the run had finished
+        if resume is not None and resume["phase"] == "critics" and not resume["complete"]:
+            raise RuntimeError("fit_critics must finish the checkpoint's phase 1 first")
+        if resume is not None and cfg.method == "hvd" and resume["phase"] == "policy" \
+                and self.advantages is None:
+            raise ckpt.CheckpointError(f"{resume['checkpoint']}: phase-2 checkpoint without "
+                                       "algorithm/advantages.safetensors; it is damaged")
         batches = self._batches(data)
         spec = self.adapter.spec
         if cfg.method == "hvd":
@@ -157,15 +205,24 @@ class HVDPolicy:
                                           opt["min_lr"] / lr if lr else 0.0)
         run = Path(run_dir) if run_dir is not None else None
         log = train.RunLog(run)
-        train.fit_policy(self.adapter, batches, pool, element_weights_of, data.is_expert, cfg,
-                         beta, log, optimizer, scheduler, self.generator)
+        start = self._restore_phase(resume, optimizer, scheduler, log)
+        self._active = ("policy", optimizer, scheduler)
+        try:
+            train.fit_policy(self.adapter, batches, pool, element_weights_of, data.is_expert,
+                             cfg, beta, log, optimizer, scheduler, start_step=start,
+                             on_save=self._saver(run))
+        finally:
+            self._active = None
         if run is not None:
-            self.save_checkpoint(run, "policy", cfg.policy_steps)
+            self.save_checkpoint(run, "policy", cfg.policy_steps, complete=True)
 
-    def fit(self, data: OfflineData | str | Path, run_dir: str | Path | None = None) -> None:
+    def fit(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
+            resume: dict | None = None) -> None:
         data = _as_data(data)
-        self.fit_critics(data, run_dir)
-        self.fit_policy(data, run_dir)
+        self.fit_critics(data, run_dir, resume)
+        if resume is not None and resume["phase"] == "critics" and not resume["complete"]:
+            resume = None  # phase 1 was resumed and finished here: phase 2 starts afresh
+        self.fit_policy(data, run_dir, resume)
 
     # ---- inference: the backbone's own -------------------------------------------------
     def reset(self) -> None:
@@ -217,10 +274,21 @@ class HVDPolicy:
         return frame
 
     # ---- persistence -------------------------------------------------------------------
-    def save_checkpoint(self, run_dir: Path, phase: str, step: int) -> Path:
+    def save_checkpoint(self, run_dir: Path, phase: str, step: int,
+                        complete: bool = False) -> Path | None:
+        """checkpoints/<phase>-<step>/ (atomic), then move `last`. Only rank 0 writes.
+
+        `complete`: the phase has finished (for phase 1: the advantages are cached); otherwise
+        the training state holds the phase's optimiser and schedule to resume mid-phase."""
+        if not train.is_main_process():
+            return None
         checkpoints = Path(run_dir) / "checkpoints"
         name = f"{phase}-{step:06d}"
-        path = ckpt.atomic_dir(checkpoints / name, self._write)
+        self._checkpoint_state = {"phase": phase, "step": step, "complete": complete}
+        try:
+            path = ckpt.atomic_dir(checkpoints / name, self._write)
+        finally:
+            self._checkpoint_state = None
         ckpt.point_last(checkpoints, name)
         return path
 
@@ -239,45 +307,110 @@ class HVDPolicy:
             "normalizer": self.normalizer.to_dict(),
             "weight_stats": self.weight_stats,
             "has_critics": self.q is not None,
+            "data_report": getattr(self, "data_report", None),
         })
         if self.q is not None:
             ckpt.save_tensors(algo / "q.safetensors", self.q.state_dict())
             ckpt.save_tensors(algo / "q_target.safetensors", self.q_target.state_dict())
             ckpt.save_tensors(algo / "v.safetensors", self.v.state_dict())
-            ckpt.save_tensors(algo / "advantages.safetensors", {"advantages": self.advantages})
-        state = directory / "training_state"
-        state.mkdir()
-        ckpt.save_tensors(state / "rng.safetensors", {
+            if self.advantages is not None:
+                ckpt.save_tensors(algo / "advantages.safetensors",
+                                  {"advantages": self.advantages})
+        state_dir = directory / "training_state"
+        state_dir.mkdir()
+        ckpt.save_tensors(state_dir / "rng.safetensors", {
             "torch": torch.get_rng_state(), "generator": self.generator.get_state()})
+        where = getattr(self, "_checkpoint_state", None)
+        if where is None:
+            return
+        state = {"format_version": CHECKPOINT_FORMAT, **where, "optimizer": None,
+                 "scheduler": None}
+        active = getattr(self, "_active", None)
+        if not where["complete"] and active is not None and active[0] == where["phase"]:
+            meta, tensors = ckpt.optimizer_to_files(active[1])
+            ckpt.save_tensors(state_dir / "optimizer.safetensors", tensors)
+            state["optimizer"], state["scheduler"] = meta, active[2].state_dict()
+        ckpt.write_json(state_dir / "state.json", state)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> HVDPolicy:
+    def from_pretrained(cls, directory: str | Path, expect_adapter: str | None = None) -> HVDPolicy:
+        """Load a run folder (its `last` checkpoint) or a checkpoint folder. Only JSON and
+        safetensors are read. `expect_adapter`: refuse a checkpoint of another backbone."""
         directory = Path(directory)
         if (directory / "checkpoints" / "last").is_file():
             directory = ckpt.last_checkpoint(directory) or directory
         meta = ckpt.read_json(directory / "algorithm" / "hvd.json")
         if meta.get("format_version") != CHECKPOINT_FORMAT:
             raise ckpt.CheckpointError(
-                f"{directory} has checkpoint format {meta.get('format_version')}; this version "
-                f"reads {CHECKPOINT_FORMAT}")
-        adapter_cls = get_adapter_class(meta["adapter"])
+                f"{directory / 'algorithm' / 'hvd.json'}: format_version "
+                f"{meta.get('format_version')!r}, but this version of hvd-adapters reads format "
+                f"{CHECKPOINT_FORMAT}; load it with the hvd-adapters version that wrote it")
+        name = meta.get("adapter")
+        if expect_adapter is not None and name != expect_adapter:
+            raise ckpt.CheckpointError(
+                f"{directory / 'algorithm' / 'hvd.json'}: adapter is {name!r}, not "
+                f"{expect_adapter!r}; this checkpoint is from another backbone (use --policy "
+                f"{name}, or another run folder)")
+        try:
+            adapter_cls = get_adapter_class(name)
+        except AdapterError as err:
+            raise ckpt.CheckpointError(
+                f"{directory / 'algorithm' / 'hvd.json'}: adapter {name!r} is not installed "
+                f"({err})") from err
         adapter = adapter_cls.from_pretrained(directory / "pretrained_model")
         policy = cls(adapter, HVDConfig.from_dict(meta["config"], where=str(directory)))
         policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
         policy.normalizer = Normalizer.from_dict(meta["normalizer"])
         policy.weight_stats = meta.get("weight_stats", {})
+        if meta.get("data_report") is not None:
+            policy.data_report = meta["data_report"]
         if meta["has_critics"]:
             algo = directory / "algorithm"
             ccfg = critic_config(policy.config.critic_preset, **policy.config.critic)
             features = adapter.features
-            policy.q = HierarchicalQNetwork(features, policy.hierarchy, policy.config.chunk_size, ccfg)
-            policy.q.load_state_dict(ckpt.load_tensors(algo / "q.safetensors"))
+            policy.q = HierarchicalQNetwork(features, policy.hierarchy, policy.config.chunk_size,
+                                            ccfg)
+            _load_state(policy.q, algo / "q.safetensors")
             policy.q_target = copy.deepcopy(policy.q).requires_grad_(False)
-            policy.q_target.load_state_dict(ckpt.load_tensors(algo / "q_target.safetensors"))
+            _load_state(policy.q_target, algo / "q_target.safetensors")
             policy.v = ValueNetwork(features, ccfg)
-            policy.v.load_state_dict(ckpt.load_tensors(algo / "v.safetensors"))
-            policy.advantages = ckpt.load_tensors(algo / "advantages.safetensors")["advantages"]
+            _load_state(policy.v, algo / "v.safetensors")
+            if (algo / "advantages.safetensors").is_file():
+                policy.advantages = ckpt.load_tensors(algo / "advantages.safetensors")["advantages"]
         return policy
+
+    @classmethod
+    def resume(cls, run_dir: str | Path, expect_adapter: str | None = None
+               ) -> tuple[HVDPolicy, dict]:
+        """The policy and training state of a run folder's `checkpoints/last`, for
+        `policy.fit(data, run_dir, resume=state)`: the run continues bit-identically."""
+        run_dir = Path(run_dir)
+        last = ckpt.last_checkpoint(run_dir)
+        if last is None:
+            raise ckpt.CheckpointError(
+                f"{run_dir}/checkpoints/last is missing or names no checkpoint: nothing to "
+                "resume (start the run without --resume, or pass the right --out)")
+        policy = cls.from_pretrained(last, expect_adapter=expect_adapter)
+        state_dir = last / "training_state"
+        state = ckpt.read_json(state_dir / "state.json")
+        if state.get("format_version") != CHECKPOINT_FORMAT:
+            raise ckpt.CheckpointError(
+                f"{state_dir / 'state.json'}: format_version {state.get('format_version')!r}; "
+                f"this version resumes format {CHECKPOINT_FORMAT}")
+        state["rng"] = ckpt.load_tensors(state_dir / "rng.safetensors")
+        if state["optimizer"] is not None:
+            state["optimizer_tensors"] = ckpt.load_tensors(state_dir / "optimizer.safetensors")
+        state["checkpoint"] = str(last)
+        return policy, state
+
+
+def _load_state(module: torch.nn.Module, path: Path) -> None:
+    try:
+        module.load_state_dict(ckpt.load_tensors(path))
+    except RuntimeError as err:
+        raise ckpt.CheckpointError(
+            f"{path} does not fit the network its config describes ({str(err)[:300]}); was "
+            "it written by another version?") from err
 
 
 def _as_data(data: OfflineData | str | Path) -> OfflineData:

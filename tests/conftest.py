@@ -23,3 +23,12 @@ def toy_data(toy_root):
     from hvd_adapters.data.offline import load_lerobot_dataset
 
     return load_lerobot_dataset(toy_root)
+
+
+@pytest.fixture(scope="session")
+def toy_root_rgb_pcd(tmp_path_factory):
+    """The toy dataset with a head-camera image and a point cloud per frame."""
+    from hvd_adapters.data.toy import make_toy_dataset
+
+    return make_toy_dataset(tmp_path_factory.mktemp("data") / "toy_rgb_pcd", episodes=(4, 2, 4),
+                            seed=1, images=True, point_cloud=True)

@@ -1,11 +1,15 @@
-import time
 
 import pytest
 import torch
 
 from hvd_adapters.adapter import DatasetFeatures
 from hvd_adapters.critics.networks import (
-    CriticConfig, HierarchicalQNetwork, ValueNetwork, critic_config, hierarchical_mask)
+    CriticConfig,
+    HierarchicalQNetwork,
+    ValueNetwork,
+    critic_config,
+    hierarchical_mask,
+)
 from hvd_adapters.hierarchy import PRESETS, ActionHierarchy
 
 FEATURES = DatasetFeatures(action_dim=21, state_dim=10, tasks=["wipe the board", "carry the basket"])

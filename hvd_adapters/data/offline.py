@@ -53,6 +53,13 @@ class OfflineData:
     point_cloud: torch.Tensor | None = None  # float [N, P, 6]
     fps: float = 10.0
     root: str = ""
+    episode_index: torch.Tensor | None = None  # long [E]: the dataset's own episode indices
+
+    def episode_name(self, episode: int) -> str:
+        """How the dataset itself numbers our episode `episode` (for messages)."""
+        if self.episode_index is not None:
+            return f"episode_index {int(self.episode_index[episode])}"
+        return f"episode {episode}"
 
     @property
     def num_frames(self) -> int:
@@ -109,6 +116,7 @@ class OfflineData:
             images={k: v[rows] for k, v in self.images.items()},
             point_cloud=self.point_cloud[rows] if self.point_cloud is not None else None,
             fps=self.fps, root=self.root,
+            episode_index=self.episode_index[keep] if self.episode_index is not None else None,
         )
 
 
@@ -159,7 +167,7 @@ def load_lerobot_dataset(
     done = (col(DONE, np.bool_).reshape(-1) if DONE in feats
             else torch.zeros(len(order), dtype=torch.bool))
     raw_episode = raw_episode[order]
-    _, episode = np.unique(raw_episode, return_inverse=True)
+    episode_ids, episode = np.unique(raw_episode, return_inverse=True)
     episode = torch.from_numpy(episode.astype(np.int64))
     lengths = torch.bincount(episode)
     episode_end = torch.cumsum(lengths, 0)
@@ -192,6 +200,7 @@ def load_lerobot_dataset(
         task_index=col("task_index", np.int64).reshape(-1), tasks=tasks,
         episode_start=episode_start, episode_end=episode_end, stage=stage, images=images,
         point_cloud=point_cloud, fps=float(dataset.meta.fps), root=str(root),
+        episode_index=torch.from_numpy(episode_ids.astype(np.int64)),
     )
     validate(data)
     return data
@@ -209,17 +218,66 @@ def _decode_frames(dataset, key: str, order: np.ndarray) -> torch.Tensor:
 def validate(data: OfflineData) -> None:
     """Refuse data that would silently corrupt training."""
     root = data.root or "the dataset"
-    for name, tensor in (("observation.state", data.state), ("action", data.action),
-                         ("next.reward", data.reward)):
+    if data.num_frames == 0:
+        raise DatasetError(f"{root}: the dataset holds no frames")
+    checks = [("observation.state", data.state), ("action", data.action),
+              ("next.reward", data.reward)]
+    if data.point_cloud is not None:
+        checks.append((POINT_CLOUD, data.point_cloud))
+    for name, tensor in checks:
         bad = ~torch.isfinite(tensor)
         if bad.any():
-            row = int(bad.reshape(bad.shape[0], -1).any(dim=1).nonzero()[0])
+            bad_rows = bad.reshape(bad.shape[0], -1).any(dim=1)
+            row = int(bad_rows.nonzero()[0])
+            episode = int(data.episode[row])
+            frame = row - int(data.episode_start[episode])
+            episodes = torch.unique(data.episode[bad_rows])
             raise DatasetError(
-                f"{root}: {name} holds NaN or inf (first at frame row {row}, episode "
-                f"{int(data.episode[row])}); clean or drop that episode"
+                f"{root}: {name} holds NaN or inf in {int(bad_rows.sum())} frame(s) of "
+                f"{len(episodes)} episode(s), first in {data.episode_name(episode)} at frame "
+                f"{frame}; clean those values or drop the episode(s) from the dataset"
             )
     unknown = set(data.source.unique().tolist()) - set(SOURCE_NAMES)
     if unknown:
         raise DatasetError(
-            f"{root}: 'source' holds {sorted(unknown)}; allowed: 0 expert, 1 imperfect, 2 rollout"
+            f"{root}: feature 'source' holds {sorted(unknown)}; allowed: 0 expert, "
+            "1 imperfect, 2 rollout"
         )
+
+
+SHORT_EPISODES = ("skip", "refuse")
+
+
+def drop_short_episodes(data: OfflineData, chunk_size: int, mode: str = "skip"
+                        ) -> tuple[OfflineData, dict]:
+    """Episodes shorter than one critic chunk (`chunk_size` frames): drop them ("skip") or
+    refuse the dataset ("refuse"). Returns the data and a report for the run summary:
+    {"short_episodes": mode, "min_length": k, "episodes_skipped": n, "frames_skipped": m,
+    "skipped": [dataset episode indices]}."""
+    if mode not in SHORT_EPISODES:
+        raise DatasetError(f"short-episodes mode {mode!r} is not one of {SHORT_EPISODES}")
+    lengths = data.episode_end - data.episode_start
+    short = lengths < chunk_size
+    names = [data.episode_name(int(e)) for e in short.nonzero().reshape(-1)]
+    report = {"short_episodes": mode, "min_length": int(chunk_size),
+              "episodes_skipped": 0, "frames_skipped": 0, "skipped": []}
+    if not bool(short.any()):
+        return data, report
+    root = data.root or "the dataset"
+    if mode == "refuse":
+        raise DatasetError(
+            f"{root}: {int(short.sum())} episode(s) are shorter than one chunk (chunk_size="
+            f"{chunk_size} frames): {', '.join(names[:10])}{' ...' if len(names) > 10 else ''}; "
+            "drop them, lower chunk_size, or pass --short-episodes skip"
+        )
+    if bool(short.all()):
+        raise DatasetError(
+            f"{root}: every episode is shorter than one chunk (chunk_size={chunk_size} "
+            "frames); lower chunk_size"
+        )
+    report.update(episodes_skipped=int(short.sum()), frames_skipped=int(lengths[short].sum()),
+                  skipped=[int(data.episode_index[e]) if data.episode_index is not None
+                           else int(e) for e in short.nonzero().reshape(-1)])
+    kept = data.select_episodes(~short)
+    validate(kept)
+    return kept, report

@@ -1,7 +1,8 @@
 """A small whole-body reaching dataset that the project makes itself (tests, quick demos).
 
-A kinematic 21-dof robot (base 3, torso 4, arms 14, the `r1_21dof` layout) must bring every part
-to a goal configuration given in the state. Three sources, as in WB-50: a proportional expert,
+A kinematic 21-dof robot (base 3, torso 4, arms 14, the `r1_21dof` layout) starts near its home
+pose and must bring every part to one of a few goal poses, named in the state; success is every
+part's mean joint error below TOLERANCE. Three sources, as in WB-50: a proportional expert,
 imperfect teleoperation that gets one body part wrong (a biased or hesitant part, corrected late
 or never), and noisy policy rollouts. Reward follows the paper's scheme: 1 at the frame the
 single stage ends in success, -0.001 on every other step. Written with LeRobot's own
@@ -23,15 +24,30 @@ ACTION_DIM = 21
 STATE_DIM = 42  # joint positions (21) + goal configuration (21)
 MAX_STEPS = 40
 MAX_DELTA = 0.15  # joint motion per step
-TOLERANCE = 0.08
+TOLERANCE = 0.1  # per body part: mean |q - goal| over the part's joints
 TASK = "bring every body part to its goal pose"
+# A few fixed goal poses (the same on every machine), so a small dataset covers the task.
+GOALS = np.random.default_rng(1234).uniform(-0.9, 0.9, (4, ACTION_DIM)).astype(np.float32)
+PARTS = [list(level.dims) for level in PRESETS["r1_21dof"].levels]
+
+
+def _start(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    q = rng.uniform(-0.3, 0.3, ACTION_DIM).astype(np.float32)
+    goal = GOALS[rng.integers(len(GOALS))] + rng.uniform(-0.05, 0.05, ACTION_DIM)
+    return q, goal.astype(np.float32)
+
+
+def _reached(q: np.ndarray, goal: np.ndarray) -> bool:
+    return all(float(np.abs(q[p] - goal[p]).mean()) < TOLERANCE for p in PARTS)
+
+
+def _move(q: np.ndarray, action: np.ndarray) -> np.ndarray:
+    return (q + np.clip(action - q, -MAX_DELTA, MAX_DELTA)).astype(np.float32)
 
 
 def _rollout(rng: np.random.Generator, source: int) -> dict[str, np.ndarray]:
-    q = rng.uniform(-1, 1, ACTION_DIM).astype(np.float32)
-    goal = rng.uniform(-1, 1, ACTION_DIM).astype(np.float32)
-    levels = PRESETS["r1_21dof"].levels
-    bad_part = levels[rng.integers(len(levels))].dims if source == 1 else ()
+    q, goal = _start(rng)
+    bad_part = PARTS[rng.integers(len(PARTS))] if source == 1 else ()
     bias = rng.normal(0, 0.5, ACTION_DIM).astype(np.float32)
     fix_at = rng.integers(10, 60) if source == 1 else 0  # late or never corrected
     noise = np.zeros(ACTION_DIM, np.float32)
@@ -47,9 +63,9 @@ def _rollout(rng: np.random.Generator, source: int) -> dict[str, np.ndarray]:
             noise = 0.8 * noise + rng.normal(0, 0.02, ACTION_DIM).astype(np.float32)
             action = action + noise
         action = action.astype(np.float32)
-        q = (q + np.clip(action - q, -MAX_DELTA, MAX_DELTA)).astype(np.float32)
+        q = _move(q, action)
         actions.append(action)
-        success = bool(np.abs(q - goal).max() < TOLERANCE)
+        success = _reached(q, goal)
         rewards.append(1.0 if success else STEP_PENALTY)
         dones.append(success)
         if success:
@@ -58,11 +74,36 @@ def _rollout(rng: np.random.Generator, source: int) -> dict[str, np.ndarray]:
             "reward": np.asarray(rewards, np.float32), "done": np.asarray(dones)}
 
 
+IMAGE_SIZE = 32
+CLOUD_POINTS = 64
+
+
+def render_observations(state: np.ndarray) -> dict[str, np.ndarray]:
+    """A camera image and a point cloud that show the state (for image / point-cloud policies):
+    the image draws each joint's position (red) and goal (green) as a bar; the cloud puts one
+    cluster per body part at its goal's first three coordinates (xyz, rgb by part)."""
+    q, goal = state[:ACTION_DIM], state[ACTION_DIM:]
+    image = np.zeros((IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+    for j in range(ACTION_DIM):
+        for channel, value in ((0, q[j]), (1, goal[j])):
+            height = int(np.clip((value + 1) / 2, 0, 1) * (IMAGE_SIZE - 1))
+            image[IMAGE_SIZE - 1 - height:, j + 5, channel] = 255
+    points = np.zeros((CLOUD_POINTS, 6), np.float32)
+    offsets = np.random.default_rng(0).normal(0, 0.02, (CLOUD_POINTS, 3)).astype(np.float32)
+    for i in range(CLOUD_POINTS):
+        part = PARTS[i % len(PARTS)]
+        points[i, :3] = goal[part[:3]] if len(part) >= 3 else goal[:3]
+        points[i, :3] += offsets[i]
+        points[i, 3 + i % 3] = 1.0
+    return {"observation.images.head": image, "observation.point_cloud": points}
+
+
 def make_toy_dataset(
     root: str | Path, episodes: tuple[int, int, int] = (12, 6, 12), seed: int = 0,
-    overwrite: bool = False,
+    overwrite: bool = False, images: bool = False, point_cloud: bool = False,
 ) -> Path:
-    """Write (expert, imperfect, rollout) episodes as a LeRobotDataset v3 at `root`."""
+    """Write (expert, imperfect, rollout) episodes as a LeRobotDataset v3 at `root`, with a
+    head-camera image and/or a point cloud per frame when asked."""
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -78,6 +119,13 @@ def make_toy_dataset(
         "source": {"dtype": "int64", "shape": (1,), "names": None},
         "stage": {"dtype": "int64", "shape": (1,), "names": None},
     }
+    if images:
+        features["observation.images.head"] = {
+            "dtype": "image", "shape": (IMAGE_SIZE, IMAGE_SIZE, 3),
+            "names": ["height", "width", "channels"]}
+    if point_cloud:
+        features["observation.point_cloud"] = {"dtype": "float32", "shape": (CLOUD_POINTS, 6),
+                                               "names": None}
     rng = np.random.default_rng(seed)
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
@@ -89,11 +137,15 @@ def make_toy_dataset(
             for _ in range(count):
                 ep = _rollout(rng, source)
                 for t in range(len(ep["action"])):
-                    ds.add_frame({
+                    frame = {
                         "observation.state": ep["state"][t], "action": ep["action"][t],
                         "next.reward": ep["reward"][t:t + 1], "next.done": ep["done"][t:t + 1],
                         "source": np.array([source]), "stage": np.array([0]), "task": TASK,
-                    })
+                    }
+                    if images or point_cloud:
+                        extra = render_observations(ep["state"][t])
+                        frame.update({k: v for k, v in extra.items() if k in features})
+                    ds.add_frame(frame)
                 ds.save_episode()
         ds.finalize()
         if root.exists():
@@ -102,3 +154,24 @@ def make_toy_dataset(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return root
+
+
+def evaluate_toy(policy, episodes: int = 50, seed: int = 10_000) -> dict[str, float]:
+    """Roll out `policy` (reset() / select_action(obs) -> action [21]) on fresh goals of the toy
+    task; success = every body part within TOLERANCE of its goal before MAX_STEPS."""
+    rng = np.random.default_rng(seed)
+    successes, lengths = 0, []
+    for _ in range(episodes):
+        q, goal = _start(rng)
+        policy.reset()
+        for t in range(MAX_STEPS):
+            state = np.concatenate([q, goal])
+            obs = {"observation.state": state, "task": TASK, **render_observations(state)}
+            action = np.asarray(policy.select_action(obs), dtype=np.float32)
+            q = _move(q, action)
+            if _reached(q, goal):
+                successes += 1
+                lengths.append(t + 1)
+                break
+    return {"episodes": episodes, "success_rate": successes / episodes,
+            "mean_steps_to_success": float(np.mean(lengths)) if lengths else float("nan")}

@@ -159,6 +159,10 @@ class Task:
     def task_scalars(self, env: WBSimEnv) -> list[float]:
         return []
 
+    def is_success(self, scores: list[float]) -> bool:
+        """Task success once every stage has ended: by default every stage scored 1."""
+        return all(s == 1.0 for s in scores)
+
 
 class WBSimEnv(gym.Env):
     """One WB-Sim task as a gymnasium environment (10 Hz, 21-dim actions).
@@ -229,7 +233,6 @@ class WBSimEnv(gym.Env):
         self._depth_renderer = None
         self.objects: dict[str, KObj] = {}
         self.supports: list[Support] = []
-        self.np_random_ = np.random.default_rng(0)
 
     # ------------------------------------------------------------------ model indexing
     def _index_model(self) -> None:
@@ -328,6 +331,7 @@ class WBSimEnv(gym.Env):
             if dist < best_d:
                 best, best_d = obj, dist
         self.grasp_attempts[side] += 1
+        self.last_grasp_distance = float(best_d)
         if best is None or best_d > best.loose_tol:
             return None
         self.attach(best, side, insecure=best_d > best.firm_tol)
@@ -369,7 +373,9 @@ class WBSimEnv(gym.Env):
                 best = s
         return best
 
-    def drop_to_support(self, obj: KObj, bottom_offset: float = 0.0, lay_flat=None) -> Support | None:
+    def drop_to_support(
+        self, obj: KObj, bottom_offset: float = 0.0, lay_flat=None
+    ) -> Support | None:
         """Let a released object fall onto the highest support below it (the floor otherwise).
         ``bottom_offset``: height of the object's centre above the surface it rests on.
         ``lay_flat``: optional callable(obj) fixing its resting orientation."""
@@ -383,23 +389,23 @@ class WBSimEnv(gym.Env):
 
     # ------------------------------------------------------------------ stages
     def end_stage(self, score: float) -> None:
+        """End the current stage with its rubric score. The stage index advances at once; the
+        reward is emitted at this step, or at the next free one when several stages end in the
+        same step (so every step carries at most one rubric reward, as in labelled data)."""
         if self.stage >= self.task.n_stages:
             return
         self.stage_scores[self.stage] = float(score)
-        self._events.append(float(score))
+        self._pending.append(float(score))
         self.stage += 1
-        self.stage_end_steps.append(self.t)
-        if self.stage >= self.task.n_stages:
-            self._done = True
 
     def fail(self, reason: str) -> None:
-        if not self._done:
+        """An irrecoverable failure: the episode terminates (after pending stage rewards)."""
+        if self.failure is None:
             self.failure = reason
-            self._done = True
 
     @property
     def success(self) -> bool:
-        return self.stage >= self.task.n_stages and self.stage_scores[-1] == 1.0
+        return self.stage >= self.task.n_stages and self.task.is_success(self.stage_scores)
 
     def normalized_score(self) -> float:
         return float(sum(s for s in self.stage_scores if s is not None) / self.task.n_stages)
@@ -416,8 +422,8 @@ class WBSimEnv(gym.Env):
         self.stage = 0
         self.stage_scores: list[float | None] = [None] * self.task.n_stages
         self.stage_end_steps: list[int] = []
-        self._events: list[float] = []
-        self._done = False
+        self._pending: list[float] = []
+        self._timed_out = False
         self.failure: str | None = None
         self.grasp_attempts = {"left": 0, "right": 0}
         self.last_drop_height = 0.0
@@ -481,8 +487,13 @@ class WBSimEnv(gym.Env):
             m.geom_rgba[floor, :3] = rng.uniform(0.3, 0.95, 3)
 
     def step(self, action):
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(R.ACTION_DIM), self.action_low,
-                    self.action_high)
+        a = np.asarray(action, dtype=np.float64)
+        if a.size != R.ACTION_DIM:
+            raise ValueError(
+                f"WB-Sim actions have {R.ACTION_DIM} values (base 3, torso 4, left arm 6 + "
+                f"gripper, right arm 6 + gripper); got shape {a.shape}"
+            )
+        a = np.clip(a.reshape(R.ACTION_DIM), self.action_low, self.action_high)
         d = self.data
         yaw = d.qpos[self.base_qadr[2]]
         c, s = math.cos(yaw), math.sin(yaw)
@@ -492,32 +503,37 @@ class WBSimEnv(gym.Env):
             d.ctrl[self.act_arm[side]] = a[R.ARM_SLICE[side]]
             d.ctrl[self.act_finger[side]] = R.FINGER_OPEN * (1.0 - a[R.GRIPPER_INDEX[side]])
         mujoco.mj_step(self.model, d, nstep=self.substeps)
-        self._events = []
-        for side in R.SIDES:
-            g = a[R.GRIPPER_INDEX[side]]
-            if self._prev_grip[side] < 0.5 <= g:
-                self.task.on_close(self, side)
-            elif self._prev_grip[side] >= 0.5 > g:
-                self.task.on_open(self, side)
-            self._prev_grip[side] = g
-        self._follow()
-        self.task.update(self)
+        n = self.task.n_stages
+        if self.stage < n and self.failure is None:
+            for side in R.SIDES:
+                g = a[R.GRIPPER_INDEX[side]]
+                if self._prev_grip[side] < 0.5 <= g:
+                    self.task.on_close(self, side)
+                elif self._prev_grip[side] >= 0.5 > g:
+                    self.task.on_open(self, side)
+                self._prev_grip[side] = g
+            self._follow()
+            self.task.update(self)
         self.t += 1
-        truncated = False
-        if not self._done and self.t >= self.max_steps:
-            truncated = True
-        if (truncated or self._done) and self.stage < self.task.n_stages:
-            # the episode ends inside a stage: that stage ends with its partial score
-            score = self.task.partial_score(self)
-            self.stage_scores[self.stage] = float(score)
-            self._events.append(float(score))
-            self.stage_end_steps.append(self.t)
-            self.stage += 1
-            for k in range(self.stage, self.task.n_stages):
+        ending = self.failure is not None or self.t >= self.max_steps
+        if ending and not self._pending and self.stage < n:
+            # the episode ends inside a stage: that stage ends with its partial score, the
+            # stages never reached score 0 (and have no end frame)
+            self._timed_out = self.failure is None
+            score = float(self.task.partial_score(self))
+            self.stage_scores[self.stage] = score
+            self._pending.append(score)
+            for k in range(self.stage + 1, n):
                 self.stage_scores[k] = 0.0
-            self.stage = self.task.n_stages
-        terminated = self._done and not truncated
-        reward = float(sum(self._events)) if self._events else STEP_PENALTY
+            self.stage = n
+        if self._pending:
+            reward = self._pending.pop(0)
+            self.stage_end_steps.append(self.t - 1)
+        else:
+            reward = STEP_PENALTY
+        finished = self.stage >= n and not self._pending
+        terminated = finished and not self._timed_out
+        truncated = finished and self._timed_out
         self.sync_mocap()
         return self._obs(), reward, terminated, truncated, self._info()
 

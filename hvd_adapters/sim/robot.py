@@ -1,3 +1,4 @@
+# ruff: noqa: E501  (MJCF templates read best unwrapped)
 """The WB-Sim robot: an MJCF model shaped like the Galaxea R1.
 
 Layout of the 21 action dims (matches ``hierarchy.PRESETS["r1_21dof"]``)::
@@ -34,14 +35,16 @@ FINGER_OPEN = 0.04  # m, per finger
 
 TORSO_JOINTS = ("torso_1", "torso_2", "torso_3", "torso_4")
 TORSO_RANGE = np.array([[-0.3, 1.3], [-2.6, 0.3], [-0.5, 1.5], [-1.8, 1.8]])
+# shoulder pitch, shoulder roll, elbow pitch, forearm roll, wrist pitch, wrist roll
+# (a spherical wrist: the last three axes meet at the wrist)
 ARM_RANGE = np.array(
-    [[-3.1, 1.2], [-1.7, 1.7], [-2.8, 2.8], [-2.7, -0.05], [-2.2, 2.2], [-3.1, 3.1]]
+    [[-3.1, 1.2], [-1.7, 1.7], [-2.7, -0.05], [-2.8, 2.8], [-2.2, 2.2], [-3.1, 3.1]]
 )
 TORSO_HOME = np.array([0.0, 0.0, 0.0, 0.0])
 # Arms held in front, forearms forward, grippers pointing down and forward.
 ARM_HOME = {
-    "left": np.array([-0.5, 0.15, 0.0, -1.4, -0.3, 0.0]),
-    "right": np.array([-0.5, -0.15, 0.0, -1.4, -0.3, 0.0]),
+    "left": np.array([-0.5, 0.15, -1.4, 0.0, 0.6, 0.0]),
+    "right": np.array([-0.5, -0.15, -1.4, 0.0, 0.6, 0.0]),
 }
 
 UPPER_ARM = 0.32
@@ -75,19 +78,21 @@ def _arm_xml(side: str) -> str:
             <joint name="{p}_arm_1" axis="0 1 0" range="{rng[0, 0]} {rng[0, 1]}"/>
             <geom type="sphere" size="0.05" rgba="{col}"/>
             <body name="{p}_shoulder2">
+              <inertial pos="0 0 0" mass="0.5" diaginertia="0.005 0.005 0.005"/>
               <joint name="{p}_arm_2" axis="1 0 0" range="{rng[1, 0]} {rng[1, 1]}"/>
               <body name="{p}_upper">
-                <joint name="{p}_arm_3" axis="0 0 1" range="{rng[2, 0]} {rng[2, 1]}"/>
                 <geom type="capsule" fromto="0 0 0 0 0 -{UPPER_ARM}" size="0.04" rgba="0.8 0.8 0.82 1"/>
                 <body name="{p}_forearm" pos="0 0 -{UPPER_ARM}">
-                  <joint name="{p}_arm_4" axis="0 1 0" range="{rng[3, 0]} {rng[3, 1]}"/>
+                  <joint name="{p}_arm_3" axis="0 1 0" range="{rng[2, 0]} {rng[2, 1]}"/>
+                  <joint name="{p}_arm_4" axis="0 0 1" range="{rng[3, 0]} {rng[3, 1]}"/>
                   <geom type="capsule" fromto="0 0 0 0 0 -{FOREARM}" size="0.035" rgba="0.8 0.8 0.82 1"/>
                   <body name="{p}_wrist" pos="0 0 -{FOREARM}">
+                    <inertial pos="0 0 0" mass="0.5" diaginertia="0.005 0.005 0.005"/>
                     <joint name="{p}_arm_5" axis="0 1 0" range="{rng[4, 0]} {rng[4, 1]}"/>
                     <body name="{p}_hand">
                       <joint name="{p}_arm_6" axis="0 0 1" range="{rng[5, 0]} {rng[5, 1]}"/>
                       <geom type="box" size="0.03 0.05 0.025" pos="0 0 -0.04" rgba="{col}"/>
-                      <camera name="{side}_wrist" pos="0.05 0 -0.04" xyaxes="0 -1 0 -0.94 0 -0.34" fovy="75"/>
+                      <camera name="{side}_wrist" pos="0.05 0 -0.04" xyaxes="0 -1 0 0.98 0 -0.2" fovy="75"/>
                       <body name="{p}_finger_a" pos="0 0.005 -0.09">
                         <joint name="{p}_finger_a" type="slide" axis="0 1 0" range="0 {FINGER_OPEN}" damping="2"/>
                         <geom type="box" size="0.01 0.005 0.03" rgba="0.1 0.1 0.1 1"/>
@@ -116,15 +121,16 @@ def robot_xml() -> str:
       <geom name="base_body" type="cylinder" size="0.3 0.12" pos="0 0 0.14" mass="40"
             contype="1" conaffinity="0" rgba="0.2 0.2 0.22 1"/>
       <body name="torso_link1" pos="0 0 {BASE_TOP}">
-        <joint name="torso_1" axis="0 1 0" range="{tr[0, 0]} {tr[0, 1]}" damping="60"/>
+        <joint name="torso_1" axis="0 1 0" range="{tr[0, 0]} {tr[0, 1]}" damping="250"/>
         <geom type="capsule" fromto="0 0 0 0 0 {TORSO_LINK}" size="0.07" rgba="0.85 0.85 0.87 1"/>
         <body name="torso_link2" pos="0 0 {TORSO_LINK}">
-          <joint name="torso_2" axis="0 1 0" range="{tr[1, 0]} {tr[1, 1]}" damping="40"/>
+          <joint name="torso_2" axis="0 1 0" range="{tr[1, 0]} {tr[1, 1]}" damping="180"/>
           <geom type="capsule" fromto="0 0 0 0 0 {TORSO_LINK}" size="0.07" rgba="0.85 0.85 0.87 1"/>
           <body name="torso_link3" pos="0 0 {TORSO_LINK}">
-            <joint name="torso_3" axis="0 1 0" range="{tr[2, 0]} {tr[2, 1]}" damping="30"/>
+            <inertial pos="0 0 0" mass="2.0" diaginertia="0.02 0.02 0.02"/>
+            <joint name="torso_3" axis="0 1 0" range="{tr[2, 0]} {tr[2, 1]}" damping="90"/>
             <body name="chest">
-              <joint name="torso_4" axis="0 0 1" range="{tr[3, 0]} {tr[3, 1]}" damping="30"/>
+              <joint name="torso_4" axis="0 0 1" range="{tr[3, 0]} {tr[3, 1]}" damping="60"/>
               <geom type="box" size="0.09 0.2 0.15" pos="0 0 0.15" rgba="0.85 0.85 0.87 1"/>
               <body name="head" pos="0 0 0.42">
                 <geom type="sphere" size="0.08" rgba="0.15 0.15 0.15 1"/>
@@ -150,7 +156,7 @@ def actuator_xml() -> str:
     for side in SIDES:
         p = side[0]
         for k in range(1, 7):
-            kp = 300 if k <= 4 else 120
+            kp = 300 if k <= 3 else 120
             lines.append(f'<position name="{p}_arm_{k}" joint="{p}_arm_{k}" kp="{kp}"/>')
         lines.append(f'<position name="{p}_finger_a" joint="{p}_finger_a" kp="300"/>')
         lines.append(f'<position name="{p}_finger_b" joint="{p}_finger_b" kp="300"/>')

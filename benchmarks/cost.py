@@ -1,0 +1,213 @@
+"""The cost of HVD, as ratios measured in one process (issue 7, item 5).
+
+    python benchmarks/cost.py --preset cpu [--backbone dp] [--out benchmarks/results/cost_dp.json]
+
+Measures, for one backbone, batch and dataset (the project's toy dataset, or --dataset PATH):
+- phase-2 policy step with cached weights / the backbone's plain IL step   (target <= 1.05)
+- hierarchical critic step with L levels / flat critic step               (target <= 1.2)
+- wrapped inference latency / unwrapped (the adapter's sample_actions)     (target 1.00)
+- data-loading share of a phase-2 step                                     (target < 10 %)
+- critic and policy throughput (samples/s) and peak memory
+- for dp: LeRobot's own training step (its DataLoader + DiffusionPolicy.forward) vs ours.
+Timings alternate A and B in rounds so machine noise hits both; medians are reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from hvd_adapters import objectives
+from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
+from hvd_adapters.data.offline import load_lerobot_dataset
+from hvd_adapters.hierarchy import ActionHierarchy
+from hvd_adapters.train import critic_losses, make_optimizer
+from hvd_adapters.wrap import wrap_policy
+
+PRESETS = {"cpu": {"batch": 64, "rounds": 7, "steps": 5, "critic": "cpu"},
+           "quick": {"batch": 16, "rounds": 3, "steps": 2, "critic": "tiny"}}
+
+
+def timed(fn, steps: int) -> float:
+    start = time.perf_counter()
+    for _ in range(steps):
+        fn()
+    return (time.perf_counter() - start) / steps
+
+
+def paired(a, b, rounds: int, steps: int) -> tuple[float, float]:
+    """Median seconds per call of a and b, alternating so noise hits both."""
+    a(), b()  # warm-up
+    ta, tb = [], []
+    for _ in range(rounds):
+        ta.append(timed(a, steps))
+        tb.append(timed(b, steps))
+    return statistics.median(ta), statistics.median(tb)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    parser.add_argument("--backbone", default="dp")
+    parser.add_argument("--dataset", help="LeRobot v3 root (default: the toy dataset)")
+    parser.add_argument("--out", help="JSON file (default benchmarks/results/cost_<backbone>.json)")
+    args = parser.parse_args()
+    p = PRESETS[args.preset]
+    torch.manual_seed(0)
+    if args.dataset:
+        root = Path(args.dataset)
+    else:
+        from hvd_adapters.data.toy import make_toy_dataset
+
+        root = make_toy_dataset(Path(tempfile.mkdtemp()) / "toy", episodes=(20, 10, 20))
+    data = load_lerobot_dataset(root)
+    chunk = 16
+    policy = wrap_policy(args.backbone, critic=p["critic"], chunk_size=chunk, critic_steps=0,
+                         policy_steps=0, policy_options={"preset": "cpu"}, progress=False)
+    policy._prepare(data)
+    policy._build_critics(data)
+    batches = policy._batches(data)
+    adapter = policy.adapter
+    b = p["batch"]
+    gen = torch.Generator().manual_seed(0)
+
+    def idx():
+        return torch.randint(0, data.num_frames, (b,), generator=gen)
+
+    # ---- phase-2 step (cached weights) vs the backbone's plain IL step ----
+    weights = torch.rand(data.num_frames, policy.hierarchy.num_levels) + 0.5
+    level_of_dim = policy.hierarchy.level_of_dim(adapter.spec.action_dim)
+    opt = make_optimizer(adapter.trainable_parameters(), 1e-4, 0.0)
+    fixed = batches.policy_batch(idx())
+
+    def hvd_step(batch=None):
+        i = idx()
+        batch = batch or batches.policy_batch(i)
+        w = objectives.per_element_weights(weights[i], level_of_dim, adapter.spec.horizon)
+        loss, _, _ = objectives.policy_loss(adapter.per_element_loss(batch), w,
+                                            data.is_expert[i], 1.0, adapter.loss_mask(batch))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    def il_step(batch=None):
+        batch = batch or batches.policy_batch(idx())
+        loss = adapter.native_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    t_hvd, t_il = paired(hvd_step, il_step, p["rounds"], p["steps"])
+    t_load = timed(lambda: batches.policy_batch(idx()), 20)
+    t_fixed_hvd, t_fixed_il = paired(lambda: hvd_step(fixed), lambda: il_step(fixed),
+                                     p["rounds"], p["steps"])
+
+    # ---- hierarchical critic (3 levels) vs flat critic step ----
+    def critic_step_fn(hierarchy):
+        ccfg = critic_config(p["critic"])
+        q = HierarchicalQNetwork(data.features(), hierarchy, chunk, ccfg)
+        qt = copy.deepcopy(q).requires_grad_(False)
+        v = ValueNetwork(data.features(), ccfg)
+        o = make_optimizer(list(q.parameters()) + list(v.parameters()), 1e-4, 0.0)
+
+        def step():
+            loss, _ = critic_losses(q, qt, v, batches.critic_batch(idx()), policy.config)
+            o.zero_grad()
+            loss.backward()
+            o.step()
+        return step
+
+    t_hier, t_flat = paired(critic_step_fn(policy.hierarchy),
+                            critic_step_fn(ActionHierarchy.flat(adapter.spec.action_dim)),
+                            p["rounds"], p["steps"])
+
+    # ---- wrapped inference vs the adapter's own sample_actions ----
+    obs = {"observation.state": data.state[0].numpy()}
+    obs_batch = {k: v[:1] for k, v in batches.policy_batch(torch.tensor([0]),
+                                                           with_actions=False).items()}
+    adapter.eval()
+
+    def wrapped():
+        policy.reset()
+        policy.select_action(obs)
+
+    def unwrapped():
+        with torch.no_grad():
+            adapter.sample_actions(obs_batch)
+
+    t_wrapped, t_unwrapped = paired(wrapped, unwrapped, p["rounds"], p["steps"])
+    adapter.train()
+
+    results = {
+        "backbone": args.backbone, "preset": args.preset, "batch": b, "frames": data.num_frames,
+        "policy_step_s": {"hvd": t_hvd, "il": t_il},
+        "ratio_phase2_over_il": t_hvd / t_il,
+        "ratio_phase2_over_il_same_batch": t_fixed_hvd / t_fixed_il,
+        "critic_step_s": {"hierarchical": t_hier, "flat": t_flat},
+        "ratio_hierarchical_over_flat": t_hier / t_flat,
+        "inference_s": {"wrapped": t_wrapped, "unwrapped": t_unwrapped},
+        "ratio_wrapped_over_unwrapped": t_wrapped / t_unwrapped,
+        "data_loading_share": t_load / t_hvd,
+        "policy_samples_per_s": b / t_hvd, "critic_samples_per_s": b / t_hier,
+    }
+    if args.backbone == "dp":
+        results["lerobot_native"] = lerobot_native_step(root, adapter, b, p)
+        results["ratio_ours_over_lerobot_step"] = t_hvd / results["lerobot_native"]["step_s"]
+    results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out = Path(args.out or f"benchmarks/results/cost_{args.backbone}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    print(json.dumps(results, indent=2))
+
+
+def lerobot_native_step(root: Path, adapter, batch_size: int, p: dict) -> dict:
+    """LeRobot's own loop for the same DiffusionPolicy: its dataset + DataLoader + forward."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    cfg = adapter.policy.config
+    fps = 10
+    delta = {"observation.state": [i / fps for i in range(1 - cfg.n_obs_steps, 1)],
+             "observation.environment_state": None,
+             "action": [i / fps for i in range(1 - cfg.n_obs_steps, cfg.horizon - cfg.n_obs_steps + 1)]}
+    delta = {k: v for k, v in delta.items() if v is not None}
+    dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root, delta_timestamps=delta)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True,
+                                         num_workers=0, drop_last=True)
+    opt = make_optimizer(adapter.policy.parameters(), 1e-4, 0.0)
+    it = iter(loader)
+
+    def step():
+        nonlocal it
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(loader)
+            batch = next(it)
+        batch["observation.environment_state"] = batch["observation.state"]
+        t0 = time.perf_counter()
+        loss, _ = adapter.policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        return time.perf_counter() - t0
+
+    step()
+    totals, computes = [], []
+    for _ in range(p["rounds"] * p["steps"]):
+        t0 = time.perf_counter()
+        computes.append(step())
+        totals.append(time.perf_counter() - t0)
+    total, compute = statistics.median(totals), statistics.median(computes)
+    return {"step_s": total, "compute_s": compute, "data_loading_share": 1 - compute / total}
+
+
+if __name__ == "__main__":
+    main()

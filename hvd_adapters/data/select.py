@@ -1,0 +1,37 @@
+"""Choosing the part of a dataset a run trains on: its tasks (single- vs multi-task, Table 3)."""
+
+from __future__ import annotations
+
+import torch
+
+from hvd_adapters.data.offline import DatasetError, OfflineData
+
+
+def task_indices(data: OfflineData, tasks: list) -> list[int]:
+    """Task indices for `tasks` given as prompts (exact) or integer indices."""
+    out = []
+    for task in tasks:
+        if isinstance(task, int) and not isinstance(task, bool):
+            if not 0 <= task < len(data.tasks):
+                raise DatasetError(
+                    f"task index {task} is out of range: the dataset has {len(data.tasks)} tasks "
+                    f"(0..{len(data.tasks) - 1}): {data.tasks}"
+                )
+            out.append(task)
+        elif isinstance(task, str) and task in data.tasks:
+            out.append(data.tasks.index(task))
+        else:
+            raise DatasetError(
+                f"task {task!r} is not in the dataset; its tasks are (index: prompt) "
+                + "; ".join(f"{i}: {t!r}" for i, t in enumerate(data.tasks))
+            )
+    return out
+
+
+def select_tasks(data: OfflineData, tasks: list | None) -> OfflineData:
+    """The episodes of the named tasks (all of them when `tasks` is None)."""
+    if tasks is None:
+        return data
+    keep_tasks = torch.tensor(task_indices(data, tasks))
+    keep = torch.isin(data.task_index[data.episode_start], keep_tasks)
+    return data.select_episodes(keep)

@@ -1,0 +1,108 @@
+"""Credit-assignment views of a trained run (paper Fig. 5 / 22 and Table 11).
+
+`hvd-wrap explain RUN --episode N [--compare FLAT_RUN]` writes:
+- `explain/episode_<N>.png`: the per-level advantage weights (Eq. 7) over the frames of episode N,
+  stage boundaries shaded, the flat critic's single weight beside them when a flat run is given;
+- `explain/episode_<N>.csv`: those weights, one row per frame;
+- `explain/stage_weights.csv` (Table 11): the mean weight per task, stage and level over the
+  whole dataset, one row per (task, stage, level).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import torch
+
+from hvd_adapters.data.offline import DatasetError, OfflineData, load_lerobot_dataset
+from hvd_adapters.data.select import select_tasks
+
+
+def run_weights(run_dir: Path) -> tuple[OfflineData, torch.Tensor, tuple[str, ...]]:
+    """The run's training data and its cached per-sample weights [N, L]."""
+    from hvd_adapters.train import advantage_weights
+    from hvd_adapters.wrap import HVDPolicy
+
+    policy = HVDPolicy.from_pretrained(run_dir)
+    if policy.advantages is None:
+        raise DatasetError(f"{run_dir} has no critics (an IL run?); explain needs an HVD run")
+    config = json.loads((run_dir / "config.json").read_text())
+    data = select_tasks(load_lerobot_dataset(config["dataset"]), policy.config.tasks)
+    if data.num_frames != policy.advantages.shape[0]:
+        raise DatasetError(
+            f"{run_dir} was trained on {policy.advantages.shape[0]} frames but "
+            f"{config['dataset']} now gives {data.num_frames}; was the dataset changed?"
+        )
+    weights, _ = advantage_weights(policy.advantages, policy.config)
+    return data, weights, policy.hierarchy.names
+
+
+def stage_table(data: OfflineData, weights: torch.Tensor, names: tuple[str, ...]) -> list[dict]:
+    """Table 11: mean weight per (task, stage, level)."""
+    stage = data.stage if data.stage is not None else torch.zeros_like(data.task_index)
+    rows = []
+    for t in sorted(set(data.task_index.tolist())):
+        for s in sorted(set(stage[data.task_index == t].tolist())):
+            mask = (data.task_index == t) & (stage == s)
+            for i, name in enumerate(names):
+                rows.append({"task": data.tasks[t], "stage": s, "level": name,
+                             "mean_weight": round(weights[mask, i].mean().item(), 6),
+                             "frames": int(mask.sum())})
+    return rows
+
+
+def explain(run_dir: str | Path, episode: int, compare: str | Path | None = None) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(run_dir)
+    data, weights, names = run_weights(run_dir)
+    if not 0 <= episode < data.num_episodes:
+        raise DatasetError(f"episode {episode} does not exist; the run has 0..{data.num_episodes - 1}")
+    start, end = int(data.episode_start[episode]), int(data.episode_end[episode])
+    flat = None
+    if compare is not None:
+        flat_data, flat_weights, _ = run_weights(Path(compare))
+        if flat_data.num_frames != data.num_frames:
+            raise DatasetError(f"{compare} was trained on other data than {run_dir}")
+        flat = flat_weights[start:end, 0]
+    out = run_dir / "explain"
+    out.mkdir(exist_ok=True)
+
+    frames = range(end - start)
+    with open(out / f"episode_{episode}.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["frame", "stage", *names, *(["flat"] if flat is not None else [])])
+        for t in frames:
+            stage = int(data.stage[start + t]) if data.stage is not None else 0
+            row = [t, stage, *(round(weights[start + t, i].item(), 6) for i in range(len(names)))]
+            writer.writerow(row + ([round(flat[t].item(), 6)] if flat is not None else []))
+
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    for i, name in enumerate(names):
+        ax.plot(list(frames), weights[start:end, i].numpy(), label=f"HVD {name}")
+    if flat is not None:
+        ax.plot(list(frames), flat.numpy(), "k--", label="w/o hierarchy")
+    if data.stage is not None:
+        stages = data.stage[start:end]
+        for t in range(1, len(stages)):
+            if stages[t] != stages[t - 1]:
+                ax.axvline(t, color="grey", lw=0.8, ls=":")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("advantage weight (Eq. 7)")
+    ax.set_title(f"episode {episode}: {data.tasks[int(data.task_index[start])]}"[:80])
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out / f"episode_{episode}.png", dpi=110)
+    plt.close(fig)
+
+    table = stage_table(data, weights, names)
+    with open(out / "stage_weights.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(table[0]))
+        writer.writeheader()
+        writer.writerows(table)
+    return out

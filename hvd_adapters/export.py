@@ -1,0 +1,366 @@
+"""Back to LeRobot: an HVD-trained policy as a LeRobot checkpoint, and HVD's weights for
+`lerobot-train`.
+
+    hvd-wrap export RUN_OR_CHECKPOINT --out DIR                # export_lerobot
+    hvd-wrap export RUN --out DIR --weights [--dataset ROOT]   # also DIR/hvd_weights.safetensors
+    python -m hvd_adapters.export lerobot-train --sample_weighting.type=hvd \\
+        --sample_weighting.progress_path=DIR/hvd_weights.safetensors ...   # lerobot-train + HVD
+
+`export_lerobot` writes, in LeRobot's own checkpoint layout:
+
+    DIR/pretrained_model/   config.json + model.safetensors (the policy's own `save_pretrained`)
+                            policy_preprocessor.json / policy_postprocessor.json (+ state files):
+                            LeRobot's processor pipelines with HVD's normalisation statistics
+    DIR/algorithm/          HVD's critics, normaliser, hierarchy and cached advantages, as trained
+    DIR/hvd_export.json     where it came from and what a user must know to run it
+
+so that LeRobot loads the policy unchanged (`PreTrainedConfig.from_pretrained(DIR/pretrained_model)`
++ `get_policy_class(cfg.type).from_pretrained(...)`, or `make_policy(cfg, ds_meta=...)` with
+`cfg.pretrained_path` set, or `lerobot-eval --policy.path=DIR/pretrained_model`), and normalises
+its inputs with `make_pre_post_processors(cfg, pretrained_path=DIR/pretrained_model)`.
+
+Which adapters export: any whose adapter holds a LeRobot `PreTrainedPolicy` as `.policy` (dp, the
+generic lerobot adapter) or hands one back from `merge_lora()` (pi0: LoRA folded into the
+weights). The exported config's `normalization_mapping` is set to what HVD trained with (its
+adapter's spec): images un-normalised in [0, 1] (VISUAL: IDENTITY), the state and action modes of
+the spec, and a state-only policy's `observation.environment_state` (the state fed twice, as the
+dp and act adapters do for LeRobot's "at least one image or the environment state" rule)
+normalised like the state; a user feeding such an export must put the state under both keys.
+
+`HVDSampleWeighter` is LeRobot 0.6.1's `SampleWeighter` interface
+(`lerobot.utils.sample_weighting`) over the weights file. LeRobot's factory
+`make_sample_weighter` knows only the types "rabc" and "uniform", so `install_sample_weighter()`
+wraps it to add the type "hvd" (others pass through unchanged), and `lerobot_train_main` runs
+LeRobot's own `lerobot_train.main()` with it installed. The weight of frame b is one number (a
+`SampleWeighter` weights a sample, not an action dim):
+
+    s_b = sum_i (|D_i| / D) * w_i[b]  +  beta * 1[b is expert] / p_expert,   then s /= mean(s)
+
+(the dim-share-weighted mean of the level weights, as the generic adapter's sample mode; plus the
+Eq. 10 BC term in expectation over batches, p_expert the expert share of the frames). LeRobot
+divides the weighted loss by the batch's weight sum; with weights of dataset mean 1 that changes
+the loss's scale from batch to batch, not its direction. `lerobot-train` weights only policies
+whose `forward` takes `reduction="none"` (in 0.6.1: pi0, pi0.5, smolvla, evo1, molmoact2; not
+act, diffusion or vqbet).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.utils.sample_weighting import SampleWeighter
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from hvd_adapters import checkpoint as ckpt
+from hvd_adapters.adapter import (
+    AdapterError,
+    BackboneAdapter,
+    get_adapter_class,
+    read_adapter_config,
+)
+from hvd_adapters.config import HVDConfig
+from hvd_adapters.data.normalize import EPS, Normalizer
+from hvd_adapters.data.offline import load_lerobot_dataset
+from hvd_adapters.hierarchy import ActionHierarchy
+from hvd_adapters.train import advantage_weights
+
+PRETRAINED = "pretrained_model"
+ALGORITHM = "algorithm"
+EXPORT_INFO = "hvd_export.json"
+WEIGHTS_FILE = "hvd_weights.safetensors"
+STATE = "observation.state"
+ENV_STATE = "observation.environment_state"
+
+
+class ExportError(ValueError):
+    """A run or checkpoint that cannot be exported as asked."""
+
+
+# ---- the policy ---------------------------------------------------------------------------------
+def resolve_checkpoint(run_or_checkpoint_dir: str | Path) -> Path:
+    """A run folder (its newest checkpoint) or one checkpoint folder."""
+    path = Path(run_or_checkpoint_dir)
+    if (path / "checkpoints" / "last").is_file():
+        path = ckpt.last_checkpoint(path) or path
+    if not (path / ALGORITHM / "hvd.json").is_file() or not (path / PRETRAINED).is_dir():
+        raise ExportError(
+            f"{run_or_checkpoint_dir} is neither an hvd-adapters run folder nor a checkpoint "
+            f"(no {PRETRAINED}/ and {ALGORITHM}/hvd.json); pass runs/<name> or "
+            "runs/<name>/checkpoints/<step>"
+        )
+    return path
+
+
+def lerobot_policy_of(adapter: BackboneAdapter):
+    """The LeRobot `PreTrainedPolicy` an adapter trains (LoRA merged for pi0)."""
+    from lerobot.policies.pretrained import PreTrainedPolicy
+
+    policy = adapter.merge_lora() if hasattr(adapter, "merge_lora") else getattr(
+        adapter, "policy", None)
+    if not isinstance(policy, PreTrainedPolicy):
+        raise ExportError(
+            f"the {adapter.name!r} adapter holds no LeRobot policy (a PreTrainedPolicy as "
+            "`.policy`, or one returned by `merge_lora()`), so it has no LeRobot checkpoint to "
+            "export; its own format is pretrained_model/ of the run"
+        )
+    return policy
+
+
+def export_lerobot(run_or_checkpoint_dir: str | Path, out_dir: str | Path) -> Path:
+    """Write the trained backbone as a LeRobot checkpoint (see the module docstring); returns
+    `out_dir/pretrained_model`, the folder LeRobot's `from_pretrained` takes."""
+    source = resolve_checkpoint(run_or_checkpoint_dir)
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"export folder {out} is not empty; choose another --out")
+    meta = ckpt.read_json(source / ALGORITHM / "hvd.json")
+    adapter = get_adapter_class(meta["adapter"]).from_pretrained(source / PRETRAINED)
+    policy = lerobot_policy_of(adapter)
+    normalizer = Normalizer.from_dict(meta["normalizer"])
+    _align_normalization(policy.config, adapter.spec.normalization)
+    stats = lerobot_stats(normalizer, policy.config)
+
+    def write(tmp: Path) -> None:
+        policy.save_pretrained(tmp / PRETRAINED)
+        processors = _save_processors(policy.config, stats, tmp / PRETRAINED)
+        shutil.copytree(source / ALGORITHM, tmp / ALGORITHM)
+        ckpt.write_json(tmp / EXPORT_INFO, {
+            "source_checkpoint": str(source.resolve()),
+            "adapter": meta["adapter"],
+            "lerobot_policy_type": policy.config.type,
+            "processors": processors,
+            "inputs": sorted(policy.config.input_features),
+            "notes": _notes(policy.config, processors),
+        })
+
+    ckpt.atomic_dir(out, write)
+    return out / PRETRAINED
+
+
+def _align_normalization(config, spec_modes: dict[str, str]) -> None:
+    """The exported config normalises as HVD trained: its adapter's modes, images untouched."""
+    from lerobot.configs.types import NormalizationMode
+
+    modes = {"mean_std": NormalizationMode.MEAN_STD, "min_max": NormalizationMode.MIN_MAX,
+             "identity": NormalizationMode.IDENTITY}
+    mapping = dict(config.normalization_mapping)
+    mapping["VISUAL"] = NormalizationMode.IDENTITY
+    mapping["STATE"] = modes[spec_modes.get(STATE, "identity")]
+    mapping["ENV"] = mapping["STATE"]
+    mapping["ACTION"] = modes[spec_modes.get("action", "identity")]
+    config.normalization_mapping = mapping
+
+
+def lerobot_stats(normalizer: Normalizer, config) -> dict[str, dict[str, torch.Tensor]]:
+    """HVD's statistics in LeRobot's `dataset_stats` form ({feature: {mean, std, min, max}})."""
+    stats = {}
+    for key, values in normalizer.stats.items():
+        stats[key] = {name: torch.tensor(v, dtype=torch.float32) for name, v in values.items()}
+    if config.env_state_feature is not None and STATE in stats:
+        stats[ENV_STATE] = dict(stats[STATE])
+    return stats
+
+
+def _save_processors(config, stats: dict, directory: Path) -> str:
+    """LeRobot's own pre/post-processor pipelines for the policy, with HVD's statistics and its
+    epsilon; "written", or why they could not be (then the user normalises, see the notes)."""
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep
+
+    try:
+        pre, post = make_pre_post_processors(config, dataset_stats=stats)
+    except (OSError, ValueError, ImportError) as err:  # e.g. a tokenizer only the hub has
+        return f"not written: {err}"
+    for step in [*pre.steps, *post.steps]:
+        if isinstance(step, (NormalizerProcessorStep, UnnormalizerProcessorStep)):
+            step.eps = EPS  # hvd-adapters' normaliser: (x - mean) / (std + 1e-6)
+    pre.save_pretrained(directory)
+    post.save_pretrained(directory)
+    return "written"
+
+
+def _notes(config, processors: str) -> list[str]:
+    notes = []
+    if config.env_state_feature is not None and not config.image_features:
+        notes.append(f"feed the state under both {STATE!r} and {ENV_STATE!r}: the policy was "
+                     "built state-only and LeRobot's class needs an image or environment state")
+    if processors != "written":
+        notes.append("no processors: normalise inputs and unnormalise actions yourself with "
+                     f"{ALGORITHM}/hvd.json's normalizer (modes and statistics per feature; "
+                     "mean_std is (x - mean) / (std + 1e-6), min_max maps [min, max] to [-1, 1])")
+    return notes
+
+
+# ---- HVD's weights for lerobot-train ------------------------------------------------------------
+def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Path,
+                          dataset_root: str | Path | None = None) -> Path:
+    """Per-frame HVD weights for LeRobot's `SampleWeighter` (see the module docstring), keyed by
+    the dataset's global frame `index` (what LeRobot's batches carry)."""
+    source = resolve_checkpoint(run_or_checkpoint_dir)
+    meta = ckpt.read_json(source / ALGORITHM / "hvd.json")
+    if not meta.get("has_critics"):
+        raise ExportError(f"{source} was trained without critics (method "
+                          f"{meta['config'].get('method')!r}): it has no HVD weights")
+    config = HVDConfig.from_dict(meta["config"], where=str(source))
+    hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
+    advantages = ckpt.load_tensors(source / ALGORITHM / "advantages.safetensors")["advantages"]
+    if dataset_root is None:
+        run_config = source.parent.parent / "config.json"
+        if not run_config.is_file():
+            raise ExportError(f"which dataset was {source} trained on? pass --dataset ROOT")
+        dataset_root = json.loads(run_config.read_text())["dataset"]
+    index, is_expert = _frame_index_and_expert(Path(dataset_root))
+    if len(index) != advantages.shape[0]:
+        raise ExportError(f"{dataset_root} has {len(index)} frames but {source} was trained on "
+                          f"{advantages.shape[0]}: not its dataset")
+    level_weights, _ = advantage_weights(advantages, config)  # [N, L], Eq. 7
+    action_dim = read_adapter_config(source / PRETRAINED)["spec"]["action_dim"]
+    level_of_dim = hierarchy.level_of_dim(action_dim)
+    per_dim = torch.where(level_of_dim < 0, torch.ones(()),
+                          level_weights[:, level_of_dim.clamp(min=0)])  # [N, D]
+    weight = per_dim.mean(1)  # the dim-share-weighted mean of the level weights
+    p_expert = is_expert.float().mean().clamp(min=1e-12)
+    weight = weight + config.beta * is_expert.float() / p_expert
+    weight = weight / weight.mean()
+    out = Path(out_file)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_file({"index": index, "weight": weight.float().contiguous(),
+               "level_weights": level_weights.float().contiguous(), "is_expert": is_expert},
+              str(out), metadata={"levels": json.dumps(list(hierarchy.names)),
+                                  "beta": str(config.beta), "source": str(source.resolve()),
+                                  "formula": "mean_d w_level(d) + beta * expert / p_expert, "
+                                             "scaled to mean 1"})
+    return out
+
+
+def _frame_index_and_expert(root: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    """The dataset's `index` column in the order hvd-adapters holds frames (episode, then
+    frame_index: hvd_adapters/data/offline.py), and which frames are expert demos."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    hf = LeRobotDataset(repo_id=f"local/{root.name}", root=root).hf_dataset
+    episode = np.asarray(hf["episode_index"]).reshape(-1)
+    order = np.lexsort((np.asarray(hf["frame_index"]).reshape(-1), episode))
+    index = torch.from_numpy(np.asarray(hf["index"]).reshape(-1)[order].astype(np.int64))
+    data = load_lerobot_dataset(root, load_images=False)
+    return index, data.is_expert
+
+
+class HVDSampleWeighter(SampleWeighter):
+    """LeRobot's `SampleWeighter` over a weights file written by `export_sample_weights`: the
+    weight of each frame, looked up by the batch's global frame "index"."""
+
+    def __init__(self, path: str | Path, device: torch.device | str = "cpu"):
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"HVD weights file {path} does not exist; write it with "
+                                    "`hvd-wrap export RUN --out DIR --weights`")
+        with safe_open(str(path), framework="pt") as f:
+            index, weight = f.get_tensor("index"), f.get_tensor("weight")
+        self.device = torch.device(device)
+        table = torch.full((int(index.max()) + 1,), float("nan"))
+        table[index] = weight
+        self.table = table.to(self.device)
+        self.num_frames = len(index)
+        self.path = path
+
+    def compute_batch_weights(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        if "index" not in batch:
+            raise KeyError("HVD sample weights are looked up by the batch's 'index' (the "
+                           "dataset's global frame index); this batch has none")
+        idx = torch.as_tensor(batch["index"]).reshape(-1).long().to(self.device)
+        if int(idx.max()) >= len(self.table) or torch.isnan(self.table[idx]).any():
+            raise KeyError(f"frames {idx.tolist()[:5]} are not all in {self.path}: weights "
+                           "written for another dataset?")
+        weights = self.table[idx]
+        return weights, {"mean_weight": weights.mean().item(), "max_weight": weights.max().item()}
+
+    def get_stats(self) -> dict:
+        return {"type": "hvd", "frames": self.num_frames, "path": str(self.path)}
+
+
+def install_sample_weighter() -> None:
+    """Teach LeRobot's `make_sample_weighter` the type "hvd" (config.progress_path, or
+    config.extra_params["path"], names the weights file); every other type goes to LeRobot's own
+    factory unchanged. Idempotent."""
+    from lerobot.utils import sample_weighting
+
+    original = sample_weighting.make_sample_weighter
+    if getattr(original, "_hvd", False):
+        return
+
+    def make_sample_weighter(config, policy, device, dataset_root=None, dataset_repo_id=None):
+        if config is not None and config.type == "hvd":
+            path = config.extra_params.get("path", config.progress_path)
+            if path is None:
+                raise ValueError("sample_weighting.type=hvd needs the weights file: "
+                                 "--sample_weighting.progress_path=PATH/hvd_weights.safetensors")
+            return HVDSampleWeighter(path, device)
+        return original(config, policy, device, dataset_root=dataset_root,
+                        dataset_repo_id=dataset_repo_id)
+
+    make_sample_weighter._hvd = True
+    sample_weighting.make_sample_weighter = make_sample_weighter
+
+
+def lerobot_train_main(argv: list[str]) -> None:
+    """LeRobot's own `lerobot-train` (its `main()`, its argument parsing) with the "hvd" sample
+    weighting installed."""
+    from lerobot.scripts import lerobot_train
+
+    install_sample_weighter()
+    sys.argv = ["lerobot-train", *argv]
+    lerobot_train.main()
+
+
+# ---- the command line -------------------------------------------------------------------------
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `hvd-wrap export` to hvd-wrap's sub-commands."""
+    parser = subparsers.add_parser(
+        "export", help="write a trained policy as a LeRobot checkpoint (+ HVD's sample weights)")
+    parser.add_argument("run", help="run folder or checkpoint folder")
+    parser.add_argument("--out", required=True, help="export folder (must be new or empty)")
+    parser.add_argument("--weights", action="store_true",
+                        help=f"also write OUT/{WEIGHTS_FILE} for lerobot-train's SampleWeighter")
+    parser.add_argument("--dataset", help="the run's dataset root (default: from the run's "
+                        "config.json); needed with --weights")
+    parser.set_defaults(func=run_export)
+
+
+def run_export(args) -> int:
+    try:
+        pretrained = export_lerobot(args.run, args.out)
+        print(f"wrote {pretrained} (load it with LeRobot's from_pretrained / make_policy)")
+        if args.weights:
+            weights = export_sample_weights(args.run, Path(args.out) / WEIGHTS_FILE, args.dataset)
+            print(f"wrote {weights} (python -m hvd_adapters.export lerobot-train "
+                  f"--sample_weighting.type=hvd --sample_weighting.progress_path={weights} ...)")
+    except (ExportError, AdapterError, ckpt.CheckpointError, FileExistsError) as err:
+        print(f"hvd-wrap: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m hvd_adapters.export lerobot-train ARGS...` (LeRobot's trainer + HVD weights) or
+    `python -m hvd_adapters.export export RUN --out DIR` (as `hvd-wrap export`)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "lerobot-train":
+        lerobot_train_main(argv[1:])
+        return 0
+    parser = argparse.ArgumentParser(prog="python -m hvd_adapters.export")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

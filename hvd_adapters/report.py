@@ -1,0 +1,92 @@
+"""The run summary: one page (Markdown + JSON) at the end of a run folder."""
+
+from __future__ import annotations
+
+import json
+import resource
+from pathlib import Path
+
+
+def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds: float) -> dict:
+    logs = out / "logs" / "metrics.jsonl"
+    records = [json.loads(line) for line in logs.read_text().splitlines()] if logs.exists() else []
+    last = {}
+    for record in records:
+        last[record["phase"]] = record
+    summary = {
+        "policy": policy_name, "dataset": str(root), "method": policy.config.method,
+        # how HVD's per-level weights reach the loss: per element, or per sample (generic
+        # LeRobot policies whose loss is only per sample; docs/PLUGINS.md)
+        "loss_mode": getattr(policy.adapter, "loss_mode", "element"),
+        "hierarchy": policy.hierarchy.to_dict(),
+        "frames": data.num_frames, "episodes": data.num_episodes,
+        "composition": data.composition(),
+        "critic_steps": policy.config.critic_steps if policy.config.method == "hvd" else 0,
+        "policy_steps": policy.config.policy_steps,
+        "last_critic_log": last.get("critics"), "last_policy_log": last.get("policy"),
+        "weights": policy.weight_stats,
+        "seconds": round(seconds, 1),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "checkpoint": str(out / "checkpoints"),
+    }
+    if records:
+        summary["curves"] = plot_curves(records, out / "curves.png")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "summary.md").write_text(summary_text(summary) + "\n")
+    return summary
+
+
+def summary_text(s: dict) -> str:
+    lines = [f"# HVD run: {s['policy']} / {s['method']}", "",
+             f"- dataset: {s['dataset']} ({s['frames']} frames, {s['episodes']} episodes)"]
+    for source, c in s["composition"].items():
+        lines.append(f"  - {source}: {c['episodes']} episodes, {c['frame_share']:.1%} of frames")
+    lines.append(f"- steps: critics {s['critic_steps']}, policy {s['policy_steps']} "
+                 f"(weights applied per {s['loss_mode']})")
+    if s["last_critic_log"]:
+        c = s["last_critic_log"]
+        lines.append(f"- critics: L_Q {c['loss_q']:.4f}, L_V {c['loss_v']:.4f}, "
+                     f"{c['samples_per_s']:.0f} samples/s")
+    if s["weights"]:
+        lines.append(f"- weights (clipped {s['weights']['fraction_clipped']:.1%}):")
+        for name, lvl in s["weights"]["levels"].items():
+            by = ", ".join(f"{k} {v:.3f}" for k, v in lvl["weight_mean_by_source"].items())
+            lines.append(f"  - {name}: mean {lvl['weight_mean']:.3f} +- {lvl['weight_std']:.3f} "
+                         f"(by source: {by})")
+    if s["last_policy_log"]:
+        p = s["last_policy_log"]
+        lines.append(f"- policy: loss {p['loss']:.4f} (L_RL {p['loss_rl']:.4f}, L_BC "
+                     f"{p['loss_bc']:.4f}), {p['samples_per_s']:.0f} samples/s")
+    if s.get("evaluation"):
+        lines.append("- evaluation: " + ", ".join(f"{k} {v}" for k, v in s["evaluation"].items()))
+    lines.append(f"- time {s['seconds']} s, peak memory {s['peak_rss_mb']} MB")
+    if s.get("curves"):
+        lines.append(f"- training curves: ![curves]({Path(s['curves']).name})")
+    lines.append(f"- checkpoints: {s['checkpoint']}")
+    return "\n".join(lines)
+
+
+
+
+def plot_curves(records: list[dict], path: Path) -> str:
+    """Training curves (critic losses, policy loss) as one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("critics", ["loss_q", "loss_v"]), ("policy", ["loss", "loss_rl", "loss_bc"])]
+    panels = [(phase, keys) for phase, keys in panels if any(r["phase"] == phase for r in records)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.2), squeeze=False)
+    for ax, (phase, keys) in zip(axes[0], panels, strict=True):
+        rows = [r for r in records if r["phase"] == phase]
+        for key in keys:
+            ax.plot([r["step"] for r in rows], [r[key] for r in rows], label=key)
+        ax.set_title(f"phase {'1: critics' if phase == 'critics' else '2: policy'}")
+        ax.set_xlabel("step")
+        ax.set_yscale("log")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)

@@ -1,0 +1,144 @@
+"""``hvd-wrap`` sub-commands of WB-Sim: ``make-dataset``, ``eval``, ``stats``.
+
+The lead's ``hvd_adapters/cli.py`` calls ``register(subparsers)``; every handler is
+``func(args) -> int`` (exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DATASET_NAMES = ("wb50-sim",)
+
+
+class _CheckpointPolicyFactory:
+    """Picklable factory loading a trained policy in every worker process."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def __call__(self):
+        from hvd_adapters.wrap import load_policy_for_rollout
+
+        return load_policy_for_rollout(self.path)
+
+
+def _tasks(arg: str | None):
+    return None if not arg else [t.strip() for t in arg.split(",") if t.strip()]
+
+
+def cmd_make_dataset(args) -> int:
+    from hvd_adapters.sim.dataset import make_dataset
+
+    if args.name not in DATASET_NAMES:
+        print(
+            f"error: unknown dataset {args.name!r}; this command generates {DATASET_NAMES}. "
+            "The real WB-50 is not generated: place a local LeRobot v3 copy and pass its path.",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        make_dataset(
+            args.out,
+            size=args.size,
+            tasks=_tasks(args.tasks),
+            seed=args.seed,
+            cameras=args.cameras,
+            point_cloud=args.point_cloud,
+            perturbations=tuple(args.perturbations.split(",")) if args.perturbations else (),
+            overwrite=args.overwrite,
+        )
+    except (FileExistsError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from hvd_adapters.sim.evaluate import ScriptedPolicyFactory, evaluate, write_report
+
+    if args.policy_checkpoint:
+        factory = _CheckpointPolicyFactory(args.policy_checkpoint)
+    else:
+        factory = ScriptedPolicyFactory(args.policy, seed=args.seed)
+    report = evaluate(
+        factory,
+        tasks=_tasks(args.tasks),
+        episodes_per_task=args.episodes,
+        perturbations=tuple(p for p in args.perturbations.split(",") if p),
+        num_workers=args.workers,
+        seed=args.seed,
+    )
+    out = Path(args.out) if args.out else Path("eval_report.json")
+    write_report(report, out)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_stats(args) -> int:
+    from hvd_adapters.data.complexity import dataset_stats, format_stats, plot_stats
+
+    try:
+        stats = dataset_stats(args.dataset)
+    except (FileNotFoundError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(format_stats(stats))
+    if args.plot:
+        print(f"wrote {plot_stats(stats, args.plot)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(stats, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("make-dataset", help="generate the wb50-sim dataset (LeRobot v3)")
+    p.add_argument("name", choices=DATASET_NAMES)
+    p.add_argument("--size", choices=("tiny", "small", "full"), default="tiny")
+    p.add_argument("--out", required=True, help="dataset root to create")
+    p.add_argument("--tasks", default=None, help="comma-separated task names (default: all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cameras", action="store_true", help="record head + wrist RGB images")
+    p.add_argument("--point-cloud", action="store_true", help="record head-camera point clouds")
+    p.add_argument("--perturbations", default="pose,object,distractor")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_make_dataset)
+
+    p = subparsers.add_parser("eval", help="roll a policy out on WB-Sim and report SR / score")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--policy-checkpoint", default=None, help="trained policy directory")
+    g.add_argument(
+        "--policy",
+        default="expert",
+        choices=("expert", "teleop", "stand-in"),
+        help="a scripted source (privileged; for reference numbers)",
+    )
+    p.add_argument("--tasks", default=None)
+    p.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    p.add_argument("--perturbations", default="pose,object,distractor")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="JSON report path (default eval_report.json)")
+    p.set_defaults(func=cmd_eval)
+
+    p = subparsers.add_parser("stats", help="composition and task-complexity metrics of a dataset")
+    p.add_argument("dataset", help="LeRobot v3 dataset root")
+    p.add_argument("--plot", default=None, help="write a PNG here")
+    p.add_argument("--json", default=None, help="write the statistics as JSON here")
+    p.set_defaults(func=cmd_stats)
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry (``python -m hvd_adapters.sim.commands ...``) until cli.py wires it."""
+    parser = argparse.ArgumentParser(prog="wbsim")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,359 @@
+"""Episode collection (the rollout hook) and the ``wb50-sim`` LeRobotDataset v3 writer.
+
+``rollout_episode(env, policy, ...)`` runs any object with ``reset()`` and
+``select_action(obs) -> action[21]`` (scripted sources are bound to the env first) and returns
+the episode's arrays, labelled with the rubric rewards the env emits (0 / 0.5 / 1 at the step a
+stage ends, -0.001 on every other step).
+
+``make_dataset(root, size=...)`` generates the WB-50 composition by frames (43.7 % expert,
+14.6 % imperfect teleoperation, 41.7 % rollouts) for each task and writes it with LeRobot's own
+``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` / ``finalize`` into a temporary
+folder that is renamed onto ``root`` only once complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hvd_adapters.sim import robot as R
+from hvd_adapters.sim.env import STATE_DIM, STATE_LAYOUT, TASK_NAMES, WBSimEnv
+from hvd_adapters.sim.expert import SOURCES
+
+FPS = 10
+REPO_ID = "local/wb50-sim"
+COMPOSITION = {0: 0.437, 1: 0.146, 2: 0.417}  # WB-50 by frames (paper App. B.7)
+SOURCE_NAMES = {0: "expert", 1: "imperfect_teleop", 2: "policy_rollout"}
+# expert episodes per task; imperfect and rollout episodes follow the composition by frames
+SIZES = {"tiny": 1, "small": 30, "full": 100}
+EPISODES_FILE = "meta/wbsim_episodes.json"
+
+
+def _names(prefix: str, n: int) -> list[str]:
+    return [f"{prefix}_{k}" for k in range(n)]
+
+
+def state_names() -> list[str]:
+    names = ["base_x", "base_y", "base_yaw", "torso_1", "torso_2", "torso_3", "torso_4"]
+    names += _names("left_arm", 6) + ["left_gripper"] + _names("right_arm", 6) + ["right_gripper"]
+    names += ["base_vx", "base_vy", "base_wz", "left_holding", "right_holding"]
+    for k in range(4):
+        names += [f"point{k}_x", f"point{k}_y", f"point{k}_z"]
+    names += ["axis_x", "axis_y", "axis_z"] + _names("task_scalar", 4)
+    names += [f"task_{t}" for t in TASK_NAMES]
+    assert len(names) == STATE_DIM and STATE_LAYOUT["task_onehot"].stop == STATE_DIM
+    return names
+
+
+def action_names() -> list[str]:
+    return (
+        ["base_vx", "base_vy", "base_wz"]
+        + _names("torso", 4)
+        + _names("left_arm", 6)
+        + ["left_gripper"]
+        + _names("right_arm", 6)
+        + ["right_gripper"]
+    )
+
+
+def dataset_features(
+    cameras: bool = False,
+    point_cloud: bool = False,
+    image_size: tuple[int, int] = (96, 128),
+    n_points: int = 1024,
+) -> dict:
+    """LeRobot feature spec of a wb50-sim dataset."""
+    feats: dict[str, dict] = {
+        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": state_names()},
+        "action": {"dtype": "float32", "shape": (R.ACTION_DIM,), "names": action_names()},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+        "source": {"dtype": "int64", "shape": (1,), "names": None},
+        "stage": {"dtype": "int64", "shape": (1,), "names": None},
+        "error_part": {"dtype": "int64", "shape": (1,), "names": None},
+    }
+    h, w = image_size
+    if cameras:
+        for cam in ("head", "left_wrist", "right_wrist"):
+            feats[f"observation.images.{cam}"] = {
+                "dtype": "image",
+                "shape": (h, w, 3),
+                "names": ["height", "width", "channels"],
+            }
+    if point_cloud:
+        feats["observation.point_cloud"] = {
+            "dtype": "float32",
+            "shape": (n_points, 6),
+            "names": None,
+        }
+    return feats
+
+
+def rollout_episode(
+    env: WBSimEnv, policy: Any, seed: int, source: int = 2, max_steps: int | None = None
+) -> dict[str, Any]:
+    """Roll out ``policy`` for one episode and return its arrays and outcome.
+
+    ``policy`` is any object with ``reset()`` and ``select_action(obs) -> np.ndarray[21]``;
+    one with ``bind(env)`` (the privileged scripted sources) is bound first.
+    """
+    if hasattr(policy, "bind"):
+        policy.bind(env)
+    obs, info = env.reset(seed=seed)
+    policy.reset()
+    keys = list(obs)
+    buf: dict[str, list] = {k: [] for k in keys}
+    actions, rewards, dones, stages, errs = [], [], [], [], []
+    # an episode may outlast the time limit by a step or two to emit pending stage rewards
+    limit = (max_steps or env.max_steps) + env.task.n_stages + 1
+    for _ in range(limit):
+        a = np.asarray(policy.select_action(obs), dtype=np.float32)  # env.step validates
+        for k in keys:
+            buf[k].append(obs[k])
+        stages.append(info["stage"])
+        errs.append(int(getattr(policy, "error_part", -1)))
+        obs, r, term, trunc, info = env.step(a)
+        actions.append(a.reshape(R.ACTION_DIM))
+        rewards.append(r)
+        dones.append(bool(term))
+        if term or trunc:
+            break
+    ep = {k: np.stack(v) for k, v in buf.items()}
+    ep.update(
+        action=np.stack(actions),
+        reward=np.asarray(rewards, np.float32),
+        done=np.asarray(dones, bool),
+        stage=np.asarray(stages, np.int64),
+        error_part=np.asarray(errs, np.int64),
+        source=int(source),
+        task=env.task.name,
+        prompt=env.task.prompt,
+        seed=int(seed),
+        success=bool(info["success"]),
+        score=float(info["score"]),
+        stage_scores=list(info["stage_scores"]),
+        stage_end_steps=list(info["stage_end_steps"]),
+        length=len(actions),
+        mistakes=[m for m, _ in getattr(getattr(policy, "mods", None), "log", [])],
+    )
+    return ep
+
+
+def _write_episode(ds, ep: dict[str, Any]) -> None:
+    n = ep["length"]
+    img_keys = [k for k in ep if k.startswith("observation.images.")]
+    for t in range(n):
+        frame = {
+            "observation.state": ep["observation.state"][t].astype(np.float32),
+            "action": ep["action"][t],
+            "next.reward": np.array([ep["reward"][t]], np.float32),
+            "next.done": np.array([ep["done"][t]], bool),
+            "source": np.array([ep["source"]], np.int64),
+            "stage": np.array([ep["stage"][t]], np.int64),
+            "error_part": np.array([ep["error_part"][t]], np.int64),
+            "task": ep["prompt"],
+        }
+        for k in img_keys:
+            frame[k] = ep[k][t]
+        if "observation.point_cloud" in ep:
+            frame["observation.point_cloud"] = ep["observation.point_cloud"][t].astype(np.float32)
+        ds.add_frame(frame)
+    ds.save_episode()
+
+
+def _episode_summary(ep: dict[str, Any], index: int) -> dict[str, Any]:
+    return {
+        k: ep[k]
+        for k in (
+            "task",
+            "source",
+            "seed",
+            "success",
+            "score",
+            "stage_scores",
+            "stage_end_steps",
+            "length",
+            "mistakes",
+        )
+    } | {"episode_index": index}
+
+
+def collect(
+    tasks=None,
+    size: str | int = "tiny",
+    seed: int = 0,
+    cameras: bool = False,
+    point_cloud: bool = False,
+    perturbations=("pose", "object", "distractor"),
+    image_size=(96, 128),
+    n_points: int = 1024,
+    sink=None,
+    log=print,
+) -> list[dict]:
+    """Generate episodes with the WB-50 composition; ``sink(ep)`` receives each episode (the
+    writer), the summaries are returned. Seeds: source s, task t, episode k -> distinct."""
+    if isinstance(size, int):
+        n_expert = size
+    elif size in SIZES:
+        n_expert = SIZES[size]
+    else:
+        raise ValueError(f"unknown size {size!r}; choose from {sorted(SIZES)} or an int")
+    tasks = list(tasks or TASK_NAMES)
+    from hvd_adapters.sim.tasks import TASKS
+
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"tasks {unknown} are not implemented; available: {sorted(TASKS)}")
+    summaries: list[dict] = []
+    for ti, task in enumerate(tasks):
+        env = WBSimEnv(
+            task,
+            perturbations=perturbations,
+            cameras=cameras,
+            point_cloud=point_cloud,
+            image_size=image_size,
+            n_points=n_points,
+        )
+        frames = {0: 0, 1: 0, 2: 0}
+        targets: dict[int, float] = {}
+        mean_len = float(env.max_steps)
+        for src in (0, 1, 2):
+            k = 0
+            while True:
+                if src == 0 and k >= n_expert:
+                    break
+                # stop when one more episode would overshoot the target by more than it fills
+                if src > 0 and frames[src] + 0.5 * mean_len > targets[src] and k > 0:
+                    break
+                ep_seed = seed * 1_000_003 + ti * 100_000 + src * 10_000 + k
+                policy = SOURCES[src](ep_seed)
+                ep = rollout_episode(env, policy, ep_seed, source=src)
+                frames[src] += ep["length"]
+                k += 1
+                mean_len = frames[src] / k
+                summaries.append(_episode_summary(ep, len(summaries)))
+                if sink is not None:
+                    sink(ep)
+            if src == 0:
+                targets = {s: frames[0] * COMPOSITION[s] / COMPOSITION[0] for s in (1, 2)}
+        env.close()
+        log(f"[wb50-sim] {task}: frames by source {frames}")
+    return summaries
+
+
+def make_dataset(
+    root: str | os.PathLike,
+    size: str | int = "tiny",
+    tasks=None,
+    seed: int = 0,
+    cameras: bool = False,
+    point_cloud: bool = False,
+    perturbations=("pose", "object", "distractor"),
+    image_size=(96, 128),
+    n_points: int = 1024,
+    overwrite: bool = False,
+    log=print,
+) -> Path:
+    """Generate ``wb50-sim`` and write it as a LeRobotDataset v3 at ``root`` (atomically).
+
+    Returns the dataset root. Raises FileExistsError if ``root`` exists and not ``overwrite``.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if root.exists() and not overwrite:
+        raise FileExistsError(
+            f"{root} already exists; pass overwrite=True (--overwrite) to replace it"
+        )
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp_parent = root.parent / f".{root.name}.tmp-{os.getpid()}-{int(time.time())}"
+    tmp_parent.mkdir()
+    tmp = tmp_parent / "ds"
+    t0 = time.time()
+    ds = None
+    try:
+        features = dataset_features(cameras, point_cloud, image_size, n_points)
+        ds = LeRobotDataset.create(
+            repo_id=REPO_ID,
+            fps=FPS,
+            root=tmp,
+            features=features,
+            robot_type="wbsim_r1",
+            use_videos=False,
+        )
+        summaries = collect(
+            tasks,
+            size,
+            seed,
+            cameras,
+            point_cloud,
+            perturbations,
+            image_size,
+            n_points,
+            sink=lambda ep: _write_episode(ds, ep),
+            log=log,
+        )
+        ds.finalize()
+        meta = {
+            "generator": "hvd_adapters.sim.make_dataset",
+            "size": size,
+            "seed": seed,
+            "tasks": list(tasks or TASK_NAMES),
+            "perturbations": list(perturbations),
+            "cameras": cameras,
+            "point_cloud": point_cloud,
+            "source_names": SOURCE_NAMES,
+            "composition_target": COMPOSITION,
+            "state_layout": {k: [v.start, v.stop] for k, v in STATE_LAYOUT.items()},
+            "generation_seconds": time.time() - t0,
+            "episodes": summaries,
+        }
+        (tmp / EPISODES_FILE).write_text(json.dumps(meta, indent=1))
+        if root.exists():
+            old = root.parent / f".{root.name}.old-{os.getpid()}"
+            os.replace(root, old)
+            os.replace(tmp, root)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, root)
+    except BaseException:
+        if ds is not None:  # close LeRobot's writers so nothing is written after the cleanup
+            try:
+                ds.finalize()
+            except Exception:  # noqa: BLE001 - the original error is the one to report
+                pass
+        raise
+    finally:
+        shutil.rmtree(tmp_parent, ignore_errors=True)
+    log(f"[wb50-sim] wrote {root} in {time.time() - t0:.1f}s")
+    return root
+
+
+def resolve_sim_dataset(name: str, data_home: str | os.PathLike, log=print) -> Path:
+    """``wb50-sim[-tiny|-small|-full][-rgb][-pcd]`` -> its folder under ``data_home``,
+    generated (seed 0) on first use. Bare ``wb50-sim`` is the small size, state only; ``-rgb``
+    adds the three cameras (for pi0), ``-pcd`` the head camera's point cloud (for WB-VIMA).
+    Rendering runs at ~65 steps/s here, so a camera dataset takes far longer to generate."""
+    parts = name[len("wb50-sim"):].lstrip("-").split("-") if name != "wb50-sim" else []
+    parts = [p for p in parts if p]
+    modifiers = {p for p in parts if p in ("rgb", "pcd")}
+    sizes = [p for p in parts if p not in modifiers]
+    size = sizes[0] if sizes else "small"
+    if size not in SIZES or len(sizes) > 1:
+        raise ValueError(
+            f"unknown simulated dataset {name!r}; use wb50-sim[-SIZE][-rgb][-pcd] with SIZE one "
+            "of " + ", ".join(SIZES)
+        )
+    suffix = "".join(f"-{m}" for m in ("rgb", "pcd") if m in modifiers)
+    root = Path(data_home) / f"wb50-sim-{size}{suffix}"
+    if not (root / "meta" / "info.json").is_file():
+        log(f"[wb50-sim] generating {root} (size {size}{suffix}) ...")
+        make_dataset(root, size=size, cameras="rgb" in modifiers, point_cloud="pcd" in modifiers,
+                     overwrite=root.exists(), log=log)
+    return root

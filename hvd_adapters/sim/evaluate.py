@@ -1,0 +1,154 @@
+"""Evaluation harness: roll a policy out N episodes per task under the perturbations, in parallel
+processes, and report success rate and normalised stage score per task, on average and per stage.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+EVAL_SEED_OFFSET = 7_000_000  # evaluation seeds never coincide with dataset seeds
+
+
+class ScriptedPolicyFactory:
+    """Picklable zero-arg factory for the scripted sources: "expert", "teleop", "stand-in"."""
+
+    KINDS = {"expert": 0, "teleop": 1, "imperfect": 1, "stand-in": 2, "standin": 2}
+
+    def __init__(self, kind: str = "expert", seed: int = 0):
+        if kind not in self.KINDS:
+            raise ValueError(f"unknown scripted policy {kind!r}; choose from {sorted(self.KINDS)}")
+        self.kind, self.seed, self._n = kind, seed, 0
+
+    def __call__(self):
+        from hvd_adapters.sim.expert import SOURCES
+
+        self._n += 1
+        return SOURCES[self.KINDS[self.kind]](self.seed * 7919 + self._n)
+
+
+def _run_chunk(
+    policy_factory: Callable[[], Any],
+    task: str,
+    seeds: Sequence[int],
+    perturbations: Sequence[str],
+    max_steps: int | None,
+) -> list[dict]:
+    from hvd_adapters.sim.env import WBSimEnv
+
+    env = WBSimEnv(task, perturbations=tuple(perturbations), max_steps=max_steps)
+    policy = policy_factory()
+    out = []
+    for seed in seeds:
+        if hasattr(policy, "bind"):
+            policy.bind(env)
+        obs, info = env.reset(seed=int(seed))
+        policy.reset()
+        for _ in range(env.max_steps + env.task.n_stages + 1):
+            obs, _, term, trunc, info = env.step(policy.select_action(obs))
+            if term or trunc:
+                break
+        out.append(
+            {
+                "task": task,
+                "seed": int(seed),
+                "success": bool(info["success"]),
+                "score": float(info["score"]),
+                "stage_scores": info["stage_scores"],
+                "length": int(env.t),
+                "failure": info["failure"],
+            }
+        )
+    env.close()
+    return out
+
+
+def evaluate(
+    policy_factory: Callable[[], Any],
+    tasks: Sequence[str] | None = None,
+    episodes_per_task: int = 50,
+    perturbations: Sequence[str] = ("pose", "object", "distractor"),
+    num_workers: int = 2,
+    seed: int = 0,
+    max_steps: int | None = None,
+) -> dict:
+    """Roll out ``policy_factory()`` (a picklable zero-arg callable returning an object with
+    ``reset()`` / ``select_action(obs)``) and aggregate the paper's measures.
+
+    Returns {"tasks": {task: {"success_rate", "stage_score", "stage_means", "episodes"}},
+             "average": {"success_rate", "stage_score"}, "config": {...}}.
+    """
+    from hvd_adapters.sim.tasks import TASKS
+
+    tasks = list(tasks or TASKS)
+    jobs = []
+    for ti, task in enumerate(tasks):
+        seeds = [EVAL_SEED_OFFSET + seed * 10_000 + ti * 1000 + k for k in range(episodes_per_task)]
+        n_chunks = max(1, min(num_workers, len(seeds)))
+        for c in range(n_chunks):
+            jobs.append((task, seeds[c::n_chunks]))
+    results: list[dict] = []
+    if num_workers <= 1:
+        for task, seeds in jobs:
+            results += _run_chunk(policy_factory, task, seeds, perturbations, max_steps)
+    else:
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=num_workers, mp_context=ctx) as pool:
+            futs = [
+                pool.submit(_run_chunk, policy_factory, t, s, perturbations, max_steps)
+                for t, s in jobs
+            ]
+            for f in futs:
+                results += f.result()
+    report: dict[str, Any] = {
+        "tasks": {},
+        "config": {
+            "episodes_per_task": episodes_per_task,
+            "perturbations": list(perturbations),
+            "seed": seed,
+            "num_workers": num_workers,
+        },
+    }
+    for task in tasks:
+        eps = sorted((r for r in results if r["task"] == task), key=lambda r: r["seed"])
+        stage_scores = np.array([r["stage_scores"] for r in eps], float)
+        report["tasks"][task] = {
+            "success_rate": float(np.mean([r["success"] for r in eps])),
+            "stage_score": float(np.mean([r["score"] for r in eps])),
+            "stage_means": stage_scores.mean(0).tolist(),
+            "stage_names": list(TASKS[task].stage_names),
+            "episodes": eps,
+        }
+    per = report["tasks"].values()
+    report["average"] = {
+        "success_rate": float(np.mean([t["success_rate"] for t in per])),
+        "stage_score": float(np.mean([t["stage_score"] for t in per])),
+    }
+    return report
+
+
+def format_report(report: dict) -> str:
+    """A plain-text table: success rate and normalised stage score per task, per-stage means."""
+    lines = [f"{'task':<14}{'SR':>7}{'score':>8}   per-stage mean score", "-" * 60]
+    for task, r in report["tasks"].items():
+        stages = "  ".join(f"S{k + 1}={v:.2f}" for k, v in enumerate(r["stage_means"]))
+        lines.append(f"{task:<14}{r['success_rate']:>7.2f}{r['stage_score']:>8.2f}   {stages}")
+    a = report["average"]
+    lines += ["-" * 60, f"{'average':<14}{a['success_rate']:>7.2f}{a['stage_score']:>8.2f}"]
+    return "\n".join(lines)
+
+
+def write_report(report: dict, path: str | Path, print_table: bool = True) -> Path:
+    """Write the report as JSON (and print the table)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1))
+    if print_table:
+        print(format_report(report))
+    return path

@@ -1,0 +1,86 @@
+"""Every recipe in recipes/ loads and validates; the CPU-scale ones train a few steps."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from hvd_adapters.cli import main
+from hvd_adapters.config import ConfigError
+from hvd_adapters.recipes import resolve_settings
+
+RECIPES = sorted((Path(__file__).resolve().parent.parent / "recipes").rglob("*.yaml"))
+SMALL = [r for r in RECIPES if r.parent.name == "wb50-sim"]
+FEW_STEPS = ["--set", "critic_steps=2", "--set", "policy_steps=2", "--set", "critic_preset=tiny",
+             "--set", "policy_options.preset=tiny", "--set", "log_every=1", "--set",
+             "progress=false", "--set", "critic_batch_size=8", "--set", "policy_batch_size=4",
+             "--set", "chunk_size=4"]
+
+
+def test_there_is_a_recipe_per_backbone_dataset_and_variant():
+    names = {(r.parts[-3], r.parts[-2], r.stem) for r in RECIPES}
+    for backbone in ("pi0", "wbvima", "dp"):
+        for dataset in ("wb50", "wb50-sim"):
+            for variant in ("hvd", "il_expert", "il_all", "hvd_flat", "order_base_torso_arm",
+                            "order_torso_arm_base", "order_arm_torso_base", "residual",
+                            "multitask"):
+                assert (backbone, dataset, variant) in names
+
+
+@pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: "/".join(p.parts[-3:]))
+def test_recipe_validates(recipe):
+    policy, dataset, config, _ = resolve_settings(str(recipe), [], None, None)
+    assert policy == recipe.parts[-3] and dataset.startswith(recipe.parts[-2])
+    if recipe.stem == "il_expert":
+        assert config.method == "il_expert"
+    if recipe.stem == "hvd_flat":
+        assert config.hierarchy == "flat"
+    if recipe.stem == "multitask":
+        assert config.tasks is None
+    if recipe.stem == "residual":
+        assert config.critic["residual"] is True
+
+
+@pytest.mark.parametrize("recipe", SMALL, ids=lambda p: "/".join(p.parts[-3:]))
+def test_small_recipe_runs_a_few_steps(recipe, toy_root, toy_root_rgb_pcd, tmp_path):
+    """pi0 needs a camera and WB-VIMA reads point clouds: they train on the toy dataset with
+    both (so both phases run end to end with images and point clouds)."""
+    out = tmp_path / "run"
+    root = toy_root if recipe.parts[-3] == "dp" else toy_root_rgb_pcd
+    code = main(["--recipe", str(recipe), "--dataset", str(root), "--out", str(out),
+                 *FEW_STEPS])
+    assert code == 0
+    assert (out / "summary.json").is_file() and (out / "config.json").is_file()
+    resolved = yaml.safe_load((out / "config.json").read_text())
+    assert resolved["policy_steps"] == 2 and resolved["policy"] == recipe.parts[-3]
+
+
+def test_recipe_key_typo_is_refused_and_writes_nothing(tmp_path, toy_root, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("policy: dp\ncritic_stpes: 10\n")
+    out = tmp_path / "never"
+    assert main(["--recipe", str(bad), "--dataset", str(toy_root), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "unknown setting(s) ['critic_stpes']" in err and "allowed:" in err
+    assert not out.exists()
+
+
+def test_recipe_wrong_type_names_the_key(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("policy: dp\ndataset: x\ncritic_steps: many\n")
+    with pytest.raises(ConfigError, match="critic_steps must be int"):
+        resolve_settings(str(bad), [], None, None)
+
+
+def test_set_overrides_nested_keys(tmp_path):
+    recipe = RECIPES[0]
+    _, _, config, _ = resolve_settings(str(recipe), ["policy_options.preset=tiny", "alpha=2"],
+                                       None, None)
+    assert config.policy_options["preset"] == "tiny" and config.alpha == 2.0
+
+
+def test_recipe_must_be_a_mapping(tmp_path):
+    bad = tmp_path / "list.yaml"
+    bad.write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match="must be a mapping"):
+        resolve_settings(str(bad), [], None, None)
