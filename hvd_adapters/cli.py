@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -21,7 +22,7 @@ from pathlib import Path
 from hvd_adapters.adapter import AdapterError, registered_adapters
 from hvd_adapters.config import ConfigError
 from hvd_adapters.critics.networks import CRITIC_PRESETS
-from hvd_adapters.data.offline import DatasetError, load_lerobot_dataset
+from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
 from hvd_adapters.hierarchy import HierarchyError
 from hvd_adapters.recipes import resolve_settings
@@ -33,7 +34,7 @@ from hvd_adapters.checkpoint import CheckpointError  # noqa: E402
 
 BAD_INPUT = (ConfigError, DatasetError, HierarchyError, AdapterError, FileExistsError,
              FileNotFoundError, CheckpointError)
-SUBCOMMANDS = ("train", "list", "label", "demo", "explain", "export", "make-dataset", "eval",
+SUBCOMMANDS = ("train", "critics", "policy", "list", "label", "demo", "explain", "export", "make-dataset", "eval",
                "stats")
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 
@@ -126,7 +127,7 @@ def run_training(args) -> int:
     import shutil
 
     from hvd_adapters import train
-    from hvd_adapters.data.offline import drop_short_episodes
+    from hvd_adapters.data.select import training_data
     from hvd_adapters.wrap import HVDPolicy
 
     started = time.perf_counter()
@@ -152,9 +153,10 @@ def run_training(args) -> int:
     if not root.is_dir():
         raise DatasetError(f"dataset {dataset_name!r} resolves to {root}, which is not a folder; "
                            "pass a LeRobot v3 dataset root folder")
-    data = load_lerobot_dataset(root, expert_episodes=experts)
-    data, data_report = drop_short_episodes(data, config.chunk_size, run_flags["short_episodes"])
-    out = Path(args.out or f"runs/{policy_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
+    data, data_report = training_data(root, config.tasks, config.chunk_size,
+                                      run_flags["short_episodes"], experts)
+    safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", policy_name).strip("_")
+    out = Path(args.out or f"runs/{safe_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
     resume = None
     from hvd_adapters.checkpoint import last_checkpoint
 
@@ -186,7 +188,8 @@ def run_training(args) -> int:
             indent=2))
     try:
         with train.stop_on_sigint():
-            policy.fit(data, run_dir=out, resume=resume)
+            policy.fit(data, run_dir=out, resume=resume,
+                       phases=getattr(args, "phases", ("critics", "policy")))
     except train.Interrupted as err:
         print(f"hvd-wrap: {err}", file=sys.stderr)
         return 130
@@ -279,6 +282,16 @@ def build_parser() -> argparse.ArgumentParser:
     train_p = sub.add_parser("train", help="train critics then the policy (the default command)")
     add_train_arguments(train_p)
     train_p.set_defaults(func=run_training)
+    critics_p = sub.add_parser("critics", help="phase 1 only: train the critics and stop "
+                               "(continue with `hvd-wrap policy --out RUN`)")
+    add_train_arguments(critics_p)
+    critics_p.set_defaults(func=run_training, phases=("critics",))
+    policy_p = sub.add_parser("policy", help="phase 2 of a run whose critics are trained: "
+                              "the same as `train --out RUN --resume`")
+    policy_p.add_argument("--out", required=True, help="the run folder `hvd-wrap critics` wrote")
+    policy_p.set_defaults(func=run_training, resume=True, policy=None, dataset=None,
+                          recipe=None, overrides=[], expert_episodes=None,
+                          short_episodes="skip")
     sub.add_parser("list", help="registered adapters and presets").set_defaults(func=run_list)
     label_p = sub.add_parser("label", help="per-step rewards from subtask annotations")
     label_p.add_argument("dataset", help="LeRobot v3 folder")

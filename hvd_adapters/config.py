@@ -7,6 +7,7 @@ allowed values, before any work starts.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 from dataclasses import dataclass, field
 from typing import Any, get_type_hints
 
@@ -79,6 +80,12 @@ class HVDConfig:
         unknown_loggers = set(self.loggers) - set(LOGGERS)
         if unknown_loggers:
             raise ConfigError(f"loggers {sorted(unknown_loggers)} unknown; allowed: {LOGGERS}")
+        for name in self.loggers:
+            if importlib.util.find_spec(name) is None:
+                raise ConfigError(
+                    f"loggers: {name!r} was asked for but is not installed; "
+                    f"`.venv/bin/pip install {name}` or drop it (CSV/JSONL logs are always written)"
+                )
         if self.alpha <= 0:
             raise ConfigError(f"alpha must be > 0, got {self.alpha}")
         if not 0 < self.tau <= 1:

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import torch
 
-from hvd_adapters.data.offline import DatasetError, OfflineData, load_lerobot_dataset
-from hvd_adapters.data.select import select_tasks
+from hvd_adapters.data.offline import DatasetError, OfflineData
+from hvd_adapters.data.select import training_data
 
 
 def run_weights(run_dir: Path) -> tuple[OfflineData, torch.Tensor, tuple[str, ...]]:
@@ -29,7 +29,10 @@ def run_weights(run_dir: Path) -> tuple[OfflineData, torch.Tensor, tuple[str, ..
     if policy.advantages is None:
         raise DatasetError(f"{run_dir} has no critics (an IL run?); explain needs an HVD run")
     config = json.loads((run_dir / "config.json").read_text())
-    data = select_tasks(load_lerobot_dataset(config["dataset"]), policy.config.tasks)
+    experts = config.get("expert_episodes")
+    data, _ = training_data(config["dataset"], policy.config.tasks, policy.config.chunk_size,
+                            config.get("short_episodes", "skip"),
+                            [int(x) for x in experts.split(",")] if experts else None)
     if data.num_frames != policy.advantages.shape[0]:
         raise DatasetError(
             f"{run_dir} was trained on {policy.advantages.shape[0]} frames but "

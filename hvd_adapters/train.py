@@ -29,11 +29,12 @@ from hvd_adapters.data.windows import BatchMaker
 class RunLog:
     """Metrics to `logs/metrics.jsonl` and `logs/metrics.csv` (one CSV per phase)."""
 
-    def __init__(self, run_dir: Path | None):
+    def __init__(self, run_dir: Path | None, loggers: list[str] | tuple[str, ...] = ()):
         self.dir = run_dir / "logs" if run_dir is not None and is_main_process() else None
         if self.dir is not None:
             self.dir.mkdir(parents=True, exist_ok=True)
         self.history: list[dict] = []
+        self.sinks = [_external_sink(name, self.dir) for name in loggers] if self.dir else []
 
     def truncate_after(self, phase: str, step: int) -> None:
         """On resume: drop the records a killed run wrote after its last checkpoint."""
@@ -69,6 +70,29 @@ class RunLog:
             if new:
                 writer.writeheader()
             writer.writerow(record)
+        scalars = {f"{record['phase']}/{k}": v for k, v in record.items()
+                   if isinstance(v, int | float) and not isinstance(v, bool) and k != "step"}
+        for sink in self.sinks:
+            sink(scalars, record["step"])
+
+
+def _external_sink(name: str, log_dir: Path):
+    """TensorBoard or Weights & Biases, beside the CSV/JSONL logs (HVDConfig.loggers; the
+    config checked that the package is installed before the run started)."""
+    if name == "tensorboard":
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(log_dir=str(log_dir / "tensorboard"))
+
+        def to_tensorboard(scalars: dict, step: int) -> None:
+            for key, value in scalars.items():
+                writer.add_scalar(key, value, step)
+            writer.flush()
+        return to_tensorboard
+    import wandb
+
+    run = wandb.run or wandb.init(project="hvd-adapters", dir=str(log_dir))
+    return lambda scalars, step: run.log(scalars)
 
 
 def make_optimizer(params, lr: float, weight_decay: float, betas=(0.9, 0.95), eps: float = 1e-8,

@@ -117,7 +117,7 @@ class HVDPolicy:
         optimizer = train.make_optimizer(params, cfg.critic_lr, cfg.critic_weight_decay)
         scheduler = train.cosine_schedule(optimizer, 0, cfg.critic_steps, 0.1)
         run = Path(run_dir) if run_dir is not None else None
-        log = train.RunLog(run)
+        log = train.RunLog(run, cfg.loggers)
         start = self._restore_phase(resume, optimizer, scheduler, log)
         self._active = ("critics", optimizer, scheduler)
         try:
@@ -204,7 +204,7 @@ class HVDPolicy:
         scheduler = train.cosine_schedule(optimizer, warmup, cfg.policy_steps,
                                           opt["min_lr"] / lr if lr else 0.0)
         run = Path(run_dir) if run_dir is not None else None
-        log = train.RunLog(run)
+        log = train.RunLog(run, cfg.loggers)
         start = self._restore_phase(resume, optimizer, scheduler, log)
         self._active = ("policy", optimizer, scheduler)
         try:
@@ -217,12 +217,15 @@ class HVDPolicy:
             self.save_checkpoint(run, "policy", cfg.policy_steps, complete=True)
 
     def fit(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
-            resume: dict | None = None) -> None:
+            resume: dict | None = None, phases: tuple[str, ...] = ("critics", "policy")) -> None:
+        """Both phases; `phases=("critics",)` stops after phase 1 (a later `--resume` of the
+        run folder continues with phase 2)."""
         data = _as_data(data)
         self.fit_critics(data, run_dir, resume)
         if resume is not None and resume["phase"] == "critics" and not resume["complete"]:
             resume = None  # phase 1 was resumed and finished here: phase 2 starts afresh
-        self.fit_policy(data, run_dir, resume)
+        if "policy" in phases:
+            self.fit_policy(data, run_dir, resume)
 
     # ---- inference: the backbone's own -------------------------------------------------
     def reset(self) -> None:
@@ -244,7 +247,9 @@ class HVDPolicy:
             batch = {k: torch.stack([f[k] for f in self._obs_history]).unsqueeze(0)
                      for k in frame if k not in ("task", "task_index")}
             batch["task"] = [frame["task"]]
-            batch["task_index"] = torch.zeros(1, dtype=torch.long)
+            tasks = self.adapter.features.tasks
+            batch["task_index"] = torch.tensor(
+                [tasks.index(frame["task"]) if frame["task"] in tasks else 0])
             self.adapter.eval()
             actions = self.adapter.sample_actions(batch)[0]  # [n_action_steps, D]
             actions = self.normalizer.unnormalize("action", actions.float().cpu())

@@ -84,3 +84,39 @@ def test_recipe_must_be_a_mapping(tmp_path):
     bad.write_text("- a\n- b\n")
     with pytest.raises(ConfigError, match="must be a mapping"):
         resolve_settings(str(bad), [], None, None)
+
+
+def test_critics_then_policy_subcommands(toy_root, tmp_path):
+    import json
+
+    out = tmp_path / "phased"
+    assert main(["critics", "--policy", "dp", "--dataset", str(toy_root), "--out", str(out),
+                 *FEW_STEPS]) == 0
+    assert (out / "checkpoints" / "last").read_text().strip().startswith("critics-")
+    phases = {json.loads(x)["phase"] for x in (out / "logs/metrics.jsonl").read_text().splitlines()}
+    assert "policy" not in phases
+    assert main(["policy", "--out", str(out)]) == 0
+    assert (out / "checkpoints" / "last").read_text().strip() == "policy-000002"
+
+
+def test_tensorboard_logger_writes_events(toy_root, tmp_path):
+    out = tmp_path / "tb"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), "--out", str(out), *FEW_STEPS,
+                 "--set", "loggers=[tensorboard]"]) == 0
+    assert list((out / "logs" / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_unknown_logger_is_refused(toy_root, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), "--out", str(out), *FEW_STEPS,
+                 "--set", "loggers=[mlflow]"]) == 2
+    assert "loggers ['mlflow'] unknown" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_single_task_selection(toy_root, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), "--out", str(out), *FEW_STEPS,
+                 "--set", "tasks=[3]"]) == 2
+    assert "task index 3 is out of range" in capsys.readouterr().err
+    assert not out.exists()

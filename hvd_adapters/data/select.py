@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from hvd_adapters.data.offline import DatasetError, OfflineData
+from hvd_adapters.data.offline import (DatasetError, OfflineData, drop_short_episodes,
+                                       load_lerobot_dataset)
 
 
 def task_indices(data: OfflineData, tasks: list) -> list[int]:
@@ -35,3 +36,12 @@ def select_tasks(data: OfflineData, tasks: list | None) -> OfflineData:
     keep_tasks = torch.tensor(task_indices(data, tasks))
     keep = torch.isin(data.task_index[data.episode_start], keep_tasks)
     return data.select_episodes(keep)
+
+
+def training_data(root, tasks: list | None, chunk_size: int, short_episodes: str = "skip",
+                  expert_episodes: list[int] | None = None) -> tuple[OfflineData, dict]:
+    """The frames a run trains on, the same way every time it is asked (training, explain):
+    load, keep the run's tasks, drop (or refuse) episodes shorter than one chunk."""
+    data = load_lerobot_dataset(root, expert_episodes=expert_episodes)
+    data = select_tasks(data, tasks)
+    return drop_short_episodes(data, chunk_size, short_episodes)

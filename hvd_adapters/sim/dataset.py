@@ -264,7 +264,10 @@ def make_dataset(
 
     Returns the dataset root. Raises FileExistsError if ``root`` exists and not ``overwrite``.
     """
+    import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    datasets.disable_progress_bars()  # one "Map" bar per saved episode otherwise
 
     root = Path(root)
     if root.exists() and not overwrite:
