@@ -90,3 +90,18 @@ def plot_curves(records: list[dict], path: Path) -> str:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return str(path)
+
+
+def add_evaluation(run_dir: Path, report: dict) -> None:
+    """Put a rollout evaluation (hvd_adapters.sim.evaluate) into the run's summary."""
+    path = Path(run_dir) / "summary.json"
+    if not path.is_file():
+        return
+    summary = json.loads(path.read_text())
+    summary["evaluation"] = {
+        "success_rate": round(report["average"]["success_rate"], 3),
+        "stage_score": round(report["average"]["stage_score"], 3),
+        **{f"{task} success": round(r["success_rate"], 3) for task, r in report["tasks"].items()},
+    }
+    path.write_text(json.dumps(summary, indent=2))
+    (Path(run_dir) / "summary.md").write_text(summary_text(summary) + "\n")

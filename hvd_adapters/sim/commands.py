@@ -72,8 +72,15 @@ def cmd_eval(args) -> int:
         num_workers=args.workers,
         seed=args.seed,
     )
-    out = Path(args.out) if args.out else Path("eval_report.json")
+    run = Path(args.policy_checkpoint) if args.policy_checkpoint else None
+    in_run = run is not None and (run / "summary.json").is_file()
+    out = Path(args.out) if args.out else (run / "eval_report.json" if in_run
+                                           else Path("eval_report.json"))
     write_report(report, out)
+    if in_run:
+        from hvd_adapters.report import add_evaluation
+
+        add_evaluation(run, report)  # the run's one-page summary shows the evaluation
     print(f"wrote {out}")
     return 0
 

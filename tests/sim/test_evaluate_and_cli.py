@@ -69,3 +69,26 @@ def test_cli_make_dataset_stats_and_eval(tmp_path, capsys):
     )
     assert args.func(args) == 0
     assert json.loads(rep.read_text())["tasks"]["CupUpright"]["success_rate"] == 1.0
+
+
+def test_trained_checkpoint_rolls_out_and_its_summary_shows_it(tmp_path):
+    """hvd-wrap on a simulated dataset, then `hvd-wrap eval --policy-checkpoint RUN`."""
+    import json
+
+    from hvd_adapters.cli import main
+
+    data = tmp_path / "ds"
+    assert main(["make-dataset", "wb50-sim", "--size", "tiny", "--out", str(data),
+                 "--tasks", "CupUpright"]) == 0
+    run = tmp_path / "run"
+    assert main(["--policy", "dp", "--dataset", str(data), "--out", str(run),
+                 "--set", "critic_preset=tiny", "--set", "critic_steps=2", "--set",
+                 "policy_steps=2", "--set", "chunk_size=4", "--set", "policy_options={preset: tiny}",
+                 "--set", "progress=false"]) == 0
+    assert main(["eval", "--policy-checkpoint", str(run), "--tasks", "CupUpright",
+                 "--episodes", "1", "--workers", "1"]) == 0
+    report = json.loads((run / "eval_report.json").read_text())
+    assert report["tasks"]["CupUpright"]["episodes"] == 1
+    summary = json.loads((run / "summary.json").read_text())
+    assert 0.0 <= summary["evaluation"]["success_rate"] <= 1.0
+    assert "evaluation: success_rate" in (run / "summary.md").read_text()
