@@ -59,7 +59,7 @@ def test_residual_decomposition_accumulates():
     q = HierarchicalQNetwork(FEATURES, PRESETS["r1_21dof"], 4, cfg).eval()
     obs, a = _obs(), torch.randn(3, 4, 21)
     x = q.decoder(torch.cat([q.encoder(obs), torch.stack([
-        p(a[:, :, d].reshape(3, -1)) for p, d in zip(q.action_tokens, q.level_dims)], 1)
+        p(a[:, :, d].reshape(3, -1)) for p, d in zip(q.action_tokens, q.level_dims, strict=True)], 1)
         + q.level_embedding], 1), q.allowed)[:, q.encoder.num_tokens:]
     deltas = torch.cat([h(x[:, i]) for i, h in enumerate(q.heads)], -1)
     assert torch.allclose(q(obs, a), deltas.cumsum(-1), atol=1e-6)

@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import torch
 
-from hvd_adapters.data.offline import (DatasetError, OfflineData, drop_short_episodes,
-                                       load_lerobot_dataset)
+from hvd_adapters.data.offline import (
+    DatasetError,
+    OfflineData,
+    drop_short_episodes,
+    load_lerobot_dataset,
+)
 
 
 def task_indices(data: OfflineData, tasks: list) -> list[int]:

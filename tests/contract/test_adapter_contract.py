@@ -8,10 +8,15 @@ needs inputs other than the default state-only 21-dof robot (e.g. images for pi0
 
 from __future__ import annotations
 
-import torch
 import pytest
+import torch
 
-from hvd_adapters.adapter import DatasetFeatures, example_batch, get_adapter_class, registered_adapters
+from hvd_adapters.adapter import (
+    DatasetFeatures,
+    example_batch,
+    get_adapter_class,
+    registered_adapters,
+)
 from hvd_adapters.hierarchy import PRESETS
 from hvd_adapters.objectives import per_element_weights, policy_loss
 
