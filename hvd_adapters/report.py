@@ -41,6 +41,7 @@ def summary_text(s: dict) -> str:
              f"- dataset: {s['dataset']} ({s['frames']} frames, {s['episodes']} episodes)"]
     for source, c in s["composition"].items():
         lines.append(f"  - {source}: {c['episodes']} episodes, {c['frame_share']:.1%} of frames")
+    lines.append("- settings: config.json (every resolved setting of the run)")
     lines.append(f"- steps: critics {s['critic_steps']}, policy {s['policy_steps']} "
                  f"(weights applied per {s['loss_mode']})")
     if s["last_critic_log"]:

@@ -88,7 +88,7 @@ def test_trained_checkpoint_rolls_out_and_its_summary_shows_it(tmp_path):
     assert main(["eval", "--policy-checkpoint", str(run), "--tasks", "CupUpright",
                  "--episodes", "1", "--workers", "1"]) == 0
     report = json.loads((run / "eval_report.json").read_text())
-    assert report["tasks"]["CupUpright"]["episodes"] == 1
+    assert len(report["tasks"]["CupUpright"]["episodes"]) == 1
     summary = json.loads((run / "summary.json").read_text())
     assert 0.0 <= summary["evaluation"]["success_rate"] <= 1.0
     assert "evaluation: success_rate" in (run / "summary.md").read_text()
