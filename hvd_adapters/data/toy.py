@@ -155,23 +155,3 @@ def make_toy_dataset(
         shutil.rmtree(tmp, ignore_errors=True)
     return root
 
-
-def evaluate_toy(policy, episodes: int = 50, seed: int = 10_000) -> dict[str, float]:
-    """Roll out `policy` (reset() / select_action(obs) -> action [21]) on fresh goals of the toy
-    task; success = every body part within TOLERANCE of its goal before MAX_STEPS."""
-    rng = np.random.default_rng(seed)
-    successes, lengths = 0, []
-    for _ in range(episodes):
-        q, goal = _start(rng)
-        policy.reset()
-        for t in range(MAX_STEPS):
-            state = np.concatenate([q, goal])
-            obs = {"observation.state": state, "task": TASK, **render_observations(state)}
-            action = np.asarray(policy.select_action(obs), dtype=np.float32)
-            q = _move(q, action)
-            if _reached(q, goal):
-                successes += 1
-                lengths.append(t + 1)
-                break
-    return {"episodes": episodes, "success_rate": successes / episodes,
-            "mean_steps_to_success": float(np.mean(lengths)) if lengths else float("nan")}
