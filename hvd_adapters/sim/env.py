@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -113,7 +114,7 @@ class Support:
         return bool(np.all(np.abs(xy - self.center) <= self.half - margin))
 
 
-class Task:
+class Task(ABC):
     """Base class of a WB-Sim task: layout, stage logic and rubric. Subclasses fill in."""
 
     name = "Task"
@@ -122,11 +123,13 @@ class Task:
     stage_names: tuple[str, ...] = ()
     max_steps = 300
 
+    @abstractmethod
     def world_xml(self) -> str:
-        raise NotImplementedError
+        """The task's bodies (MJCF), added to the robot's world."""
 
+    @abstractmethod
     def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
-        raise NotImplementedError
+        """Place the objects (and apply the object-region perturbation) for a new episode."""
 
     def on_close(self, env: WBSimEnv, side: str) -> None:
         env.try_grasp(side, [o for o in env.objects.values() if o.graspable])
