@@ -17,6 +17,7 @@ import os
 import re
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from hvd_adapters.adapter import AdapterError, registered_adapters
@@ -354,6 +355,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # peft 0.22 warns on every import that transformers < 5.6 support is deprecated; LeRobot
+    # 0.6 pins transformers 5.5, so the warning says nothing a user can act on.
+    warnings.filterwarnings("ignore", message="Support for Transformers < 5.6",
+                            category=FutureWarning)
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] not in SUBCOMMANDS and argv[0] not in ("-h", "--help"):
         argv = ["train", *argv]  # `hvd-wrap --policy X --dataset Y` is the main form
