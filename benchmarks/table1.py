@@ -21,7 +21,7 @@ bar plot PNG beside it, and prints a table.
 
 Presets (budgets on this 2-core machine; see the JSON's "wall_s" for what they took):
     quick  smoke test: 2 expert episodes, 10 critic / 10 policy steps, 2 short rollouts (~3 min)
-    cpu    40 expert episodes, 1000 critic / 2500 policy steps, 8 perturbed + 4 nominal
+    cpu    40 expert episodes, 1000 critic / 2500 policy steps, 6 perturbed + 2 nominal
            rollouts per method (~35-40 min for 1 task x 1 seed x 4 methods)
 """
 
@@ -46,7 +46,7 @@ PRESETS = {
     "quick": {"expert_episodes": 2, "critic_steps": 10, "policy_steps": 10,
               "eval_perturbed": 2, "eval_nominal": 2, "max_steps": 20, "log_every": 5},
     "cpu": {"expert_episodes": 40, "critic_steps": 1000, "policy_steps": 2500,
-            "eval_perturbed": 8, "eval_nominal": 4, "max_steps": None, "log_every": 100},
+            "eval_perturbed": 6, "eval_nominal": 2, "max_steps": None, "log_every": 100},
 }
 # The demo's DP settings (hvd_adapters/cli.py run_demo), unchanged backbone.
 COMMON = {"critic_preset": "cpu", "chunk_size": 16, "policy_lr": 0.001, "critic_lr": 0.0003,
@@ -205,6 +205,11 @@ def main() -> int:
     p.add_argument("--eval-perturbed", type=int, help="rollouts with perturbations (override)")
     p.add_argument("--eval-nominal", type=int, help="rollouts without perturbations (0: skip)")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--deadline", help="UTC HH:MM: skip a method (or its nominal rollouts) that the "
+                   "previous method's wall time says would end after it")
+    p.add_argument("--reuse", action="store_true",
+                   help="keep a run folder whose training finished with these settings (summary.json "
+                        "present, same policy_steps) and only evaluate it")
     p.add_argument("--work", default="runs/table1", help="folder for datasets and run folders")
     p.add_argument("--out", help="JSON path (default benchmarks/results/table1_<task>.json)")
     args = p.parse_args()
@@ -238,6 +243,19 @@ def main() -> int:
         results["wall_s"] = round(time.perf_counter() - t0, 1)
         out.write_text(json.dumps(results, indent=2))
 
+    import datetime as dt
+
+    deadline = None
+    if args.deadline:
+        hh, mm = (int(x) for x in args.deadline.split(":"))
+        now = dt.datetime.now(dt.timezone.utc)
+        deadline = now.replace(hour=hh, minute=mm, second=0, microsecond=0).timestamp()
+        results["deadline_utc"] = args.deadline
+    last_method_s = [0.0]
+
+    def fits(seconds: float) -> bool:
+        return deadline is None or time.time() + seconds <= deadline
+
     for task in tasks:
         tr = results["tasks"].setdefault(task, {"datasets": {}, "methods": {}})
         for seed in seeds:
@@ -255,7 +273,12 @@ def main() -> int:
             for m in methods:
                 mr = tr["methods"].setdefault(m, {"settings": METHODS[m], "seeds": []})
                 run_dir = work / f"{task}_s{seed}_{m}"
-                if run_dir.exists():
+                reuse = False
+                if args.reuse and (run_dir / "summary.json").is_file():
+                    prev = json.loads((run_dir / "summary.json").read_text())
+                    reuse = (prev.get("policy_steps") == cfg["policy_steps"]
+                             and prev.get("method") == METHODS[m]["method"])
+                if run_dir.exists() and not reuse:
                     import shutil
 
                     shutil.rmtree(run_dir)
@@ -263,16 +286,32 @@ def main() -> int:
                             "policy_steps": cfg["policy_steps"], "log_every": cfg["log_every"],
                             **METHODS[m]}
                 rec = {"seed": seed, "run_dir": str(run_dir)}
+                if not fits(last_method_s[0] + (60 if METHODS[m]["method"] == "hvd" else 0)):
+                    rec["skipped"] = f"deadline {args.deadline} UTC"
+                    log(f"{task} {m} seed {seed}: skipped, would end after the deadline")
+                    mr["seeds"].append(rec)
+                    save()
+                    continue
+                m_start = time.perf_counter()
                 try:
-                    rec["train_wall_s"] = round(train(args.policy, data_root, run_dir, settings, seed), 1)
-                    log(f"{task} {m} seed {seed}: trained in {rec['train_wall_s']} s")
+                    if reuse:  # wall time of the earlier training: its log's span
+                        tlog = run_dir.parent / f"{run_dir.name}.train.log"
+                        rec["train_reused"] = True
+                        rec["train_wall_s"] = round(tlog.stat().st_mtime - (run_dir / "config.json").stat().st_mtime, 1)
+                        log(f"{task} {m} seed {seed}: reusing the finished training in {run_dir}")
+                    else:
+                        rec["train_wall_s"] = round(train(args.policy, data_root, run_dir, settings, seed), 1)
+                        log(f"{task} {m} seed {seed}: trained in {rec['train_wall_s']} s")
                     rec["summary"] = weight_diagnostics(run_dir)
                     rec["perturbed"] = rollout(run_dir, task, cfg["eval_perturbed"], PERTURBED, seed,
                                                args.workers, cfg["max_steps"])
                     log(f"{task} {m} perturbed: success {rec['perturbed']['success_rate']:.2f} "
                         f"score {rec['perturbed']['stage_score']:.2f} ({rec['perturbed']['wall_s']} s)")
                     save()
-                    if cfg["eval_nominal"]:
+                    nominal_s = rec["perturbed"]["wall_s"] * cfg["eval_nominal"] / max(1, cfg["eval_perturbed"])
+                    if cfg["eval_nominal"] and not fits(nominal_s):
+                        rec["nominal_skipped"] = f"deadline {args.deadline} UTC"
+                    elif cfg["eval_nominal"]:
                         rec["nominal"] = rollout(run_dir, task, cfg["eval_nominal"], (), seed,
                                                  args.workers, cfg["max_steps"])
                         log(f"{task} {m} nominal: success {rec['nominal']['success_rate']:.2f} "
@@ -280,6 +319,10 @@ def main() -> int:
                 except Exception as err:  # keep the other methods' results
                     rec["error"] = repr(err)
                     log(f"{task} {m} seed {seed}: {err!r}")
+                last_method_s[0] = time.perf_counter() - m_start
+                if rec.get("train_reused"):  # its training ran earlier: count a nominal one
+                    last_method_s[0] += 0.1 * cfg["policy_steps"] + 30
+                rec["method_wall_s"] = round(last_method_s[0], 1)
                 mr["seeds"].append(rec)
                 ok = [r for r in mr["seeds"] if "perturbed" in r]
                 mr["aggregate"] = {"perturbed": aggregate(ok, "perturbed"),

@@ -21,6 +21,11 @@ class _CheckpointPolicyFactory:
         self.path = path
 
     def __call__(self):
+        import warnings
+
+        # the same peft import-time FutureWarning hvd_adapters.cli.main silences
+        warnings.filterwarnings("ignore", message="Support for Transformers < 5.6",
+                                category=FutureWarning)
         from hvd_adapters.wrap import load_policy_for_rollout
 
         return load_policy_for_rollout(self.path)
