@@ -204,6 +204,8 @@ def main() -> int:
     p.add_argument("--critic-steps", type=int, help="override the preset")
     p.add_argument("--eval-perturbed", type=int, help="rollouts with perturbations (override)")
     p.add_argument("--eval-nominal", type=int, help="rollouts without perturbations (0: skip)")
+    p.add_argument("--nominal-for", help="methods that also get the nominal rollouts "
+                   "(comma-separated; default all)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--deadline", help="UTC HH:MM: skip a method (or its nominal rollouts) that the "
                    "previous method's wall time says would end after it")
@@ -311,6 +313,8 @@ def main() -> int:
                     nominal_s = rec["perturbed"]["wall_s"] * cfg["eval_nominal"] / max(1, cfg["eval_perturbed"])
                     if cfg["eval_nominal"] and not fits(nominal_s):
                         rec["nominal_skipped"] = f"deadline {args.deadline} UTC"
+                    elif args.nominal_for and m not in args.nominal_for.split(","):
+                        rec["nominal_skipped"] = "not in --nominal-for"
                     elif cfg["eval_nominal"]:
                         rec["nominal"] = rollout(run_dir, task, cfg["eval_nominal"], (), seed,
                                                  args.workers, cfg["max_steps"])
