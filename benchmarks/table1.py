@@ -206,6 +206,9 @@ def main() -> int:
     p.add_argument("--eval-nominal", type=int, help="rollouts without perturbations (0: skip)")
     p.add_argument("--nominal-for", help="methods that also get the nominal rollouts "
                    "(comma-separated; default all)")
+    p.add_argument("--extra-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="one more --set for every method (e.g. stats_from=all)")
+    p.add_argument("--tag", default="", help="suffix of the run folders (with --extra-set)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--deadline", help="UTC HH:MM: skip a method (or its nominal rollouts) that the "
                    "previous method's wall time says would end after it")
@@ -236,7 +239,7 @@ def main() -> int:
     from hvd_adapters.sim.dataset import make_dataset
 
     t0 = time.perf_counter()
-    results = {"benchmark": "table1", "policy": args.policy, "preset": args.preset,
+    results = {"benchmark": "table1", "policy": args.policy, "extra_set": args.extra_set, "preset": args.preset,
                "config": cfg, "common_settings": COMMON, "seeds": seeds, "methods": methods,
                "command": " ".join([sys.executable, *sys.argv]),
                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "tasks": {}}
@@ -253,7 +256,7 @@ def main() -> int:
         now = dt.datetime.now(dt.timezone.utc)
         deadline = now.replace(hour=hh, minute=mm, second=0, microsecond=0).timestamp()
         results["deadline_utc"] = args.deadline
-    last_method_s = [0.0]
+    last_method_s = [0.0, 0.0]  # [a method trained and evaluated, an evaluation only]
 
     def fits(seconds: float) -> bool:
         return deadline is None or time.time() + seconds <= deadline
@@ -274,7 +277,7 @@ def main() -> int:
             save()
             for m in methods:
                 mr = tr["methods"].setdefault(m, {"settings": METHODS[m], "seeds": []})
-                run_dir = work / f"{task}_s{seed}_{m}"
+                run_dir = work / f"{task}_s{seed}_{m}{args.tag}"
                 reuse = False
                 if args.reuse and (run_dir / "summary.json").is_file():
                     prev = json.loads((run_dir / "summary.json").read_text())
@@ -286,9 +289,11 @@ def main() -> int:
                     shutil.rmtree(run_dir)
                 settings = {**COMMON, "critic_steps": cfg["critic_steps"],
                             "policy_steps": cfg["policy_steps"], "log_every": cfg["log_every"],
-                            **METHODS[m]}
+                            **METHODS[m], **dict(kv.split("=", 1) for kv in args.extra_set)}
                 rec = {"seed": seed, "run_dir": str(run_dir)}
-                if not fits(last_method_s[0] + (60 if METHODS[m]["method"] == "hvd" else 0)):
+                estimate = (last_method_s[1] if reuse else
+                            last_method_s[0] + (60 if METHODS[m]["method"] == "hvd" else 0))
+                if not fits(estimate):
                     rec["skipped"] = f"deadline {args.deadline} UTC"
                     log(f"{task} {m} seed {seed}: skipped, would end after the deadline")
                     mr["seeds"].append(rec)
@@ -323,10 +328,14 @@ def main() -> int:
                 except Exception as err:  # keep the other methods' results
                     rec["error"] = repr(err)
                     log(f"{task} {m} seed {seed}: {err!r}")
-                last_method_s[0] = time.perf_counter() - m_start
+                spent = time.perf_counter() - m_start
+                rec["method_wall_s"] = round(spent, 1)
                 if rec.get("train_reused"):  # its training ran earlier: count a nominal one
-                    last_method_s[0] += 0.1 * cfg["policy_steps"] + 30
-                rec["method_wall_s"] = round(last_method_s[0], 1)
+                    last_method_s[1] = spent
+                    last_method_s[0] = max(last_method_s[0], spent + 0.1 * cfg["policy_steps"] + 30)
+                else:
+                    last_method_s[0] = spent
+                    last_method_s[1] = max(last_method_s[1], spent - rec.get("train_wall_s", 0))
                 mr["seeds"].append(rec)
                 ok = [r for r in mr["seeds"] if "perturbed" in r]
                 mr["aggregate"] = {"perturbed": aggregate(ok, "perturbed"),
