@@ -22,7 +22,9 @@ bar plot PNG beside it, and prints a table.
 Presets (budgets on this 2-core machine; see the JSON's "wall_s" for what they took):
     quick  smoke test: 2 expert episodes, 10 critic / 10 policy steps, 2 short rollouts (~3 min)
     cpu    40 expert episodes, 1000 critic / 2500 policy steps, 6 perturbed + 2 nominal
-           rollouts per method (~35-40 min for 1 task x 1 seed x 4 methods)
+           rollouts per method: ~20 min for 1 task x 1 seed x 4 methods on an otherwise idle
+           2-core machine (measured: dataset 70 s, training 240-300 s per method, 6 rollouts
+           25-35 s); several times that when another job shares the cores.
 """
 
 from __future__ import annotations

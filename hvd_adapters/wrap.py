@@ -83,7 +83,8 @@ class HVDPolicy:
                 )
             self.normalizer = Normalizer.fit(
                 {"observation.state": data.state[rows], "action": data.action[rows]},
-                spec.normalization)
+                spec.normalization,
+                fallback={"observation.state": data.state, "action": data.action})
         self.adapter.to(cfg.device)
 
     def _batches(self, data: OfflineData) -> BatchMaker:

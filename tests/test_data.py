@@ -133,3 +133,15 @@ def test_label_command_writes_rewards(toy_root, toy_data, tmp_path):
         label_dataset(toy_root, path, tmp_path / "labelled2")
     assert not (tmp_path / "labelled2").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["labelled", "notes.json"]
+
+
+def test_a_dim_the_experts_never_move_takes_its_scale_from_all_data():
+    expert = torch.zeros(50, 2)
+    expert[:, 0] = torch.linspace(-1, 1, 50)  # dim 1 never moves in the expert data
+    everyone = torch.cat([expert, torch.randn(50, 2) * 0.01])
+    norm = Normalizer.fit({"action": expert}, {"action": "min_max"}, fallback={"action": everyone})
+    x = norm.normalize("action", everyone)
+    assert x[:, 1].abs().max().item() <= 1.0 + 1e-5  # not 1e4
+    assert x[:50, 0].min().item() == pytest.approx(-1.0) and x[:50, 0].max().item() == pytest.approx(1.0)
+    alone = Normalizer.fit({"action": expert}, {"action": "min_max"})
+    assert alone.normalize("action", everyone)[:, 1].abs().max().item() > 100  # the old failure

@@ -12,6 +12,12 @@ import torch
 
 MODES = ("mean_std", "min_max", "identity")
 EPS = 1e-6
+MIN_SPREAD = 1e-4  # a dim whose range or std is below this "does not move"
+
+
+def _stats(x: torch.Tensor) -> dict[str, torch.Tensor]:
+    return {"mean": x.mean(0), "std": x.std(0, unbiased=False), "min": x.min(0).values,
+            "max": x.max(0).values}
 
 
 @dataclass
@@ -20,7 +26,12 @@ class Normalizer:
     stats: dict[str, dict[str, list[float]]] = field(default_factory=dict)
 
     @classmethod
-    def fit(cls, values: dict[str, torch.Tensor], modes: dict[str, str]) -> Normalizer:
+    def fit(cls, values: dict[str, torch.Tensor], modes: dict[str, str],
+            fallback: dict[str, torch.Tensor] | None = None) -> Normalizer:
+        """Statistics of `values` (e.g. the expert frames). A dim that does not move there
+        (range or std below MIN_SPREAD: an arm the expert never uses) takes its statistics from
+        `fallback` (e.g. all frames) instead: scaled by the expert's zero range, the other
+        sources' small motions of that dim would become values of 1e4 and more."""
         stats = {}
         for key, mode in modes.items():
             if mode not in MODES:
@@ -30,10 +41,12 @@ class Normalizer:
             x = values[key].double().reshape(-1, values[key].shape[-1])
             if x.shape[0] == 0:
                 raise ValueError(f"no frames to compute {key!r} statistics from")
-            stats[key] = {
-                "mean": x.mean(0).tolist(), "std": x.std(0, unbiased=False).tolist(),
-                "min": x.min(0).values.tolist(), "max": x.max(0).values.tolist(),
-            }
+            stat = _stats(x)
+            if fallback is not None and key in fallback:
+                wide = _stats(fallback[key].double().reshape(-1, x.shape[-1]))
+                still = (stat["max"] - stat["min"] < MIN_SPREAD) | (stat["std"] < MIN_SPREAD)
+                stat = {name: torch.where(still, wide[name], stat[name]) for name in stat}
+            stats[key] = {name: value.tolist() for name, value in stat.items()}
         return cls(modes=dict(modes), stats=stats)
 
     def _stat(self, key: str, name: str, like: torch.Tensor) -> torch.Tensor:
