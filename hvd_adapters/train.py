@@ -396,9 +396,9 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig) -> tuple[torch.T
     u = advantages
     if cfg.advantage_normalization == "std":
         u = u / u.std(dim=0, keepdim=True).clamp(min=1e-8)
-    weights = objectives.advantage_weights(u, cfg.alpha, cfg.w_max)
-    clipped = objectives.advantage_weights(u, cfg.alpha, float("inf")) >= cfg.w_max
-    return weights, {"fraction_clipped": clipped.float().mean().item()}
+    unclipped = objectives.advantage_weights(u, cfg.alpha, float("inf"))
+    weights = unclipped.clamp(max=cfg.w_max)  # the w_max clip of Eq. 7, as objectives applies it
+    return weights, {"fraction_clipped": (unclipped >= cfg.w_max).float().mean().item()}
 
 
 def weight_diagnostics(advantages: torch.Tensor, weights: torch.Tensor, source: torch.Tensor,
