@@ -261,6 +261,19 @@ class HVDPolicy:
                 self._obs_history.append(self._frame(obs))
         return self._action_queue.popleft()
 
+    def observation_requirements(self) -> dict[str, Any]:
+        """What the policy reads besides the state, as an environment is asked for it: cameras
+        (image size), a point cloud (its size). A simulator builds its env from this."""
+        features, spec = self.adapter.features, self.adapter.spec
+        shapes = [features.image_shapes[k] for k in spec.image_keys if k in features.image_shapes]
+        out: dict[str, Any] = {"cameras": bool(spec.image_keys),
+                               "point_cloud": bool(spec.use_point_cloud)}
+        if shapes:
+            out["image_size"] = tuple(shapes[0][1:])
+        if spec.use_point_cloud and features.point_cloud_shape is not None:
+            out["n_points"] = int(features.point_cloud_shape[0])
+        return out
+
     def _frame(self, obs: dict[str, Any]) -> dict[str, Any]:
         device = self.config.device
         state = torch.as_tensor(np.asarray(obs["observation.state"]), dtype=torch.float32)
@@ -269,12 +282,20 @@ class HVDPolicy:
             "task": str(obs.get("task", self.adapter.features.tasks[0]
                                 if self.adapter.features.tasks else "")),
         }
+        spec = self.adapter.spec
+        read = (*spec.image_keys, *(("observation.point_cloud",) if spec.use_point_cloud else ()))
+        missing = [k for k in read if k not in obs]
+        if missing:
+            raise KeyError(
+                f"the {self.adapter_name!r} policy reads {missing}, which the observation lacks "
+                f"(it has {sorted(obs)}); create the environment with the policy's "
+                f"observation_requirements() {self.observation_requirements()}")
         for key in self.adapter.spec.image_keys:
             image = torch.as_tensor(np.asarray(obs[key]))
             if image.shape[-1] == 3:  # HWC uint8 from a camera -> CHW float
                 image = image.permute(2, 0, 1)
             frame[key] = (image.float() / 255.0 if image.dtype == torch.uint8 else image).to(device)
-        if self.adapter.spec.use_point_cloud and "observation.point_cloud" in obs:
+        if self.adapter.spec.use_point_cloud:
             frame["observation.point_cloud"] = torch.as_tensor(
                 np.asarray(obs["observation.point_cloud"]), dtype=torch.float32).to(device)
         return frame

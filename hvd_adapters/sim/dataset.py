@@ -195,10 +195,23 @@ def collect(
     n_points: int = 1024,
     sink=None,
     log=print,
+    episodes_per_source: dict[int, int] | None = None,
 ) -> list[dict]:
     """Generate episodes with the WB-50 composition; ``sink(ep)`` receives each episode (the
-    writer), the summaries are returned. Seeds: source s, task t, episode k -> distinct."""
-    if isinstance(size, int):
+    writer), the summaries are returned. Seeds: source s, task t, episode k -> distinct, so a
+    dataset with fewer episodes of a source holds the first ones of a larger one.
+
+    ``episodes_per_source`` {source: count} replaces the composition by fixed episode counts per
+    task (the expert-fraction study of Table 14); ``size`` is then ignored."""
+    if episodes_per_source is not None:
+        bad = {k: v for k, v in episodes_per_source.items() if k not in SOURCES or int(v) < 0}
+        if bad or not sum(episodes_per_source.values()):
+            raise ValueError(
+                f"episodes_per_source {episodes_per_source} must map sources {sorted(SOURCES)} "
+                "(0 expert, 1 imperfect teleop, 2 rollout) to counts >= 0, not all 0"
+            )
+        n_expert = int(episodes_per_source.get(0, 0))
+    elif isinstance(size, int):
         n_expert = size
     elif size in SIZES:
         n_expert = SIZES[size]
@@ -226,10 +239,13 @@ def collect(
         for src in (0, 1, 2):
             k = 0
             while True:
-                if src == 0 and k >= n_expert:
+                if episodes_per_source is not None:
+                    if k >= int(episodes_per_source.get(src, 0)):
+                        break
+                elif src == 0 and k >= n_expert:
                     break
                 # stop when one more episode would overshoot the target by more than it fills
-                if src > 0 and frames[src] + 0.5 * mean_len > targets[src] and k > 0:
+                elif src > 0 and frames[src] + 0.5 * mean_len > targets[src] and k > 0:
                     break
                 ep_seed = seed * 1_000_003 + ti * 100_000 + src * 10_000 + k
                 policy = SOURCES[src](ep_seed)
@@ -259,6 +275,7 @@ def make_dataset(
     n_points: int = 1024,
     overwrite: bool = False,
     log=print,
+    episodes_per_source: dict[int, int] | None = None,
 ) -> Path:
     """Generate ``wb50-sim`` and write it as a LeRobotDataset v3 at ``root`` (atomically).
 
@@ -301,6 +318,7 @@ def make_dataset(
             n_points,
             sink=lambda ep: _write_episode(ds, ep),
             log=log,
+            episodes_per_source=episodes_per_source,
         )
         ds.finalize()
         meta = {
@@ -313,6 +331,7 @@ def make_dataset(
             "point_cloud": point_cloud,
             "source_names": SOURCE_NAMES,
             "composition_target": COMPOSITION,
+            "episodes_per_source": episodes_per_source,
             "state_layout": {k: [v.start, v.stop] for k, v in STATE_LAYOUT.items()},
             "generation_seconds": time.time() - t0,
             "episodes": summaries,

@@ -42,8 +42,10 @@ def _run_chunk(
 ) -> list[dict]:
     from hvd_adapters.sim.env import WBSimEnv
 
-    env = WBSimEnv(task, perturbations=tuple(perturbations), max_steps=max_steps)
     policy = policy_factory()
+    # a policy that reads cameras or a point cloud says so; scripted sources read the state
+    needs = policy.observation_requirements() if hasattr(policy, "observation_requirements") else {}
+    env = WBSimEnv(task, perturbations=tuple(perturbations), max_steps=max_steps, **needs)
     out = []
     for seed in seeds:
         if hasattr(policy, "bind"):

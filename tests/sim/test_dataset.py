@@ -142,3 +142,17 @@ def test_resolve_sim_dataset_generates_once(tmp_path, monkeypatch):
         D.resolve_sim_dataset("wb50-sim-tiny-small", tmp_path)
     with pytest.raises(ValueError, match="unknown simulated dataset"):
         D.resolve_sim_dataset("wb50-sim-huge", tmp_path)
+
+
+def test_fixed_episode_counts_per_source():
+    """Table 14's expert-fraction datasets: fixed counts, and the smaller set's episodes are the
+    first of the larger one's (shared seeds)."""
+    small = D.collect(["CupUpright"], episodes_per_source={0: 1, 1: 1, 2: 0}, log=lambda *_: None)
+    large = D.collect(["CupUpright"], episodes_per_source={0: 2, 1: 1, 2: 1}, log=lambda *_: None)
+    assert [e["source"] for e in small] == [0, 1]
+    assert [e["source"] for e in large] == [0, 0, 1, 2]
+    assert small[0]["length"] == large[0]["length"] and small[1]["length"] == large[2]["length"]
+    with pytest.raises(ValueError, match="episodes_per_source"):
+        D.collect(["CupUpright"], episodes_per_source={0: 0, 1: 0})
+    with pytest.raises(ValueError, match="episodes_per_source"):
+        D.collect(["CupUpright"], episodes_per_source={3: 1})

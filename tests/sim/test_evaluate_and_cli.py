@@ -92,3 +92,35 @@ def test_trained_checkpoint_rolls_out_and_its_summary_shows_it(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert 0.0 <= summary["evaluation"]["success_rate"] <= 1.0
     assert "evaluation: success_rate" in (run / "summary.md").read_text()
+
+
+def test_point_cloud_policy_gets_a_point_cloud_env(tmp_path):
+    """A policy that reads a point cloud (WB-VIMA) says so, and the evaluator builds the env
+    with it; without one, the policy names the missing key instead of a shape error."""
+    import numpy as np
+    import pytest
+
+    from hvd_adapters.cli import main
+    from hvd_adapters.sim.commands import _CheckpointPolicyFactory
+    from hvd_adapters.sim.dataset import make_dataset
+    from hvd_adapters.sim.env import WBSimEnv
+    from hvd_adapters.wrap import load_policy_for_rollout
+
+    data = make_dataset(tmp_path / "ds", size=1, tasks=["CupUpright"], point_cloud=True,
+                        n_points=128, episodes_per_source={0: 1, 1: 0, 2: 1}, log=lambda *_: None)
+    run = tmp_path / "run"
+    assert main(["--policy", "wbvima", "--dataset", str(data), "--out", str(run),
+                 "--set", "method=il_all", "--set", "policy_steps=2", "--set", "chunk_size=4",
+                 "--set", "policy_options={preset: tiny}", "--set", "progress=false"]) == 0
+    policy = load_policy_for_rollout(str(run))
+    needs = policy.observation_requirements()
+    assert needs == {"cameras": False, "point_cloud": True, "n_points": 128}
+    env = WBSimEnv("CupUpright")
+    obs, _ = env.reset(seed=0)
+    policy.reset()
+    with pytest.raises(KeyError, match="observation.point_cloud"):
+        policy.select_action(obs)
+    report = evaluate(_CheckpointPolicyFactory(str(run)), tasks=["CupUpright"], episodes_per_task=1,
+                      num_workers=1, max_steps=3)
+    assert report["tasks"]["CupUpright"]["episodes"][0]["length"] == 3
+    assert np.isfinite(report["tasks"]["CupUpright"]["stage_score"])

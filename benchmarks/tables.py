@@ -1,0 +1,412 @@
+"""The paper's comparisons on WB-Sim (issue 7): which runs each table needs, and its report.
+
+    table1     IL on the expert part vs HVD on all data, per backbone (dp, wbvima, pi0 tiny),
+               plus the row the paper lacks: IL on all data, unweighted (paper Table 1)
+    table2     HVD without hierarchy (a flat critic), same data and budget (paper Table 2)
+    table14    100 episodes of one task at 20 / 50 / 80 % expert: IL vs HVD (paper Table 14)
+    ablations  multi-task vs single-task (Table 3), decomposition order (Table 15), residual
+               decomposition (Table 16), and the advantage-normalisation switch (DESIGN.md)
+
+Each table's script (`table1.py`, `table14.py`, `ablations.py`) or `suite.py` (all of them,
+sharing runs) builds these jobs and runs them with `common.run_jobs`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from common import (
+    DataSpec,
+    Job,
+    bar_plot,
+    cell,
+    command_line,
+    expert_fraction_mix,
+    parse_deadline,
+    run_jobs,
+    write_results,
+)
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+# Budgets. cpu: what fits this 2-core machine (the whole suite within 90 minutes, two one-thread
+# jobs at a time); quick: a smoke test of the machinery; paper: the paper's scale, for a GPU.
+PRESETS = {
+    "quick": {
+        "task": "CupUpright",
+        "expert_episodes": 2,
+        "critic_steps": 10,
+        "policy_steps": 10,
+        "eval_episodes": 2,
+        "eval_max_steps": 20,
+        "seeds": (0,),
+        "table14_total": 6,
+        "log_every": 5,
+        "budget_min": None,
+        "second_task": "PenInsert",
+    },
+    "cpu": {
+        "task": "CupUpright",
+        "expert_episodes": 40,
+        "critic_steps": 1000,
+        "policy_steps": 2500,
+        "eval_episodes": 10,
+        "eval_max_steps": None,
+        "seeds": (0,),
+        "table14_total": 100,
+        "log_every": 100,
+        "budget_min": 90,
+        "second_task": "PenInsert",
+    },
+    "paper": {
+        "task": "CupUpright",
+        "expert_episodes": 100,
+        "critic_steps": 20000,
+        "policy_steps": 30000,
+        "eval_episodes": 50,
+        "eval_max_steps": None,
+        "seeds": (0, 1, 2),
+        "table14_total": 100,
+        "log_every": 500,
+        "budget_min": None,
+        "second_task": "PenInsert",
+    },
+}
+
+# Per backbone: its dataset's modality and the CPU-scale settings of its recipes
+# (recipes/<policy>/wb50-sim/*.yaml), the same for every method of a table.
+BACKBONES = {
+    "dp": {"modality": {}, "settings": {"policy_options.preset": "cpu"}},
+    "wbvima": {"modality": {"point_cloud": True}, "settings": {"policy_options.preset": "cpu"}},
+    "pi0": {
+        "modality": {"cameras": True},
+        "settings": {"policy_options.preset": "tiny", "policy_options.pi0": {"max_state_dim": 64}},
+    },
+}
+COMMON = {
+    "critic_preset": "cpu",
+    "chunk_size": 16,
+    "critic_lr": 0.0003,
+    "critic_batch_size": 64,
+    "policy_batch_size": 32,
+    "policy_lr": 0.001,
+}
+METHODS = {
+    "il_expert": ("IL (expert part)", {"method": "il_expert"}),
+    "il_all": ("IL (all, unweighted)", {"method": "il_all"}),
+    "hvd": ("HVD (all)", {"method": "hvd"}),
+    "hvd_flat": ("HVD, flat critic (all)", {"method": "hvd", "hierarchy": "flat"}),
+    "hvd_std": (
+        "HVD, std-normalised advantages",
+        {"method": "hvd", "advantage_normalization": "std"},
+    ),
+    "hvd_arms_first": (
+        "HVD, order arms > torso > base",
+        {"method": "hvd", "level_order": ["arms", "torso", "base"]},
+    ),
+    "hvd_residual": ("HVD, residual decomposition", {"method": "hvd", "critic.residual": True}),
+}
+
+
+def _data(preset: dict, policy: str, tasks=None, mix=None, name=None) -> DataSpec:
+    tasks = tuple(tasks or (preset["task"],))
+    modality = BACKBONES[policy]["modality"]
+    suffix = "".join(
+        f"_{m}"
+        for m, on in (("rgb", modality.get("cameras")), ("pcd", modality.get("point_cloud")))
+        if on
+    )
+    if mix is not None:
+        return DataSpec(name=f"{name}{suffix}", tasks=tasks, episodes_per_source=mix, **modality)
+    return DataSpec(
+        name=f"{'+'.join(tasks)}_e{preset['expert_episodes']}{suffix}",
+        tasks=tasks,
+        expert_episodes=preset["expert_episodes"],
+        **modality,
+    )
+
+
+def _job(
+    preset_name: str,
+    preset: dict,
+    policy: str,
+    method: str,
+    data: DataSpec,
+    seed: int,
+    labels: dict,
+) -> Job:
+    settings = {
+        **COMMON,
+        **BACKBONES[policy]["settings"],
+        "critic_steps": preset["critic_steps"],
+        "policy_steps": preset["policy_steps"],
+        "log_every": preset["log_every"],
+        **METHODS[method][1],
+    }
+    return Job(
+        key=f"{preset_name}_{data.name}_{policy}_{method}_s{seed}",
+        policy=policy,
+        data=data,
+        settings=settings,
+        eval_tasks=(preset["task"],),
+        eval_episodes=preset["eval_episodes"],
+        seed=seed,
+        eval_max_steps=preset["eval_max_steps"],
+        labels={"method": method, "label": METHODS[method][0], **labels},
+    )
+
+
+def table1_jobs(
+    preset_name: str, policies=("dp", "wbvima", "pi0"), methods=("il_expert", "hvd", "il_all")
+) -> list[Job]:
+    preset = PRESETS[preset_name]
+    return [
+        _job(preset_name, preset, p, m, _data(preset, p), s, {"table": "table1"})
+        for p in policies
+        for s in preset["seeds"]
+        for m in methods
+    ]
+
+
+def table2_jobs(preset_name: str, policies=("dp",)) -> list[Job]:
+    return table1_jobs(preset_name, policies, ("hvd", "hvd_flat"))
+
+
+def table14_jobs(
+    preset_name: str, fractions=(0.2, 0.5, 0.8), methods=("il_expert", "hvd"), policy: str = "dp"
+) -> list[Job]:
+    preset = PRESETS[preset_name]
+    jobs = []
+    for f in fractions:
+        mix = expert_fraction_mix(preset["table14_total"], f)
+        data = _data(
+            preset,
+            policy,
+            mix=mix,
+            name=f"{preset['task']}_n{preset['table14_total']}_x{round(100 * f)}",
+        )
+        jobs += [
+            _job(
+                preset_name,
+                preset,
+                policy,
+                m,
+                data,
+                s,
+                {"table": "table14", "expert_fraction": f, "mix": dict(mix)},
+            )
+            for s in preset["seeds"]
+            for m in methods
+        ]
+    return jobs
+
+
+def ablation_jobs(preset_name: str, policy: str = "dp") -> list[Job]:
+    preset = PRESETS[preset_name]
+    single = _data(preset, policy)
+    multi = _data(preset, policy, tasks=(preset["task"], preset["second_task"]))
+    jobs = []
+    for s in preset["seeds"]:
+        jobs.append(
+            _job(
+                preset_name,
+                preset,
+                policy,
+                "hvd",
+                single,
+                s,
+                {"table": "ablations", "row": "single-task (default order, product Q)"},
+            )
+        )
+        jobs.append(
+            _job(
+                preset_name,
+                preset,
+                policy,
+                "hvd",
+                multi,
+                s,
+                {"table": "ablations", "row": "multi-task (Table 3)"},
+            )
+        )
+        jobs.append(
+            _job(
+                preset_name,
+                preset,
+                policy,
+                "hvd_arms_first",
+                single,
+                s,
+                {"table": "ablations", "row": "order arms > torso > base (Table 15)"},
+            )
+        )
+        jobs.append(
+            _job(
+                preset_name,
+                preset,
+                policy,
+                "hvd_residual",
+                single,
+                s,
+                {"table": "ablations", "row": "residual decomposition (Table 16)"},
+            )
+        )
+        jobs.append(
+            _job(
+                preset_name,
+                preset,
+                policy,
+                "hvd_std",
+                single,
+                s,
+                {"table": "ablations", "row": "std-normalised advantages (switch)"},
+            )
+        )
+    return jobs
+
+
+# ---- reports ---------------------------------------------------------------------------------
+def _rows(jobs: list[Job], results: dict) -> list[dict]:
+    return [
+        {"key": j.key, "policy": j.policy, **j.labels, "result": results.get(j.key)} for j in jobs
+    ]
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _cost(res: dict | None) -> str:
+    if not res or "train_wall_s" not in res:
+        return "-"
+    return f"{res['train_wall_s']:.0f} + {res['eval_wall_s']:.0f}"
+
+
+def _weights_brief(res: dict | None) -> str:
+    w = (res or {}).get("weights")
+    if not w:
+        return ""
+    parts = []
+    for name, lv in w["levels"].items():
+        by = lv.get("weight_mean_by_source") or {}
+        parts.append(
+            f"{name} "
+            + "/".join(f"{by[s]:.2f}" for s in ("expert", "imperfect", "rollout") if s in by)
+        )
+    return "; ".join(parts)
+
+
+def report(
+    name: str, preset_name: str, jobs: list[Job], results: dict, extra: dict | None = None
+) -> str:
+    """Write benchmarks/results/<name>_<preset>.{json,png,md}; returns the markdown table."""
+    preset = PRESETS[preset_name]
+    task = preset["task"]
+    rows = _rows(jobs, results)
+    header = [
+        "row",
+        "policy",
+        "success (± SE)",
+        "stage score (± SE)",
+        "stage means",
+        "train + eval s",
+        "weights expert/imperfect/rollout per level",
+    ]
+    md_rows = []
+    for r in rows:
+        res = r["result"]
+        label = r.get("row") or r["label"]
+        if "expert_fraction" in r:
+            label = f"{round(100 * r['expert_fraction'])} % expert: {r['label']}"
+        t = ((res or {}).get("tasks") or {}).get(task) or {}
+        md_rows.append(
+            [
+                label,
+                r["policy"],
+                cell(res, task, "success_rate"),
+                cell(res, task),
+                " ".join(f"{x:.2f}" for x in t.get("stage_means", [])),
+                _cost(res),
+                _weights_brief(res),
+            ]
+        )
+    md = (
+        f"{name} ({preset_name} preset, task {task}, {preset['eval_episodes']} perturbed rollouts "
+        f"per run, seeds {list(preset['seeds'])}; ± is the standard error over rollouts)\n\n"
+        + _md_table(header, md_rows)
+    )
+    out = RESULTS / f"{name}_{preset_name}.json"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_results(
+        out,
+        {
+            "benchmark": name,
+            "preset": preset_name,
+            "config": preset,
+            "command": command_line(),
+            "rows": rows,
+            **(extra or {}),
+        },
+    )
+    out.with_suffix(".md").write_text(md + "\n")
+    groups: dict[str, dict] = {}
+    for r in rows:
+        group = (
+            f"{round(100 * r['expert_fraction'])} % expert"
+            if "expert_fraction" in r
+            else r["policy"]
+            if name != "ablations"
+            else "dp"
+        )
+        groups.setdefault(group, {})[r.get("row") or r["label"]] = r["result"]
+    try:
+        bar_plot(
+            groups, task, f"WB-Sim {name} analogue ({preset_name} preset)", out.with_suffix(".png")
+        )
+    except Exception as err:  # noqa: BLE001 - the JSON and table matter more than the plot
+        print(f"plot failed: {err!r}")
+    return md
+
+
+TABLES = {
+    "table1": table1_jobs,
+    "table2": table2_jobs,
+    "table14": table14_jobs,
+    "ablations": ablation_jobs,
+}
+
+
+def main(names: list[str], description: str) -> int:
+    p = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    p.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
+    p.add_argument(
+        "--budget-min",
+        type=float,
+        help="skip the runs that would end after this many minutes (default: the preset's)",
+    )
+    p.add_argument("--work", default="runs/bench", help="datasets and run folders")
+    p.add_argument("--only", help="comma-separated subset of " + ", ".join(names))
+    args = p.parse_args()
+    preset = PRESETS[args.preset]
+    chosen = [n for n in names if not args.only or n in args.only.split(",")]
+    work = (Path(args.work) / args.preset).resolve()
+    per_table = {n: TABLES[n](args.preset) for n in chosen}
+    order = [j for n in chosen for j in per_table[n]]
+    budget = args.budget_min if args.budget_min is not None else preset["budget_min"]
+
+    def on_result(results):
+        for n in chosen:
+            report(n, args.preset, per_table[n], results)
+
+    results = run_jobs(
+        order, work, parallel=args.jobs, deadline=parse_deadline(budget), on_result=on_result
+    )
+    for n in chosen:
+        print(report(n, args.preset, per_table[n], results), "\n", flush=True)
+    return 0

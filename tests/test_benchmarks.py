@@ -1,0 +1,74 @@
+"""The benchmark machinery (benchmarks/common.py, tables.py): mixes, job scripts, reuse, reports."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import common  # noqa: E402
+import tables  # noqa: E402
+
+
+@pytest.mark.parametrize("fraction", [0.2, 0.5, 0.8])
+def test_expert_fraction_mix_keeps_the_total_and_wb50_ratio(fraction):
+    mix = dict(common.expert_fraction_mix(100, fraction))
+    assert sum(mix.values()) == 100 and mix[0] == round(100 * fraction)
+    assert abs(mix[1] / (mix[1] + mix[2]) - 0.146 / (0.146 + 0.417)) < 0.02
+
+
+def test_tables_share_runs_and_differ_in_settings():
+    t1, t2, ab = (tables.table1_jobs("cpu"), tables.table2_jobs("cpu"), tables.ablation_jobs("cpu"))
+    hvd = [j for j in t1 if j.policy == "dp" and j.labels["method"] == "hvd"][0]
+    assert hvd.key in {j.key for j in t2} and hvd.key in {j.key for j in ab}
+    keys = [j.key for j in t1 + tables.table14_jobs("cpu")]
+    assert len(keys) == len(set(keys))
+    flat = [j for j in t2 if j.labels["method"] == "hvd_flat"][0]
+    assert flat.settings["hierarchy"] == "flat" and flat.fingerprint() != hvd.fingerprint()
+    pi0 = [j for j in t1 if j.policy == "pi0"][0]
+    assert pi0.data.cameras and not pi0.data.point_cloud
+    assert {j.data.name for j in tables.table14_jobs("cpu")} == {
+        "CupUpright_n100_x20",
+        "CupUpright_n100_x50",
+        "CupUpright_n100_x80",
+    }
+
+
+def test_job_script_quotes_paths_and_reuse_needs_the_same_settings(tmp_path):
+    work = tmp_path / "work dir"
+    job = tables.table1_jobs("quick", ("dp",), ("hvd",))[0]
+    script = job.script(work)
+    assert (
+        f"'{work}/runs/{job.key}'" in script and "--set 'policy_options.preset=\"cpu\"'" in script
+    )
+    runs = work / "runs"
+    runs.mkdir(parents=True)
+    (runs / f"{job.key}.job.json").write_text(json.dumps({"fingerprint": job.fingerprint()}))
+    (runs / f"{job.key}.times").write_text("0 10 15\n")
+    episodes = [{"score": 0.5, "failure": None}, {"score": 1.0, "failure": None}]
+    (runs / f"{job.key}.eval.json").write_text(
+        json.dumps(
+            {
+                "tasks": {
+                    "CupUpright": {
+                        "success_rate": 0.5,
+                        "stage_score": 0.75,
+                        "stage_means": [1.0, 0.5],
+                        "episodes": episodes,
+                    }
+                }
+            }
+        )
+    )
+    res = common.job_result(job, work)
+    assert res["train_wall_s"] == 10 and res["eval_wall_s"] == 5
+    assert common.cell(res, "CupUpright") == "0.75 ± 0.25"
+    other = tables.table1_jobs("quick", ("dp",), ("hvd_flat",))[0]
+    other.key = job.key  # same folder, other settings: not a finished result of `other`
+    assert common.job_result(other, work) is None
+    assert common.cell({"skipped": "budget"}, "CupUpright") == "skipped"
+    assert common.cell({"error": "exit 1"}, "CupUpright") == "failed"
