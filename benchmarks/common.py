@@ -287,6 +287,10 @@ def run_jobs(
             if startable:
                 job = startable[0]
                 pending.remove(job)
+                done = job_result(job, work)  # another process may have finished it meanwhile
+                if done is not None:
+                    results[job.key] = {**done, "reused": True}
+                    continue
                 if deadline is not None and time.time() + estimate(job) > deadline:
                     results[job.key] = {
                         "key": job.key,

@@ -157,24 +157,30 @@ def _job(
     )
 
 
-def table1_jobs(
-    preset_name: str, policies=("dp", "wbvima", "pi0"), methods=("il_expert", "hvd", "il_all")
-) -> list[Job]:
+def table1_jobs(preset_name: str, policies=("dp", "wbvima", "pi0"), methods=None) -> list[Job]:
+    """IL (expert), HVD, IL (all) per backbone; for dp also HVD with std-normalised advantages
+    (DESIGN.md's switch; benchmarks/credit.py shows why it matters)."""
     preset = PRESETS[preset_name]
-    return [
-        _job(preset_name, preset, p, m, _data(preset, p), s, {"table": "table1"})
-        for p in policies
-        for s in preset["seeds"]
-        for m in methods
-    ]
+    jobs = []
+    for p in policies:
+        chosen = methods or (("il_expert", "hvd", "il_all", "hvd_std") if p == "dp"
+                             else ("il_expert", "hvd", "il_all"))
+        jobs += [_job(preset_name, preset, p, m, _data(preset, p), s,
+                      {"table": "table1", "priority": 0 if p == "dp" else 1})
+                 for s in preset["seeds"] for m in chosen]
+    return jobs
 
 
 def table2_jobs(preset_name: str, policies=("dp",)) -> list[Job]:
-    return table1_jobs(preset_name, policies, ("hvd", "hvd_flat"))
+    jobs = table1_jobs(preset_name, policies, ("hvd", "hvd_flat"))
+    for j in jobs:
+        j.labels["priority"] = 0
+    return jobs
 
 
 def table14_jobs(
-    preset_name: str, fractions=(0.2, 0.5, 0.8), methods=("il_expert", "hvd"), policy: str = "dp"
+    preset_name: str, fractions=(0.2, 0.5, 0.8), methods=("il_expert", "hvd", "hvd_std"),
+    policy: str = "dp",
 ) -> list[Job]:
     preset = PRESETS[preset_name]
     jobs = []
@@ -194,7 +200,8 @@ def table14_jobs(
                 m,
                 data,
                 s,
-                {"table": "table14", "expert_fraction": f, "mix": dict(mix)},
+                {"table": "table14", "priority": 2.5 if m == "hvd_std" else 2,
+                 "expert_fraction": f, "mix": dict(mix)},
             )
             for s in preset["seeds"]
             for m in methods
@@ -216,7 +223,7 @@ def ablation_jobs(preset_name: str, policy: str = "dp") -> list[Job]:
                 "hvd",
                 single,
                 s,
-                {"table": "ablations", "row": "single-task (default order, product Q)"},
+                {"table": "ablations", "priority": 0, "row": "single-task (default order, product Q)"},
             )
         )
         jobs.append(
@@ -260,7 +267,7 @@ def ablation_jobs(preset_name: str, policy: str = "dp") -> list[Job]:
                 "hvd_std",
                 single,
                 s,
-                {"table": "ablations", "row": "std-normalised advantages (switch)"},
+                {"table": "ablations", "priority": 0, "row": "std-normalised advantages (switch)"},
             )
         )
     return jobs
@@ -397,7 +404,9 @@ def main(names: list[str], description: str) -> int:
     chosen = [n for n in names if not args.only or n in args.only.split(",")]
     work = (Path(args.work) / args.preset).resolve()
     per_table = {n: TABLES[n](args.preset) for n in chosen}
-    order = [j for n in chosen for j in per_table[n]]
+    # priority: Table 1 and 2 on dp, then the other backbones, Table 14, the ablations
+    order = sorted((j for n in chosen for j in per_table[n]),
+                   key=lambda j: j.labels.get("priority", 3))
     budget = args.budget_min if args.budget_min is not None else preset["budget_min"]
 
     def on_result(results):

@@ -72,3 +72,29 @@ def test_job_script_quotes_paths_and_reuse_needs_the_same_settings(tmp_path):
     assert common.job_result(other, work) is None
     assert common.cell({"skipped": "budget"}, "CupUpright") == "skipped"
     assert common.cell({"error": "exit 1"}, "CupUpright") == "failed"
+
+
+def test_credit_assignment_report_on_a_tiny_run(tmp_path):
+    """benchmarks/credit.py reads the sim's error_part column in the run's own frame order."""
+    import credit
+    import numpy as np
+
+    from hvd_adapters.cli import main
+    from hvd_adapters.sim.dataset import make_dataset
+
+    data = make_dataset(tmp_path / "ds", tasks=["CupUpright"],
+                        episodes_per_source={0: 1, 1: 2, 2: 1}, log=lambda *_: None)
+    run = tmp_path / "run"
+    assert main(["--policy", "dp", "--dataset", str(data), "--out", str(run),
+                 "--set", "critic_preset=tiny", "--set", "critic_steps=2", "--set", "policy_steps=1",
+                 "--set", "chunk_size=4", "--set", "policy_options={preset: tiny}",
+                 "--set", "progress=false"]) == 0
+    out = credit.analyse(run)
+    assert out["levels"] == ["base", "torso", "arms"]
+    assert sum(out["chunks_with_error"].values()) > 0 and out["chunks_clean_imperfect"] > 0
+    for level in out["levels"]:
+        for value in out["auc"][level].values():
+            assert value is None or 0.0 <= value <= 1.0
+    assert credit.auc(np.array([1.0, 2.0]), np.array([0.0])) == 1.0
+    assert credit.auc(np.array([1.0]), np.array([1.0])) == 0.5
+    assert "AUC" in credit.table([out])

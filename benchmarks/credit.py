@@ -1,0 +1,176 @@
+"""Credit assignment on WB-Sim (the paper's Figure 5 / DESIGN.md "the diagnostics must show whether
+they do"): does a level's advantage flag the chunks in which *its* body part made the mistake?
+
+    python benchmarks/credit.py RUN [RUN ...] [--out benchmarks/results/credit.json]
+
+WB-Sim's imperfect teleoperation records, frame by frame, which part is erring (`error_part`:
+0 base, 1 torso, 2 arms, -1 none). For each HVD run (hierarchical or flat), on the run's own
+training frames and its cached advantages u_i = Q_i(s, a_<=i) - V(s) (Eq. 7's input), this
+reports per level:
+- the mean advantage (in units of the level's standard deviation) of chunks by data source and,
+  for imperfect teleoperation, by the part erring anywhere in the chunk;
+- AUC(level, part): the probability that a clean imperfect-teleop chunk has a higher advantage
+  than a chunk where `part` errs (0.5: the level cannot tell; 1.0: it always ranks the mistake
+  lower). With Q_i reading a_<=i, a base mistake should lower every level and an arm mistake
+  only the arm level: ideal hierarchical credit assignment is high AUC on and below the
+  diagonal, 0.5 above it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+
+from hvd_adapters.data.select import training_data
+from hvd_adapters.train import advantage_weights
+from hvd_adapters.wrap import HVDPolicy
+
+PARTS = {0: "base", 1: "torso", 2: "arms"}
+SOURCES = {0: "expert", 1: "imperfect", 2: "rollout"}
+
+
+def error_part_per_frame(root: Path, data) -> np.ndarray:
+    """The dataset's `error_part` column, in the rows of `data` (its training frames)."""
+    files = sorted((root / "data").rglob("*.parquet"))
+    table = pq.ParquetFile(files[0]).read(["episode_index", "frame_index", "error_part"])
+    cols = {
+        k: np.concatenate([pq.read_table(f, columns=[k]).column(0).to_numpy() for f in files])
+        for k in table.column_names
+    }
+    out = np.full(data.num_frames, -1, np.int64)
+    by_episode: dict[int, np.ndarray] = {}
+    order = np.lexsort((cols["frame_index"], cols["episode_index"]))
+    ep_sorted = cols["episode_index"][order]
+    err_sorted = cols["error_part"][order].reshape(-1)
+    bounds = np.flatnonzero(np.diff(ep_sorted)) + 1
+    for chunk, ep in zip(
+        np.split(err_sorted, bounds), ep_sorted[np.r_[0, bounds]], strict=True
+    ):
+        by_episode[int(ep)] = chunk
+    for e in range(data.num_episodes):
+        start, end = int(data.episode_start[e]), int(data.episode_end[e])
+        ep = int(data.episode_index[e]) if data.episode_index is not None else e
+        errs = by_episode[ep]
+        if len(errs) != end - start:
+            raise ValueError(f"{root}: episode {ep} has {len(errs)} rows, the run {end - start}")
+        out[start:end] = errs
+    return out
+
+
+def chunk_errors(error_part: np.ndarray, data, chunk: int) -> np.ndarray:
+    """[N, 3] bool: part p errs in some frame of the chunk that starts at each frame."""
+    out = np.zeros((len(error_part), 3), bool)
+    for e in range(data.num_episodes):
+        start, end = int(data.episode_start[e]), int(data.episode_end[e])
+        for p in PARTS:
+            hit = np.r_[0, np.cumsum(error_part[start:end] == p)]
+            idx = np.arange(end - start)
+            stop = np.minimum(idx + chunk, end - start)
+            out[start:end, p] = hit[stop] - hit[idx] > 0
+    return out
+
+
+def auc(clean: np.ndarray, flagged: np.ndarray) -> float | None:
+    """P(a clean chunk's advantage > a flagged chunk's), ties counting half (Mann-Whitney U)."""
+    if len(clean) == 0 or len(flagged) == 0:
+        return None
+    ranked = np.sort(clean)
+    below = np.searchsorted(ranked, flagged, side="left")
+    not_above = np.searchsorted(ranked, flagged, side="right")
+    greater = len(ranked) - not_above
+    return float((greater + 0.5 * (not_above - below)).sum() / (len(clean) * len(flagged)))
+
+
+def analyse(run_dir: Path) -> dict:
+    config = json.loads((run_dir / "config.json").read_text())
+    policy = HVDPolicy.from_pretrained(run_dir)
+    if policy.advantages is None:
+        raise SystemExit(f"{run_dir} has no critics (an IL run?); pass an HVD run")
+    data, _ = training_data(
+        config["dataset"], policy.config.tasks, policy.config.chunk_size,
+        config.get("short_episodes", "skip"),
+    )
+    adv = policy.advantages.numpy()
+    if adv.shape[0] != data.num_frames:
+        raise SystemExit(f"{run_dir}: {adv.shape[0]} advantages but {data.num_frames} frames")
+    errors = chunk_errors(error_part_per_frame(Path(config["dataset"]), data), data,
+                          policy.config.chunk_size)
+    source = data.source.numpy()
+    z = adv / adv.std(0, keepdims=True).clip(min=1e-8)
+    imperfect = source == 1
+    clean = imperfect & ~errors.any(1)
+    levels = list(policy.hierarchy.names)
+    out = {"run": str(run_dir), "levels": levels, "hierarchy": config["hierarchy"],
+           "residual": bool((config.get("critic") or {}).get("residual")),
+           "frames": int(data.num_frames), "chunks_clean_imperfect": int(clean.sum()),
+           "chunks_with_error": {PARTS[p]: int((imperfect & errors[:, p]).sum()) for p in PARTS},
+           "mean_advantage_z": {}, "auc": {}}
+    # the weights phase 2 uses (the run's own settings), and those of the std switch
+    own, _ = advantage_weights(policy.advantages, policy.config)
+    std, _ = advantage_weights(policy.advantages,
+                               dataclasses.replace(policy.config, advantage_normalization="std"))
+    out["mean_weight"], out["mean_weight_std_normalised"] = {}, {}
+    masks = {SOURCES[s]: source == s for s in SOURCES}
+    masks["imperfect, clean chunk"] = clean
+    masks.update({f"imperfect, {PARTS[p]} errs": imperfect & errors[:, p] for p in PARTS})
+    for i, name in enumerate(levels):
+        out["mean_advantage_z"][name] = _means(z[:, i], masks)
+        out["mean_weight"][name] = _means(own[:, i].numpy(), masks)
+        out["mean_weight_std_normalised"][name] = _means(std[:, i].numpy(), masks)
+        out["auc"][name] = {PARTS[p]: auc(z[clean, i], z[imperfect & errors[:, p], i]) for p in PARTS}
+    return out
+
+
+def _means(values: np.ndarray, masks: dict) -> dict:
+    return {g: (round(float(values[m].mean()), 3) if m.any() else None) for g, m in masks.items()}
+
+
+def table(results: list[dict]) -> str:
+    lines = []
+    for r in results:
+        lines.append(f"{r['run']} (hierarchy {r['hierarchy']}, residual {r['residual']}; clean "
+                     f"imperfect chunks {r['chunks_clean_imperfect']}, with an error "
+                     f"{r['chunks_with_error']})")
+        lines.append("  AUC: does the level rank a chunk where <part> errs below a clean one?")
+        groups = ["expert", "imperfect, clean chunk", *(f"imperfect, {p} errs" for p in
+                                                         PARTS.values()), "rollout"]
+        lines.append("  level    " + "".join(f"{PARTS[p]:>8}" for p in PARTS)
+                     + "   mean weight (run's / std-normalised): " + ", ".join(groups))
+        for name in r["levels"]:
+            a = r["auc"][name]
+            cells = "".join(f"{a[PARTS[p]]:8.2f}" if a[PARTS[p]] is not None else f"{'-':>8}"
+                            for p in PARTS)
+            w, ws = r["mean_weight"][name], r["mean_weight_std_normalised"][name]
+            weights = " ".join(f"{_fmt(w[g])}/{_fmt(ws[g])}" for g in groups)
+            lines.append(f"  {name:9}{cells}   {weights}")
+    return "\n".join(lines)
+
+
+def _fmt(x) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", help="HVD run folders (trained on a WB-Sim dataset)")
+    p.add_argument("--out", default="benchmarks/results/credit.json")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    results = [analyse(Path(r)) for r in args.runs]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"command": " ".join(["python", *sys.argv]),
+                                          "runs": results}, indent=1))
+    print(table(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
