@@ -75,13 +75,22 @@ PRESETS = {
 }
 
 # Per backbone: its dataset's modality and the CPU-scale settings of its recipes
-# (recipes/<policy>/wb50-sim/*.yaml), the same for every method of a table.
+# (recipes/<policy>/wb50-sim/*.yaml), the same for every method of a table. The critics read the
+# state (and the task) only, for every backbone: WB-Sim's state holds the object poses, and a
+# PointNet / SigLIP critic tokeniser on two CPU cores ran at 28 samples/s against 550 (measured:
+# a wbvima HVD run's phase 1 would have taken 38 minutes of the 90).
+STATE_CRITIC = {"critic.use_point_cloud": False, "critic.image_keys": []}
 BACKBONES = {
     "dp": {"modality": {}, "settings": {"policy_options.preset": "cpu"}},
-    "wbvima": {"modality": {"point_cloud": True}, "settings": {"policy_options.preset": "cpu"}},
+    "wbvima": {
+        "modality": {"point_cloud": True},
+        "settings": {"policy_options.preset": "cpu"},
+        "critic_settings": STATE_CRITIC,
+    },
     "pi0": {
         "modality": {"cameras": True},
         "settings": {"policy_options.preset": "tiny", "policy_options.pi0": {"max_state_dim": 64}},
+        "critic_settings": STATE_CRITIC,
     },
 }
 COMMON = {
@@ -144,6 +153,8 @@ def _job(
         "log_every": preset["log_every"],
         **METHODS[method][1],
     }
+    if settings["method"] == "hvd":  # the IL baselines train no critic
+        settings.update(BACKBONES[policy].get("critic_settings", {}))
     return Job(
         key=f"{preset_name}_{data.name}_{policy}_{method}_s{seed}",
         policy=policy,
@@ -200,7 +211,7 @@ def table14_jobs(
                 m,
                 data,
                 s,
-                {"table": "table14", "priority": 2.5 if m == "hvd_std" else 2,
+                {"table": "table14", "priority": 4 if m == "hvd_std" else 2,
                  "expert_fraction": f, "mix": dict(mix)},
             )
             for s in preset["seeds"]

@@ -38,6 +38,7 @@ class CriticConfig:
     image_tower: dict = field(default_factory=dict)  # SiglipVisionConfig overrides
     image_tower_path: str | None = None  # local SiglipVisionModel directory
     point_cloud_tokens: int = 1
+    use_point_cloud: bool = True  # False: ignore the dataset's point cloud (a state-only critic)
 
     def to_dict(self) -> dict:
         data = dataclasses.asdict(self)
@@ -99,7 +100,7 @@ class ObservationEncoder(nn.Module):
             for key in self.image_keys
         })
         self.point_cloud = None
-        if features.point_cloud_shape is not None:
+        if features.point_cloud_shape is not None and config.use_point_cloud:
             from hvd_adapters.critics.point_cloud import PointCloudTokenizer
 
             self.point_cloud = PointCloudTokenizer(width, num_tokens=config.point_cloud_tokens)
