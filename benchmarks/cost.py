@@ -1,6 +1,7 @@
 """The cost of HVD, as ratios measured in one process (issue 7, item 5).
 
     python benchmarks/cost.py --preset cpu [--backbone dp] [--out benchmarks/results/cost_dp.json]
+    python benchmarks/cost.py --preset cpu --only critic   # the critic ratio alone, in minutes
 
 Measures, for one backbone, batch and dataset (the project's toy dataset, or --dataset PATH):
 - phase-2 policy step with cached weights / the backbone's plain IL step   (target <= 1.05)
@@ -59,6 +60,8 @@ def main() -> None:
     parser.add_argument("--backbone", default="dp")
     parser.add_argument("--dataset", help="LeRobot v3 root (default: the toy dataset)")
     parser.add_argument("--out", help="JSON file (default benchmarks/results/cost_<backbone>.json)")
+    parser.add_argument("--only", choices=["critic"],
+                        help="measure only this part (the others take most of the run's time)")
     args = parser.parse_args()
     p = PRESETS[args.preset]
     torch.manual_seed(0)
@@ -82,33 +85,42 @@ def main() -> None:
     def idx():
         return torch.randint(0, data.num_frames, (b,), generator=gen)
 
-    # ---- phase-2 step (cached weights) vs the backbone's plain IL step ----
-    weights = torch.rand(data.num_frames, policy.hierarchy.num_levels) + 0.5
-    level_of_dim = policy.hierarchy.level_of_dim(adapter.spec.action_dim)
-    opt = make_optimizer(adapter.trainable_parameters(), 1e-4, 0.0)
-    fixed = batches.policy_batch(idx())
+    results = {"backbone": args.backbone, "preset": args.preset, "batch": b,
+               "frames": data.num_frames}
+    if args.only is None:
+        # ---- phase-2 step (cached weights) vs the backbone's plain IL step ----
+        weights = torch.rand(data.num_frames, policy.hierarchy.num_levels) + 0.5
+        level_of_dim = policy.hierarchy.level_of_dim(adapter.spec.action_dim)
+        opt = make_optimizer(adapter.trainable_parameters(), 1e-4, 0.0)
+        fixed = batches.policy_batch(idx())
 
-    def hvd_step(batch=None):
-        i = idx()
-        batch = batch or batches.policy_batch(i)
-        w = objectives.per_element_weights(weights[i], level_of_dim, adapter.spec.horizon)
-        loss, _, _ = objectives.policy_loss(adapter.per_element_loss(batch), w,
-                                            data.is_expert[i], 1.0, adapter.loss_mask(batch))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        def hvd_step(batch=None):
+            i = idx()
+            batch = batch or batches.policy_batch(i)
+            w = objectives.per_element_weights(weights[i], level_of_dim, adapter.spec.horizon)
+            loss, _, _ = objectives.policy_loss(adapter.per_element_loss(batch), w,
+                                                data.is_expert[i], 1.0, adapter.loss_mask(batch))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
 
-    def il_step(batch=None):
-        batch = batch or batches.policy_batch(idx())
-        loss = adapter.native_loss(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        def il_step(batch=None):
+            batch = batch or batches.policy_batch(idx())
+            loss = adapter.native_loss(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
 
-    t_hvd, t_il = paired(hvd_step, il_step, p["rounds"], p["steps"])
-    t_load = timed(lambda: batches.policy_batch(idx()), 20)
-    t_fixed_hvd, t_fixed_il = paired(lambda: hvd_step(fixed), lambda: il_step(fixed),
-                                     p["rounds"], p["steps"])
+        t_hvd, t_il = paired(hvd_step, il_step, p["rounds"], p["steps"])
+        t_load = timed(lambda: batches.policy_batch(idx()), 20)
+        t_fixed_hvd, t_fixed_il = paired(lambda: hvd_step(fixed), lambda: il_step(fixed),
+                                         p["rounds"], p["steps"])
+        results.update({
+            "policy_step_s": {"hvd": t_hvd, "il": t_il},
+            "ratio_phase2_over_il": t_hvd / t_il,
+            "ratio_phase2_over_il_same_batch": t_fixed_hvd / t_fixed_il,
+            "data_loading_share": t_load / t_hvd, "policy_samples_per_s": b / t_hvd,
+        })
 
     # ---- hierarchical critic (3 levels) vs flat critic step ----
     def critic_step_fn(hierarchy):
@@ -128,37 +140,33 @@ def main() -> None:
     t_hier, t_flat = paired(critic_step_fn(policy.hierarchy),
                             critic_step_fn(ActionHierarchy.flat(adapter.spec.action_dim)),
                             p["rounds"], p["steps"])
-
-    # ---- wrapped inference vs the adapter's own sample_actions ----
-    obs = {"observation.state": data.state[0].numpy()}
-    obs_batch = {k: v[:1] for k, v in batches.policy_batch(torch.tensor([0]),
-                                                           with_actions=False).items()}
-    adapter.eval()
-
-    def wrapped():
-        policy.reset()
-        policy.select_action(obs)
-
-    def unwrapped():
-        with torch.no_grad():
-            adapter.sample_actions(obs_batch)
-
-    t_wrapped, t_unwrapped = paired(wrapped, unwrapped, p["rounds"], p["steps"])
-    adapter.train()
-
-    results = {
-        "backbone": args.backbone, "preset": args.preset, "batch": b, "frames": data.num_frames,
-        "policy_step_s": {"hvd": t_hvd, "il": t_il},
-        "ratio_phase2_over_il": t_hvd / t_il,
-        "ratio_phase2_over_il_same_batch": t_fixed_hvd / t_fixed_il,
+    results.update({
         "critic_step_s": {"hierarchical": t_hier, "flat": t_flat},
-        "ratio_hierarchical_over_flat": t_hier / t_flat,
-        "inference_s": {"wrapped": t_wrapped, "unwrapped": t_unwrapped},
-        "ratio_wrapped_over_unwrapped": t_wrapped / t_unwrapped,
-        "data_loading_share": t_load / t_hvd,
-        "policy_samples_per_s": b / t_hvd, "critic_samples_per_s": b / t_hier,
-    }
-    if args.backbone == "dp":
+        "ratio_hierarchical_over_flat": t_hier / t_flat, "critic_samples_per_s": b / t_hier,
+    })
+
+    if args.only is None:
+        # ---- wrapped inference vs the adapter's own sample_actions ----
+        obs = {"observation.state": data.state[0].numpy()}
+        obs_batch = {k: v[:1] for k, v in batches.policy_batch(torch.tensor([0]),
+                                                               with_actions=False).items()}
+        adapter.eval()
+
+        def wrapped():
+            policy.reset()
+            policy.select_action(obs)
+
+        def unwrapped():
+            with torch.no_grad():
+                adapter.sample_actions(obs_batch)
+
+        t_wrapped, t_unwrapped = paired(wrapped, unwrapped, p["rounds"], p["steps"])
+        adapter.train()
+        results.update({
+            "inference_s": {"wrapped": t_wrapped, "unwrapped": t_unwrapped},
+            "ratio_wrapped_over_unwrapped": t_wrapped / t_unwrapped,
+        })
+    if args.backbone == "dp" and args.only is None:
         results["lerobot_native"] = lerobot_native_step(root, adapter, b, p)
         results["ratio_ours_over_lerobot_step"] = t_hvd / results["lerobot_native"]["step_s"]
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -70,6 +70,30 @@ def optimizer_from_files(meta: dict, tensors: dict[str, torch.Tensor]) -> dict:
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
+def load_optimizer(optimizer: torch.optim.Optimizer, meta: dict, tensors: dict[str, torch.Tensor],
+                   where: str | Path) -> None:
+    """Load what optimizer_to_files wrote into `optimizer`, refusing a state whose parameters
+    differ in number or shape: torch's load_state_dict checks neither shapes nor, within a group,
+    which parameter is which, so such a state would fail (or mislead) only at the next step."""
+    state = optimizer_from_files(meta, tensors)
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    saved = [pid for group in state["param_groups"] for pid in group["params"]]
+    misfits = [f"{len(saved)} parameters saved, {len(params)} in the network"] \
+        if len(saved) != len(params) else []
+    for pid, param in zip(saved, params, strict=False):
+        for name, value in state["state"].get(pid, {}).items():
+            if torch.is_tensor(value) and value.ndim and value.shape != param.shape:
+                misfits.append(f"parameter {pid} {name} {tuple(value.shape)}, network "
+                               f"{tuple(param.shape)}")
+    if misfits:
+        raise CheckpointError(
+            f"{where}: the optimiser state does not fit the network ({'; '.join(misfits[:3])}); "
+            "it was written by a version of hvd-adapters whose network had other parameters "
+            "(e.g. per-level Q heads, before they were stacked): finish that phase with the "
+            "version that wrote it, or start the run again")
+    optimizer.load_state_dict(state)
+
+
 def atomic_dir(final: Path, write: Callable[[Path], None]) -> Path:
     """Run `write(tmp_dir)` and rename tmp_dir to `final` only when it returned."""
     final.parent.mkdir(parents=True, exist_ok=True)

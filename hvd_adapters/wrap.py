@@ -139,14 +139,15 @@ class HVDPolicy:
         """Load a checkpoint's optimiser, schedule and RNG into this phase; its start step."""
         if resume is None:
             return 0
+        if not resume["complete"]:  # before the log is touched: a misfit then changes nothing
+            ckpt.load_optimizer(optimizer, resume["optimizer"], resume["optimizer_tensors"],
+                                Path(resume["checkpoint"]) / "training_state")
         done_phase = "weights" if resume["phase"] == "critics" and resume["complete"] else None
         log.truncate_after(done_phase or resume["phase"], resume["step"])
         if resume["complete"]:  # the previous phase finished: this one starts from step 0
             torch.set_rng_state(resume["rng"]["torch"])
             self.generator.set_state(resume["rng"]["generator"])
             return 0
-        optimizer.load_state_dict(ckpt.optimizer_from_files(resume["optimizer"],
-                                                            resume["optimizer_tensors"]))
         scheduler.load_state_dict(resume["scheduler"])
         torch.set_rng_state(resume["rng"]["torch"])
         self.generator.set_state(resume["rng"]["generator"])

@@ -1,12 +1,15 @@
 
 import pytest
 import torch
+from torch import nn
 
 from hvd_adapters.adapter import DatasetFeatures
 from hvd_adapters.critics.networks import (
     CriticConfig,
     HierarchicalQNetwork,
+    LevelHeads,
     ValueNetwork,
+    _mlp,
     critic_config,
     hierarchical_mask,
 )
@@ -61,8 +64,80 @@ def test_residual_decomposition_accumulates():
     x = q.decoder(torch.cat([q.encoder(obs), torch.stack([
         p(a[:, :, d].reshape(3, -1)) for p, d in zip(q.action_tokens, q.level_dims, strict=True)], 1)
         + q.level_embedding], 1), q.allowed)[:, q.encoder.num_tokens:]
-    deltas = torch.cat([h(x[:, i]) for i, h in enumerate(q.heads)], -1)
-    assert torch.allclose(q(obs, a), deltas.cumsum(-1), atol=1e-6)
+    assert torch.allclose(q(obs, a), q.heads(x).cumsum(-1), atol=1e-6)
+
+
+def _per_level_heads(num_levels: int, cfg: CriticConfig) -> nn.ModuleList:
+    """The Q heads as they were before they were stacked: one nn.Sequential MLP per level."""
+    return nn.ModuleList(_mlp([cfg.width, cfg.q_head_hidden, 1]) for _ in range(num_levels))
+
+
+def _per_level_q(q: HierarchicalQNetwork, heads: nn.ModuleList, obs: dict,
+                 chunk_actions: torch.Tensor) -> torch.Tensor:
+    """Q computed the straightforward way, one level at a time: a Linear per level's action
+    token, the decoder, then one MLP per level token (Eq. 3-5; Table 16 when residual)."""
+    b = chunk_actions.shape[0]
+    tokens = torch.stack([
+        proj(chunk_actions[:, :, dims].reshape(b, -1))
+        for proj, dims in zip(q.action_tokens, q.level_dims, strict=True)], 1) + q.level_embedding
+    x = q.decoder(torch.cat([q.encoder(obs), tokens], 1), q.allowed)[:, q.encoder.num_tokens:]
+    values = torch.cat([head(x[:, i]) for i, head in enumerate(heads)], -1)
+    return values.cumsum(-1) if q.config.residual else values
+
+
+def _with_per_level_heads(q: HierarchicalQNetwork, heads: nn.ModuleList) -> dict:
+    """q's state dict with its heads in the per-level layout older checkpoints store."""
+    state = {k: v for k, v in q.state_dict().items() if not k.startswith("heads.")}
+    return {**state, **{f"heads.{k}": v for k, v in heads.state_dict().items()}}
+
+
+@pytest.mark.parametrize("residual", [False, True])
+@pytest.mark.parametrize("hierarchy", [PRESETS["r1_21dof"], ActionHierarchy.flat(21)],
+                         ids=["3_levels", "flat"])
+def test_batched_heads_match_per_level_heads_and_load_their_checkpoints(hierarchy, residual):
+    torch.manual_seed(0)
+    cfg = critic_config("tiny", residual=residual)
+    q = HierarchicalQNetwork(FEATURES, hierarchy, 4, cfg)
+    heads = _per_level_heads(hierarchy.num_levels, cfg)
+    q.load_state_dict(_with_per_level_heads(q, heads))  # strict: every old key is consumed
+    obs, a = _obs(), torch.randn(3, 4, 21)
+    out, reference = q(obs, a), _per_level_q(q, heads, obs, a)
+    assert torch.allclose(out, reference, atol=1e-6)
+    # the same gradients too, so training follows the same path
+    cotangent = torch.randn_like(out)
+    out.backward(cotangent)
+    batched = {name: p.grad.clone() for name, p in q.named_parameters()}
+    q.zero_grad()
+    reference.backward(cotangent)
+    for name, p in q.named_parameters():
+        if not name.startswith("heads."):
+            assert torch.allclose(p.grad, batched[name], atol=1e-6), name
+    for i, head in enumerate(heads):
+        for stacked, per_level in (("hidden_weight", head[0].weight), ("hidden_bias", head[0].bias),
+                                   ("out_weight", head[2].weight), ("out_bias", head[2].bias)):
+            assert torch.allclose(batched[f"heads.{stacked}"][i], per_level.grad, atol=1e-6)
+
+
+def test_batched_heads_start_from_the_per_level_heads_initialisation():
+    cfg = critic_config("tiny")
+    torch.manual_seed(3)
+    stacked = LevelHeads(3, cfg.width, cfg.q_head_hidden)
+    next_draw = torch.rand(1)
+    torch.manual_seed(3)
+    heads = _per_level_heads(3, cfg)
+    assert torch.equal(torch.rand(1), next_draw)  # the RNG is left where the old heads left it
+    for i, head in enumerate(heads):
+        assert torch.equal(stacked.hidden_weight[i], head[0].weight)
+        assert torch.equal(stacked.hidden_bias[i], head[0].bias)
+        assert torch.equal(stacked.out_weight[i], head[2].weight)
+        assert torch.equal(stacked.out_bias[i], head[2].bias)
+
+
+def test_per_level_heads_of_another_level_count_are_refused():
+    cfg = critic_config("tiny")
+    q = HierarchicalQNetwork(FEATURES, ActionHierarchy.flat(21), 4, cfg)
+    with pytest.raises(RuntimeError, match="size mismatch for heads.hidden_weight"):
+        q.load_state_dict(_with_per_level_heads(q, _per_level_heads(3, cfg)))
 
 
 def test_language_token_tells_tasks_apart():

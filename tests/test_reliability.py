@@ -411,6 +411,28 @@ def test_checkpoint_of_another_version_is_refused(finished_run, tmp_path, capsys
         HVDPolicy.from_pretrained(run)
 
 
+def test_optimizer_state_of_another_network_is_refused(tmp_path):
+    def adamw(*shapes):
+        params = [torch.nn.Parameter(torch.zeros(shape)) for shape in shapes]
+        return torch.optim.AdamW(params), params
+
+    saved, params = adamw((3, 4), (4,))
+    for p in params:
+        p.grad = torch.ones_like(p)
+    saved.step()
+    meta, tensors = ckpt.optimizer_to_files(saved)
+    same, _ = adamw((3, 4), (4,))
+    ckpt.load_optimizer(same, meta, tensors, tmp_path)
+    assert torch.equal(same.state_dict()["state"][0]["exp_avg"], saved.state[params[0]]["exp_avg"])
+    # as many parameters, other shapes: torch alone would load it and fail at the next step
+    with pytest.raises(ckpt.CheckpointError,
+                       match=r"does not fit the network \(parameter 0 exp_avg \(3, 4\), "
+                             r"network \(1, 3, 4\)"):
+        ckpt.load_optimizer(adamw((1, 3, 4), (1, 4))[0], meta, tensors, tmp_path)
+    with pytest.raises(ckpt.CheckpointError, match="2 parameters saved, 1 in the network"):
+        ckpt.load_optimizer(adamw((3, 4))[0], meta, tensors, tmp_path)
+
+
 def test_resume_refuses_changed_settings_and_missing_checkpoints(finished_run, tmp_path, capsys):
     assert main(["--out", str(finished_run), "--resume", "--set", "alpha=2.0"]) == 2
     assert "settings ['alpha'] differ from the run's" in capsys.readouterr().err

@@ -13,6 +13,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from hvd_adapters.adapter import DatasetFeatures
@@ -132,6 +133,46 @@ def hierarchical_mask(num_obs_tokens: int, num_levels: int) -> torch.Tensor:
     return allowed
 
 
+class LevelHeads(nn.Module):
+    """One MLP [width -> hidden -> 1] per level, reading Q_i (or delta_i) off level token i
+    (Eq. 3-5): level tokens [B, L, width] -> [B, L].
+
+    The L MLPs' weights are stacked ([L, out, in], nn.Linear's layout) so all levels run as two
+    batched matmuls instead of a Python loop over L modules; the math is that of L separate
+    nn.Linear -> GELU -> nn.Linear heads. A state dict with the per-level keys of those separate
+    heads (`0.0.weight`, ..., written before the heads were stacked) still loads.
+    """
+
+    def __init__(self, num_levels: int, width: int, hidden: int):
+        super().__init__()
+        # built as L separate MLPs and stacked, so a seed gives the same initial weights (and
+        # leaves the RNG in the same state) as the per-level heads did
+        per_level = [_mlp([width, hidden, 1]) for _ in range(num_levels)]
+        self.hidden_weight = nn.Parameter(torch.stack([h[0].weight.detach() for h in per_level]))
+        self.hidden_bias = nn.Parameter(torch.stack([h[0].bias.detach() for h in per_level]))
+        self.out_weight = nn.Parameter(torch.stack([h[2].weight.detach() for h in per_level]))
+        self.out_bias = nn.Parameter(torch.stack([h[2].bias.detach() for h in per_level]))
+
+    def forward(self, level_tokens: torch.Tensor) -> torch.Tensor:
+        x = level_tokens.transpose(0, 1)  # [L, B, width]
+        hidden = F.gelu(torch.baddbmm(self.hidden_bias.unsqueeze(1), x,
+                                      self.hidden_weight.transpose(1, 2)))  # [L, B, hidden]
+        q = torch.baddbmm(self.out_bias.unsqueeze(1), hidden, self.out_weight.transpose(1, 2))
+        return q.squeeze(-1).T  # [B, L]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        per_level = {"hidden_weight": "0.weight", "hidden_bias": "0.bias",
+                     "out_weight": "2.weight", "out_bias": "2.bias"}
+        levels = 0
+        while f"{prefix}{levels}.0.weight" in state_dict:
+            levels += 1
+        if levels:  # the per-level layout: stack it (a level count that differs fails below)
+            for name, key in per_level.items():
+                state_dict[prefix + name] = torch.stack(
+                    [state_dict.pop(f"{prefix}{i}.{key}") for i in range(levels)])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
 class HierarchicalQNetwork(nn.Module):
     def __init__(self, features: DatasetFeatures, hierarchy: ActionHierarchy, chunk_size: int,
                  config: CriticConfig):
@@ -141,6 +182,8 @@ class HierarchicalQNetwork(nn.Module):
         self.chunk_size = chunk_size
         self.encoder = ObservationEncoder(features, config)
         self.level_dims = [list(level.dims) for level in hierarchy.levels]
+        # one Linear per level: each does exactly its level's FLOPs, which measured faster than
+        # one zero-padded or block-diagonal projection of all levels at once
         self.action_tokens = nn.ModuleList(
             nn.Linear(chunk_size * len(dims), config.width) for dims in self.level_dims
         )
@@ -148,9 +191,7 @@ class HierarchicalQNetwork(nn.Module):
         nn.init.normal_(self.level_embedding, std=0.02)
         self.decoder = Decoder(config.width, config.depth, config.mlp_dim, config.num_heads,
                                config.num_kv_heads, config.dropout)
-        self.heads = nn.ModuleList(
-            _mlp([config.width, config.q_head_hidden, 1]) for _ in self.level_dims
-        )
+        self.heads = LevelHeads(len(self.level_dims), config.width, config.q_head_hidden)
         self.register_buffer(
             "allowed", hierarchical_mask(self.encoder.num_tokens, len(self.level_dims)),
             persistent=False,
@@ -165,7 +206,7 @@ class HierarchicalQNetwork(nn.Module):
         ], dim=1) + self.level_embedding  # [B, L, width]
         x = torch.cat([self.encoder(obs), level_tokens], dim=1)
         x = self.decoder(x, self.allowed)[:, self.encoder.num_tokens:]  # [B, L, width]
-        q = torch.cat([head(x[:, i]) for i, head in enumerate(self.heads)], dim=-1)
+        q = self.heads(x)  # [B, L]
         return q.cumsum(dim=-1) if self.config.residual else q
 
 
