@@ -278,12 +278,11 @@ def run_jobs(
     while pending or running:
         # start what can start
         while len(running) < parallel:
-            needed = [
-                datasets[j.data.name]
-                for j in pending
-                if j.data.name not in ready and j.data.name not in generating
-            ]
-            startable = [j for j in pending if j.data.name in ready]
+            # the first pending job (priority order) whose dataset is not being generated:
+            # start it, or generate its dataset first, rather than start a later job
+            first = next((j for j in pending if j.data.name not in generating), None)
+            startable = [first] if first is not None and first.data.name in ready else []
+            needed = [datasets[first.data.name]] if first is not None and not startable else []
             if startable:
                 job = startable[0]
                 pending.remove(job)

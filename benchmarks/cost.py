@@ -33,6 +33,12 @@ from hvd_adapters.hierarchy import ActionHierarchy
 from hvd_adapters.train import critic_losses, make_optimizer
 from hvd_adapters.wrap import wrap_policy
 
+# Each backbone at its CPU size, on toy data with what it reads (the critic reads it too).
+BACKBONES = {
+    "dp": {"options": {"preset": "cpu"}, "toy": {}},
+    "wbvima": {"options": {"preset": "cpu"}, "toy": {"point_cloud": True}},
+    "pi0": {"options": {"preset": "tiny", "pi0": {"max_state_dim": 64}}, "toy": {"images": True}},
+}
 PRESETS = {"cpu": {"batch": 64, "rounds": 7, "steps": 5, "critic": "cpu"},
            "quick": {"batch": 16, "rounds": 3, "steps": 2, "critic": "tiny"}}
 
@@ -70,11 +76,13 @@ def main() -> None:
     else:
         from hvd_adapters.data.toy import make_toy_dataset
 
-        root = make_toy_dataset(Path(tempfile.mkdtemp()) / "toy", episodes=(20, 10, 20))
+        root = make_toy_dataset(Path(tempfile.mkdtemp()) / "toy", episodes=(20, 10, 20),
+                                **BACKBONES[args.backbone]["toy"])
     data = load_lerobot_dataset(root)
     chunk = 16
     policy = wrap_policy(args.backbone, critic=p["critic"], chunk_size=chunk, critic_steps=0,
-                         policy_steps=0, policy_options={"preset": "cpu"}, progress=False)
+                         policy_steps=0, policy_options=BACKBONES[args.backbone]["options"],
+                         progress=False)
     policy._prepare(data)
     policy._build_critics(data)
     batches = policy._batches(data)
@@ -147,7 +155,10 @@ def main() -> None:
 
     if args.only is None:
         # ---- wrapped inference vs the adapter's own sample_actions ----
-        obs = {"observation.state": data.state[0].numpy()}
+        obs = {"observation.state": data.state[0].numpy()}  # frame 0, as an environment gives it
+        obs.update({k: v[0].permute(1, 2, 0).numpy() for k, v in data.images.items()})
+        if data.point_cloud is not None:
+            obs["observation.point_cloud"] = data.point_cloud[0].numpy()
         obs_batch = {k: v[:1] for k, v in batches.policy_batch(torch.tensor([0]),
                                                                with_actions=False).items()}
         adapter.eval()
@@ -166,14 +177,68 @@ def main() -> None:
             "inference_s": {"wrapped": t_wrapped, "unwrapped": t_unwrapped},
             "ratio_wrapped_over_unwrapped": t_wrapped / t_unwrapped,
         })
-    if args.backbone == "dp" and args.only is None:
-        results["lerobot_native"] = lerobot_native_step(root, adapter, b, p)
+    if args.backbone in ("dp", "pi0") and args.only is None:
+        native = lerobot_native_step if args.backbone == "dp" else lerobot_native_pi0_step
+        results["lerobot_native"] = native(root, adapter, b, p)
         results["ratio_ours_over_lerobot_step"] = t_hvd / results["lerobot_native"]["step_s"]
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out = Path(args.out or f"benchmarks/results/cost_{args.backbone}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
     print(json.dumps(results, indent=2))
+
+
+def _time_loader_steps(loader, forward, params, p: dict) -> dict:
+    """Median total and compute seconds of `forward(batch)` + backward + AdamW over `loader`."""
+    opt = make_optimizer(params, 1e-4, 0.0)
+    it = iter(loader)
+
+    def step():
+        nonlocal it
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(loader)
+            batch = next(it)
+        t0 = time.perf_counter()
+        loss = forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        return time.perf_counter() - t0
+
+    step()
+    totals, computes = [], []
+    for _ in range(p["rounds"] * p["steps"]):
+        t0 = time.perf_counter()
+        computes.append(step())
+        totals.append(time.perf_counter() - t0)
+    total, compute = statistics.median(totals), statistics.median(computes)
+    return {"step_s": total, "compute_s": compute, "data_loading_share": 1 - compute / total}
+
+
+def lerobot_native_pi0_step(root: Path, adapter, batch_size: int, p: dict) -> dict:
+    """LeRobot's own loop for the same PI0Policy: its dataset + DataLoader + `PI0Policy.forward`
+    (the language tokens from the adapter's local tokenizer: LeRobot's processor would fetch
+    PaliGemma's from the hub)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    cfg = adapter.policy.config
+    fps = 10
+    delta = {"action": [i / fps for i in range(cfg.chunk_size)]}
+    dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root, delta_timestamps=delta)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True,
+                                         num_workers=0, drop_last=True)
+
+    def forward(batch):
+        ours = {k: batch[k].unsqueeze(1) for k in ("observation.state", *adapter.spec.image_keys)}
+        ours["action"] = batch["action"]
+        ours["task"] = batch["task"]
+        with adapter._autocast():
+            loss, _ = adapter.policy.forward(adapter._lerobot_batch(ours))
+        return loss.float()
+
+    return _time_loader_steps(loader, forward, adapter.trainable_parameters(), p)
 
 
 def lerobot_native_step(root: Path, adapter, batch_size: int, p: dict) -> dict:
