@@ -2,6 +2,7 @@
 
     python benchmarks/cost.py --preset cpu [--backbone dp] [--out benchmarks/results/cost_dp.json]
     python benchmarks/cost.py --preset cpu --only critic   # the critic ratio alone, in minutes
+    OMP_NUM_THREADS=1 python benchmarks/cost.py --clock cpu ...   # beside another job (see --clock)
 
 Measures, for one backbone, batch and dataset (the project's toy dataset, or --dataset PATH):
 - phase-2 policy step with cached weights / the backbone's plain IL step   (target <= 1.05)
@@ -37,11 +38,15 @@ PRESETS = {"cpu": {"batch": 64, "rounds": 7, "steps": 5, "critic": "cpu"},
            "quick": {"batch": 16, "rounds": 3, "steps": 2, "critic": "tiny"}}
 
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
+clock = CLOCKS["wall"]
+
+
 def timed(fn, steps: int) -> float:
-    start = time.perf_counter()
+    start = clock()
     for _ in range(steps):
         fn()
-    return (time.perf_counter() - start) / steps
+    return (clock() - start) / steps
 
 
 def paired(a, b, rounds: int, steps: int) -> tuple[float, float]:
@@ -62,7 +67,16 @@ def main() -> None:
     parser.add_argument("--out", help="JSON file (default benchmarks/results/cost_<backbone>.json)")
     parser.add_argument("--only", choices=["critic"],
                         help="measure only this part (the others take most of the run's time)")
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                        help="cpu: this thread's CPU time, which another job on the same cores "
+                             "does not inflate; needs OMP_NUM_THREADS=1 (other threads' work "
+                             "would go uncounted)")
     args = parser.parse_args()
+    global clock
+    clock = CLOCKS[args.clock]
+    if args.clock == "cpu" and torch.get_num_threads() != 1:
+        parser.error(f"--clock cpu counts one thread's time, but torch uses "
+                     f"{torch.get_num_threads()}; set OMP_NUM_THREADS=1")
     p = PRESETS[args.preset]
     torch.manual_seed(0)
     if args.dataset:
@@ -86,7 +100,7 @@ def main() -> None:
         return torch.randint(0, data.num_frames, (b,), generator=gen)
 
     results = {"backbone": args.backbone, "preset": args.preset, "batch": b,
-               "frames": data.num_frames}
+               "frames": data.num_frames, "clock": args.clock, "threads": torch.get_num_threads()}
     if args.only is None:
         # ---- phase-2 step (cached weights) vs the backbone's plain IL step ----
         weights = torch.rand(data.num_frames, policy.hierarchy.num_levels) + 0.5
@@ -200,19 +214,19 @@ def lerobot_native_step(root: Path, adapter, batch_size: int, p: dict) -> dict:
             it = iter(loader)
             batch = next(it)
         batch["observation.environment_state"] = batch["observation.state"]
-        t0 = time.perf_counter()
+        t0 = clock()
         loss, _ = adapter.policy.forward(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        return time.perf_counter() - t0
+        return clock() - t0
 
     step()
     totals, computes = [], []
     for _ in range(p["rounds"] * p["steps"]):
-        t0 = time.perf_counter()
+        t0 = clock()
         computes.append(step())
-        totals.append(time.perf_counter() - t0)
+        totals.append(clock() - t0)
     total, compute = statistics.median(totals), statistics.median(computes)
     return {"step_s": total, "compute_s": compute, "data_loading_share": 1 - compute / total}
 
