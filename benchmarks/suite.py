@@ -3,8 +3,12 @@ and the ablations' default row).
 
     python benchmarks/suite.py --preset cpu [--jobs 2] [--budget-min 90] [--only table1,table14]
 
-Runs in priority order: Table 1 (dp, wbvima, pi0), Table 2, Table 14, the ablations; with
---budget-min (cpu preset: 90) a run that would end after the budget is skipped and marked so.
+Runs in priority order: Tables 1-2 on dp (with the std-normalised HVD row), Table 1 on wbvima
+and pi0, Table 14, the ablations, Table 14's std-normalised rows; with --budget-min (cpu preset:
+90) a run that would end after the budget is skipped and marked so, and calling it again runs
+what is missing (finished runs with the same settings are reused, never retrained).
+Measured here (cpu preset, two runs at a time): a run takes 6-16 minutes (training 5-16, 10
+rollouts 1-2.5), so the 23 runs need about two hours; 90 minutes finish Tables 1, 2 and 14.
 The cost ratios are a separate script: `python benchmarks/cost.py --preset cpu`.
 """
 

@@ -8,7 +8,8 @@ part, HVD on all data, and IL on all data unweighted (the row the paper lacks: w
 gives without reweighting). Table 2: HVD with a flat critic (one level), same data and budget.
 Every run is then rolled out in WB-Sim with the paper's perturbations (pose, object, distractor).
 Writes benchmarks/results/table{1,2}_<preset>.{json,md,png}, rewritten as each run finishes.
-cpu preset: 12 runs, about 60 minutes with two at a time on this 2-core machine.
+cpu preset: 11 runs, about 60 minutes with two at a time on this 2-core machine (measured:
+6-16 minutes a run; wbvima's HVD run the longest).
 """
 
 import sys

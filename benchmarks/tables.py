@@ -32,9 +32,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 # Budgets. cpu: what fits this 2-core machine (the whole suite within 90 minutes, two one-thread
 # jobs at a time); quick: a smoke test of the machinery; paper: the paper's scale, for a GPU.
+ALL_TASKS = ("PenInsert", "CupUpright", "WipeBoard", "BasketCarry", "TrashDispose")
 PRESETS = {
     "quick": {
-        "task": "CupUpright",
+        "tasks": ("CupUpright",),
         "expert_episodes": 2,
         "critic_steps": 10,
         "policy_steps": 10,
@@ -47,7 +48,7 @@ PRESETS = {
         "second_task": "PenInsert",
     },
     "cpu": {
-        "task": "CupUpright",
+        "tasks": ("CupUpright",),
         "expert_episodes": 40,
         "critic_steps": 1000,
         "policy_steps": 2500,
@@ -60,7 +61,7 @@ PRESETS = {
         "second_task": "PenInsert",
     },
     "paper": {
-        "task": "CupUpright",
+        "tasks": ALL_TASKS,
         "expert_episodes": 100,
         "critic_steps": 20000,
         "policy_steps": 30000,
@@ -118,6 +119,15 @@ METHODS = {
 }
 
 
+def preset_for(preset_name: str, task: str | None = None) -> dict:
+    """The preset's budget, for `task` (default: the preset's first task)."""
+    preset = dict(PRESETS[preset_name])
+    preset["task"] = task or preset["tasks"][0]
+    if preset["second_task"] == preset["task"]:  # the multi-task row's other task
+        preset["second_task"] = next(t for t in ALL_TASKS if t != preset["task"])
+    return preset
+
+
 def _data(preset: dict, policy: str, tasks=None, mix=None, name=None) -> DataSpec:
     tasks = tuple(tasks or (preset["task"],))
     modality = BACKBONES[policy]["modality"]
@@ -168,10 +178,11 @@ def _job(
     )
 
 
-def table1_jobs(preset_name: str, policies=("dp", "wbvima", "pi0"), methods=None) -> list[Job]:
+def table1_jobs(preset_name: str, policies=("dp", "wbvima", "pi0"), methods=None,
+                task: str | None = None) -> list[Job]:
     """IL (expert), HVD, IL (all) per backbone; for dp also HVD with std-normalised advantages
     (DESIGN.md's switch; benchmarks/credit.py shows why it matters)."""
-    preset = PRESETS[preset_name]
+    preset = preset_for(preset_name, task)
     jobs = []
     for p in policies:
         chosen = methods or (("il_expert", "hvd", "il_all", "hvd_std") if p == "dp"
@@ -182,8 +193,8 @@ def table1_jobs(preset_name: str, policies=("dp", "wbvima", "pi0"), methods=None
     return jobs
 
 
-def table2_jobs(preset_name: str, policies=("dp",)) -> list[Job]:
-    jobs = table1_jobs(preset_name, policies, ("hvd", "hvd_flat"))
+def table2_jobs(preset_name: str, policies=("dp",), task: str | None = None) -> list[Job]:
+    jobs = table1_jobs(preset_name, policies, ("hvd", "hvd_flat"), task)
     for j in jobs:
         j.labels["priority"] = 0
     return jobs
@@ -192,8 +203,9 @@ def table2_jobs(preset_name: str, policies=("dp",)) -> list[Job]:
 def table14_jobs(
     preset_name: str, fractions=(0.2, 0.5, 0.8), methods=("il_expert", "hvd", "hvd_std"),
     policy: str = "dp",
+    task: str | None = None,
 ) -> list[Job]:
-    preset = PRESETS[preset_name]
+    preset = preset_for(preset_name, task)
     jobs = []
     for f in fractions:
         mix = expert_fraction_mix(preset["table14_total"], f)
@@ -220,8 +232,8 @@ def table14_jobs(
     return jobs
 
 
-def ablation_jobs(preset_name: str, policy: str = "dp") -> list[Job]:
-    preset = PRESETS[preset_name]
+def ablation_jobs(preset_name: str, policy: str = "dp", task: str | None = None) -> list[Job]:
+    preset = preset_for(preset_name, task)
     single = _data(preset, policy)
     multi = _data(preset, policy, tasks=(preset["task"], preset["second_task"]))
     jobs = []
@@ -318,10 +330,12 @@ def _weights_brief(res: dict | None) -> str:
 
 
 def report(
-    name: str, preset_name: str, jobs: list[Job], results: dict, extra: dict | None = None
+    name: str, preset_name: str, jobs: list[Job], results: dict, extra: dict | None = None,
+    task: str | None = None,
 ) -> str:
-    """Write benchmarks/results/<name>_<preset>.{json,png,md}; returns the markdown table."""
-    preset = PRESETS[preset_name]
+    """Write benchmarks/results/<name>_<preset>[_<task>].{json,png,md} (the task named where it
+    is not the preset's first); returns the markdown table."""
+    preset = preset_for(preset_name, task)
     task = preset["task"]
     rows = _rows(jobs, results)
     header = [
@@ -356,7 +370,8 @@ def report(
         f"per run, seeds {list(preset['seeds'])}; ± is the standard error over rollouts)\n\n"
         + _md_table(header, md_rows)
     )
-    out = RESULTS / f"{name}_{preset_name}.json"
+    suffix = "" if task == PRESETS[preset_name]["tasks"][0] else f"_{task}"
+    out = RESULTS / f"{name}_{preset_name}{suffix}.json"
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_results(
         out,
@@ -410,23 +425,29 @@ def main(names: list[str], description: str) -> int:
     )
     p.add_argument("--work", default="runs/bench", help="datasets and run folders")
     p.add_argument("--only", help="comma-separated subset of " + ", ".join(names))
+    p.add_argument("--tasks", help="comma-separated WB-Sim tasks (default: the preset's; "
+                   "cpu: CupUpright, paper: all five)")
     args = p.parse_args()
     preset = PRESETS[args.preset]
     chosen = [n for n in names if not args.only or n in args.only.split(",")]
+    tasks = args.tasks.split(",") if args.tasks else list(preset["tasks"])
+    unknown = [t for t in tasks if t not in ALL_TASKS]
+    if unknown:
+        p.error(f"unknown tasks {unknown}; choose from {', '.join(ALL_TASKS)}")
     work = (Path(args.work) / args.preset).resolve()
-    per_table = {n: TABLES[n](args.preset) for n in chosen}
-    # priority: Table 1 and 2 on dp, then the other backbones, Table 14, the ablations
-    order = sorted((j for n in chosen for j in per_table[n]),
+    per_table = {(n, t): TABLES[n](args.preset, task=t) for n in chosen for t in tasks}
+    # priority: Tables 1-2 on dp, the other backbones, Table 14, the ablations (task by task)
+    order = sorted((j for jobs in per_table.values() for j in jobs),
                    key=lambda j: j.labels.get("priority", 3))
     budget = args.budget_min if args.budget_min is not None else preset["budget_min"]
 
     def on_result(results):
-        for n in chosen:
-            report(n, args.preset, per_table[n], results)
+        for (n, t), jobs in per_table.items():
+            report(n, args.preset, jobs, results, task=t)
 
     results = run_jobs(
         order, work, parallel=args.jobs, deadline=parse_deadline(budget), on_result=on_result
     )
-    for n in chosen:
-        print(report(n, args.preset, per_table[n], results), "\n", flush=True)
+    for (n, t), jobs in per_table.items():
+        print(report(n, args.preset, jobs, results, task=t), "\n", flush=True)
     return 0
