@@ -63,7 +63,7 @@ PRESETS = {
     "paper": {
         "tasks": ALL_TASKS,
         "expert_episodes": 100,
-        "critic_steps": 20000,
+        "critic_steps": 30000,  # the paper's value training steps and pi0's policy steps
         "policy_steps": 30000,
         "eval_episodes": 50,
         "eval_max_steps": None,
