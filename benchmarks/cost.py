@@ -214,19 +214,19 @@ def _time_loader_steps(loader, forward, params, p: dict) -> dict:
         except StopIteration:
             it = iter(loader)
             batch = next(it)
-        t0 = time.perf_counter()
+        t0 = clock()
         loss = forward(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        return time.perf_counter() - t0
+        return clock() - t0
 
     step()
     totals, computes = [], []
     for _ in range(p["rounds"] * p["steps"]):
-        t0 = time.perf_counter()
+        t0 = clock()
         computes.append(step())
-        totals.append(time.perf_counter() - t0)
+        totals.append(clock() - t0)
     total, compute = statistics.median(totals), statistics.median(computes)
     return {"step_s": total, "compute_s": compute, "data_loading_share": 1 - compute / total}
 
@@ -268,32 +268,13 @@ def lerobot_native_step(root: Path, adapter, batch_size: int, p: dict) -> dict:
     dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root, delta_timestamps=delta)
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True,
                                          num_workers=0, drop_last=True)
-    opt = make_optimizer(adapter.policy.parameters(), 1e-4, 0.0)
-    it = iter(loader)
 
-    def step():
-        nonlocal it
-        try:
-            batch = next(it)
-        except StopIteration:
-            it = iter(loader)
-            batch = next(it)
+    def forward(batch):
         batch["observation.environment_state"] = batch["observation.state"]
-        t0 = clock()
         loss, _ = adapter.policy.forward(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        return clock() - t0
+        return loss
 
-    step()
-    totals, computes = [], []
-    for _ in range(p["rounds"] * p["steps"]):
-        t0 = clock()
-        computes.append(step())
-        totals.append(clock() - t0)
-    total, compute = statistics.median(totals), statistics.median(computes)
-    return {"step_s": total, "compute_s": compute, "data_loading_share": 1 - compute / total}
+    return _time_loader_steps(loader, forward, adapter.policy.parameters(), p)
 
 
 if __name__ == "__main__":

@@ -236,64 +236,16 @@ def ablation_jobs(preset_name: str, policy: str = "dp", task: str | None = None)
     preset = preset_for(preset_name, task)
     single = _data(preset, policy)
     multi = _data(preset, policy, tasks=(preset["task"], preset["second_task"]))
-    jobs = []
-    for s in preset["seeds"]:
-        jobs.append(
-            _job(
-                preset_name,
-                preset,
-                policy,
-                "hvd",
-                single,
-                s,
-                {"table": "ablations", "priority": 0, "row": "single-task (default order, product Q)"},
-            )
-        )
-        jobs.append(
-            _job(
-                preset_name,
-                preset,
-                policy,
-                "hvd",
-                multi,
-                s,
-                {"table": "ablations", "row": "multi-task (Table 3)"},
-            )
-        )
-        jobs.append(
-            _job(
-                preset_name,
-                preset,
-                policy,
-                "hvd_arms_first",
-                single,
-                s,
-                {"table": "ablations", "row": "order arms > torso > base (Table 15)"},
-            )
-        )
-        jobs.append(
-            _job(
-                preset_name,
-                preset,
-                policy,
-                "hvd_residual",
-                single,
-                s,
-                {"table": "ablations", "row": "residual decomposition (Table 16)"},
-            )
-        )
-        jobs.append(
-            _job(
-                preset_name,
-                preset,
-                policy,
-                "hvd_std",
-                single,
-                s,
-                {"table": "ablations", "priority": 0, "row": "std-normalised advantages (switch)"},
-            )
-        )
-    return jobs
+    rows = [  # (method, dataset, row label, priority)
+        ("hvd", single, "single-task (default order, product Q)", 0),
+        ("hvd", multi, "multi-task (Table 3)", 3),
+        ("hvd_arms_first", single, "order arms > torso > base (Table 15)", 3),
+        ("hvd_residual", single, "residual decomposition (Table 16)", 3),
+        ("hvd_std", single, "std-normalised advantages (switch)", 0),
+    ]
+    return [_job(preset_name, preset, policy, method, data, s,
+                 {"table": "ablations", "priority": priority, "row": row})
+            for s in preset["seeds"] for method, data, row, priority in rows]
 
 
 # ---- reports ---------------------------------------------------------------------------------
