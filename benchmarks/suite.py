@@ -8,7 +8,8 @@ and pi0, Table 14, the ablations, Table 14's std-normalised rows; with --budget-
 90) a run that would end after the budget is skipped and marked so, and calling it again runs
 what is missing (finished runs with the same settings are reused, never retrained).
 Measured here (cpu preset, two runs at a time): a run takes 6-16 minutes (training 5-16, 10
-rollouts 1-2.5), so the 23 runs need about two hours; 90 minutes finish Tables 1, 2 and 14.
+rollouts 1-2.5), so the 23 runs need about two hours (measured over three calls); by those
+run times 90 minutes cover Tables 1, 2 and 14 (17 runs, an estimate: not timed in one call).
 The cost ratios are a separate script: `python benchmarks/cost.py --preset cpu`.
 """
 
