@@ -2,8 +2,8 @@
 
 A table script (table1.py, table14.py, ablations.py) lists `Job`s; `run_jobs` trains and rolls
 each out in its own process (`hvd-wrap train`, then `hvd-wrap eval`), `--jobs` at a time with one
-thread each (on two cores two one-thread runs of these small networks finish sooner than one
-two-thread run after another), generating each WB-Sim dataset once before the jobs that need it.
+thread each (so two runs share this machine's two cores), generating each WB-Sim dataset once
+before the jobs that need it.
 A job whose run folder holds a finished result for the same settings is not run again, so
 `suite.py` shares runs between tables (Table 1's HVD run is Table 15's default order).
 """
@@ -25,7 +25,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / ".venv" / "bin"
 PERTURBED = "pose,object,distractor"
-SOURCE_COMPOSITION = {1: 0.146, 2: 0.417}  # WB-50's imperfect : rollout frames (App. B.7)
 
 
 def log(msg: str) -> None:
@@ -69,9 +68,11 @@ class DataSpec:
 
 def expert_fraction_mix(total: int, fraction: float) -> tuple[tuple[int, int], ...]:
     """`total` episodes, `fraction` of them expert, the rest imperfect : rollout as in WB-50."""
+    from hvd_adapters.sim.dataset import COMPOSITION  # WB-50's share of frames per source
+
     n_expert = round(total * fraction)
     rest = total - n_expert
-    n_imperfect = round(rest * SOURCE_COMPOSITION[1] / sum(SOURCE_COMPOSITION.values()))
+    n_imperfect = round(rest * COMPOSITION[1] / (COMPOSITION[1] + COMPOSITION[2]))
     return ((0, n_expert), (1, n_imperfect), (2, rest - n_imperfect))
 
 
