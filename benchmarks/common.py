@@ -128,16 +128,7 @@ class Job:
             str(run.parent / f"{self.key}.eval.json.tmp"),
         ]
         if self.eval_max_steps:  # the quick preset's short rollouts
-            evaluate = [
-                str(BIN / "python"),
-                "-c",
-                _SHORT_EVAL,
-                str(run),
-                ",".join(self.eval_tasks),
-                str(self.eval_episodes),
-                str(self.eval_max_steps),
-                str(run.parent / f"{self.key}.eval.json.tmp"),
-            ]
+            evaluate += ["--max-steps", str(self.eval_max_steps)]
         q = " ".join
         esc = [_shell(c) for c in (train, evaluate)]
         out = run.parent / self.key
@@ -147,15 +138,6 @@ class Job:
             f't2=$(date +%s.%N); echo "$t0 $t1 $t2" > {out}.times; '
             f"mv {out}.eval.json.tmp {out}.eval.json"
         )
-
-
-_SHORT_EVAL = (
-    "import json,sys; from hvd_adapters.sim.commands import _CheckpointPolicyFactory; "
-    "from hvd_adapters.sim.evaluate import evaluate; a=sys.argv; "
-    "r=evaluate(_CheckpointPolicyFactory(a[1]), tasks=a[2].split(','), "
-    "episodes_per_task=int(a[3]), num_workers=1, max_steps=int(a[4])); "
-    "open(a[5],'w').write(json.dumps(r))"
-)
 
 
 def _shell(cmd: list[str]) -> list[str]:

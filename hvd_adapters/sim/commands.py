@@ -76,6 +76,7 @@ def cmd_eval(args) -> int:
         perturbations=tuple(p for p in args.perturbations.split(",") if p),
         num_workers=args.workers,
         seed=args.seed,
+        max_steps=args.max_steps,
     )
     run = Path(args.policy_checkpoint) if args.policy_checkpoint else None
     in_run = run is not None and (run / "summary.json").is_file()
@@ -131,6 +132,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--tasks", default=None)
     p.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="cut every episode after this many steps (default: the task's limit)")
     p.add_argument("--perturbations", default="pose,object,distractor")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
