@@ -25,43 +25,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import torch
 
-from hvd_adapters.data.select import training_data
+from hvd_adapters.data.offline import DatasetError
+from hvd_adapters.explain import run_frames
 from hvd_adapters.train import advantage_weights
-from hvd_adapters.wrap import HVDPolicy
 
 PARTS = {0: "base", 1: "torso", 2: "arms"}
 SOURCES = {0: "expert", 1: "imperfect", 2: "rollout"}
-
-
-def error_part_per_frame(root: Path, data) -> np.ndarray:
-    """The dataset's `error_part` column, in the rows of `data` (its training frames)."""
-    files = sorted((root / "data").rglob("*.parquet"))
-    table = pq.ParquetFile(files[0]).read(["episode_index", "frame_index", "error_part"])
-    cols = {
-        k: np.concatenate([pq.read_table(f, columns=[k]).column(0).to_numpy() for f in files])
-        for k in table.column_names
-    }
-    out = np.full(data.num_frames, -1, np.int64)
-    by_episode: dict[int, np.ndarray] = {}
-    order = np.lexsort((cols["frame_index"], cols["episode_index"]))
-    ep_sorted = cols["episode_index"][order]
-    err_sorted = cols["error_part"][order].reshape(-1)
-    bounds = np.flatnonzero(np.diff(ep_sorted)) + 1
-    for chunk, ep in zip(
-        np.split(err_sorted, bounds), ep_sorted[np.r_[0, bounds]], strict=True
-    ):
-        by_episode[int(ep)] = chunk
-    for e in range(data.num_episodes):
-        start, end = int(data.episode_start[e]), int(data.episode_end[e])
-        ep = int(data.episode_index[e]) if data.episode_index is not None else e
-        errs = by_episode[ep]
-        if len(errs) != end - start:
-            raise ValueError(f"{root}: episode {ep} has {len(errs)} rows, the run {end - start}")
-        out[start:end] = errs
-    return out
 
 
 def chunk_errors(error_part: np.ndarray, data, chunk: int) -> np.ndarray:
@@ -89,26 +60,19 @@ def auc(clean: np.ndarray, flagged: np.ndarray) -> float | None:
 
 
 def analyse(run_dir: Path) -> dict:
-    config = json.loads((run_dir / "config.json").read_text())
-    policy = HVDPolicy.from_pretrained(run_dir)
-    if policy.advantages is None:
-        raise SystemExit(f"{run_dir} has no critics (an IL run?); pass an HVD run")
-    data, _ = training_data(
-        config["dataset"], policy.config.tasks, policy.config.chunk_size,
-        config.get("short_episodes", "skip"),
-    )
+    try:
+        policy, data = run_frames(run_dir, columns=("error_part",))
+    except DatasetError as err:
+        raise SystemExit(str(err)) from err
     adv = policy.advantages.numpy()
-    if adv.shape[0] != data.num_frames:
-        raise SystemExit(f"{run_dir}: {adv.shape[0]} advantages but {data.num_frames} frames")
-    errors = chunk_errors(error_part_per_frame(Path(config["dataset"]), data), data,
-                          policy.config.chunk_size)
+    errors = chunk_errors(data.columns["error_part"].numpy(), data, policy.config.chunk_size)
     source = data.source.numpy()
     z = adv / adv.std(0, keepdims=True).clip(min=1e-8)
     imperfect = source == 1
     clean = imperfect & ~errors.any(1)
     levels = list(policy.hierarchy.names)
-    out = {"run": str(run_dir), "levels": levels, "hierarchy": config["hierarchy"],
-           "residual": bool((config.get("critic") or {}).get("residual")),
+    out = {"run": str(run_dir), "levels": levels, "hierarchy": policy.config.hierarchy,
+           "residual": bool(policy.config.critic.get("residual")),
            "frames": int(data.num_frames), "chunks_clean_imperfect": int(clean.sum()),
            "chunks_with_error": {PARTS[p]: int((imperfect & errors[:, p]).sum()) for p in PARTS},
            "mean_advantage_z": {}, "auc": {}}

@@ -20,11 +20,12 @@ from hvd_adapters.data.offline import DatasetError, OfflineData
 from hvd_adapters.data.select import training_data
 
 
-def run_weights(run_dir: Path) -> tuple[OfflineData, torch.Tensor, tuple[str, ...]]:
-    """The run's training data and its cached per-sample weights [N, L]."""
-    from hvd_adapters.train import advantage_weights
+def run_frames(run_dir: Path, columns: tuple[str, ...] = ()):
+    """A trained HVD run and its training frames, in the rows of its cached advantages:
+    (HVDPolicy, OfflineData). `columns`: extra per-frame dataset columns to read along."""
     from hvd_adapters.wrap import HVDPolicy
 
+    run_dir = Path(run_dir)
     policy = HVDPolicy.from_pretrained(run_dir)
     if policy.advantages is None:
         raise DatasetError(f"{run_dir} has no critics (an IL run?); explain needs an HVD run")
@@ -32,12 +33,20 @@ def run_weights(run_dir: Path) -> tuple[OfflineData, torch.Tensor, tuple[str, ..
     experts = config.get("expert_episodes")
     data, _ = training_data(config["dataset"], policy.config.tasks, policy.config.chunk_size,
                             config.get("short_episodes", "skip"),
-                            [int(x) for x in experts.split(",")] if experts else None)
+                            [int(x) for x in experts.split(",")] if experts else None, columns)
     if data.num_frames != policy.advantages.shape[0]:
         raise DatasetError(
             f"{run_dir} was trained on {policy.advantages.shape[0]} frames but "
             f"{config['dataset']} now gives {data.num_frames}; was the dataset changed?"
         )
+    return policy, data
+
+
+def run_weights(run_dir: Path) -> tuple[OfflineData, torch.Tensor, tuple[str, ...]]:
+    """The run's training data and its cached per-sample weights [N, L]."""
+    from hvd_adapters.train import advantage_weights
+
+    policy, data = run_frames(run_dir)
     weights, _ = advantage_weights(policy.advantages, policy.config)
     return data, weights, policy.hierarchy.names
 

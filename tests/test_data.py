@@ -145,3 +145,12 @@ def test_a_dim_the_experts_never_move_takes_its_scale_from_all_data():
     assert x[:50, 0].min().item() == pytest.approx(-1.0) and x[:50, 0].max().item() == pytest.approx(1.0)
     alone = Normalizer.fit({"action": expert}, {"action": "min_max"})
     assert alone.normalize("action", everyone)[:, 1].abs().max().item() > 100  # the old failure
+
+
+def test_extra_columns_follow_the_frames_and_a_missing_one_is_named(toy_root, toy_data):
+    data = load_lerobot_dataset(toy_root, columns=("source",))
+    assert torch.equal(data.columns["source"], data.source)
+    kept = data.select_episodes(torch.arange(data.num_episodes) % 2 == 0)
+    assert torch.equal(kept.columns["source"], kept.source)
+    with pytest.raises(DatasetError, match=r"no column \['error_part'\]"):
+        load_lerobot_dataset(toy_root, columns=("error_part",))

@@ -54,6 +54,7 @@ class OfflineData:
     fps: float = 10.0
     root: str = ""
     episode_index: torch.Tensor | None = None  # long [E]: the dataset's own episode indices
+    columns: dict[str, torch.Tensor] = field(default_factory=dict)  # per-frame extras asked for
 
     def episode_name(self, episode: int) -> str:
         """How the dataset itself numbers our episode `episode` (for messages)."""
@@ -117,6 +118,7 @@ class OfflineData:
             point_cloud=self.point_cloud[rows] if self.point_cloud is not None else None,
             fps=self.fps, root=self.root,
             episode_index=self.episode_index[keep] if self.episode_index is not None else None,
+            columns={k: v[rows] for k, v in self.columns.items()},
         )
 
 
@@ -128,13 +130,15 @@ def load_lerobot_dataset(
     root: str | Path,
     expert_episodes: list[int] | None = None,
     load_images: bool = True,
+    columns: tuple[str, ...] = (),
 ) -> OfflineData:
     """Read a LeRobotDataset v3 from a local folder (never the hub).
 
     Needs `observation.state`, `action` and `next.reward`; `next.done` (default: False, i.e.
     every episode end is a truncation), `source` (or `expert_episodes`, the indices of the
     expert episodes, for the "optimal dataset + mixed dataset" set-up), `stage`, images and
-    `observation.point_cloud` are read where present.
+    `observation.point_cloud` are read where present. `columns` names further per-frame scalar
+    columns to read into `OfflineData.columns` (e.g. WB-Sim's `error_part`).
     """
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
@@ -183,6 +187,11 @@ def load_lerobot_dataset(
             "(0 expert, 1 imperfect, 2 rollout) or name the expert episodes (--expert-episodes)"
         )
     stage = col("stage", np.int64).reshape(-1) if "stage" in feats else None
+    missing = [name for name in columns if name not in feats]
+    if missing:
+        raise DatasetError(f"{root}: the dataset has no column {missing}; it has {sorted(feats)}")
+    extra = {name: torch.from_numpy(np.ascontiguousarray(_column(hf, name)[order])).reshape(
+        len(order), -1).squeeze(1) for name in columns}
     tasks_table = dataset.meta.tasks
     tasks = [""] * len(tasks_table)
     for task, row in tasks_table.iterrows():
@@ -200,7 +209,7 @@ def load_lerobot_dataset(
         task_index=col("task_index", np.int64).reshape(-1), tasks=tasks,
         episode_start=episode_start, episode_end=episode_end, stage=stage, images=images,
         point_cloud=point_cloud, fps=float(dataset.meta.fps), root=str(root),
-        episode_index=torch.from_numpy(episode_ids.astype(np.int64)),
+        episode_index=torch.from_numpy(episode_ids.astype(np.int64)), columns=extra,
     )
     validate(data)
     return data
