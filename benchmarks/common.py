@@ -47,23 +47,15 @@ class DataSpec:
         return work / "data" / self.name
 
     def command(self, work: Path) -> list[str]:
-        kwargs = {
-            "size": self.expert_episodes,
-            "tasks": list(self.tasks),
-            "seed": self.seed,
-            "cameras": self.cameras,
-            "point_cloud": self.point_cloud,
-            "episodes_per_source": dict(self.episodes_per_source)
-            if self.episodes_per_source
-            else None,
-        }
-        code = (
-            "import json,sys; from hvd_adapters.sim.dataset import make_dataset; "
-            "k=json.loads(sys.argv[2]); e=k.pop('episodes_per_source'); "
-            "make_dataset(sys.argv[1], episodes_per_source="
-            "{int(a): b for a, b in e.items()} if e else None, **k)"
-        )
-        return [str(BIN / "python"), "-c", code, str(self.root(work)), json.dumps(kwargs)]
+        cmd = [str(BIN / "hvd-wrap"), "make-dataset", "wb50-sim", "--out", str(self.root(work)),
+               "--size", str(self.expert_episodes), "--tasks", ",".join(self.tasks),
+               "--seed", str(self.seed)]
+        cmd += ["--cameras"] if self.cameras else []
+        cmd += ["--point-cloud"] if self.point_cloud else []
+        if self.episodes_per_source:
+            cmd += ["--episodes-per-source",
+                    ",".join(f"{src}={n}" for src, n in self.episodes_per_source)]
+        return cmd
 
 
 def expert_fraction_mix(total: int, fraction: float) -> tuple[tuple[int, int], ...]:

@@ -35,6 +35,26 @@ def _tasks(arg: str | None):
     return None if not arg else [t.strip() for t in arg.split(",") if t.strip()]
 
 
+def _size(value: str) -> str | int:
+    from hvd_adapters.sim.dataset import SIZES
+
+    if value.isdigit():
+        return int(value)
+    if value not in SIZES:
+        raise argparse.ArgumentTypeError(
+            f"{value!r}: use one of {', '.join(SIZES)} or a number of expert episodes")
+    return value
+
+
+def _episode_counts(value: str) -> dict[int, int]:
+    try:
+        pairs = [item.split("=") for item in value.split(",") if item]
+        return {int(source): int(count) for source, count in pairs}
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(
+            f"{value!r}: write source=count pairs, e.g. 0=20,1=21,2=59") from err
+
+
 def cmd_make_dataset(args) -> int:
     from hvd_adapters.sim.dataset import make_dataset
 
@@ -55,6 +75,7 @@ def cmd_make_dataset(args) -> int:
             point_cloud=args.point_cloud,
             perturbations=tuple(args.perturbations.split(",")) if args.perturbations else (),
             overwrite=args.overwrite,
+            episodes_per_source=args.episodes_per_source,
         )
     except (FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -111,7 +132,8 @@ def cmd_stats(args) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("make-dataset", help="generate the wb50-sim dataset (LeRobot v3)")
     p.add_argument("name", choices=DATASET_NAMES)
-    p.add_argument("--size", choices=("tiny", "small", "full"), default="tiny")
+    p.add_argument("--size", type=_size, default="tiny",
+                   help="tiny, small, full, or a number of expert episodes per task")
     p.add_argument("--out", required=True, help="dataset root to create")
     p.add_argument("--tasks", default=None, help="comma-separated task names (default: all)")
     p.add_argument("--seed", type=int, default=0)
@@ -119,6 +141,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--point-cloud", action="store_true", help="record head-camera point clouds")
     p.add_argument("--perturbations", default="pose,object,distractor")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--episodes-per-source", type=_episode_counts, default=None, metavar="0=N,1=N,2=N",
+                   help="fixed episodes per task of each source (0 expert, 1 imperfect teleop, "
+                        "2 rollout) instead of WB-50's composition; --size is then ignored")
     p.set_defaults(func=cmd_make_dataset)
 
     p = subparsers.add_parser("eval", help="roll a policy out on WB-Sim and report SR / score")

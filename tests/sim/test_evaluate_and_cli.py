@@ -124,3 +124,18 @@ def test_point_cloud_policy_gets_a_point_cloud_env(tmp_path):
                       num_workers=1, max_steps=3)
     assert report["tasks"]["CupUpright"]["episodes"][0]["length"] == 3
     assert np.isfinite(report["tasks"]["CupUpright"]["stage_score"])
+
+
+def test_cli_make_dataset_with_fixed_episode_counts(tmp_path, capsys):
+    import pytest
+
+    from hvd_adapters.cli import main
+
+    out = tmp_path / "ds"
+    assert main(["make-dataset", "wb50-sim", "--out", str(out), "--tasks", "CupUpright",
+                 "--episodes-per-source", "0=1,1=0,2=1"]) == 0
+    meta = json.loads((out / "meta" / "wbsim_episodes.json").read_text())
+    assert [e["source"] for e in meta["episodes"]] == [0, 2]
+    with pytest.raises(SystemExit):
+        main(["make-dataset", "wb50-sim", "--out", str(tmp_path / "x"), "--size", "huge"])
+    assert "a number of expert episodes" in capsys.readouterr().err
