@@ -106,17 +106,13 @@ def test_tensorboard_logger_writes_events(toy_root, tmp_path):
     assert list((out / "logs" / "tensorboard").glob("events.out.tfevents.*"))
 
 
-def test_unknown_logger_is_refused(toy_root, tmp_path, capsys):
+@pytest.mark.parametrize("setting, message", [
+    ("loggers=[mlflow]", "loggers ['mlflow'] unknown"),  # an unknown logger
+    ("tasks=[3]", "task index 3 is out of range"),  # a task the dataset lacks
+])
+def test_refused_setting_writes_nothing(toy_root, tmp_path, capsys, setting, message):
     out = tmp_path / "never"
     assert main(["--policy", "dp", "--dataset", str(toy_root), "--out", str(out), *FEW_STEPS,
-                 "--set", "loggers=[mlflow]"]) == 2
-    assert "loggers ['mlflow'] unknown" in capsys.readouterr().err
-    assert not out.exists()
-
-
-def test_single_task_selection(toy_root, tmp_path, capsys):
-    out = tmp_path / "never"
-    assert main(["--policy", "dp", "--dataset", str(toy_root), "--out", str(out), *FEW_STEPS,
-                 "--set", "tasks=[3]"]) == 2
-    assert "task index 3 is out of range" in capsys.readouterr().err
+                 "--set", setting]) == 2
+    assert message in capsys.readouterr().err
     assert not out.exists()
