@@ -28,6 +28,8 @@ from common import (
     write_results,
 )
 
+from hvd_adapters.config import CRITIC_METHODS
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 # Budgets. cpu: what fits this 2-core machine (the whole suite within 90 minutes, two one-thread
@@ -163,7 +165,7 @@ def _job(
         "log_every": preset["log_every"],
         **METHODS[method][1],
     }
-    if settings["method"] == "hvd":  # the IL baselines train no critic
+    if settings["method"] in CRITIC_METHODS:  # the IL baselines train no critic
         settings.update(BACKBONES[policy].get("critic_settings", {}))
     return Job(
         key=f"{preset_name}_{data.name}_{policy}_{method}_s{seed}",

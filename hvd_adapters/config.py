@@ -11,8 +11,24 @@ import importlib.util
 from dataclasses import dataclass, field
 from typing import Any, get_type_hints
 
-METHODS = ("hvd", "il_expert", "il_all")
-ADVANTAGE_NORMALIZATION = ("none", "std")
+METHODS = ("hvd", "il_expert", "il_all", "pct_bc", "filtered_bc")
+# Methods that train critics (phase 1); the others are IL baselines with weights 1.
+CRITIC_METHODS = ("hvd", "filtered_bc")
+ADVANTAGE_NORMALIZATION = ("none", "std", "standardize")
+WEIGHT_FUNCTIONS = ("eq7", "exp", "filter")
+WEIGHT_NORMALIZATION = ("none", "mean")
+# How advantages become weights (DESIGN items 4-5). Each preset fills the weighting settings a
+# run leaves at None; an explicit setting wins. "paper" is Eq. 6/7 exactly. "normalized" is what
+# offline RL users expect from AWR: centred per-level standardised advantages, an exponential
+# weight whose temperature is set per level to reach a target effective sample size, and weights
+# scaled to mean 1 over the dataset, so beta keeps its meaning at any temperature.
+WEIGHTING_PRESETS: dict[str, dict] = {
+    "paper": {"advantage_normalization": "none", "weight_function": "eq7", "weight_alpha": None,
+              "target_ess": None, "weight_normalization": "none"},
+    "normalized": {"advantage_normalization": "standardize", "weight_function": "exp",
+                   "weight_alpha": None, "target_ess": 0.5, "weight_normalization": "mean"},
+}
+WEIGHTING_SETTINGS = tuple(WEIGHTING_PRESETS["paper"])
 STATS_FROM = ("expert", "all")
 LOGGERS = ("tensorboard", "wandb")
 
@@ -25,14 +41,24 @@ class ConfigError(ValueError):
 class HVDConfig:
     # --- method (DESIGN.md "The method, precisely"; variants of item 7) ---
     method: str = "hvd"  # hvd | il_expert (weights 1, expert data only) | il_all (weights 1, all)
+    #   | pct_bc (weights 1 on the top pct_bc_fraction of episodes by return, per task)
+    #   | filtered_bc (critics, then weight 1 where a level's advantage is > 0, else 0)
+    pct_bc_fraction: float = 0.25  # %BC: share of each task's episodes kept, best return first
     hierarchy: Any = "r1_21dof"  # preset name, "flat", or {level: indices}; see hierarchy.py
     level_order: list[str] | None = None  # a decomposition order (Table 15); None keeps it
     chunk_size: int = 20  # k: the critic's action chunk (paper: 20)
     gamma: float = 1.0  # discount (paper: 1)
-    alpha: float = 1.0  # temperature of Eq. 6 and Eq. 7 (paper: 1)
+    alpha: float = 1.0  # temperature of Eq. 6 (and of Eq. 7 unless weight_alpha is set; paper: 1)
     beta: float = 1.0  # weight of L_BC in Eq. 10 (paper: 1)
-    w_max: float = 100.0  # clip of the Eq. 7 weights
-    advantage_normalization: str = "none"  # "std": divide u_i by its dataset std before Eq. 7
+    reward_scale: float = 1.0  # rewards are multiplied by this before chunk returns (Eq. 4)
+    w_max: float = 100.0  # clip of the weights (before weight_normalization)
+    # --- weighting: a preset (WEIGHTING_PRESETS) and its settings; None takes the preset's ---
+    weighting: str = "paper"  # paper (Eq. 7 exactly) | normalized
+    advantage_normalization: str | None = None  # none | std (u/std) | standardize ((u-mean)/std)
+    weight_function: str | None = None  # eq7 | exp (AWR: exp(weight_alpha*u)) | filter (u > 0)
+    weight_alpha: float | None = None  # temperature of the weights; None: alpha (or target_ess)
+    target_ess: float | None = None  # choose weight_alpha per level so ESS/N is this (0, 1]
+    weight_normalization: str | None = None  # none | mean (each level's weights to mean 1)
     tau: float = 0.005  # EMA rate of the target Q copy
     stats_from: str = "expert"  # normalisation statistics from the expert subset or all data
     tasks: list | None = None  # train on these tasks (prompts or task indices); None: all
@@ -56,17 +82,33 @@ class HVDConfig:
     device: str = "cpu"
     log_every: int = 50
     save_every: int = 0  # 0: only at the end of each phase
+    keep_last: int = 0  # keep only the newest N checkpoints (0: all); the newest intact one stays
     progress: bool = True
     loggers: list[str] = field(default_factory=list)  # "tensorboard", "wandb" (CSV/JSONL always)
 
     def validate(self) -> HVDConfig:
         if self.method not in METHODS:
             raise ConfigError(f"method {self.method!r} is not one of {METHODS}")
-        if self.advantage_normalization not in ADVANTAGE_NORMALIZATION:
-            raise ConfigError(
-                f"advantage_normalization {self.advantage_normalization!r} is not one of "
-                f"{ADVANTAGE_NORMALIZATION}"
-            )
+        if self.weighting not in WEIGHTING_PRESETS:
+            raise ConfigError(f"weighting {self.weighting!r} is not one of "
+                              f"{tuple(WEIGHTING_PRESETS)}")
+        for name, allowed in (("advantage_normalization", ADVANTAGE_NORMALIZATION),
+                              ("weight_function", WEIGHT_FUNCTIONS),
+                              ("weight_normalization", WEIGHT_NORMALIZATION)):
+            value = getattr(self, name)
+            if value is not None and value not in allowed:
+                raise ConfigError(f"{name} {value!r} is not one of {allowed}")
+        if self.weight_alpha is not None and self.weight_alpha <= 0:
+            raise ConfigError(f"weight_alpha must be > 0, got {self.weight_alpha}")
+        if self.target_ess is not None and not 0 < self.target_ess <= 1:
+            raise ConfigError(f"target_ess must be in (0, 1] (a share of the dataset), got "
+                              f"{self.target_ess}")
+        if not 0 < self.pct_bc_fraction <= 1:
+            raise ConfigError(f"pct_bc_fraction must be in (0, 1], got {self.pct_bc_fraction}")
+        if self.reward_scale <= 0:
+            raise ConfigError(f"reward_scale must be > 0, got {self.reward_scale}")
+        if self.w_max <= 0:
+            raise ConfigError(f"w_max must be > 0, got {self.w_max}")
         if self.stats_from not in STATS_FROM:
             raise ConfigError(f"stats_from {self.stats_from!r} is not one of {STATS_FROM}")
         for name in ("chunk_size", "critic_batch_size", "policy_batch_size"):
@@ -75,6 +117,9 @@ class HVDConfig:
         for name in ("critic_steps", "policy_steps", "log_every", "save_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.keep_last < 0:
+            raise ConfigError(f"keep_last must be >= 0 (0 keeps every checkpoint), got "
+                              f"{self.keep_last}")
         if isinstance(self.loggers, str):
             self.loggers = [self.loggers]
         unknown_loggers = set(self.loggers) - set(LOGGERS)
@@ -93,6 +138,19 @@ class HVDConfig:
         if not 0 < self.gamma <= 1:
             raise ConfigError(f"gamma must be in (0, 1], got {self.gamma}")
         return self
+
+    def weighting_settings(self) -> dict:
+        """The weighting settings this run uses: the preset's, overridden by explicit ones.
+        filtered_bc is its own weighting: 1 where u > 0, scaled to mean 1 (BC on the kept)."""
+        if self.method == "filtered_bc":
+            return {"advantage_normalization": "none", "weight_function": "filter",
+                    "weight_alpha": None, "target_ess": None, "weight_normalization": "mean"}
+        preset = WEIGHTING_PRESETS[self.weighting]
+        out = {k: (getattr(self, k) if getattr(self, k) is not None else v)
+               for k, v in preset.items()}
+        if out["weight_alpha"] is not None:
+            out["target_ess"] = None  # an explicit temperature wins over the automatic one
+        return out
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

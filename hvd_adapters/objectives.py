@@ -61,20 +61,40 @@ def value_loss(
 
 
 def advantage_weights(
-    advantage: torch.Tensor, alpha: float = 1.0, w_max: float = 100.0
+    advantage: torch.Tensor, alpha: float | torch.Tensor = 1.0, w_max: float = 100.0
 ) -> torch.Tensor:
     """Per-level advantage weights (Eq. 7): w_i = alpha |exp(alpha u_i) - 1| / |u_i|, clipped at
     w_max.
 
     This is |f'(u)| / |u| of Eq. 6's loss f(u) = exp(alpha u) - alpha u. Written with
     x = alpha u it is alpha^2 * |expm1(x) / x|, whose limit at u -> 0 is alpha^2; near 0 the
-    Taylor series avoids 0/0, and x is clipped so exp cannot overflow. Input any shape.
+    Taylor series avoids 0/0, and x is clipped so exp cannot overflow. Input any shape;
+    `alpha` a float or a tensor broadcast against it (one temperature per level).
     """
     x = (alpha * advantage).clamp(-U_CLIP, U_CLIP)
     small = x.abs() < SMALL_X
     safe_x = torch.where(small, torch.ones_like(x), x)
     ratio = torch.where(small, 1.0 + x / 2.0 + x * x / 6.0, torch.expm1(safe_x) / safe_x)
     return (alpha * alpha * ratio.abs()).clamp(max=w_max)
+
+
+def exp_advantage_weights(
+    advantage: torch.Tensor, alpha: float | torch.Tensor = 1.0, w_max: float = 100.0
+) -> torch.Tensor:
+    """AWR's exponential weights (Peng et al. 2019; IQL's policy extraction), an alternative to
+    Eq. 7 that offline-RL users know: w_i = exp(alpha * u_i), clipped at w_max.
+
+    Unlike Eq. 7 it is 1 at u = 0 whatever alpha is, so alpha sharpens the weights without
+    inflating L_RL against beta * L_BC. `alpha` a float or a tensor broadcast against u (one
+    temperature per level). Input any shape.
+    """
+    x = (alpha * advantage).clamp(-U_CLIP, U_CLIP)
+    return torch.exp(x).clamp(max=w_max)
+
+
+def filter_weights(advantage: torch.Tensor) -> torch.Tensor:
+    """Advantage-filtered BC (a baseline, not the paper's): w_i = 1 where u_i > 0, else 0."""
+    return (advantage > 0).to(advantage.dtype)
 
 
 def per_element_weights(

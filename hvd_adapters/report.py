@@ -6,6 +6,8 @@ import json
 import resource
 from pathlib import Path
 
+from hvd_adapters.config import CRITIC_METHODS
+
 
 def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds: float) -> dict:
     logs = out / "logs" / "metrics.jsonl"
@@ -21,7 +23,8 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds
         "hierarchy": policy.hierarchy.to_dict(),
         "frames": data.num_frames, "episodes": data.num_episodes,
         "composition": data.composition(),
-        "critic_steps": policy.config.critic_steps if policy.config.method == "hvd" else 0,
+        "critic_steps": (policy.config.critic_steps if policy.config.method in CRITIC_METHODS
+                         else 0),
         "policy_steps": policy.config.policy_steps,
         "last_critic_log": last.get("critics"), "last_policy_log": last.get("policy"),
         "weights": policy.weight_stats,
@@ -49,11 +52,7 @@ def summary_text(s: dict) -> str:
         lines.append(f"- critics: L_Q {c['loss_q']:.4f}, L_V {c['loss_v']:.4f}, "
                      f"{c['samples_per_s']:.0f} samples/s")
     if s["weights"]:
-        lines.append(f"- weights (clipped {s['weights']['fraction_clipped']:.1%}):")
-        for name, lvl in s["weights"]["levels"].items():
-            by = ", ".join(f"{k} {v:.3f}" for k, v in lvl["weight_mean_by_source"].items())
-            lines.append(f"  - {name}: mean {lvl['weight_mean']:.3f} +- {lvl['weight_std']:.3f} "
-                         f"(by source: {by})")
+        lines.extend(weight_lines(s["weights"]))
     if s["last_policy_log"]:
         p = s["last_policy_log"]
         lines.append(f"- policy: loss {p['loss']:.4f} (L_RL {p['loss_rl']:.4f}, L_BC "
@@ -67,6 +66,28 @@ def summary_text(s: dict) -> str:
     return "\n".join(lines)
 
 
+
+
+def weight_lines(weights: dict) -> list[str]:
+    """The summary's weight diagnostics: per level, the mean weight by source, the spread, the
+    clipped share, the temperature and the ESS; in words, when the weights are nearly flat."""
+    settings = weights.get("settings", {})
+    how = ", ".join(f"{k} {v}" for k, v in settings.items() if v is not None)
+    lines = [f"- weights ({how or 'Eq. 7'}; clipped {weights['fraction_clipped']:.1%}):"]
+    for name, lvl in weights["levels"].items():
+        by = ", ".join(f"{k} {v:.3f}" for k, v in lvl["weight_mean_by_source"].items())
+        extra = ""
+        if "ess" in lvl:
+            alpha = lvl.get("weight_alpha")
+            extra = (f", ESS {lvl['ess']:.2f}, clipped {lvl['fraction_clipped']:.1%}"
+                     + (f", alpha_w {alpha:.3g}" if alpha is not None else ""))
+        lines.append(f"  - {name}: mean {lvl['weight_mean']:.3f} +- {lvl['weight_std']:.3f} "
+                     f"(by source: {by}){extra}")
+    if weights.get("nearly_flat"):
+        lines.append("  - every level's weight std is below 0.05: the weights are nearly flat, "
+                     "so HVD is acting as BC on all data plus BC on the experts; try "
+                     "weighting=normalized (or a higher weight_alpha / lower target_ess)")
+    return lines
 
 
 def plot_curves(records: list[dict], path: Path) -> str:

@@ -336,7 +336,8 @@ def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog
     v.train()
     _, world = dist_info()
     model = _ddp(CriticLoss(q, v), find_unused=False)
-    pool = torch.arange(batches.data.num_frames)
+    # a truncated episode's last frame has no state after it, hence no TD target (DESIGN item 1)
+    pool = batches.windows.has_target.nonzero().squeeze(1)
     stream = sample_indices(pool, cfg.critic_batch_size, cfg.seed, "critics", start_step)
     params = list(q.parameters()) + list(v.parameters())
     stop_after = _stop_after()
@@ -379,7 +380,10 @@ def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog
 @torch.no_grad()
 def compute_advantages(q_target: HierarchicalQNetwork, v: ValueNetwork, batches: BatchMaker,
                        batch_size: int = 256) -> torch.Tensor:
-    """u_i = Q_target_i(s, a_{<=i}) - V(s) for every sample of the dataset: [N, L]."""
+    """u_i = Q_target_i(s, a_{<=i}) - V(s) for every sample of the dataset: [N, L].
+
+    A chunk without a TD target (a truncated episode's last frame) was never fitted: its
+    advantage is 0, no evidence either way."""
     q_target.eval()
     v.eval()
     out = []
@@ -388,32 +392,129 @@ def compute_advantages(q_target: HierarchicalQNetwork, v: ValueNetwork, batches:
         idx = torch.arange(start, min(start + batch_size, n))
         batch = batches.critic_batch(idx)
         out.append(q_target(batch["obs"], batch["chunk_actions"]) - v(batch["obs"]).unsqueeze(-1))
-    return torch.cat(out).cpu()
+    advantages = torch.cat(out).cpu()
+    return advantages * batches.windows.has_target.unsqueeze(1)
 
 
 def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig) -> tuple[torch.Tensor, dict]:
-    """Eq. 7 on every sample, once (critics are frozen in phase 2): weights [N, L] + stats."""
-    u = advantages
-    if cfg.advantage_normalization == "std":
+    """Per-level weights [N, L] of every sample, once (critics are frozen in phase 2), by the
+    run's weighting settings (HVDConfig.weighting_settings), + their stats.
+
+    1. advantages u [N, L]: as they are, divided by each level's std ("std"), or centred and
+       divided ("standardize");
+    2. a weight function of alpha_w * u: Eq. 7 ("eq7"), AWR's exp ("exp") or the filter
+       1[u > 0]; alpha_w is weight_alpha, alpha (Eq. 6's temperature, the paper's tie), or per
+       level the temperature whose weights have an effective sample size of target_ess * N;
+    3. clipped at w_max; with weight_normalization "mean", each level scaled to mean 1.
+    """
+    settings = cfg.weighting_settings()
+    u = advantages.float()
+    if settings["advantage_normalization"] == "std":
         u = u / u.std(dim=0, keepdim=True).clamp(min=1e-8)
-    unclipped = objectives.advantage_weights(u, cfg.alpha, float("inf"))
-    weights = unclipped.clamp(max=cfg.w_max)  # the w_max clip of Eq. 7, as objectives applies it
-    return weights, {"fraction_clipped": (unclipped >= cfg.w_max).float().mean().item()}
+    elif settings["advantage_normalization"] == "standardize":
+        u = (u - u.mean(dim=0, keepdim=True)) / u.std(dim=0, keepdim=True).clamp(min=1e-8)
+    function = settings["weight_function"]
+    levels = u.shape[1]
+    if function == "filter":
+        temperature = torch.full((levels,), float("nan"))
+    elif settings["target_ess"] is not None:
+        temperature = torch.tensor([ess_temperature(u[:, i], function, settings["target_ess"])
+                                    for i in range(levels)])
+    else:
+        alpha_w = settings["weight_alpha"] if settings["weight_alpha"] is not None else cfg.alpha
+        temperature = torch.full((levels,), float(alpha_w))
+    unclipped = _weight_function(u, function, temperature, float("inf"))
+    weights = unclipped.clamp(max=cfg.w_max)
+    clipped = (unclipped >= cfg.w_max).float()
+    if settings["weight_normalization"] == "mean":
+        weights = weights / weights.mean(dim=0, keepdim=True).clamp(min=1e-12)
+    return weights, {"fraction_clipped": clipped.mean().item(),
+                     "fraction_clipped_by_level": clipped.mean(dim=0).tolist(),
+                     "weight_alpha_by_level": temperature.tolist(), **settings}
+
+
+def _weight_function(u: torch.Tensor, function: str, alpha: torch.Tensor, w_max: float
+                     ) -> torch.Tensor:
+    if function == "filter":
+        return objectives.filter_weights(u)
+    if function == "exp":
+        return objectives.exp_advantage_weights(u, alpha, w_max)
+    return objectives.advantage_weights(u, alpha, w_max)
+
+
+def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
+    """Kish's ESS as a share of the samples, per column: (sum w)^2 / (N sum w^2), in (0, 1]."""
+    w = weights.double()
+    return (w.sum(0) ** 2 / (len(w) * (w * w).sum(0)).clamp(min=1e-300)).float()
+
+
+def ess_temperature(u: torch.Tensor, function: str, target: float,
+                    lo: float = 1e-3, hi: float = 1e3, iterations: int = 60) -> float:
+    """The temperature alpha_w whose weights of u [N] reach ESS/N = target, by bisection in
+    log alpha. ESS is computed from log-weights, unclipped (ESS falls monotonically as alpha
+    grows only without the w_max and overflow clips); the run's stats show the ESS the clipped
+    weights reach. Where even `hi` keeps ESS above the target (equal advantages), `hi` is
+    returned."""
+    z = u.double()
+
+    def ess(alpha: float) -> float:
+        log_w = _log_weight(alpha * z, function)
+        n = torch.tensor(float(len(z)), dtype=torch.float64)
+        return torch.exp(2 * torch.logsumexp(log_w, 0) - torch.log(n)
+                         - torch.logsumexp(2 * log_w, 0)).item()
+
+    if ess(hi) >= target:
+        return hi
+    if ess(lo) <= target:
+        return lo
+    log_lo, log_hi = math.log(lo), math.log(hi)
+    for _ in range(iterations):
+        mid = 0.5 * (log_lo + log_hi)
+        if ess(math.exp(mid)) > target:
+            log_lo = mid
+        else:
+            log_hi = mid
+    return math.exp(0.5 * (log_lo + log_hi))
+
+
+def _log_weight(x: torch.Tensor, function: str) -> torch.Tensor:
+    """log of the weight function at x = alpha_w * u, up to a constant: exp -> x; Eq. 7 ->
+    log|expm1(x) / x| (stable for large |x|; its alpha^2 factor cancels in the ESS)."""
+    if function == "exp":
+        return x
+    small = x.abs() < 1e-4
+    safe = torch.where(small, torch.ones_like(x), x)
+    positive = safe + torch.log(-torch.expm1(-safe)) - torch.log(safe)  # x > 0
+    negative = torch.log(-torch.expm1(safe)) - torch.log(-safe)  # x < 0
+    return torch.where(small, x / 2, torch.where(safe > 0, positive, negative))
+
+
+# Below this weight std on every level the weights cannot change what phase 2 learns much.
+FLAT_WEIGHT_STD = 0.05
 
 
 def weight_diagnostics(advantages: torch.Tensor, weights: torch.Tensor, source: torch.Tensor,
                        level_names: tuple[str, ...], clip_stats: dict) -> dict:
-    """Per level: advantage and weight mean/std, overall and per data source."""
-    out: dict = {"fraction_clipped": clip_stats["fraction_clipped"], "levels": {}}
+    """Per level: advantage and weight mean/std, overall and per data source, the clipped share,
+    the temperature used, the ESS; and whether the weights are nearly flat."""
+    ess = effective_sample_size(weights)
+    out: dict = {"fraction_clipped": clip_stats["fraction_clipped"], "levels": {},
+                 "settings": {k: clip_stats[k] for k in clip_stats
+                              if k not in ("fraction_clipped", "fraction_clipped_by_level",
+                                           "weight_alpha_by_level")}}
     for i, name in enumerate(level_names):
+        alpha_w = clip_stats["weight_alpha_by_level"][i]
         level = {"adv_mean": advantages[:, i].mean().item(), "adv_std": advantages[:, i].std().item(),
                  "weight_mean": weights[:, i].mean().item(), "weight_std": weights[:, i].std().item(),
-                 "weight_mean_by_source": {}}
+                 "fraction_clipped": clip_stats["fraction_clipped_by_level"][i],
+                 "weight_alpha": None if math.isnan(alpha_w) else alpha_w,
+                 "ess": ess[i].item(), "weight_mean_by_source": {}}
         for sid, sname in SOURCE_NAMES.items():
             mask = source == sid
             if mask.any():
                 level["weight_mean_by_source"][sname] = weights[mask, i].mean().item()
         out["levels"][name] = level
+    out["nearly_flat"] = bool((weights.std(dim=0) < FLAT_WEIGHT_STD).all())
     return out
 
 

@@ -38,11 +38,14 @@ def test_chunk_returns_and_bootstrap_states():
     assert w.chunk_is_pad[3].tolist() == [False, True]
     assert w.chunk_rows[3].tolist() == [3, 3]
     assert w.discount_to_next[3].item() == pytest.approx(0.9) and w.terminal[3]
-    # frame 6: last frame of a truncated episode: bootstraps from itself
-    assert w.next_row[6].item() == 6 and not w.terminal[6]
-    assert w.chunk_return[6].item() == pytest.approx(0.5)
+    # frame 5: the truncated episode's chunk is cut before its last frame and bootstraps from it
+    assert w.chunk_rows[5].tolist() == [5, 5] and w.chunk_is_pad[5].tolist() == [False, True]
+    assert w.next_row[5].item() == 6 and not w.terminal[5]
+    assert w.chunk_return[5].item() == pytest.approx(-0.001)
+    # frame 6: the last frame of a truncated episode has no TD target
+    assert not w.has_target[6] and w.has_target[:6].all()
     # chunks never cross episodes
-    assert w.chunk_rows[5].tolist() == [5, 6]
+    assert w.chunk_rows[4].tolist() == [4, 5]
 
 
 def test_policy_window_offsets_and_padding():

@@ -51,3 +51,19 @@ def training_data(root, tasks: list | None, chunk_size: int, short_episodes: str
     data = load_lerobot_dataset(root, expert_episodes=expert_episodes, columns=columns)
     data = select_tasks(data, tasks)
     return drop_short_episodes(data, chunk_size, short_episodes)
+
+
+def top_return_frames(data: OfflineData, fraction: float) -> torch.Tensor:
+    """bool [N]: the frames of each task's best `fraction` of episodes by return (%BC, Chen et
+    al. 2021), at least one episode per task. Per task, because returns of different tasks do
+    not compare; episodes tied with the last one kept are kept too."""
+    episode_return = torch.zeros(data.num_episodes, dtype=torch.float64)
+    episode_return.index_add_(0, data.episode, data.reward.double())
+    episode_task = data.task_index[data.episode_start]
+    keep = torch.zeros(data.num_episodes, dtype=torch.bool)
+    for task in episode_task.unique():
+        members = (episode_task == task).nonzero().squeeze(1)
+        count = max(1, round(fraction * len(members)))
+        threshold = episode_return[members].sort(descending=True).values[count - 1]
+        keep[members] = episode_return[members] >= threshold
+    return keep[data.episode]

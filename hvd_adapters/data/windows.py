@@ -2,8 +2,10 @@
 
 Q-chunking (DESIGN item 1) needs, for the chunk of k actions starting at step h: the actions,
 the discounted chunk return R, the next state s^{h+n}, gamma^n and whether the chunk ended on a
-terminal step, with n = k, or less where the episode ends first. The backbone needs its own
-observation history and action window. All of these are index arrays and a few floats per
+terminal step, with n = k, or less where the episode ends first (see build_chunk_windows for
+how terminal and truncated ends differ). A policy sample's weight is read from the critic
+chunk that starts where its action window starts (critic_rows_for_policy). The backbone needs
+its own observation history and action window. All of these are index arrays and a few floats per
 sample, computed here once, so a step only gathers rows.
 """
 
@@ -22,12 +24,13 @@ from hvd_adapters.data.offline import OfflineData
 class ChunkWindows:
     """One entry per frame h of the dataset (every frame starts a chunk)."""
 
-    chunk_rows: torch.Tensor  # long [N, k]: rows of the chunk's actions (repeat last past end)
-    chunk_is_pad: torch.Tensor  # bool [N, k]
+    chunk_rows: torch.Tensor  # long [N, k]: rows of the chunk's actions (last one repeated past n)
+    chunk_is_pad: torch.Tensor  # bool [N, k]: steps past the chunk's n real actions
     chunk_return: torch.Tensor  # float [N]: R = sum_{j<n} gamma^j r_{h+j}
     discount_to_next: torch.Tensor  # float [N]: gamma^n
-    next_row: torch.Tensor  # long [N]: row of s^{h+n} (the last frame where the episode ends)
+    next_row: torch.Tensor  # long [N]: row of s^{h+n} (bootstrap state; unused where terminal)
     terminal: torch.Tensor  # bool [N]: the chunk reached a terminal step: no bootstrap
+    has_target: torch.Tensor  # bool [N]: False for a truncated episode's last frame (no s^{h+1})
 
     @property
     def chunk_size(self) -> int:
@@ -45,27 +48,52 @@ def _clamped_rows(data: OfflineData, offsets: torch.Tensor) -> tuple[torch.Tenso
     return rows, is_pad
 
 
-def build_chunk_windows(data: OfflineData, chunk_size: int, gamma: float) -> ChunkWindows:
+def critic_rows_for_policy(data: OfflineData, spec: AdapterSpec) -> torch.Tensor:
+    """long [N]: the critic sample whose chunk is the action window policy sample h trains.
+
+    A backbone's window starts at h + spec.action_offset (DP: h - 1, the oldest observation's
+    step), so its weight is the advantage of the chunk that starts there (DESIGN item 1: same
+    first frame). At an episode's start the window is padded by repeating the first action,
+    and so is the critic chunk of the episode's first frame.
+    """
+    rows, _ = _clamped_rows(data, torch.tensor([spec.action_offset]))
+    return rows[:, 0]
+
+
+def build_chunk_windows(data: OfflineData, chunk_size: int, gamma: float,
+                        reward_scale: float = 1.0) -> ChunkWindows:
     """Fold rewards into chunk returns and find each chunk's bootstrap state (DESIGN item 1).
 
-    A chunk that runs past the episode end is cut there: n < k. If the episode's last frame is
-    terminal (next.done), the target does not bootstrap; otherwise (a truncated episode) it
-    bootstraps from V at the last frame, the latest state the data has.
+    With e an episode's last frame, the chunk of k actions from h holds n = min(k, limit - h)
+    real actions, where limit depends on how the episode ended:
+    - terminal (next.done at e): limit = e + 1. A chunk reaching e sums r_h..r_e and does not
+      bootstrap.
+    - truncated (a time-out, no next.done at e): the data has no state after e, so limit = e: a
+      chunk reaching e is cut before it, sums r_h..r_{e-1} and bootstraps from V(s_e) with
+      gamma^(e-h). Adding r_e *and* V(s_e) would count r_e twice. The chunk starting at e has
+      no TD target (`has_target` False: phase 1 leaves it out).
+    Rewards are multiplied by `reward_scale` first (a return scale for the critics).
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    rows, is_pad = _clamped_rows(data, torch.arange(chunk_size))
-    powers = gamma ** torch.arange(chunk_size, dtype=torch.float64)
-    rewards = data.reward.double()[rows] * (~is_pad)
-    chunk_return = (rewards * powers).sum(dim=1).float()
-    n = (~is_pad).sum(dim=1)
     h = torch.arange(data.num_frames)
     end = data.episode_end[data.episode]
-    reaches_end = h + n >= end
-    terminal = reaches_end & data.done[end - 1]
-    next_row = torch.where(reaches_end, end - 1, h + n)
+    ends_terminal = data.done[end - 1].bool()
+    limit = torch.where(ends_terminal, end, end - 1)
+    n = torch.clamp(limit - h, min=0, max=chunk_size)
+    has_target = n > 0
+    steps = torch.arange(chunk_size)
+    is_pad = steps.unsqueeze(0) >= n.unsqueeze(1)
+    # past the n real actions, repeat the last one (a chunk with no target keeps its own action)
+    last_real = h + (n - 1).clamp(min=0)
+    rows = torch.minimum(h.unsqueeze(1) + steps.unsqueeze(0), last_real.unsqueeze(1))
+    powers = gamma ** steps.double()
+    rewards = data.reward.double()[rows] * reward_scale * (~is_pad)
+    chunk_return = (rewards * powers).sum(dim=1).float()
+    terminal = ends_terminal & (h + n >= end)
+    next_row = torch.minimum(h + n, end - 1)
     discount = (gamma ** n.double()).float()
-    return ChunkWindows(rows, is_pad, chunk_return, discount, next_row, terminal)
+    return ChunkWindows(rows, is_pad, chunk_return, discount, next_row, terminal, has_target)
 
 
 class BatchMaker:
@@ -89,6 +117,7 @@ class BatchMaker:
             self.obs_rows, _ = _clamped_rows(data, obs_offsets)
             act_offsets = torch.arange(spec.action_offset, spec.action_offset + spec.horizon)
             self.act_rows, self.act_is_pad = _clamped_rows(data, act_offsets)
+            self.critic_rows = critic_rows_for_policy(data, spec)
 
     def observation(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
         """The critic's view of frames `rows` [B] (single step): state, images, point cloud."""

@@ -129,3 +129,35 @@ def test_trainable_parameters_are_the_ones_that_learn(built):
                         if id(p) not in ids and p.grad is not None]
     assert not frozen_with_grad, f"parameters outside trainable_parameters() got gradients: {frozen_with_grad[:3]}"
     adapter.zero_grad(set_to_none=True)
+
+
+def test_critic_chunk_is_the_window_the_sample_trains(built):
+    """DESIGN item 1: a policy sample's weight is the advantage of the actions it learns. With
+    k = the backbone's horizon, the critic chunk read for sample h holds the actions of h's
+    training window; only a truncated episode's last action (no state after it, so no critic
+    chunk can hold it) may be missing."""
+    from hvd_adapters.data.normalize import Normalizer
+    from hvd_adapters.data.offline import OfflineData
+    from hvd_adapters.data.windows import BatchMaker, build_chunk_windows
+
+    adapter, features = built
+    spec = adapter.spec
+    lengths = torch.tensor([spec.horizon + 5, 3, 2 * spec.horizon])
+    n, end = int(lengths.sum()), torch.cumsum(lengths, 0)
+    episode = torch.repeat_interleave(torch.arange(3), lengths)
+    done = torch.zeros(n, dtype=torch.bool)
+    done[end[0] - 1] = True  # episode 0 terminal; 1 and 2 truncated
+    data = OfflineData(
+        state=torch.zeros(n, spec.state_dim), action=torch.zeros(n, spec.action_dim),
+        reward=torch.zeros(n), done=done, episode=episode, source=torch.zeros(n, dtype=torch.long),
+        task_index=torch.zeros(n, dtype=torch.long), tasks=list(features.tasks),
+        episode_start=end - lengths, episode_end=end)
+    windows = build_chunk_windows(data, spec.horizon, 1.0)
+    batches = BatchMaker(data, Normalizer(modes={}), windows, spec)
+    for h in range(n):
+        trained = batches.act_rows[h][~batches.act_is_pad[h]].tolist()
+        c = batches.critic_rows[h]
+        scored = windows.chunk_rows[c][~windows.chunk_is_pad[c]].tolist()
+        m = min(len(trained), len(scored))
+        assert trained[:m] == scored[:m], (h, trained, scored)
+        assert m >= len(trained) - 1, (h, trained, scored)

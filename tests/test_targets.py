@@ -1,0 +1,183 @@
+"""Chunk TD targets at episode ends (DESIGN item 1), computed by hand on 3-6 frame episodes, and
+the weighting settings that turn advantages into weights (DESIGN items 4-5)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from hvd_adapters import objectives
+from hvd_adapters.config import ConfigError, HVDConfig
+from hvd_adapters.data.offline import OfflineData
+from hvd_adapters.data.select import top_return_frames
+from hvd_adapters.data.windows import build_chunk_windows
+from hvd_adapters.train import advantage_weights, effective_sample_size, weight_diagnostics
+
+
+def _episodes(rewards: list[list[float]], terminal: list[bool], tasks=None) -> OfflineData:
+    lengths = torch.tensor([len(r) for r in rewards])
+    n = int(lengths.sum())
+    end = torch.cumsum(lengths, 0)
+    done = torch.zeros(n, dtype=torch.bool)
+    for e, is_terminal in enumerate(terminal):
+        done[end[e] - 1] = is_terminal
+    episode = torch.repeat_interleave(torch.arange(len(rewards)), lengths)
+    task_of_episode = torch.tensor(tasks if tasks is not None else [0] * len(rewards))
+    return OfflineData(
+        state=torch.arange(n, dtype=torch.float32).unsqueeze(1),
+        action=torch.arange(n, dtype=torch.float32).unsqueeze(1),
+        reward=torch.tensor([x for r in rewards for x in r], dtype=torch.float32),
+        done=done, episode=episode, source=torch.zeros(n, dtype=torch.long),
+        task_index=task_of_episode[episode], tasks=["a", "b"],
+        episode_start=end - lengths, episode_end=end)
+
+
+def _targets(data: OfflineData, k: int, gamma: float, value: torch.Tensor) -> torch.Tensor:
+    """Eq. 4's target for every frame with V given per frame."""
+    w = build_chunk_windows(data, k, gamma)
+    return objectives.chunk_td_target(w.chunk_return, value[w.next_row], w.terminal,
+                                      w.discount_to_next)
+
+
+REWARDS = [0.1, 0.2, 0.3, 0.4, 1.0]  # one 5-frame episode; e = frame 4
+VALUE = torch.tensor([10.0, 20.0, 30.0, 40.0, 50.0])
+
+
+def test_terminal_end_sums_every_reward_and_does_not_bootstrap():
+    data = _episodes([REWARDS], [True])
+    y = _targets(data, k=3, gamma=0.5, value=VALUE)
+    # h=0: full chunk 0..2, bootstrap V(s_3) with 0.5^3
+    assert y[0].item() == pytest.approx(0.1 + 0.5 * 0.2 + 0.25 * 0.3 + 0.125 * 40.0)
+    # h=2: chunk 2..4 reaches the terminal frame: r_2 + g r_3 + g^2 r_4, no bootstrap
+    assert y[2].item() == pytest.approx(0.3 + 0.5 * 0.4 + 0.25 * 1.0)
+    # h=3, h=4: chunks longer than what is left are cut at e
+    assert y[3].item() == pytest.approx(0.4 + 0.5 * 1.0)
+    assert y[4].item() == pytest.approx(1.0)
+    assert build_chunk_windows(data, 3, 0.5).has_target.all()
+
+
+def test_truncated_end_cuts_before_the_last_frame_and_bootstraps_from_it():
+    data = _episodes([REWARDS], [False])
+    w = build_chunk_windows(data, 3, 0.5)
+    y = _targets(data, k=3, gamma=0.5, value=VALUE)
+    assert y[0].item() == pytest.approx(0.1 + 0.5 * 0.2 + 0.25 * 0.3 + 0.125 * 40.0)
+    assert y[1].item() == pytest.approx(0.2 + 0.5 * 0.3 + 0.25 * 0.4 + 0.125 * 50.0)
+    # h=2: frames 2..3 then V(s_4) with gamma^(e-h) = 0.25; r_4 is not added
+    assert y[2].item() == pytest.approx(0.3 + 0.5 * 0.4 + 0.25 * 50.0)
+    assert y[3].item() == pytest.approx(0.4 + 0.5 * 50.0)
+    assert w.has_target.tolist() == [True, True, True, True, False]
+    assert w.chunk_is_pad[3].tolist() == [False, True, True]
+
+
+def test_truncated_end_with_gamma_one_has_a_fixed_point():
+    # V(s_h) = sum of the rewards before e + V(s_e) for every h: the last reward never enters
+    data = _episodes([REWARDS], [False])
+    value = torch.tensor([1.0 + 5, 0.9 + 5, 0.7 + 5, 0.4 + 5, 5.0])
+    y = _targets(data, k=2, gamma=1.0, value=value)
+    assert torch.allclose(y[:4], value[:4])
+
+
+def test_a_chunk_longer_than_the_episode():
+    data = _episodes([[0.1, 0.2, 0.3], [0.5, 0.5, 0.5]], [True, False])
+    w = build_chunk_windows(data, 6, 1.0)
+    y = _targets(data, 6, 1.0, value=torch.arange(6, dtype=torch.float32))
+    assert y[:3].tolist() == pytest.approx([0.6, 0.5, 0.3])
+    assert y[3].item() == pytest.approx(1.0 + 5.0) and y[4].item() == pytest.approx(0.5 + 5.0)
+    assert w.chunk_rows[3].tolist() == [3, 4, 4, 4, 4, 4]
+    assert w.has_target.tolist() == [True] * 5 + [False]
+
+
+def test_reward_scale_scales_returns():
+    data = _episodes([REWARDS], [True])
+    base = build_chunk_windows(data, 2, 1.0)
+    scaled = build_chunk_windows(data, 2, 1.0, reward_scale=10.0)
+    assert torch.allclose(scaled.chunk_return, 10 * base.chunk_return)
+
+
+# ---- weighting --------------------------------------------------------------------------
+def _cfg(**kw) -> HVDConfig:
+    return HVDConfig.from_dict(kw)
+
+
+def test_paper_weighting_is_eq7_exactly():
+    u = torch.randn(50, 3) * 0.3
+    w, stats = advantage_weights(u, _cfg(alpha=2.0, w_max=1e9))
+    assert torch.allclose(w, objectives.advantage_weights(u, 2.0, 1e9))
+    assert stats["weight_function"] == "eq7"
+
+
+def test_separate_weight_temperature():
+    u = torch.randn(50, 2)
+    w, _ = advantage_weights(u, _cfg(alpha=1.0, weight_alpha=3.0, w_max=1e9))
+    assert torch.allclose(w, objectives.advantage_weights(u, 3.0, 1e9))
+
+
+def test_normalized_weighting_reaches_the_target_ess_with_mean_one():
+    gen = torch.Generator().manual_seed(0)
+    u = torch.randn(4000, 3, generator=gen) * torch.tensor([0.01, 0.1, 1.0]) + 5.0
+    for target in (0.3, 0.7):
+        w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=target))
+        assert torch.allclose(w.mean(0), torch.ones(3), atol=1e-5)
+        # standardised: the level's scale does not matter, every level reaches the target
+        assert effective_sample_size(w).tolist() == pytest.approx([target] * 3, abs=0.01)
+        assert stats["advantage_normalization"] == "standardize"
+
+
+def test_weights_rank_by_advantage_under_every_function():
+    u = torch.linspace(-1, 1, 11).unsqueeze(1)
+    for function in ("eq7", "exp"):
+        w, _ = advantage_weights(u, _cfg(weight_function=function, weight_alpha=2.0))
+        assert (w[1:] > w[:-1]).all()
+
+
+def test_standardize_centres_and_std_does_not():
+    u = torch.tensor([[1.0], [1.1], [1.2]])
+    centred, _ = advantage_weights(u, _cfg(advantage_normalization="standardize",
+                                           weight_function="exp", weight_alpha=1.0))
+    assert centred[1].item() == pytest.approx(1.0)  # the mean advantage gets weight exp(0)
+    divided, _ = advantage_weights(u, _cfg(advantage_normalization="std", w_max=1e9,
+                                           weight_function="exp", weight_alpha=1.0))
+    assert divided[1].item() == pytest.approx(torch.exp(torch.tensor(11.0)).item(), rel=1e-4)
+
+
+def test_clipping_counts_the_clipped_share():
+    u = torch.tensor([[0.0], [10.0]])
+    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_alpha=1.0, w_max=5.0))
+    assert w[:, 0].tolist() == [1.0, 5.0] and stats["fraction_clipped"] == 0.5
+
+
+def test_filtered_bc_keeps_positive_advantages_per_level():
+    u = torch.tensor([[0.5, -0.1], [-0.2, 0.3], [0.1, 0.2], [-0.4, -0.1]])
+    w, _ = advantage_weights(u, _cfg(method="filtered_bc"))
+    kept = (u > 0).float()
+    assert torch.allclose(w, kept / kept.mean(0))
+
+
+def test_weighting_settings_are_validated():
+    with pytest.raises(ConfigError, match="weighting 'magic'"):
+        _cfg(weighting="magic")
+    with pytest.raises(ConfigError, match="target_ess"):
+        _cfg(target_ess=1.5)
+    with pytest.raises(ConfigError, match="weight_function"):
+        _cfg(weight_function="softmax")
+
+
+def test_diagnostics_report_ess_and_flat_weights():
+    u = torch.randn(100, 2) * 0.01
+    source = torch.tensor([0, 1, 2, 0] * 25)
+    w, stats = advantage_weights(u, _cfg())
+    diag = weight_diagnostics(u, w, source, ("base", "arms"), stats)
+    assert diag["nearly_flat"]
+    assert diag["levels"]["base"]["ess"] == pytest.approx(1.0, abs=1e-3)
+    w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=0.5))
+    diag = weight_diagnostics(u, w, source, ("base", "arms"), stats)
+    assert not diag["nearly_flat"]
+    assert diag["levels"]["arms"]["ess"] == pytest.approx(0.5, abs=0.02)
+
+
+def test_pct_bc_keeps_each_tasks_best_episodes():
+    data = _episodes([[1.0], [3.0], [2.0], [0.0], [9.0, 1.0], [5.0]], [True] * 6,
+                     tasks=[0, 0, 0, 0, 1, 1])
+    keep = top_return_frames(data, 0.5)
+    kept_episodes = sorted(set(data.episode[keep].tolist()))
+    assert kept_episodes == [1, 2, 4]
