@@ -5,25 +5,56 @@ Layout of a run folder (LeRobot-like):
     checkpoints/<step>/algorithm/          critics, normaliser, hierarchy, HVD config, weights
     checkpoints/<step>/training_state/     optimiser, scheduler, RNG, phase and step
     checkpoints/last                       a text file naming the newest complete checkpoint
+    checkpoints/<step>/checksums.json      sha256 and size of every file above, written last
 A checkpoint is written into a temporary folder and renamed into place; `last` is replaced
 (write + rename) only after that, so a crash never leaves a half-written checkpoint behind.
+Loading verifies checksums.json first (`verify_checksums`), so a file damaged later (cut short
+by a full disk, changed by a copy) is named before anything reads it; `--resume` then falls back
+to the newest intact checkpoint (`intact_checkpoints`). `prune` keeps the newest `keep_last`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+
+CHECKSUMS = "checksums.json"
+_NAME = re.compile(r"^(critics|policy)-(\d+)$")
+_PHASE_ORDER = {"critics": 0, "policy": 1}
 
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, damaged or from something else."""
+
+
+class DamagedCheckpointError(CheckpointError):
+    """A checkpoint whose files differ from what was written (checksums.json) or cannot be read.
+    `checkpoint`: its folder; `problems`: one line per damaged file."""
+
+    def __init__(self, checkpoint: Path, problems: list[str], fix: str = ""):
+        self.checkpoint, self.problems = Path(checkpoint), list(problems)
+        more = f" (and {len(problems) - 1} more damaged file(s))" if len(problems) > 1 else ""
+        super().__init__(f"checkpoint {checkpoint} is damaged: {problems[0]}{more}"
+                         + (f"; {fix}" if fix else ""))
+        self.fix = fix
+
+    def __reduce__(self):  # picklable across evaluation worker processes
+        return (type(self), (self.checkpoint, self.problems, self.fix))
+
+
+class DamagedFileError(CheckpointError):
+    """One checkpoint file that cannot be read (not JSON, not safetensors): a checkpoint written
+    before checksums existed, damaged afterwards."""
 
 
 def write_json(path: Path, data: dict) -> None:
@@ -35,8 +66,9 @@ def read_json(path: Path) -> dict:
         raise CheckpointError(f"{path} is missing: not a complete hvd-adapters checkpoint")
     try:
         return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise CheckpointError(f"{path} is not valid JSON ({err}); the checkpoint is damaged") from err
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DamagedFileError(f"{path} is not valid JSON ({err}); the checkpoint is "
+                               "damaged") from err
 
 
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
@@ -46,7 +78,70 @@ def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
 def load_tensors(path: Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise CheckpointError(f"{path} is missing: not a complete hvd-adapters checkpoint")
-    return load_file(str(path))
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise DamagedFileError(f"{path} cannot be read as safetensors ({err}): the file is "
+                               "damaged (cut short or overwritten)") from err
+
+
+def load_adapter(adapter_cls, directory: Path):
+    """`adapter_cls.from_pretrained(directory)`, a file it cannot read named as damage."""
+    try:
+        return adapter_cls.from_pretrained(directory)
+    except (SafetensorError, UnicodeDecodeError, json.JSONDecodeError, EOFError) as err:
+        raise DamagedFileError(
+            f"{directory}: a file of the policy cannot be read ({type(err).__name__}: {err}); "
+            "the checkpoint is damaged") from err
+
+
+# ---- checksums ----------------------------------------------------------------------------
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def write_checksums(directory: Path) -> None:
+    """checksums.json: sha256 and size of every file under `directory` (call it last)."""
+    files = {}
+    for path in sorted(p for p in directory.rglob("*") if p.is_file()):
+        rel = path.relative_to(directory).as_posix()
+        if rel != CHECKSUMS:
+            files[rel] = {"sha256": file_sha256(path), "bytes": path.stat().st_size}
+    write_json(directory / CHECKSUMS, {"algorithm": "sha256", "files": files})
+
+
+def checksum_problems(directory: Path) -> list[str]:
+    """What differs from checksums.json: one line per missing, cut-short or changed file;
+    [] when all match or the checkpoint predates checksums (no checksums.json)."""
+    manifest_path = Path(directory) / CHECKSUMS
+    if not manifest_path.exists():
+        return []
+    try:
+        files = json.loads(manifest_path.read_text())["files"]
+        entries = [(str(rel), str(e["sha256"]), int(e["bytes"])) for rel, e in files.items()]
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, AttributeError) as err:
+        return [f"{manifest_path} is unreadable ({type(err).__name__}: {err})"]
+    problems = []
+    for rel, sha, size in entries:
+        path = Path(directory) / rel
+        if not path.is_file():
+            problems.append(f"{path} is missing")
+        elif path.stat().st_size != size:
+            problems.append(f"{path} holds {path.stat().st_size} bytes, {size} were written "
+                            "(cut short or overwritten)")
+        elif file_sha256(path) != sha:
+            problems.append(f"{path} differs from what was written (sha256 mismatch)")
+    return problems
+
+
+def verify_checksums(directory: Path, fix: str = "") -> None:
+    problems = checksum_problems(directory)
+    if problems:
+        raise DamagedCheckpointError(directory, problems, fix)
 
 
 def optimizer_to_files(optimizer: torch.optim.Optimizer) -> tuple[dict, dict[str, torch.Tensor]]:
@@ -116,8 +211,89 @@ def point_last(checkpoints: Path, name: str) -> None:
 
 
 def last_checkpoint(run_dir: Path) -> Path | None:
-    pointer = run_dir / "checkpoints" / "last"
+    pointer = Path(run_dir) / "checkpoints" / "last"
     if not pointer.is_file():
         return None
-    path = run_dir / "checkpoints" / pointer.read_text().strip()
-    return path if path.is_dir() else None
+    try:
+        name = pointer.read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    path = Path(run_dir) / "checkpoints" / name
+    return path if name and _NAME.match(name) and path.is_dir() else None
+
+
+def _order(path: Path) -> tuple[int, int]:
+    match = _NAME.match(path.name)
+    return (_PHASE_ORDER[match.group(1)], int(match.group(2)))
+
+
+def checkpoints_newest_first(run_dir: Path) -> list[Path]:
+    """Every checkpoint folder of a run, newest first (`last` first where it names one)."""
+    folder = Path(run_dir) / "checkpoints"
+    found = sorted((p for p in folder.iterdir() if p.is_dir() and _NAME.match(p.name)),
+                   key=_order, reverse=True) if folder.is_dir() else []
+    last = last_checkpoint(run_dir)
+    return ([last] + [p for p in found if p != last]) if last is not None else found
+
+
+def intact_checkpoints(run_dir: Path) -> tuple[Path | None, list[tuple[Path, list[str]]]]:
+    """The newest checkpoint whose files match their checksums, and the damaged ones passed
+    over on the way (newest first) with their problems."""
+    damaged = []
+    for path in checkpoints_newest_first(run_dir):
+        problems = checksum_problems(path)
+        if not problems:
+            return path, damaged
+        damaged.append((path, problems))
+    return None, damaged
+
+
+def damage_fix(checkpoint: Path) -> str:
+    """What a user does about a damaged checkpoint: the run's newest intact one, if any."""
+    checkpoint = Path(checkpoint)
+    run = checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else None
+    if run is None or not (run / "checkpoints").is_dir():
+        return "restore it from a copy, or train again"
+    intact, _ = intact_checkpoints(run)
+    if intact is None or intact == checkpoint:
+        return f"no intact checkpoint is left in {run}; restore it from a copy or train again"
+    return (f"the newest intact checkpoint of the run is {intact}: pass that folder instead "
+            f"(eval --policy-checkpoint / export / explain), or continue training from it with "
+            f"`hvd-wrap --out {run} --resume` (it falls back to it)")
+
+
+def resolve(run_or_checkpoint: Path) -> Path:
+    """A run folder's newest checkpoint (named by `last`), or the checkpoint folder given;
+    verified against its checksums, with the run's newest intact checkpoint as the fix."""
+    path = Path(run_or_checkpoint)
+    pointer = path / "checkpoints" / "last"
+    if pointer.exists() or (path / "checkpoints").is_dir():
+        last = last_checkpoint(path)
+        if last is None:
+            intact, _ = intact_checkpoints(path)
+            hint = (f"the newest intact checkpoint is {intact}: pass that folder, or "
+                    f"`hvd-wrap --out {path} --resume` to continue from it" if intact is not None
+                    else "the run has no complete checkpoint; train it again")
+            raise CheckpointError(f"{pointer} is missing or names no checkpoint folder "
+                                  f"(the run was stopped before it saved, or `last` is damaged); "
+                                  f"{hint}")
+        path = last
+    verify_checksums(path, damage_fix(path))
+    return path
+
+
+def prune(run_dir: Path, keep_last: int) -> list[Path]:
+    """Delete all but the newest `keep_last` checkpoints (0: keep all); the newest intact one
+    is always kept, even when newer ones are damaged. Returns the deleted folders."""
+    if keep_last <= 0:
+        return []
+    ordered = checkpoints_newest_first(run_dir)
+    keep = ordered[:keep_last]
+    if all(checksum_problems(p) for p in keep):  # none of the kept is intact: keep one that is
+        intact = next((p for p in ordered[keep_last:] if not checksum_problems(p)), None)
+        if intact is not None:
+            keep.append(intact)
+    deleted = [p for p in ordered if p not in keep]
+    for path in deleted:
+        shutil.rmtree(path, ignore_errors=True)
+    return deleted

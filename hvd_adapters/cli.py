@@ -35,9 +35,10 @@ from hvd_adapters.checkpoint import CheckpointError  # noqa: E402
 
 BAD_INPUT = (ConfigError, DatasetError, HierarchyError, AdapterError, FileExistsError,
              FileNotFoundError, CheckpointError)
-SUBCOMMANDS = ("train", "critics", "policy", "list", "label", "demo", "explain", "export", "make-dataset", "eval",
-               "stats")
+SUBCOMMANDS = ("train", "critics", "policy", "list", "label", "demo", "explain", "export",
+               "make-dataset", "eval", "stats")
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
+RESUME_MAY_CHANGE = ("progress", "keep_last")  # settings a --resume may set anew
 
 
 def resolve_dataset(name: str) -> Path:
@@ -101,8 +102,15 @@ def _resume_settings(args) -> tuple[str, str, object, dict]:
     if not saved_path.is_file():
         raise CheckpointError(f"{saved_path} is missing: {args.out} is not an hvd-wrap run "
                               "folder to resume (drop --resume to start a new run)")
-    saved = json.loads(saved_path.read_text())
-    policy_name, dataset_name = saved.pop("policy"), saved.pop("dataset")
+    try:
+        saved = json.loads(saved_path.read_text())
+        policy_name, dataset_name = saved.pop("policy"), saved.pop("dataset")
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, AttributeError, TypeError) as err:
+        raise CheckpointError(
+            f"{saved_path} is damaged ({type(err).__name__}: {err}); it holds the run's settings "
+            "(policy, dataset and every HVDConfig field, also in "
+            "checkpoints/<step>/algorithm/hvd.json under 'config'): restore it from a copy, or "
+            "start the run again in a new --out") from err
     run_flags = {k: saved.pop(k) for k in ("expert_episodes", "short_episodes") if k in saved}
     for flag, given, kept in (("--policy", args.policy, policy_name),
                               ("--dataset", args.dataset, dataset_name)):
@@ -116,8 +124,10 @@ def _resume_settings(args) -> tuple[str, str, object, dict]:
     given.pop("policy", None)
     given.pop("dataset", None)
     config = HVDConfig.from_dict(merge_settings(saved, given), where=args.recipe or "settings")
-    new = config.to_dict()
-    changed = sorted(k for k in new if k != "progress" and new[k] != saved.get(k))
+    new, defaults = config.to_dict(), HVDConfig().to_dict()
+    # settings a run folder predates take their defaults; progress and keep_last may change
+    changed = sorted(k for k in new if k not in RESUME_MAY_CHANGE
+                     and new[k] != saved.get(k, defaults.get(k)))
     if changed:
         raise ConfigError(f"--resume: settings {changed} differ from the run's "
                           f"({saved_path}); a resumed run keeps its settings")
@@ -159,15 +169,23 @@ def run_training(args) -> int:
     safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", policy_name).strip("_")
     out = Path(args.out or f"runs/{safe_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
     resume = None
-    from hvd_adapters.checkpoint import last_checkpoint
+    from hvd_adapters.checkpoint import checkpoints_newest_first
 
-    restart = args.resume and last_checkpoint(out) is None  # killed before its first checkpoint
+    # killed before its first checkpoint: no checkpoint folder at all
+    restart = args.resume and not checkpoints_newest_first(out)
     if args.resume and not restart:
         policy, resume = HVDPolicy.resume(out, expect_adapter=policy_name)
-        if policy.config.to_dict() != {**config.to_dict(), "progress": policy.config.progress}:
+        may_change = {k: getattr(policy.config, k) for k in RESUME_MAY_CHANGE}
+        if policy.config.to_dict() != {**config.to_dict(), **may_change}:
             raise ConfigError(f"--resume: {resume['checkpoint']} was written with other settings "
                               f"than {out / 'config.json'}; the run folder is inconsistent")
-        policy.config.progress = config.progress
+        for key in RESUME_MAY_CHANGE:
+            setattr(policy.config, key, getattr(config, key))
+        if resume["damaged"] and main_rank:
+            passed = "; ".join(f"{Path(p).name}: {why}" for p, why in resume["damaged"])
+            print(f"hvd-wrap: passed over {len(resume['damaged'])} damaged checkpoint(s) "
+                  f"({passed}); resuming from {resume['checkpoint']}, the newest intact one",
+                  file=sys.stderr)
     else:
         policy = HVDPolicy(policy_name, config)
     policy.data_report = data_report
@@ -324,10 +342,12 @@ def build_parser() -> argparse.ArgumentParser:
     label_p = sub.add_parser("label", help="per-step rewards from subtask annotations")
     label_p.add_argument("dataset", help="LeRobot v3 folder")
     label_p.add_argument("--annotations", required=True,
-                         help="JSON: {episode_index: {stage_end_frames: [...], stage_scores: [...]}}")
+                         help="JSON: {episode_index: {stage_end_frames: [...], "
+                         "stage_scores: [...]}}")
     label_p.add_argument("--out", required=True, help="folder for the labelled copy")
     label_p.set_defaults(func=run_label)
-    explain_p = sub.add_parser("explain", help="per-level weights over an episode (Fig. 5, Table 11)")
+    explain_p = sub.add_parser("explain",
+                               help="per-level weights over an episode (Fig. 5, Table 11)")
     explain_p.add_argument("run", help="an HVD run folder")
     explain_p.add_argument("--episode", type=int, default=0, help="episode index in the run's data")
     explain_p.add_argument("--compare", help="a flat-critic run on the same data, drawn beside")

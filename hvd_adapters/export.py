@@ -87,8 +87,8 @@ class ExportError(ValueError):
 def resolve_checkpoint(run_or_checkpoint_dir: str | Path) -> Path:
     """A run folder (its newest checkpoint) or one checkpoint folder."""
     path = Path(run_or_checkpoint_dir)
-    if (path / "checkpoints" / "last").is_file():
-        path = ckpt.last_checkpoint(path) or path
+    if (path / "checkpoints").is_dir() or (path / ckpt.CHECKSUMS).is_file():
+        path = ckpt.resolve(path)  # the newest checkpoint, its files checked against checksums
     if not (path / ALGORITHM / "hvd.json").is_file() or not (path / PRETRAINED).is_dir():
         raise ExportError(
             f"{run_or_checkpoint_dir} is neither an hvd-adapters run folder nor a checkpoint "
@@ -121,7 +121,7 @@ def export_lerobot(run_or_checkpoint_dir: str | Path, out_dir: str | Path) -> Pa
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"export folder {out} is not empty; choose another --out")
     meta = ckpt.read_json(source / ALGORITHM / "hvd.json")
-    adapter = get_adapter_class(meta["adapter"]).from_pretrained(source / PRETRAINED)
+    adapter = ckpt.load_adapter(get_adapter_class(meta["adapter"]), source / PRETRAINED)
     policy = lerobot_policy_of(adapter)
     normalizer = Normalizer.from_dict(meta["normalizer"])
     _align_normalization(policy.config, adapter.spec.normalization)

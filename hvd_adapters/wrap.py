@@ -19,10 +19,11 @@ import torch
 from hvd_adapters import checkpoint as ckpt
 from hvd_adapters import train
 from hvd_adapters.adapter import AdapterError, BackboneAdapter, build_adapter, get_adapter_class
-from hvd_adapters.config import HVDConfig
+from hvd_adapters.config import CRITIC_METHODS, HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.data.offline import DatasetError, OfflineData, load_lerobot_dataset
+from hvd_adapters.data.select import top_return_frames
 from hvd_adapters.data.windows import BatchMaker, build_chunk_windows
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
 from hvd_adapters.objectives import per_element_weights
@@ -88,7 +89,8 @@ class HVDPolicy:
         self.adapter.to(cfg.device)
 
     def _batches(self, data: OfflineData) -> BatchMaker:
-        windows = build_chunk_windows(data, self.config.chunk_size, self.config.gamma)
+        windows = build_chunk_windows(data, self.config.chunk_size, self.config.gamma,
+                                      self.config.reward_scale)
         return BatchMaker(data, self.normalizer, windows, self.adapter.spec, self.config.device)
 
     def _build_critics(self, data: OfflineData) -> None:
@@ -107,7 +109,7 @@ class HVDPolicy:
         data = _as_data(data)
         self._prepare(data)
         cfg = self.config
-        if cfg.method != "hvd":
+        if cfg.method not in CRITIC_METHODS:
             return  # the IL baselines have no critics
         if resume is not None and (resume["phase"] != "critics" or resume["complete"]):
             return  # phase 1 finished before the checkpoint
@@ -171,23 +173,31 @@ class HVDPolicy:
             return  # the run had finished
         if resume is not None and resume["phase"] == "critics" and not resume["complete"]:
             raise RuntimeError("fit_critics must finish the checkpoint's phase 1 first")
-        if resume is not None and cfg.method == "hvd" and resume["phase"] == "policy" \
+        if resume is not None and cfg.method in CRITIC_METHODS and resume["phase"] == "policy" \
                 and self.advantages is None:
             raise ckpt.CheckpointError(f"{resume['checkpoint']}: phase-2 checkpoint without "
                                        "algorithm/advantages.safetensors; it is damaged")
         batches = self._batches(data)
         spec = self.adapter.spec
-        if cfg.method == "hvd":
+        if cfg.method in CRITIC_METHODS:
             if self.advantages is None:
-                raise RuntimeError("fit_critics must run before fit_policy for method 'hvd'")
+                raise RuntimeError(f"fit_critics must run before fit_policy for method "
+                                   f"{cfg.method!r}")
             if self.advantages.shape[0] != data.num_frames:
                 raise ValueError("fit_policy got another dataset than the critics were fitted on")
-            weights, _ = train.advantage_weights(self.advantages, cfg)
-            pool, beta = torch.arange(data.num_frames), cfg.beta
+            critic_weights, _ = train.advantage_weights(self.advantages, cfg)
+            # policy sample h trains the window from h + action_offset: the critic chunk there
+            weights = critic_weights[batches.critic_rows]
+            pool = torch.arange(data.num_frames)
+            beta = cfg.beta if cfg.method == "hvd" else 0.0  # filtered BC: the kept ones only
         else:
             weights = torch.ones(data.num_frames, self.hierarchy.num_levels)
-            pool = (data.is_expert.nonzero().squeeze(1) if cfg.method == "il_expert"
-                    else torch.arange(data.num_frames))
+            if cfg.method == "il_expert":
+                pool = data.is_expert.nonzero().squeeze(1)
+            elif cfg.method == "pct_bc":
+                pool = top_return_frames(data, cfg.pct_bc_fraction).nonzero().squeeze(1)
+            else:
+                pool = torch.arange(data.num_frames)
             beta = 0.0  # plain IL: the mean loss over the pool
             if len(pool) == 0:
                 raise ValueError("method il_expert needs expert episodes (source 0); none found")
@@ -318,12 +328,17 @@ class HVDPolicy:
         finally:
             self._checkpoint_state = None
         ckpt.point_last(checkpoints, name)
+        ckpt.prune(Path(run_dir), getattr(self.config, "keep_last", 0))
         return path
 
     def save_pretrained(self, directory: str | Path) -> Path:
         return ckpt.atomic_dir(Path(directory), self._write)
 
     def _write(self, directory: Path) -> None:
+        self._write_files(directory)
+        ckpt.write_checksums(directory)  # last: it covers every file written above
+
+    def _write_files(self, directory: Path) -> None:
         self.adapter.save_pretrained(directory / "pretrained_model")
         algo = directory / "algorithm"
         algo.mkdir()
@@ -361,12 +376,19 @@ class HVDPolicy:
         ckpt.write_json(state_dir / "state.json", state)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, expect_adapter: str | None = None) -> HVDPolicy:
+    def from_pretrained(cls, directory: str | Path, expect_adapter: str | None = None,
+                        verify: bool = True) -> HVDPolicy:
         """Load a run folder (its `last` checkpoint) or a checkpoint folder. Only JSON and
-        safetensors are read. `expect_adapter`: refuse a checkpoint of another backbone."""
-        directory = Path(directory)
-        if (directory / "checkpoints" / "last").is_file():
-            directory = ckpt.last_checkpoint(directory) or directory
+        safetensors are read, after checking every file against the checkpoint's checksums
+        (`verify`). `expect_adapter`: refuse a checkpoint of another backbone."""
+        directory = ckpt.resolve(Path(directory)) if verify else Path(directory)
+        try:
+            return cls._load(directory, expect_adapter)
+        except ckpt.DamagedFileError as err:  # a checkpoint without checksums, damaged
+            raise ckpt.DamagedFileError(f"{err}; {ckpt.damage_fix(directory)}") from err
+
+    @classmethod
+    def _load(cls, directory: Path, expect_adapter: str | None) -> HVDPolicy:
         meta = ckpt.read_json(directory / "algorithm" / "hvd.json")
         if meta.get("format_version") != CHECKPOINT_FORMAT:
             raise ckpt.CheckpointError(
@@ -385,7 +407,7 @@ class HVDPolicy:
             raise ckpt.CheckpointError(
                 f"{directory / 'algorithm' / 'hvd.json'}: adapter {name!r} is not installed "
                 f"({err})") from err
-        adapter = adapter_cls.from_pretrained(directory / "pretrained_model")
+        adapter = ckpt.load_adapter(adapter_cls, directory / "pretrained_model")
         policy = cls(adapter, HVDConfig.from_dict(meta["config"], where=str(directory)))
         policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
         policy.normalizer = Normalizer.from_dict(meta["normalizer"])
@@ -411,14 +433,38 @@ class HVDPolicy:
     def resume(cls, run_dir: str | Path, expect_adapter: str | None = None
                ) -> tuple[HVDPolicy, dict]:
         """The policy and training state of a run folder's `checkpoints/last`, for
-        `policy.fit(data, run_dir, resume=state)`: the run continues bit-identically."""
+        `policy.fit(data, run_dir, resume=state)`: the run continues bit-identically.
+
+        A damaged checkpoint (files that differ from its checksums.json, or cannot be read) is
+        passed over for the newest intact one; `state["damaged"]` lists what was passed over,
+        as (checkpoint, first problem), newest first."""
         run_dir = Path(run_dir)
-        last = ckpt.last_checkpoint(run_dir)
-        if last is None:
+        candidates = ckpt.checkpoints_newest_first(run_dir)
+        if not candidates:
             raise ckpt.CheckpointError(
                 f"{run_dir}/checkpoints/last is missing or names no checkpoint: nothing to "
                 "resume (start the run without --resume, or pass the right --out)")
-        policy = cls.from_pretrained(last, expect_adapter=expect_adapter)
+        damaged: list[tuple[str, str]] = []
+        for checkpoint in candidates:
+            try:
+                policy, state = cls._resume_from(checkpoint, expect_adapter)
+            except ckpt.DamagedCheckpointError as err:
+                damaged.append((str(checkpoint), err.problems[0]))
+                continue
+            except ckpt.DamagedFileError as err:
+                damaged.append((str(checkpoint), str(err)))
+                continue
+            state["damaged"] = damaged
+            return policy, state
+        raise ckpt.CheckpointError(
+            f"{run_dir}: every checkpoint is damaged (newest: {damaged[0][0]}: {damaged[0][1]}); "
+            "nothing intact to resume: restore the run folder from a copy, or start the run "
+            "again in a new --out")
+
+    @classmethod
+    def _resume_from(cls, last: Path, expect_adapter: str | None) -> tuple[HVDPolicy, dict]:
+        ckpt.verify_checksums(last)
+        policy = cls.from_pretrained(last, expect_adapter=expect_adapter, verify=False)
         state_dir = last / "training_state"
         state = ckpt.read_json(state_dir / "state.json")
         if state.get("format_version") != CHECKPOINT_FORMAT:

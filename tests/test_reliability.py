@@ -382,6 +382,7 @@ def test_checkpoint_of_another_backbone_is_refused(finished_run, tmp_path, capsy
     cfg = json.loads(cfg_file.read_text())
     cfg["adapter"] = "wbvima"
     cfg_file.write_text(json.dumps(cfg))
+    ckpt.write_checksums(last)  # a consistent checkpoint, not a damaged one
     with pytest.raises(Exception, match="holds a 'wbvima' checkpoint, not 'dp'"):
         HVDPolicy.from_pretrained(run)
     cfg_file.write_text(json.dumps({**cfg, "adapter": "dp"}))
@@ -394,6 +395,7 @@ def test_checkpoint_of_another_version_is_refused(finished_run, tmp_path, capsys
     meta_file = ckpt.last_checkpoint(run) / "algorithm" / "hvd.json"
     meta = json.loads(meta_file.read_text())
     meta_file.write_text(json.dumps({**meta, "format_version": 99}))
+    ckpt.write_checksums(meta_file.parent.parent)  # consistent, only of another format
     before = _snapshot(run)
     assert main(["--out", str(run), "--resume"]) == 2
     err = capsys.readouterr().err
@@ -407,6 +409,7 @@ def test_checkpoint_of_another_version_is_refused(finished_run, tmp_path, capsys
     key = next(iter(tensors))
     tensors[key] = torch.zeros(3, 3)
     ckpt.save_tensors(q_file, tensors)
+    ckpt.write_checksums(meta_file.parent.parent)
     with pytest.raises(ckpt.CheckpointError, match="does not fit the network its config"):
         HVDPolicy.from_pretrained(run)
 

@@ -31,6 +31,23 @@ class _CheckpointPolicyFactory:
         return load_policy_for_rollout(self.path)
 
 
+def check_policy_fits_sim(path: str) -> None:
+    """Load the trained policy once here (a damaged or foreign checkpoint is named now, not
+    inside a worker) and refuse one whose state / action dims are not WB-Sim's."""
+    from hvd_adapters.adapter import AdapterError
+    from hvd_adapters.sim.env import STATE_DIM
+    from hvd_adapters.sim.robot import ACTION_DIM
+    from hvd_adapters.wrap import load_policy_for_rollout
+
+    spec = load_policy_for_rollout(path).adapter.spec
+    if (spec.state_dim, spec.action_dim) != (STATE_DIM, ACTION_DIM):
+        raise AdapterError(
+            f"{path}: the policy reads a state of {spec.state_dim} dims and writes actions of "
+            f"{spec.action_dim}, but WB-Sim's state has {STATE_DIM} dims and its action "
+            f"{ACTION_DIM} (r1_21dof); evaluate a policy trained on a WB-Sim dataset "
+            "(`hvd-wrap make-dataset wb50-sim` or --dataset wb50-sim)")
+
+
 def _tasks(arg: str | None):
     return None if not arg else [t.strip() for t in arg.split(",") if t.strip()]
 
@@ -87,6 +104,7 @@ def cmd_eval(args) -> int:
     from hvd_adapters.sim.evaluate import ScriptedPolicyFactory, evaluate, write_report
 
     if args.policy_checkpoint:
+        check_policy_fits_sim(args.policy_checkpoint)  # before any worker starts a rollout
         factory = _CheckpointPolicyFactory(args.policy_checkpoint)
     else:
         factory = ScriptedPolicyFactory(args.policy, seed=args.seed)
@@ -141,7 +159,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--point-cloud", action="store_true", help="record head-camera point clouds")
     p.add_argument("--perturbations", default="pose,object,distractor")
     p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--episodes-per-source", type=_episode_counts, default=None, metavar="0=N,1=N,2=N",
+    p.add_argument("--episodes-per-source", type=_episode_counts, default=None,
+                   metavar="0=N,1=N,2=N",
                    help="fixed episodes per task of each source (0 expert, 1 imperfect teleop, "
                         "2 rollout) instead of WB-50's composition; --size is then ignored")
     p.set_defaults(func=cmd_make_dataset)

@@ -1,0 +1,190 @@
+"""Reliability (issue 17): damaged checkpoints, checksums and keep_last; every bad input and
+fault exits 2 with a message naming the file, key, dim or episode, and writes nothing."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from hvd_adapters import checkpoint as ckpt
+from hvd_adapters.cli import main
+from hvd_adapters.wrap import HVDPolicy
+
+TINY = ["--set", "critic_preset=tiny", "--set", "chunk_size=4", "--set", "critic_batch_size=16",
+        "--set", "policy_batch_size=8", "--set", "policy_options.preset=tiny",
+        "--set", "progress=false", "--set", "log_every=1"]
+
+
+def _snapshot(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*")}
+
+
+def _weights(checkpoint: Path) -> dict[str, torch.Tensor]:
+    files = [checkpoint / "pretrained_model" / "model.safetensors",
+             *sorted((checkpoint / "algorithm").glob("*.safetensors"))]
+    return {f"{f.name}:{k}": v for f in files for k, v in load_file(str(f)).items()}
+
+
+def _cut(path: Path, keep: float = 0.5) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+
+
+@pytest.fixture(scope="module")
+def saved_run(toy_root, tmp_path_factory):
+    """A finished tiny run with checkpoints critics-2, critics-4, policy-2, policy-4."""
+    out = tmp_path_factory.mktemp("runs") / "run"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=4",
+                 "--set", "policy_steps=4", "--set", "save_every=2", "--out", str(out)]) == 0
+    return out
+
+
+def _copy(run: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "run"
+    shutil.copytree(run, dst)
+    return dst
+
+
+# ---- checksums -----------------------------------------------------------------------------
+def test_every_checkpoint_carries_checksums_of_its_files(saved_run):
+    names = sorted(p.name for p in (saved_run / "checkpoints").iterdir() if p.is_dir())
+    assert names == ["critics-000002", "critics-000004", "policy-000002", "policy-000004"]
+    for name in names:
+        folder = saved_run / "checkpoints" / name
+        manifest = json.loads((folder / ckpt.CHECKSUMS).read_text())
+        files = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
+        assert set(manifest["files"]) == files - {ckpt.CHECKSUMS}
+        assert "pretrained_model/model.safetensors" in manifest["files"]
+        assert ckpt.checksum_problems(folder) == []
+
+
+def test_resume_falls_back_to_the_newest_intact_checkpoint(saved_run, tmp_path, capsys):
+    run = _copy(saved_run, tmp_path)
+    reference = _weights(saved_run / "checkpoints" / "policy-000004")
+    model = run / "checkpoints" / "policy-000004" / "pretrained_model" / "model.safetensors"
+    _cut(model)
+    assert main(["--out", str(run), "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert ("passed over 1 damaged checkpoint(s) (policy-000004: " f"{model} holds") in err
+    assert "were written (cut short or overwritten)); resuming from " in err
+    assert f"{run / 'checkpoints' / 'policy-000002'}, the newest intact one" in err
+    # the resumed run redid steps 3-4 and wrote policy-000004 again, as it was
+    assert (run / "checkpoints" / "last").read_text().strip() == "policy-000004"
+    assert ckpt.checksum_problems(run / "checkpoints" / "policy-000004") == []
+    resumed = _weights(run / "checkpoints" / "policy-000004")
+    assert set(resumed) == set(reference)
+    assert all(torch.equal(resumed[k], reference[k]) for k in reference)
+
+
+def test_resume_with_every_checkpoint_damaged_is_refused(saved_run, tmp_path, capsys):
+    run = _copy(saved_run, tmp_path)
+    for folder in (run / "checkpoints").iterdir():
+        if folder.is_dir():
+            _cut(folder / "training_state" / "rng.safetensors")
+    before = _snapshot(run)
+    assert main(["--out", str(run), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "every checkpoint is damaged (newest: " in err and "Traceback" not in err
+    assert "start the run again in a new --out" in err
+    assert _snapshot(run) == before
+
+
+@pytest.mark.parametrize("damage", ["cut", "flip", "json", "drop"])
+def test_damaged_checkpoint_is_named_by_export_explain_and_eval(saved_run, tmp_path, capsys,
+                                                                 damage):
+    run = _copy(saved_run, tmp_path)
+    last = run / "checkpoints" / "policy-000004"
+    target = {"cut": last / "pretrained_model" / "model.safetensors",
+              "flip": last / "algorithm" / "q.safetensors",
+              "json": last / "algorithm" / "hvd.json",
+              "drop": last / "algorithm" / "v.safetensors"}[damage]
+    if damage == "cut":
+        _cut(target)
+    elif damage == "flip":
+        data = bytearray(target.read_bytes())
+        data[-5] ^= 0xFF
+        target.write_bytes(bytes(data))
+    elif damage == "json":
+        target.write_text(target.read_text().replace("{", "[", 1))
+    else:
+        target.unlink()
+    before = _snapshot(run)
+    commands = [["export", str(run), "--out", str(tmp_path / "export")],
+                ["explain", str(run), "--episode", "0"],
+                ["eval", "--policy-checkpoint", str(run), "--episodes", "1", "--workers", "1"]]
+    for command in commands:
+        assert main(command) == 2, command
+        err = capsys.readouterr().err
+        assert f"checkpoint {last} is damaged: {target}" in err, err
+        intact = run / "checkpoints" / "policy-000002"
+        assert f"the newest intact checkpoint of the run is {intact}" in err, err
+        assert "Traceback" not in err
+    assert _snapshot(run) == before and not (tmp_path / "export").exists()
+
+
+def test_checkpoint_without_checksums_damaged_is_named(saved_run, tmp_path, capsys):
+    """A checkpoint written before checksums existed: the file that cannot be read is named."""
+    run = _copy(saved_run, tmp_path)
+    for folder in (run / "checkpoints").iterdir():
+        if folder.is_dir():
+            (folder / ckpt.CHECKSUMS).unlink()
+    model = run / "checkpoints" / "policy-000004" / "pretrained_model" / "model.safetensors"
+    _cut(model, 0.3)
+    assert main(["export", str(run), "--out", str(tmp_path / "export")]) == 2
+    err = capsys.readouterr().err
+    assert "a file of the policy cannot be read (SafetensorError" in err, err
+    assert "the checkpoint is damaged" in err
+    assert main(["--out", str(run), "--resume", "--set", "policy_steps=4"]) == 0
+    assert "passed over 1 damaged checkpoint(s) (policy-000004:" in capsys.readouterr().err
+
+
+def test_damaged_last_pointer_and_config(saved_run, tmp_path, capsys):
+    run = _copy(saved_run, tmp_path)
+    (run / "checkpoints" / "last").write_text("\x00garbage")
+    with pytest.raises(ckpt.CheckpointError, match="last is missing or names no checkpoint "
+                       "folder .* the newest intact checkpoint is .*policy-000004"):
+        HVDPolicy.from_pretrained(run)
+    policy, state = HVDPolicy.resume(run)  # resume picks the newest by name
+    assert state["checkpoint"].endswith("policy-000004") and state["damaged"] == []
+    (run / "config.json").write_text('{"policy": "dp", ')
+    before = _snapshot(run)
+    assert main(["--out", str(run), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert f"{run / 'config.json'} is damaged (JSONDecodeError" in err
+    assert "restore it from a copy, or start the run again in a new --out" in err
+    assert _snapshot(run) == before
+
+
+# ---- keep_last -------------------------------------------------------------------------------
+def test_keep_last_prunes_old_checkpoints(toy_root, tmp_path):
+    out = tmp_path / "run"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=3",
+                 "--set", "policy_steps=3", "--set", "save_every=1", "--set", "keep_last=2",
+                 "--out", str(out)]) == 0
+    names = sorted(p.name for p in (out / "checkpoints").iterdir() if p.is_dir())
+    assert names == ["policy-000002", "policy-000003"]
+    assert json.loads((out / "config.json").read_text())["keep_last"] == 2
+
+
+def test_keep_last_never_prunes_the_newest_intact_checkpoint(saved_run, tmp_path):
+    run = _copy(saved_run, tmp_path)
+    _cut(run / "checkpoints" / "policy-000004" / "algorithm" / "hvd.json")
+    deleted = ckpt.prune(run, 1)
+    left = sorted(p.name for p in (run / "checkpoints").iterdir() if p.is_dir())
+    assert left == ["policy-000002", "policy-000004"]  # the newest, and the newest intact
+    assert sorted(p.name for p in deleted) == ["critics-000002", "critics-000004"]
+    assert ckpt.prune(run, 0) == []
+
+
+def test_keep_last_may_be_set_on_resume_and_is_validated(saved_run, tmp_path, capsys):
+    run = _copy(saved_run, tmp_path)
+    assert main(["--out", str(run), "--resume", "--set", "keep_last=1"]) == 0
+    assert main(["--policy", "dp", "--dataset", "toy", "--set", "keep_last=-1",
+                 "--out", str(tmp_path / "never")]) == 2
+    assert "keep_last must be >= 0 (0 keeps every checkpoint), got -1" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
