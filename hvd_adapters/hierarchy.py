@@ -23,12 +23,15 @@ def _parse_indices(spec: object, name: str) -> tuple[int, ...]:
     an explicit list of ints, or "0-2" (inclusive, as the paper writes the BEHAVIOR groups)."""
     if isinstance(spec, str):
         text = spec.strip()
-        if ":" in text:
-            lo, hi = text.split(":", 1)
-            return tuple(range(int(lo), int(hi)))
-        if "-" in text:
-            lo, hi = text.split("-", 1)
-            return tuple(range(int(lo), int(hi) + 1))
+        try:
+            if ":" in text:
+                lo, hi = text.split(":", 1)
+                return tuple(range(int(lo), int(hi)))
+            if "-" in text.lstrip("-"):
+                lo, hi = text.split("-", 1)
+                return tuple(range(int(lo), int(hi) + 1))
+        except ValueError:
+            pass
         raise HierarchyError(
             f"level {name!r}: cannot read indices {spec!r}; write 'start:stop' (stop excluded), "
             "'first-last' (both included) or a list of ints"
@@ -36,7 +39,10 @@ def _parse_indices(spec: object, name: str) -> tuple[int, ...]:
     if isinstance(spec, range):
         return tuple(spec)
     if isinstance(spec, Mapping):
-        return tuple(range(int(spec["start"]), int(spec["stop"])))
+        try:
+            return tuple(range(int(spec["start"]), int(spec["stop"])))
+        except (KeyError, TypeError, ValueError) as err:
+            raise HierarchyError(f"level {name!r}: {spec!r} needs int 'start' and 'stop'") from err
     if isinstance(spec, Iterable):
         out = []
         for item in spec:
@@ -68,6 +74,14 @@ class ActionHierarchy:
     def from_groups(
         cls, groups: Mapping[str, object] | Sequence[tuple[str, object]], ignored: object = ()
     ) -> ActionHierarchy:
+        if isinstance(groups, Mapping) and "ignored" in groups:
+            # the plain {name: dims} form: 'ignored' lists dims of no level, it is not a level
+            if ignored:
+                raise HierarchyError("'ignored' is given twice (as a key and as the argument)")
+            groups = dict(groups)
+            ignored = groups.pop("ignored")
+            if ignored is None:
+                ignored = ()
         items = groups.items() if isinstance(groups, Mapping) else groups
         levels = tuple(Level(str(name), _parse_indices(spec, str(name))) for name, spec in items)
         ignored_dims = _parse_indices(ignored, "ignored") if ignored else ()
@@ -152,11 +166,19 @@ class ActionHierarchy:
 
     @classmethod
     def from_dict(cls, data: Mapping) -> ActionHierarchy:
+        form = "the {levels: [{name: .., dims: ..}, ...], ignored: [...]} form"
         if "levels" not in data:
-            raise HierarchyError("a hierarchy needs a 'levels' list of {name, dims}")
-        return cls.from_groups(
-            [(lvl["name"], lvl["dims"]) for lvl in data["levels"]], data.get("ignored", ())
-        )
+            raise HierarchyError(f"a hierarchy needs a 'levels' list of {{name, dims}} ({form})")
+        unknown = sorted(str(k) for k in data if k not in ("levels", "ignored"))
+        if unknown:
+            raise HierarchyError(f"hierarchy: unknown key(s) {unknown} in {form}")
+        levels = data["levels"]
+        if not isinstance(levels, list) or not all(
+                isinstance(lvl, Mapping) and {"name", "dims"} <= set(lvl) for lvl in levels):
+            raise HierarchyError(f"hierarchy: 'levels' must be a list of {{name, dims}} "
+                                 f"({form}), got {levels!r}")
+        return cls.from_groups([(lvl["name"], lvl["dims"]) for lvl in levels],
+                               data.get("ignored") or ())
 
 
 PRESETS: dict[str, ActionHierarchy] = {

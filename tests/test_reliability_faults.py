@@ -188,3 +188,38 @@ def test_keep_last_may_be_set_on_resume_and_is_validated(saved_run, tmp_path, ca
                  "--out", str(tmp_path / "never")]) == 2
     assert "keep_last must be >= 0 (0 keeps every checkpoint), got -1" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+# ---- hierarchy -------------------------------------------------------------------------------
+def test_ignored_key_of_the_plain_form_means_ignored_dims():
+    from hvd_adapters.hierarchy import resolve_hierarchy
+
+    h = resolve_hierarchy({"base": "0:3", "arms": [3, 4, 5], "ignored": "6:8"}, 8)
+    assert h.names == ("base", "arms") and h.ignored == (6, 7)
+    assert resolve_hierarchy({"a": "0:4", "ignored": []}, 4).names == ("a",)
+    levels = resolve_hierarchy({"levels": [{"name": "a", "dims": "0:3"}], "ignored": [3]}, 4)
+    assert levels.names == ("a",) and levels.ignored == (3,)
+
+
+@pytest.mark.parametrize("hierarchy,message", [
+    ("{base: '0:3', torso: '3:7', arms: '7:19', ignored: [19, 20]}", None),
+    ("{base: '0:3', rest: '3:21', ignored: [20]}", "action dim 20 is both ignored and in level"),
+    ("{base: 'a:b', rest: '3:21'}", "level 'base': cannot read indices 'a:b'"),
+    ("{base: {start: 0}, rest: '3:21'}", "level 'base': {'start': 0} needs int 'start' and"),
+    ("{levels: [{name: a, dims: '0:21'}], ignore: [3]}", "unknown key(s) ['ignore']"),
+    ("{levels: [{name: a}]}", "'levels' must be a list of {name, dims}"),
+], ids=["ignored-ok", "ignored-overlap", "bad-range", "bad-mapping", "levels-typo",
+        "levels-no-dims"])
+def test_custom_hierarchy_from_the_command_line(toy_root, tmp_path, capsys, hierarchy, message):
+    out = tmp_path / "run"
+    args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=1",
+            "--set", "policy_steps=1", "--set", f"hierarchy={hierarchy}", "--out", str(out)]
+    if message is None:
+        assert main(args) == 0
+        levels = HVDPolicy.from_pretrained(out).hierarchy
+        assert levels.names == ("base", "torso", "arms") and levels.ignored == (19, 20)
+        return
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert not out.exists()
