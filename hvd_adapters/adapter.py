@@ -113,7 +113,8 @@ class BackboneAdapter(torch.nn.Module, ABC):
     # ---- construction -------------------------------------------------------------------
     @classmethod
     @abstractmethod
-    def build(cls, features: DatasetFeatures, options: dict[str, Any] | None = None) -> BackboneAdapter:
+    def build(cls, features: DatasetFeatures,
+              options: dict[str, Any] | None = None) -> BackboneAdapter:
         """A fresh (or, where options name a local checkpoint, loaded) backbone for a dataset."""
 
     # ---- the contract -------------------------------------------------------------------
@@ -249,7 +250,19 @@ def get_adapter_class(name: str) -> type[BackboneAdapter]:
 def build_adapter(
     name: str, features: DatasetFeatures, options: dict[str, Any] | None = None
 ) -> BackboneAdapter:
-    return get_adapter_class(name).build(features, options or {})
+    cls = get_adapter_class(name)
+    try:
+        return cls.build(features, options or {})
+    except (AdapterError, ImportError, OSError):
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError, AssertionError) as err:
+        # LeRobot's config classes check the options (types, divisibility, ...) themselves
+        given = {k: v for k, v in (options or {}).items()}
+        raise AdapterError(
+            f"the {name!r} policy refused its options (policy_options {given}): "
+            f"{type(err).__name__}: {err}; fix the value it names (each key under a LeRobot "
+            "config, e.g. policy_options.diffusion.<field>, must be a field of that config with "
+            "its type)") from err
 
 
 def example_batch(

@@ -158,6 +158,7 @@ def run_training(args) -> int:
             if getattr(config, name) % world:
                 raise ConfigError(f"{name}={getattr(config, name)} is the global batch; under "
                                   f"{world} processes it must be a multiple of {world}")
+    _check_device_available(config.device)
     experts = ([int(x) for x in run_flags["expert_episodes"].split(",")]
                if run_flags["expert_episodes"] else None)
     root = resolve_dataset(dataset_name).resolve()
@@ -231,6 +232,25 @@ def run_training(args) -> int:
         print(f"- skipped {data_report['episodes_skipped']} episodes shorter than one chunk "
               f"({data_report['frames_skipped']} frames; --short-episodes refuse to stop instead)")
     return EXIT_OK
+
+
+def _check_device_available(device: str) -> None:
+    """Refuse a device this machine lacks before anything is loaded or written."""
+    import torch
+
+    kind = torch.device(device).type
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r}: this machine has no CUDA GPU (torch "
+                          f"{torch.__version__}, CUDA build {torch.version.cuda}); use "
+                          "--set device=cpu, or run where a GPU is")
+    if kind == "cuda" and torch.device(device).index is not None \
+            and torch.device(device).index >= torch.cuda.device_count():
+        raise ConfigError(f"device {device!r}: this machine has {torch.cuda.device_count()} "
+                          "CUDA device(s)")
+    if kind == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"device {device!r}: MPS is not available here; use --set device=cpu")
+    if kind not in ("cpu", "cuda", "mps"):
+        raise ConfigError(f"device {device!r}: hvd-wrap trains on cpu, cuda or mps")
 
 
 def _init_distributed() -> tuple[int, int]:

@@ -117,6 +117,13 @@ class HVDConfig:
         for name in ("critic_steps", "policy_steps", "log_every", "save_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        from hvd_adapters.critics.networks import check_critic_settings  # (imports torch)
+
+        try:
+            check_critic_settings(self.critic_preset, self.critic)
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
+        _check_device(self.device)
         if self.keep_last < 0:
             raise ConfigError(f"keep_last must be >= 0 (0 keeps every checkpoint), got "
                               f"{self.keep_last}")
@@ -168,6 +175,18 @@ class HVDConfig:
         for key, value in data.items():
             values[key] = _check_type(key, value, hints[key], where)
         return cls(**values).validate()
+
+
+def _check_device(device: object) -> None:
+    """A device string torch reads (cpu, cuda, cuda:1, mps, ...); whether this machine has it
+    is checked where a run starts (cli.run_training), not when a checkpoint is loaded."""
+    import torch
+
+    try:
+        torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ConfigError(f"device {device!r} is not a torch device; use cpu, cuda, cuda:N or "
+                          "mps") from err
 
 
 def _check_type(key: str, value: Any, hint: Any, where: str) -> Any:

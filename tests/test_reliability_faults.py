@@ -223,3 +223,47 @@ def test_custom_hierarchy_from_the_command_line(toy_root, tmp_path, capsys, hier
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err, err
     assert not out.exists()
+
+
+# ---- settings LeRobot, torch or the critics would refuse only later -----------------------
+@pytest.mark.parametrize("setting,message", [
+    ("critic_preset=huge", "critic_preset 'huge' is unknown; known: ['cpu', 'paper', 'tiny']"),
+    ("critic.foo=1", "critic: unknown setting(s) ['foo']; allowed: ["),
+    ("critic.width=abc", "critic.width must be int >= 1, got 'abc'"),
+    ("critic.value_mlp=[32, x]", "critic.value_mlp must be tuple[int, ...], got [32, 'x']"),
+    ("critic=5", "critic must be dict, got 5"),
+    ("policy_options.diffusion.horizon=abc",
+     "the 'dp' policy refused its options (policy_options {'preset': 'tiny', 'diffusion': "
+     "{'horizon': 'abc'}}): TypeError"),
+    ("policy_options.diffusion.foo=1", "unexpected keyword argument 'foo'"),
+    ("device=banana", "device 'banana' is not a torch device; use cpu, cuda, cuda:N or mps"),
+    ("device=cuda", "device 'cuda': this machine has no CUDA GPU"),
+], ids=["critic-preset", "critic-key", "critic-type", "critic-tuple", "critic-not-dict",
+        "lerobot-type", "lerobot-key", "device-name", "device-cuda"])
+def test_bad_setting_is_refused_before_anything_is_written(toy_root, tmp_path, capsys, setting,
+                                                           message):
+    if setting == "device=cuda" and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    out = tmp_path / "never"
+    code = main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=1",
+                 "--set", "policy_steps=1", "--set", setting, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_bad_critic_setting_in_a_recipe_names_the_recipe(toy_root, tmp_path, capsys):
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text("policy: dp\ncritic_preset: huge\n")
+    out = tmp_path / "never"
+    assert main(["--recipe", str(recipe), "--dataset", str(toy_root), "--out", str(out)]) == 2
+    assert "critic_preset 'huge' is unknown" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_resume_with_a_bad_critic_setting_changes_nothing(saved_run, tmp_path, capsys):
+    run = _copy(saved_run, tmp_path)
+    before = _snapshot(run)
+    assert main(["--out", str(run), "--resume", "--set", "critic.foo=1"]) == 2
+    assert "critic: unknown setting(s) ['foo']" in capsys.readouterr().err
+    assert _snapshot(run) == before
