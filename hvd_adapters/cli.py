@@ -159,8 +159,7 @@ def run_training(args) -> int:
                 raise ConfigError(f"{name}={getattr(config, name)} is the global batch; under "
                                   f"{world} processes it must be a multiple of {world}")
     _check_device_available(config.device)
-    experts = ([int(x) for x in run_flags["expert_episodes"].split(",")]
-               if run_flags["expert_episodes"] else None)
+    experts = parse_expert_episodes(run_flags["expert_episodes"])
     root = resolve_dataset(dataset_name).resolve()
     if not root.is_dir():
         raise DatasetError(f"dataset {dataset_name!r} resolves to {root}, which is not a folder; "
@@ -232,6 +231,19 @@ def run_training(args) -> int:
         print(f"- skipped {data_report['episodes_skipped']} episodes shorter than one chunk "
               f"({data_report['frames_skipped']} frames; --short-episodes refuse to stop instead)")
     return EXIT_OK
+
+
+def parse_expert_episodes(text: str | None) -> list[int] | None:
+    """--expert-episodes 0,3,7 -> [0, 3, 7]; anything else is refused, naming the items."""
+    if not text:
+        return None
+    items = [x.strip() for x in str(text).split(",")]
+    bad = [x for x in items if not re.fullmatch(r"\d+", x)]
+    if bad:
+        raise ConfigError(f"--expert-episodes {text!r}: {bad} are not episode indices; write "
+                          "the expert episodes' episode_index values separated by commas, "
+                          "e.g. --expert-episodes 0,1,5")
+    return [int(x) for x in items]
 
 
 def _check_device_available(device: str) -> None:

@@ -267,3 +267,77 @@ def test_resume_with_a_bad_critic_setting_changes_nothing(saved_run, tmp_path, c
     assert main(["--out", str(run), "--resume", "--set", "critic.foo=1"]) == 2
     assert "critic: unknown setting(s) ['foo']" in capsys.readouterr().err
     assert _snapshot(run) == before
+
+
+# ---- datasets: --expert-episodes, damaged files ---------------------------------------------
+def _copy_dataset(toy_root: Path, dst: Path, drop_source: bool = False) -> Path:
+    import pandas as pd
+
+    shutil.copytree(toy_root, dst)
+    if drop_source:
+        for data_file in (dst / "data").rglob("*.parquet"):
+            pd.read_parquet(data_file).drop(columns=["source"]).to_parquet(data_file)
+        info = json.loads((dst / "meta" / "info.json").read_text())
+        del info["features"]["source"]
+        (dst / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def no_source_root(toy_root, tmp_path_factory):
+    return _copy_dataset(toy_root, tmp_path_factory.mktemp("data") / "nosource", True)
+
+
+@pytest.mark.parametrize("episodes,message", [
+    ("a,b", "--expert-episodes 'a,b': ['a', 'b'] are not episode indices; write the expert "
+            "episodes' episode_index values separated by commas"),
+    ("0,,2", "['']"),
+    ("0,-1", "['-1']"),
+    ("0,99", "--expert-episodes names episode(s) [99], which the dataset does not have (it has "
+             "15 episodes, episode_index 0-14); name existing episodes"),
+], ids=["letters", "empty-item", "negative", "out-of-range"])
+def test_bad_expert_episodes_are_refused(no_source_root, tmp_path, capsys, episodes, message):
+    out = tmp_path / "never"
+    assert main(["--policy", "dp", "--dataset", str(no_source_root), *TINY,
+                 "--expert-episodes", episodes, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_expert_episodes_with_a_source_column_are_refused(toy_root, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--expert-episodes", "0,1",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "the dataset has a 'source' column, which already says which episodes are expert" in err
+    assert "drop --expert-episodes" in err and not out.exists()
+
+
+def test_expert_episodes_without_a_source_column_are_used(no_source_root):
+    from hvd_adapters.data.offline import load_lerobot_dataset
+
+    data = load_lerobot_dataset(no_source_root, expert_episodes=[0, 3])
+    expert = sorted(set(data.episode_index[data.episode[data.is_expert]].tolist()))
+    assert expert == [0, 3]
+
+
+@pytest.mark.parametrize("target,damage", [
+    ("data/chunk-000/file-000.parquet", "cut"),
+    ("data/chunk-000/file-000.parquet", "garbage"),
+    ("meta/episodes/chunk-000/file-000.parquet", "cut"),
+    ("meta/info.json", "garbage"),
+], ids=["data-cut", "data-garbage", "episodes-cut", "info-json"])
+def test_damaged_dataset_file_is_named(toy_root, tmp_path, capsys, target, damage):
+    root = _copy_dataset(toy_root, tmp_path / "bad")
+    path = root / target
+    assert path.is_file(), sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+    if damage == "cut":
+        _cut(path, 0.6)
+    else:
+        path.write_bytes(b"\x00not a parquet file{" * 10)
+    out = tmp_path / "never"
+    assert main(["--policy", "dp", "--dataset", str(root), *TINY, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path} is damaged (" in err and "Traceback" not in err, err
+    assert not out.exists()

@@ -148,8 +148,12 @@ def load_lerobot_dataset(
         )
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root)
-    feats = dataset.meta.features
+    try:
+        dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root)
+        feats = dataset.meta.features
+        hf = dataset.hf_dataset
+    except Exception as err:  # noqa: BLE001 - datasets / pyarrow / json errors, named below
+        raise _unreadable_dataset(root, err) from err
     for key in (STATE, ACTION):
         if key not in feats:
             raise DatasetError(f"{root}: the dataset has no {key!r} feature; HVD needs it")
@@ -158,7 +162,11 @@ def load_lerobot_dataset(
             f"{root}: the dataset has no {REWARD!r} feature; label its rewards first with "
             "`hvd-wrap label DATASET --annotations FILE`"
         )
-    hf = dataset.hf_dataset
+    if "source" in feats and expert_episodes is not None:
+        raise DatasetError(
+            f"{root}: the dataset has a 'source' column, which already says which episodes are "
+            "expert (source 0), so --expert-episodes would not be used; drop --expert-episodes "
+            "(or the column, to name the expert episodes yourself)")
     raw_episode = _column(hf, "episode_index").reshape(-1)
     order = np.lexsort((_column(hf, "frame_index").reshape(-1), raw_episode))
 
@@ -176,6 +184,13 @@ def load_lerobot_dataset(
     lengths = torch.bincount(episode)
     episode_end = torch.cumsum(lengths, 0)
     episode_start = episode_end - lengths
+    if expert_episodes is not None:
+        unknown = sorted(set(int(e) for e in expert_episodes) - set(episode_ids.tolist()))
+        if unknown:
+            raise DatasetError(
+                f"{root}: --expert-episodes names episode(s) {unknown[:20]}, which the dataset "
+                f"does not have (it has {len(episode_ids)} episodes, episode_index "
+                f"{_ranges(episode_ids.tolist())}); name existing episodes")
     if "source" in feats:
         source = col("source", np.int64).reshape(-1)
     elif expert_episodes is not None:
@@ -213,6 +228,41 @@ def load_lerobot_dataset(
     )
     validate(data)
     return data
+
+
+def _ranges(values: list[int]) -> str:
+    """[0, 1, 2, 5, 7, 8] -> '0-2, 5, 7-8'."""
+    out: list[str] = []
+    for v in sorted(values):
+        if out and v == int(out[-1].split("-")[-1]) + 1:
+            out[-1] = f"{out[-1].split('-')[0]}-{v}"
+        else:
+            out.append(str(v))
+    return ", ".join(out[:20]) + (" ..." if len(out) > 20 else "")
+
+
+def _unreadable_dataset(root: Path, err: Exception) -> DatasetError:
+    """Which file of a dataset LeRobot could not read: the first meta/ JSON or data/ / meta/
+    parquet file that does not parse, named with the error; else the error itself."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    for path in sorted((root / "meta").glob("*.json")):
+        try:
+            json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError) as bad:
+            return DatasetError(f"{path} is damaged (not valid JSON: {bad}); restore the "
+                                "dataset's meta/ files from a copy")
+    for path in sorted([*root.glob("meta/**/*.parquet"), *root.glob("data/**/*.parquet")]):
+        try:
+            pq.read_table(path)
+        except Exception as bad:  # noqa: BLE001 - pyarrow raises ArrowInvalid, OSError, ...
+            return DatasetError(
+                f"{path} is damaged ({type(bad).__name__}: {str(bad)[:200]}); restore that file "
+                "from a copy of the dataset, or regenerate the dataset")
+    return DatasetError(f"{root}: LeRobot could not read the dataset ({type(err).__name__}: "
+                        f"{str(err)[:300]}); check it with `hvd-wrap stats {root}`")
 
 
 def _decode_frames(dataset, key: str, order: np.ndarray) -> torch.Tensor:
