@@ -159,6 +159,9 @@ def run_training(args) -> int:
                 raise ConfigError(f"{name}={getattr(config, name)} is the global batch; under "
                                   f"{world} processes it must be a multiple of {world}")
     _check_device_available(config.device)
+    safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", policy_name).strip("_")
+    out = Path(args.out or f"runs/{safe_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
+    check_out_folder(out)  # before the dataset is read: a bad --out fails in a second
     experts = parse_expert_episodes(run_flags["expert_episodes"])
     root = resolve_dataset(dataset_name).resolve()
     if not root.is_dir():
@@ -166,8 +169,6 @@ def run_training(args) -> int:
                            "pass a LeRobot v3 dataset root folder")
     data, data_report = training_data(root, config.tasks, config.chunk_size,
                                       run_flags["short_episodes"], experts)
-    safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", policy_name).strip("_")
-    out = Path(args.out or f"runs/{safe_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
     resume = None
     from hvd_adapters.checkpoint import checkpoints_newest_first
 
@@ -201,10 +202,8 @@ def run_training(args) -> int:
         print(f"hvd-wrap: {out} has no complete checkpoint yet; restarting the run from step 0")
         shutil.rmtree(out / "logs", ignore_errors=True)
     if main_rank and not args.resume:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(
-            {"policy": policy_name, "dataset": str(root), **run_flags, **config.to_dict()},
-            indent=2))
+        _start_run_folder(out, {"policy": policy_name, "dataset": str(root), **run_flags,
+                                **config.to_dict()})
     try:
         with train.stop_on_sigint():
             policy.fit(data, run_dir=out, resume=resume,
@@ -231,6 +230,40 @@ def run_training(args) -> int:
         print(f"- skipped {data_report['episodes_skipped']} episodes shorter than one chunk "
               f"({data_report['frames_skipped']} frames; --short-episodes refuse to stop instead)")
     return EXIT_OK
+
+
+def check_out_folder(out: Path) -> None:
+    """Refuse an --out that cannot become a folder: it or a parent is a file, or the nearest
+    existing parent is not writable (a read-only filesystem, no permission)."""
+    existing = out.absolute()
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        where = "is a file" if existing == out.absolute() else f"lies under the file {existing}"
+        raise ConfigError(f"--out {out} {where}, not a folder; choose another --out")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {out}: {existing} is not writable (a read-only filesystem or "
+                          "no permission); choose an --out where you can write")
+
+
+def _start_run_folder(out: Path, settings: dict) -> None:
+    """Create the run folder with its config.json, or nothing: a failure (read-only, full
+    disk) removes what was made and is reported as bad --out."""
+    made = [p for p in [out, *out.parents] if not p.exists()]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = out / ".config.json.tmp"
+        tmp.write_text(json.dumps(settings, indent=2))
+        os.replace(tmp, out / "config.json")
+    except OSError as err:
+        import shutil
+
+        for path in made:  # deepest first: only folders this call created
+            shutil.rmtree(path, ignore_errors=True)
+        if out.is_dir():
+            (out / ".config.json.tmp").unlink(missing_ok=True)
+        raise ConfigError(f"--out {out}: cannot write the run folder ({err.strerror or err}); "
+                          "choose an --out on a writable filesystem") from err
 
 
 def parse_expert_episodes(text: str | None) -> list[int] | None:

@@ -341,3 +341,45 @@ def test_damaged_dataset_file_is_named(toy_root, tmp_path, capsys, target, damag
     err = capsys.readouterr().err
     assert f"{path} is damaged (" in err and "Traceback" not in err, err
     assert not out.exists()
+
+
+# ---- --out that cannot be written ----------------------------------------------------------
+def test_out_under_a_regular_file_is_refused(toy_root, tmp_path, capsys):
+    file = tmp_path / "file.txt"
+    file.write_text("x")
+    for out, message in ((file / "run", f"--out {file / 'run'} lies under the file {file}, "
+                                        "not a folder; choose another --out"),
+                         (file, f"--out {file} is a file, not a folder")):
+        assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, err
+    assert file.read_text() == "x"
+
+
+def test_out_on_a_read_only_filesystem_is_refused(toy_root, tmp_path, capsys, monkeypatch):
+    import errno
+    import os
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if Path(p) == ro
+                        else real_access(p, mode, **kw))
+    out = ro / "runs" / "run"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {out}: {ro} is not writable (a read-only filesystem or no permission)" in err
+    monkeypatch.setattr(os, "access", real_access)
+    # the filesystem refuses the write itself (os.access said yes): nothing is left behind
+    real_mkdir = Path.mkdir
+
+    def read_only_mkdir(self, *args, **kwargs):
+        if ro in self.parents or self == ro:
+            raise OSError(errno.EROFS, "Read-only file system", str(self))
+        return real_mkdir(self, *args, **kwargs)
+    monkeypatch.setattr(Path, "mkdir", read_only_mkdir)
+    assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=1",
+                 "--set", "policy_steps=1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {out}: cannot write the run folder (Read-only file system)" in err, err
+    assert list(ro.iterdir()) == []
