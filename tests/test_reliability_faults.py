@@ -383,3 +383,32 @@ def test_out_on_a_read_only_filesystem_is_refused(toy_root, tmp_path, capsys, mo
     err = capsys.readouterr().err
     assert f"--out {out}: cannot write the run folder (Read-only file system)" in err, err
     assert list(ro.iterdir()) == []
+
+
+# ---- the generic LeRobot adapter given another backbone's checkpoint ------------------------
+def test_generic_adapter_names_the_backbone_a_checkpoint_holds(saved_run):
+    from hvd_adapters.adapter import AdapterError
+    from policies.lerobot_generic.adapter import LeRobotAdapter
+
+    folder = saved_run / "checkpoints" / "policy-000004" / "pretrained_model"
+    with pytest.raises(AdapterError) as info:
+        LeRobotAdapter.bind("act").from_pretrained(folder)
+    assert str(info.value) == (f"{folder} holds a 'dp' checkpoint, not a LeRobot 'act' policy; "
+                               "load it with --policy dp")
+    assert "None" not in str(info.value)
+
+
+# ---- eval of a policy the simulator does not fit ----------------------------------------------
+def test_eval_of_a_policy_of_other_dims_is_refused_before_rollouts(saved_run, tmp_path, capsys):
+    from hvd_adapters.sim.env import STATE_DIM
+
+    spec = HVDPolicy.from_pretrained(saved_run).adapter.spec
+    assert spec.state_dim != STATE_DIM  # the toy robot's state
+    out = tmp_path / "report.json"
+    assert main(["eval", "--policy-checkpoint", str(saved_run), "--episodes", "1", "--workers",
+                 "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert (f"{saved_run}: the policy reads a state of {spec.state_dim} dims and writes actions "
+            f"of {spec.action_dim}, but WB-Sim's state has {STATE_DIM} dims and its action 21 "
+            "(r1_21dof); evaluate a policy trained on a WB-Sim dataset") in err, err
+    assert "Traceback" not in err and not out.exists()

@@ -362,9 +362,12 @@ class LeRobotAdapter(BackboneAdapter):
         config = read_adapter_config(directory)
         options = dict(config["options"])
         if cls.policy_type is not None and options.get("type") != cls.policy_type:
+            held = options.get("type")
+            what, flag = ((f"a LeRobot {held!r} policy", f"lerobot:{held}") if held
+                          else (f"a {config['adapter']!r} checkpoint", str(config["adapter"])))
             raise AdapterError(
-                f"{directory} holds a LeRobot {options.get('type')!r} policy, not "
-                f"{cls.policy_type!r}; load it with --policy lerobot:{options.get('type')}"
+                f"{directory} holds {what}, not a LeRobot {cls.policy_type!r} policy; load it "
+                f"with --policy {flag}"
             )
         saved_path = options.get("path")
         if saved_path is None or not (directory / saved_path / CONFIG_NAME).is_file():
