@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hvd_adapters.config import WEIGHTING_SETTINGS
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.explain import run_frames
 from hvd_adapters.train import advantage_weights
@@ -76,19 +77,21 @@ def analyse(run_dir: Path) -> dict:
            "frames": int(data.num_frames), "chunks_clean_imperfect": int(clean.sum()),
            "chunks_with_error": {PARTS[p]: int((imperfect & errors[:, p]).sum()) for p in PARTS},
            "mean_advantage_z": {}, "auc": {}}
-    # the weights phase 2 uses (the run's own settings), and those of the std switch
-    own, _ = advantage_weights(policy.advantages, policy.config)
-    std, _ = advantage_weights(policy.advantages,
-                               dataclasses.replace(policy.config, advantage_normalization="std"))
-    out["mean_weight"], out["mean_weight_std_normalised"] = {}, {}
+    # the weights phase 2 uses (the run's own settings), and those of weighting=normalized
+    own, _ = advantage_weights(policy.advantages, policy.config, policy.values)
+    normalized_config = dataclasses.replace(
+        policy.config, weighting="normalized", **dict.fromkeys(WEIGHTING_SETTINGS))
+    normalized, _ = advantage_weights(policy.advantages, normalized_config, policy.values)
+    out["mean_weight"], out["mean_weight_normalized"] = {}, {}
     masks = {SOURCES[s]: source == s for s in SOURCES}
     masks["imperfect, clean chunk"] = clean
     masks.update({f"imperfect, {PARTS[p]} errs": imperfect & errors[:, p] for p in PARTS})
     for i, name in enumerate(levels):
         out["mean_advantage_z"][name] = _means(z[:, i], masks)
         out["mean_weight"][name] = _means(own[:, i].numpy(), masks)
-        out["mean_weight_std_normalised"][name] = _means(std[:, i].numpy(), masks)
-        out["auc"][name] = {PARTS[p]: auc(z[clean, i], z[imperfect & errors[:, p], i]) for p in PARTS}
+        out["mean_weight_normalized"][name] = _means(normalized[:, i].numpy(), masks)
+        out["auc"][name] = {PARTS[p]: auc(z[clean, i], z[imperfect & errors[:, p], i])
+                            for p in PARTS}
     return out
 
 
@@ -106,12 +109,12 @@ def table(results: list[dict]) -> str:
         groups = ["expert", "imperfect, clean chunk", *(f"imperfect, {p} errs" for p in
                                                          PARTS.values()), "rollout"]
         lines.append("  level    " + "".join(f"{PARTS[p]:>8}" for p in PARTS)
-                     + "   mean weight (run's / std-normalised): " + ", ".join(groups))
+                     + "   mean weight (run's / weighting=normalized): " + ", ".join(groups))
         for name in r["levels"]:
             a = r["auc"][name]
             cells = "".join(f"{a[PARTS[p]]:8.2f}" if a[PARTS[p]] is not None else f"{'-':>8}"
                             for p in PARTS)
-            w, ws = r["mean_weight"][name], r["mean_weight_std_normalised"][name]
+            w, ws = r["mean_weight"][name], r["mean_weight_normalized"][name]
             weights = " ".join(f"{_fmt(w[g])}/{_fmt(ws[g])}" for g in groups)
             lines.append(f"  {name:9}{cells}   {weights}")
     return "\n".join(lines)

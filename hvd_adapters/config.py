@@ -21,12 +21,16 @@ WEIGHT_NORMALIZATION = ("none", "mean")
 # run leaves at None; an explicit setting wins. "paper" is Eq. 6/7 exactly. "normalized" is what
 # offline RL users expect from AWR: centred per-level standardised advantages, an exponential
 # weight whose temperature is set per level to reach a target effective sample size, and weights
-# scaled to mean 1 over the dataset, so beta keeps its meaning at any temperature.
+# scaled to mean 1 over the dataset, so beta keeps its meaning at any temperature; Q_i is compared
+# with half V(s), half the dataset's mean value (value_baseline 0.5): with V(s) alone the
+# advantages did not separate expert from rollout chunks on WB-Sim (benchmarks/weighting.py).
+# "normalized" is the default: chosen on the weighting sweep's tuning seed (README).
 WEIGHTING_PRESETS: dict[str, dict] = {
-    "paper": {"advantage_normalization": "none", "weight_function": "eq7", "weight_alpha": None,
-              "target_ess": None, "weight_normalization": "none"},
-    "normalized": {"advantage_normalization": "standardize", "weight_function": "exp",
-                   "weight_alpha": None, "target_ess": 0.5, "weight_normalization": "mean"},
+    "paper": {"value_baseline": 1.0, "advantage_normalization": "none", "weight_function": "eq7",
+              "weight_alpha": None, "target_ess": None, "weight_normalization": "none"},
+    "normalized": {"value_baseline": 0.5, "advantage_normalization": "standardize",
+                   "weight_function": "exp", "weight_alpha": None, "target_ess": 0.5,
+                   "weight_normalization": "mean"},
 }
 WEIGHTING_SETTINGS = tuple(WEIGHTING_PRESETS["paper"])
 STATS_FROM = ("expert", "all")
@@ -51,9 +55,14 @@ class HVDConfig:
     alpha: float = 1.0  # temperature of Eq. 6 (and of Eq. 7 unless weight_alpha is set; paper: 1)
     beta: float = 1.0  # weight of L_BC in Eq. 10 (paper: 1)
     reward_scale: float = 1.0  # rewards are multiplied by this before chunk returns (Eq. 4)
+    mc_mix: float = 0.0  # target = (1 - mc_mix) * Eq. 4's TD target + mc_mix * observed return
     w_max: float = 100.0  # clip of the weights (before weight_normalization)
     # --- weighting: a preset (WEIGHTING_PRESETS) and its settings; None takes the preset's ---
-    weighting: str = "paper"  # paper (Eq. 7 exactly) | normalized
+    weighting: str = "normalized"  # normalized (the product's default) | paper (Eq. 7 exactly)
+    # share of V(s) in what Q_i is compared with: 1 is Eq. 7's u_i = Q_i - V(s); below 1 the
+    # rest is the dataset's mean value, so chunks from states that go well weigh more (as in
+    # reward-weighted regression); 0: u_i = Q_i - mean V
+    value_baseline: float | None = None
     advantage_normalization: str | None = None  # none | std (u/std) | standardize ((u-mean)/std)
     weight_function: str | None = None  # eq7 | exp (AWR: exp(weight_alpha*u)) | filter (u > 0)
     weight_alpha: float | None = None  # temperature of the weights; None: alpha (or target_ess)
@@ -98,6 +107,8 @@ class HVDConfig:
             value = getattr(self, name)
             if value is not None and value not in allowed:
                 raise ConfigError(f"{name} {value!r} is not one of {allowed}")
+        if self.value_baseline is not None and not 0 <= self.value_baseline <= 1:
+            raise ConfigError(f"value_baseline must be in [0, 1], got {self.value_baseline}")
         if self.weight_alpha is not None and self.weight_alpha <= 0:
             raise ConfigError(f"weight_alpha must be > 0, got {self.weight_alpha}")
         if self.target_ess is not None and not 0 < self.target_ess <= 1:
@@ -105,6 +116,8 @@ class HVDConfig:
                               f"{self.target_ess}")
         if not 0 < self.pct_bc_fraction <= 1:
             raise ConfigError(f"pct_bc_fraction must be in (0, 1], got {self.pct_bc_fraction}")
+        if not 0 <= self.mc_mix <= 1:
+            raise ConfigError(f"mc_mix must be in [0, 1], got {self.mc_mix}")
         if self.reward_scale <= 0:
             raise ConfigError(f"reward_scale must be > 0, got {self.reward_scale}")
         if self.w_max <= 0:
@@ -150,7 +163,9 @@ class HVDConfig:
         """The weighting settings this run uses: the preset's, overridden by explicit ones.
         filtered_bc is its own weighting: 1 where u > 0, scaled to mean 1 (BC on the kept)."""
         if self.method == "filtered_bc":
-            return {"advantage_normalization": "none", "weight_function": "filter",
+            baseline = self.value_baseline if self.value_baseline is not None else 1.0
+            return {"value_baseline": baseline, "advantage_normalization": "none",
+                    "weight_function": "filter",
                     "weight_alpha": None, "target_ess": None, "weight_normalization": "mean"}
         preset = WEIGHTING_PRESETS[self.weighting]
         out = {k: (getattr(self, k) if getattr(self, k) is not None else v)

@@ -47,7 +47,7 @@ def run_weights(run_dir: Path) -> tuple[OfflineData, torch.Tensor, tuple[str, ..
     from hvd_adapters.train import advantage_weights
 
     policy, data = run_frames(run_dir)
-    weights, _ = advantage_weights(policy.advantages, policy.config)
+    weights, _ = advantage_weights(policy.advantages, policy.config, policy.values)
     return data, weights, policy.hierarchy.names
 
 

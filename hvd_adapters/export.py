@@ -67,7 +67,8 @@ from hvd_adapters.adapter import (
 )
 from hvd_adapters.config import HVDConfig
 from hvd_adapters.data.normalize import EPS, Normalizer
-from hvd_adapters.data.offline import load_lerobot_dataset
+from hvd_adapters.data.offline import OfflineData, load_lerobot_dataset
+from hvd_adapters.data.windows import critic_rows_for_policy
 from hvd_adapters.hierarchy import ActionHierarchy
 from hvd_adapters.train import advantage_weights
 
@@ -210,18 +211,23 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
                           f"{meta['config'].get('method')!r}): it has no HVD weights")
     config = HVDConfig.from_dict(meta["config"], where=str(source))
     hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
-    advantages = ckpt.load_tensors(source / ALGORITHM / "advantages.safetensors")["advantages"]
+    cached = ckpt.load_tensors(source / ALGORITHM / "advantages.safetensors")
+    advantages, values = cached["advantages"], cached.get("values")
     if dataset_root is None:
         run_config = source.parent.parent / "config.json"
         if not run_config.is_file():
             raise ExportError(f"which dataset was {source} trained on? pass --dataset ROOT")
         dataset_root = json.loads(run_config.read_text())["dataset"]
-    index, is_expert = _frame_index_and_expert(Path(dataset_root))
+    index, data = _frame_index_and_data(Path(dataset_root))
+    is_expert = data.is_expert
     if len(index) != advantages.shape[0]:
         raise ExportError(f"{dataset_root} has {len(index)} frames but {source} was trained on "
                           f"{advantages.shape[0]}: not its dataset")
-    level_weights, _ = advantage_weights(advantages, config)  # [N, L], Eq. 7
-    action_dim = read_adapter_config(source / PRETRAINED)["spec"]["action_dim"]
+    level_weights, _ = advantage_weights(advantages, config, values)  # [N, L], per critic chunk
+    spec = read_adapter_config(source / PRETRAINED)["spec"]
+    # frame h's sample trains the window from h + action_offset: the critic chunk there
+    level_weights = level_weights[critic_rows_for_policy(data, spec.get("action_offset", 0))]
+    action_dim = spec["action_dim"]
     level_of_dim = hierarchy.level_of_dim(action_dim)
     per_dim = torch.where(level_of_dim < 0, torch.ones(()),
                           level_weights[:, level_of_dim.clamp(min=0)])  # [N, D]
@@ -240,17 +246,16 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
     return out
 
 
-def _frame_index_and_expert(root: Path) -> tuple[torch.Tensor, torch.Tensor]:
+def _frame_index_and_data(root: Path) -> tuple[torch.Tensor, OfflineData]:
     """The dataset's `index` column in the order hvd-adapters holds frames (episode, then
-    frame_index: hvd_adapters/data/offline.py), and which frames are expert demos."""
+    frame_index: hvd_adapters/data/offline.py), and the frames (without images)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     hf = LeRobotDataset(repo_id=f"local/{root.name}", root=root).hf_dataset
     episode = np.asarray(hf["episode_index"]).reshape(-1)
     order = np.lexsort((np.asarray(hf["frame_index"]).reshape(-1), episode))
     index = torch.from_numpy(np.asarray(hf["index"]).reshape(-1)[order].astype(np.int64))
-    data = load_lerobot_dataset(root, load_images=False)
-    return index, data.is_expert
+    return index, load_lerobot_dataset(root, load_images=False)
 
 
 class HVDSampleWeighter(SampleWeighter):

@@ -32,6 +32,17 @@ def chunk_td_target(
     return chunk_return + discount_to_next * (1.0 - done.float()) * next_value.detach()
 
 
+def mixed_target(td_target: torch.Tensor, mc_return: torch.Tensor, mc_discount: torch.Tensor,
+                 end_value: torch.Tensor, mix: float) -> torch.Tensor:
+    """Monte-Carlo mixing of the chunk target (not in the paper; a lambda-return between the
+    one-chunk TD target and the episode's observed return): y = (1 - mix) y_TD + mix y_MC with
+    y_MC = G_h + gamma^(e-h) V(s_e) on a truncated end (mc_discount 0 on a terminal end).
+    The observed return carries the episode's outcome to every chunk at once, where TD needs
+    one bootstrap per chunk to bring it back."""
+    mc = mc_return + mc_discount * end_value.detach()
+    return (1.0 - mix) * td_target + mix * mc
+
+
 def q_loss(q_values: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Hierarchical TD loss (Eq. 5): L_Q = mean_h sum_i (y - Q_i)^2.
 

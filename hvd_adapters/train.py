@@ -311,6 +311,9 @@ def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Va
         next_value = v(batch["next_obs"])
         target = objectives.chunk_td_target(batch["chunk_return"], next_value,
                                             batch["terminal"], batch["discount"])
+        if cfg.mc_mix > 0:
+            target = objectives.mixed_target(target, batch["mc_return"], batch["mc_discount"],
+                                             v(batch["episode_end_obs"]), cfg.mc_mix)
         q_tgt = q_target(batch["obs"], batch["chunk_actions"])
     q_values = q(batch["obs"], batch["chunk_actions"])
     value = v(batch["obs"])
@@ -348,7 +351,8 @@ def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog
     for step in bar:
         _rank_rng(cfg.seed, "critics", step)
         rng_before = torch.get_rng_state()
-        loss, stats = model(q_target, batches.critic_batch(shard(next(stream))), cfg)
+        batch = batches.critic_batch(shard(next(stream)), monte_carlo=cfg.mc_mix > 0)
+        loss, stats = model(q_target, batch, cfg)
         loss_value = loss.detach()
         stats["loss"] = loss_value.item()
         if world > 1:  # every stat is a mean over an equal shard: average them for the log
@@ -379,27 +383,33 @@ def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog
 
 @torch.no_grad()
 def compute_advantages(q_target: HierarchicalQNetwork, v: ValueNetwork, batches: BatchMaker,
-                       batch_size: int = 256) -> torch.Tensor:
-    """u_i = Q_target_i(s, a_{<=i}) - V(s) for every sample of the dataset: [N, L].
+                       batch_size: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    """u_i = Q_target_i(s, a_{<=i}) - V(s) for every sample of the dataset, [N, L], and V(s),
+    [N] (for HVDConfig.value_baseline).
 
     A chunk without a TD target (a truncated episode's last frame) was never fitted: its
     advantage is 0, no evidence either way."""
     q_target.eval()
     v.eval()
-    out = []
+    out, values = [], []
     n = batches.data.num_frames
     for start in range(0, n, batch_size):
         idx = torch.arange(start, min(start + batch_size, n))
         batch = batches.critic_batch(idx)
-        out.append(q_target(batch["obs"], batch["chunk_actions"]) - v(batch["obs"]).unsqueeze(-1))
+        value = v(batch["obs"])
+        out.append(q_target(batch["obs"], batch["chunk_actions"]) - value.unsqueeze(-1))
+        values.append(value)
     advantages = torch.cat(out).cpu()
-    return advantages * batches.windows.has_target.unsqueeze(1)
+    return advantages * batches.windows.has_target.unsqueeze(1), torch.cat(values).cpu()
 
 
-def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig) -> tuple[torch.Tensor, dict]:
+def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
+                      values: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """Per-level weights [N, L] of every sample, once (critics are frozen in phase 2), by the
     run's weighting settings (HVDConfig.weighting_settings), + their stats.
 
+    0. with value_baseline kappa < 1, u_i + (1 - kappa) (V(s) - mean V) (`values`: V(s), [N]),
+       i.e. Q_i compared with kappa V(s) + (1 - kappa) mean V;
     1. advantages u [N, L]: as they are, divided by each level's std ("std"), or centred and
        divided ("standardize");
     2. a weight function of alpha_w * u: Eq. 7 ("eq7"), AWR's exp ("exp") or the filter
@@ -409,6 +419,13 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig) -> tuple[torch.T
     """
     settings = cfg.weighting_settings()
     u = advantages.float()
+    if settings["value_baseline"] < 1:
+        if values is None:
+            raise ValueError("value_baseline < 1 needs the values V(s) cached with the "
+                             "advantages; this run's phase 1 predates them: train its critics "
+                             "again (hvd-wrap critics)")
+        centred = (values.float() - values.float().mean()).unsqueeze(1)
+        u = u + (1.0 - settings["value_baseline"]) * centred
     if settings["advantage_normalization"] == "std":
         u = u / u.std(dim=0, keepdim=True).clamp(min=1e-8)
     elif settings["advantage_normalization"] == "standardize":
@@ -504,8 +521,10 @@ def weight_diagnostics(advantages: torch.Tensor, weights: torch.Tensor, source: 
                                            "weight_alpha_by_level")}}
     for i, name in enumerate(level_names):
         alpha_w = clip_stats["weight_alpha_by_level"][i]
-        level = {"adv_mean": advantages[:, i].mean().item(), "adv_std": advantages[:, i].std().item(),
-                 "weight_mean": weights[:, i].mean().item(), "weight_std": weights[:, i].std().item(),
+        level = {"adv_mean": advantages[:, i].mean().item(),
+                 "adv_std": advantages[:, i].std().item(),
+                 "weight_mean": weights[:, i].mean().item(),
+                 "weight_std": weights[:, i].std().item(),
                  "fraction_clipped": clip_stats["fraction_clipped_by_level"][i],
                  "weight_alpha": None if math.isnan(alpha_w) else alpha_w,
                  "ess": ess[i].item(), "weight_mean_by_source": {}}

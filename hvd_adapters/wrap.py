@@ -46,6 +46,7 @@ class HVDPolicy:
         self.q_target: HierarchicalQNetwork | None = None
         self.v: ValueNetwork | None = None
         self.advantages: torch.Tensor | None = None  # [N, L], cached for phase 2
+        self.values: torch.Tensor | None = None  # [N]: V(s), cached beside them
         self.weight_stats: dict = {}
         self.generator = torch.Generator().manual_seed(config.seed)
         self.data_report: dict | None = None  # what loading skipped (short episodes ...)
@@ -128,8 +129,8 @@ class HVDPolicy:
                               scheduler, start_step=start, on_save=self._saver(run))
         finally:
             self._active = None
-        self.advantages = train.compute_advantages(self.q_target, self.v, batches)
-        weights, clip_stats = train.advantage_weights(self.advantages, cfg)
+        self.advantages, self.values = train.compute_advantages(self.q_target, self.v, batches)
+        weights, clip_stats = train.advantage_weights(self.advantages, cfg, self.values)
         self.weight_stats = train.weight_diagnostics(
             self.advantages, weights, data.source, self.hierarchy.names, clip_stats)
         log.log({"phase": "weights", "step": cfg.critic_steps,
@@ -185,7 +186,7 @@ class HVDPolicy:
                                    f"{cfg.method!r}")
             if self.advantages.shape[0] != data.num_frames:
                 raise ValueError("fit_policy got another dataset than the critics were fitted on")
-            critic_weights, _ = train.advantage_weights(self.advantages, cfg)
+            critic_weights, _ = train.advantage_weights(self.advantages, cfg, self.values)
             # policy sample h trains the window from h + action_offset: the critic chunk there
             weights = critic_weights[batches.critic_rows]
             pool = torch.arange(data.num_frames)
@@ -357,8 +358,10 @@ class HVDPolicy:
             ckpt.save_tensors(algo / "q_target.safetensors", self.q_target.state_dict())
             ckpt.save_tensors(algo / "v.safetensors", self.v.state_dict())
             if self.advantages is not None:
-                ckpt.save_tensors(algo / "advantages.safetensors",
-                                  {"advantages": self.advantages})
+                cached = {"advantages": self.advantages}
+                if self.values is not None:
+                    cached["values"] = self.values
+                ckpt.save_tensors(algo / "advantages.safetensors", cached)
         state_dir = directory / "training_state"
         state_dir.mkdir()
         ckpt.save_tensors(state_dir / "rng.safetensors", {
@@ -426,7 +429,8 @@ class HVDPolicy:
             policy.v = ValueNetwork(features, ccfg)
             _load_state(policy.v, algo / "v.safetensors")
             if (algo / "advantages.safetensors").is_file():
-                policy.advantages = ckpt.load_tensors(algo / "advantages.safetensors")["advantages"]
+                cached = ckpt.load_tensors(algo / "advantages.safetensors")
+                policy.advantages, policy.values = cached["advantages"], cached.get("values")
         return policy
 
     @classmethod

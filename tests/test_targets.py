@@ -3,6 +3,8 @@ the weighting settings that turn advantages into weights (DESIGN items 4-5)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -99,16 +101,20 @@ def _cfg(**kw) -> HVDConfig:
     return HVDConfig.from_dict(kw)
 
 
-def test_paper_weighting_is_eq7_exactly():
+def test_the_default_weighting_is_normalized_and_paper_is_eq7_exactly():
+    assert HVDConfig().weighting_settings() == {
+        "value_baseline": 0.5, "advantage_normalization": "standardize",
+        "weight_function": "exp", "weight_alpha": None, "target_ess": 0.5,
+        "weight_normalization": "mean"}
     u = torch.randn(50, 3) * 0.3
-    w, stats = advantage_weights(u, _cfg(alpha=2.0, w_max=1e9))
+    w, stats = advantage_weights(u, _cfg(weighting="paper", alpha=2.0, w_max=1e9))
     assert torch.allclose(w, objectives.advantage_weights(u, 2.0, 1e9))
     assert stats["weight_function"] == "eq7"
 
 
 def test_separate_weight_temperature():
     u = torch.randn(50, 2)
-    w, _ = advantage_weights(u, _cfg(alpha=1.0, weight_alpha=3.0, w_max=1e9))
+    w, _ = advantage_weights(u, _cfg(weighting="paper", alpha=1.0, weight_alpha=3.0, w_max=1e9))
     assert torch.allclose(w, objectives.advantage_weights(u, 3.0, 1e9))
 
 
@@ -116,7 +122,8 @@ def test_normalized_weighting_reaches_the_target_ess_with_mean_one():
     gen = torch.Generator().manual_seed(0)
     u = torch.randn(4000, 3, generator=gen) * torch.tensor([0.01, 0.1, 1.0]) + 5.0
     for target in (0.3, 0.7):
-        w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=target))
+        w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=target,
+                                             value_baseline=1.0))
         assert torch.allclose(w.mean(0), torch.ones(3), atol=1e-5)
         # standardised: the level's scale does not matter, every level reaches the target
         assert effective_sample_size(w).tolist() == pytest.approx([target] * 3, abs=0.01)
@@ -126,23 +133,28 @@ def test_normalized_weighting_reaches_the_target_ess_with_mean_one():
 def test_weights_rank_by_advantage_under_every_function():
     u = torch.linspace(-1, 1, 11).unsqueeze(1)
     for function in ("eq7", "exp"):
-        w, _ = advantage_weights(u, _cfg(weight_function=function, weight_alpha=2.0))
+        w, _ = advantage_weights(u, _cfg(weight_function=function, weight_alpha=2.0,
+                                         value_baseline=1.0))
         assert (w[1:] > w[:-1]).all()
 
 
 def test_standardize_centres_and_std_does_not():
     u = torch.tensor([[1.0], [1.1], [1.2]])
     centred, _ = advantage_weights(u, _cfg(advantage_normalization="standardize",
-                                           weight_function="exp", weight_alpha=1.0))
+                                           weight_function="exp", weight_alpha=1.0,
+                                           value_baseline=1.0, weight_normalization="none"))
     assert centred[1].item() == pytest.approx(1.0)  # the mean advantage gets weight exp(0)
     divided, _ = advantage_weights(u, _cfg(advantage_normalization="std", w_max=1e9,
-                                           weight_function="exp", weight_alpha=1.0))
+                                           weight_function="exp", weight_alpha=1.0,
+                                           value_baseline=1.0, weight_normalization="none"))
     assert divided[1].item() == pytest.approx(torch.exp(torch.tensor(11.0)).item(), rel=1e-4)
 
 
 def test_clipping_counts_the_clipped_share():
     u = torch.tensor([[0.0], [10.0]])
-    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_alpha=1.0, w_max=5.0))
+    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_alpha=1.0, w_max=5.0,
+                                         value_baseline=1.0, weight_normalization="none",
+                                         advantage_normalization="none"))
     assert w[:, 0].tolist() == [1.0, 5.0] and stats["fraction_clipped"] == 0.5
 
 
@@ -165,11 +177,12 @@ def test_weighting_settings_are_validated():
 def test_diagnostics_report_ess_and_flat_weights():
     u = torch.randn(100, 2) * 0.01
     source = torch.tensor([0, 1, 2, 0] * 25)
-    w, stats = advantage_weights(u, _cfg())
+    w, stats = advantage_weights(u, _cfg(weighting="paper"))
     diag = weight_diagnostics(u, w, source, ("base", "arms"), stats)
     assert diag["nearly_flat"]
     assert diag["levels"]["base"]["ess"] == pytest.approx(1.0, abs=1e-3)
-    w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=0.5))
+    w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=0.5,
+                                         value_baseline=1.0))
     diag = weight_diagnostics(u, w, source, ("base", "arms"), stats)
     assert not diag["nearly_flat"]
     assert diag["levels"]["arms"]["ess"] == pytest.approx(0.5, abs=0.02)
@@ -181,3 +194,30 @@ def test_pct_bc_keeps_each_tasks_best_episodes():
     keep = top_return_frames(data, 0.5)
     kept_episodes = sorted(set(data.episode[keep].tolist()))
     assert kept_episodes == [1, 2, 4]
+
+
+def test_monte_carlo_returns_follow_the_episode_end_rule():
+    data = _episodes([REWARDS, REWARDS], [True, False])
+    w = build_chunk_windows(data, 2, 0.5)
+    g = [0.1 + 0.5 * 0.2 + 0.25 * 0.3 + 0.125 * 0.4 + 0.0625 * 1.0]
+    assert w.mc_return[0].item() == pytest.approx(g[0]) and w.mc_discount[0].item() == 0.0
+    # truncated: r_0..r_3, then V(s_4) with 0.5^4
+    assert w.mc_return[5].item() == pytest.approx(0.1 + 0.5 * 0.2 + 0.25 * 0.3 + 0.125 * 0.4)
+    assert w.mc_discount[5].item() == pytest.approx(0.0625)
+    assert w.mc_return[8].item() == pytest.approx(0.4) and w.mc_discount[8].item() == 0.5
+    y = objectives.mixed_target(torch.tensor([1.0]), w.mc_return[5:6], w.mc_discount[5:6],
+                                torch.tensor([8.0]), 0.25)
+    assert y.item() == pytest.approx(0.75 + 0.25 * (w.mc_return[5].item() + 0.5))
+
+
+def test_value_baseline_compares_q_with_the_mean_value():
+    u = torch.tensor([[0.0], [0.0], [0.0]])
+    values = torch.tensor([1.0, 2.0, 3.0])
+    cfg = _cfg(weight_function="exp", weight_alpha=1.0, value_baseline=0.0,
+               weight_normalization="none", advantage_normalization="none")
+    w, _ = advantage_weights(u, cfg, values)
+    assert w[:, 0].tolist() == pytest.approx(torch.exp(torch.tensor([-1.0, 0.0, 1.0])).tolist())
+    half, _ = advantage_weights(u, dataclasses.replace(cfg, value_baseline=0.5), values)
+    assert half[2, 0].item() == pytest.approx(torch.exp(torch.tensor(0.5)).item())
+    with pytest.raises(ValueError, match="cached"):
+        advantage_weights(u, cfg)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from hvd_adapters.adapter import AdapterSpec
@@ -31,6 +32,8 @@ class ChunkWindows:
     next_row: torch.Tensor  # long [N]: row of s^{h+n} (bootstrap state; unused where terminal)
     terminal: torch.Tensor  # bool [N]: the chunk reached a terminal step: no bootstrap
     has_target: torch.Tensor  # bool [N]: False for a truncated episode's last frame (no s^{h+1})
+    mc_return: torch.Tensor  # float [N]: G_h, the discounted rewards from h to the episode's end
+    mc_discount: torch.Tensor  # float [N]: gamma^(e-h) on a truncated end (then + V(s_e)), else 0
 
     @property
     def chunk_size(self) -> int:
@@ -48,15 +51,15 @@ def _clamped_rows(data: OfflineData, offsets: torch.Tensor) -> tuple[torch.Tenso
     return rows, is_pad
 
 
-def critic_rows_for_policy(data: OfflineData, spec: AdapterSpec) -> torch.Tensor:
+def critic_rows_for_policy(data: OfflineData, action_offset: int) -> torch.Tensor:
     """long [N]: the critic sample whose chunk is the action window policy sample h trains.
 
-    A backbone's window starts at h + spec.action_offset (DP: h - 1, the oldest observation's
-    step), so its weight is the advantage of the chunk that starts there (DESIGN item 1: same
+    A backbone's window starts at h + action_offset (AdapterSpec; DP: h - 1, the oldest
+    observation's step), so its weight is the advantage of the chunk that starts there (DESIGN item 1: same
     first frame). At an episode's start the window is padded by repeating the first action,
     and so is the critic chunk of the episode's first frame.
     """
-    rows, _ = _clamped_rows(data, torch.tensor([spec.action_offset]))
+    rows, _ = _clamped_rows(data, torch.tensor([action_offset]))
     return rows[:, 0]
 
 
@@ -93,7 +96,29 @@ def build_chunk_windows(data: OfflineData, chunk_size: int, gamma: float,
     terminal = ends_terminal & (h + n >= end)
     next_row = torch.minimum(h + n, end - 1)
     discount = (gamma ** n.double()).float()
-    return ChunkWindows(rows, is_pad, chunk_return, discount, next_row, terminal, has_target)
+    mc_return, mc_discount = _monte_carlo_returns(data, gamma, reward_scale, ends_terminal)
+    return ChunkWindows(rows, is_pad, chunk_return, discount, next_row, terminal, has_target,
+                        mc_return, mc_discount)
+
+
+def _monte_carlo_returns(data: OfflineData, gamma: float, reward_scale: float,
+                         ends_terminal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """G_h = sum_{j=h}^{e'} gamma^(j-h) r_j by a backward pass over each episode, with the
+    chunks' episode-end rule: e' = e on a terminal end; on a truncated one e' = e - 1 and the
+    target adds gamma^(e-h) V(s_e) (mc_discount; 0 on a terminal end)."""
+    reward = data.reward.double().numpy() * reward_scale
+    out = np.zeros(len(reward))
+    terminal_of_episode = ends_terminal[data.episode_start].numpy()
+    for s, e, terminal in zip(data.episode_start.tolist(), data.episode_end.tolist(),
+                              terminal_of_episode, strict=True):
+        running = 0.0
+        for j in range((e if terminal else e - 1) - 1, s - 1, -1):
+            running = reward[j] + gamma * running
+            out[j] = running
+    h = torch.arange(data.num_frames)
+    steps_to_end = data.episode_end[data.episode] - 1 - h
+    mc_discount = torch.where(ends_terminal, torch.zeros(()), gamma ** steps_to_end.double())
+    return torch.from_numpy(out).float(), mc_discount.float()
 
 
 class BatchMaker:
@@ -117,7 +142,7 @@ class BatchMaker:
             self.obs_rows, _ = _clamped_rows(data, obs_offsets)
             act_offsets = torch.arange(spec.action_offset, spec.action_offset + spec.horizon)
             self.act_rows, self.act_is_pad = _clamped_rows(data, act_offsets)
-            self.critic_rows = critic_rows_for_policy(data, spec)
+            self.critic_rows = critic_rows_for_policy(data, spec.action_offset)
 
     def observation(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
         """The critic's view of frames `rows` [B] (single step): state, images, point cloud."""
@@ -128,9 +153,11 @@ class BatchMaker:
             obs["observation.point_cloud"] = self.point_cloud[rows]
         return obs
 
-    def critic_batch(self, idx: torch.Tensor) -> dict[str, object]:
+    def critic_batch(self, idx: torch.Tensor, monte_carlo: bool = False) -> dict[str, object]:
+        """`monte_carlo`: also the Monte-Carlo return and the episode's last observation (the
+        bootstrap state of a truncated end), for HVDConfig.mc_mix."""
         w = self.windows
-        return {
+        batch = {
             "obs": self.observation(idx),
             "next_obs": self.observation(w.next_row[idx]),
             "chunk_actions": self.action[w.chunk_rows[idx]],  # [B, k, D]
@@ -138,6 +165,12 @@ class BatchMaker:
             "discount": w.discount_to_next[idx].to(self.device),
             "terminal": w.terminal[idx].to(self.device),
         }
+        if monte_carlo:
+            batch["mc_return"] = w.mc_return[idx].to(self.device)
+            batch["mc_discount"] = w.mc_discount[idx].to(self.device)
+            last = self.data.episode_end[self.data.episode[idx]] - 1
+            batch["episode_end_obs"] = self.observation(last)
+        return batch
 
     def policy_batch(self, idx: torch.Tensor, with_actions: bool = True) -> dict[str, object]:
         """A batch in the adapter convention (hvd_adapters/adapter.py)."""

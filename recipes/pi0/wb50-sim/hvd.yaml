@@ -1,4 +1,4 @@
-# pi0 on wb50-sim: HVD, the paper's method (Table 1): hierarchical critic base -> torso -> arms, AWR + BC.
+# pi0 on wb50-sim: HVD (Table 1) with the product's default weighting (weighting: normalized; hvd_paper.yaml: Eq. 7 exactly): hierarchical critic base -> torso -> arms, AWR + BC.
 # CPU scale on the simulated WB-50.
 # Single-task: task 0 of the dataset; pick another with --set tasks=[2] (or a prompt).
 policy: pi0

@@ -1,4 +1,4 @@
-# wbvima on wb50: HVD, the paper's method (Table 1): hierarchical critic base -> torso -> arms, AWR + BC.
+# wbvima on wb50: HVD (Table 1) with the product's default weighting (weighting: normalized; hvd_paper.yaml: Eq. 7 exactly): hierarchical critic base -> torso -> arms, AWR + BC.
 # full scale, the paper's settings (Tables 6-7, Table 10).
 # Single-task: task 0 of the dataset; pick another with --set tasks=[2] (or a prompt).
 policy: wbvima

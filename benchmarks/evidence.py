@@ -1,0 +1,175 @@
+"""Evidence that can tell methods apart: WB-Sim tasks in two regimes, every row a user would try,
+success rates with 95 % intervals over training seeds x rollouts.
+
+    python benchmarks/evidence.py [--seeds tuning|report] [--rows core|all|ROW,ROW]
+                                  [--tasks CupUpright,PenInsert] [--regimes scarce,plentiful]
+                                  [--jobs 2] [--work runs/bench]
+
+Regimes (same seeds): plentiful = 40 expert episodes per task with WB-50's shares of imperfect
+teleoperation and rollouts (~44 % expert frames); scarce = 10 expert + 30 imperfect + 40
+rollout episodes. Rows: IL on the expert part, IL on all data, %BC (top 25 % of episodes by
+return), advantage-filtered BC, HVD with the paper's weighting (Eq. 7, alpha = 1), HVD with the
+product's default weighting, HVD with a flat critic, and the Table 15 order / Table 16 residual
+ablations with the default weighting. Seeds 0 are for tuning (the weighting sweep); the reported
+seeds are 1-3. Every run is rolled out with the paper's perturbations (pose, object,
+distractor); success is pooled over seeds x rollouts with a Wilson 95 % interval.
+
+Budget: the DP cpu U-Net at 8,000 policy steps (DESIGN.md's learning curve on Cup Upright: 3,000
+steps 0.05 success, 8,000 steps 0.50), 30 rollouts per run. Writes
+benchmarks/results/evidence_<seeds>.{json,md}, rewritten as each run finishes; finished runs
+are reused by a later call with the same settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from common import DataSpec, command_line, parse_deadline, run_jobs, write_results
+from tables import METHODS, PRESETS, RESULTS, _job, _md_table, preset_for
+
+PRESETS["evidence"] = {
+    "tasks": ("CupUpright", "PenInsert"),
+    "expert_episodes": 40,
+    "critic_steps": 2000,
+    "policy_steps": 8000,
+    "eval_episodes": 30,
+    "eval_max_steps": None,
+    "seeds": (1, 2, 3),
+    "table14_total": 100,
+    "log_every": 200,
+    "budget_min": None,
+    "second_task": "PenInsert",
+}
+SEEDS = {"tuning": (0,), "report": (1, 2, 3)}
+REGIMES = {
+    "plentiful": None,  # WB-50's composition around 40 expert episodes
+    "scarce": ((0, 10), (1, 30), (2, 40)),
+}
+METHODS.update({
+    "pct_bc": ("%BC (top 25 % by return)", {"method": "pct_bc"}),
+    "filtered_bc": ("advantage-filtered BC", {"method": "filtered_bc"}),
+    "hvd_paper": ("HVD, paper weighting (Eq. 7, alpha 1)", {"method": "hvd",
+                                                            "weighting": "paper"}),
+})
+CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
+ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
+       "hvd_arms_first", "hvd_residual")
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def jobs_for(tasks, regimes, rows, seeds) -> list:
+    jobs = []
+    for task in tasks:
+        preset = preset_for("evidence", task)
+        for regime in regimes:
+            mix = REGIMES[regime]
+            if mix is None:
+                data = DataSpec(name=f"{task}_e40", tasks=(task,), expert_episodes=40)
+            else:
+                data = DataSpec(name=f"{task}_scarce", tasks=(task,), episodes_per_source=mix)
+            for s in seeds:
+                for i, row in enumerate(rows):
+                    jobs.append(_job("evidence", preset, "dp", row, data, s,
+                                     {"table": "evidence", "task": task, "regime": regime,
+                                      "priority": i if row in CORE else 10 + i}))
+    return jobs
+
+
+def pooled(jobs, results) -> list[dict]:
+    """One cell per (task, regime, row): successes over every seed's rollouts."""
+    cells: dict[tuple, dict] = {}
+    for j in jobs:
+        key = (j.labels["task"], j.labels["regime"], j.labels["method"])
+        cell = cells.setdefault(key, {"task": key[0], "regime": key[1], "row": key[2],
+                                      "label": METHODS[key[2]][0], "seeds": [],
+                                      "successes": 0, "rollouts": 0, "stage_scores": []})
+        res = results.get(j.key)
+        t = ((res or {}).get("tasks") or {}).get(key[0])
+        if not t:
+            continue
+        cell["seeds"].append(j.seed)
+        cell["successes"] += round(t["success_rate"] * t["episodes"])
+        cell["rollouts"] += t["episodes"]
+        cell["stage_scores"].append(t["stage_score"])
+        if res.get("weights"):
+            cell.setdefault("weights", []).append(res["weights"])
+    for cell in cells.values():
+        n = cell["rollouts"]
+        cell["success_rate"] = cell["successes"] / n if n else None
+        cell["ci95"] = wilson(cell["successes"], n) if n else None
+        scores = cell["stage_scores"]
+        cell["stage_score"] = sum(scores) / len(scores) if scores else None
+    return list(cells.values())
+
+
+def table(cells: list[dict]) -> str:
+    rows = []
+    for c in cells:
+        if c["success_rate"] is None:
+            rows.append([c["task"], c["regime"], c["label"], "-", "-", "-", "0"])
+            continue
+        lo, hi = c["ci95"]
+        rows.append([c["task"], c["regime"], c["label"], f"{c['success_rate']:.2f}",
+                     f"[{lo:.2f}, {hi:.2f}]", f"{c['stage_score']:.2f}",
+                     f"{len(c['seeds'])} x {c['rollouts'] // max(len(c['seeds']), 1)}"])
+    return _md_table(["task", "regime", "row", "success", "95 % CI (Wilson)", "stage score",
+                      "seeds x rollouts"], rows)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", choices=sorted(SEEDS), default="report")
+    p.add_argument("--rows", default="core", help="core, all, or comma-separated rows of "
+                   + ", ".join(ALL))
+    p.add_argument("--tasks", default=",".join(PRESETS["evidence"]["tasks"]))
+    p.add_argument("--regimes", default="scarce,plentiful")
+    p.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
+    p.add_argument("--budget-min", type=float, help="skip runs that would end after this")
+    p.add_argument("--work", default="runs/bench", help="datasets and run folders")
+    args = p.parse_args()
+    rows = {"core": CORE, "all": ALL}.get(args.rows) or tuple(args.rows.split(","))
+    unknown = [r for r in rows if r not in METHODS]
+    if unknown:
+        p.error(f"unknown rows {unknown}; choose from {', '.join(ALL)}")
+    regimes = args.regimes.split(",")
+    if any(r not in REGIMES for r in regimes):
+        p.error(f"regimes are {', '.join(REGIMES)}")
+    jobs = jobs_for(args.tasks.split(","), regimes, rows, SEEDS[args.seeds])
+    jobs.sort(key=lambda j: (j.labels["priority"], j.seed))
+    work = (Path(args.work) / "evidence").resolve()
+    out = RESULTS / f"evidence_{args.seeds}.json"
+
+    def write(results):
+        cells = pooled(jobs, results)
+        write_results(out, {"benchmark": "evidence", "seeds": args.seeds,
+                            "config": PRESETS["evidence"], "command": command_line(),
+                            "cells": cells,
+                            "runs": [results.get(j.key) for j in jobs if results.get(j.key)]})
+        text = table(cells)
+        out.with_suffix(".md").write_text(
+            f"evidence ({args.seeds} seeds {list(SEEDS[args.seeds])}, dp cpu preset, "
+            f"{PRESETS['evidence']['policy_steps']} policy steps, "
+            f"{PRESETS['evidence']['eval_episodes']} perturbed rollouts per run)\n\n{text}\n")
+        return text
+
+    results = run_jobs(jobs, work, parallel=args.jobs, deadline=parse_deadline(args.budget_min),
+                       on_result=write)
+    print(write(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

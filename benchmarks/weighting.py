@@ -1,0 +1,123 @@
+"""The weighting sweep (issue: "HVD must tell good data from bad"): on the cached advantages of
+trained critics, what each weighting setting makes of them, with no policy training.
+
+    python benchmarks/weighting.py RUN [RUN ...] [--out benchmarks/results/weighting.json]
+
+RUN: HVD run folders (phase 1 finished) trained on WB-Sim data. For every setting in SETTINGS,
+per hierarchy level: the mean weight of expert, imperfect-teleop and rollout chunks, the
+expert / rollout ratio, the effective sample size (ESS / N), the clipped share and, from
+WB-Sim's `error_part` ground truth, the mean weight of imperfect chunks where the level's own
+part errs divided by that of clean imperfect chunks ("err/clean"). The targets: expert /
+rollout >= 1.5 and err/clean <= 0.5 on every level. The critic never reads `source`: the
+weights separate sources only as far as its advantages do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from credit import chunk_errors
+
+from hvd_adapters.explain import run_frames
+from hvd_adapters.train import advantage_weights, effective_sample_size
+
+SETTINGS: dict[str, dict] = {
+    "paper (Eq. 7, alpha 1)": {"weighting": "paper"},
+    "paper, std switch": {"weighting": "paper", "advantage_normalization": "std"},
+    "Eq. 7, weight_alpha 10": {"weighting": "paper", "weight_alpha": 10.0},
+    "Eq. 7, standardized, ESS 0.5": {"weighting": "normalized", "weight_function": "eq7",
+                                     "value_baseline": 1.0},
+    "normalized, ESS 0.7": {"weighting": "normalized", "target_ess": 0.7, "value_baseline": 1.0},
+    "normalized, ESS 0.5": {"weighting": "normalized", "target_ess": 0.5, "value_baseline": 1.0},
+    "normalized, ESS 0.3": {"weighting": "normalized", "target_ess": 0.3, "value_baseline": 1.0},
+    "normalized, baseline 0.5, ESS 0.7": {"weighting": "normalized", "target_ess": 0.7,
+                                          "value_baseline": 0.5},
+    "normalized, baseline 0.5, ESS 0.5": {"weighting": "normalized", "target_ess": 0.5,
+                                          "value_baseline": 0.5},
+    "normalized, baseline 0.5, ESS 0.3": {"weighting": "normalized", "target_ess": 0.3,
+                                          "value_baseline": 0.5},
+    "normalized, baseline 0, ESS 0.5": {"weighting": "normalized", "target_ess": 0.5,
+                                        "value_baseline": 0.0},
+    "filtered BC (u > 0)": {"method": "filtered_bc"},
+    "filtered BC, baseline 0.5": {"method": "filtered_bc", "value_baseline": 0.5},
+}
+# Which part a level answers for, by name (WB-Sim's error_part: 0 base, 1 torso, 2 arms).
+LEVEL_PART = {"base": 0, "torso": 1, "arms": 2}
+
+
+def sweep(run_dir: Path) -> dict:
+    policy, data = run_frames(run_dir, columns=("error_part",))
+    errors = chunk_errors(data.columns["error_part"].numpy(), data, policy.config.chunk_size)
+    source = data.source.numpy()
+    imperfect = source == 1
+    clean = imperfect & ~errors.any(1)
+    levels = list(policy.hierarchy.names)
+    rows = []
+    for label, overrides in SETTINGS.items():
+        config = dataclasses.replace(policy.config, **overrides).validate()
+        weights, stats = advantage_weights(policy.advantages, config, policy.values)
+        w = weights.numpy()
+        ess = effective_sample_size(weights).tolist()
+        row = {"setting": label, "overrides": overrides, "levels": {}}
+        for i, name in enumerate(levels):
+            by = {s: float(w[source == k, i].mean()) for k, s in
+                  ((0, "expert"), (1, "imperfect"), (2, "rollout")) if (source == k).any()}
+            level = {"by_source": by, "ess": ess[i],
+                     "clipped": stats["fraction_clipped_by_level"][i],
+                     "expert_over_rollout": by["expert"] / max(by["rollout"], 1e-12)
+                     if "expert" in by and "rollout" in by else None}
+            part = LEVEL_PART.get(name)
+            if part is not None and clean.any() and (imperfect & errors[:, part]).any():
+                level["err_over_clean"] = float(w[imperfect & errors[:, part], i].mean()
+                                                / max(w[clean, i].mean(), 1e-12))
+            row["levels"][name] = level
+        rows.append(row)
+    return {"run": str(run_dir), "dataset": json.loads((run_dir / "config.json").read_text())[
+        "dataset"], "frames": int(data.num_frames), "composition": data.composition(),
+        "levels": levels, "rows": rows}
+
+
+def table(result: dict) -> str:
+    levels = result["levels"]
+    head = ("| setting | " + " | ".join(
+        f"{n}: exp/imp/roll (exp/roll), err/clean, ESS" for n in levels) + " |")
+    lines = [f"{result['run']} ({result['frames']} frames)", "", head,
+             "|" + "---|" * (len(levels) + 1)]
+    for row in result["rows"]:
+        cells = []
+        for n in levels:
+            lv = row["levels"][n]
+            b = lv["by_source"]
+            ratio = lv["expert_over_rollout"]
+            cells.append(f"{b.get('expert', np.nan):.2f}/{b.get('imperfect', np.nan):.2f}/"
+                         f"{b.get('rollout', np.nan):.2f} ({ratio:.2f}), "
+                         f"{lv.get('err_over_clean', np.nan):.2f}, {lv['ess']:.2f}")
+        lines.append(f"| {row['setting']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+")
+    p.add_argument("--out", default="benchmarks/results/weighting.json")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    results = [sweep(Path(r)) for r in args.runs]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"command": " ".join(["python", *sys.argv]),
+                                          "runs": results}, indent=1))
+    text = "\n\n".join(table(r) for r in results)
+    Path(args.out).with_suffix(".md").write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
