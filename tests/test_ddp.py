@@ -91,8 +91,13 @@ def test_two_process_ddp_matches_one_process(toy_root, tmp_path):
     for rel in files:
         ta = load_file(str(tmp_path / "one" / final / rel))
         tb = load_file(str(tmp_path / "two" / final / rel))
+        # Adam divides by sqrt(v): a gradient element near 0 whose rounding differs between one
+        # and two processes (summation order) can move by up to lr per step either way, so the
+        # policy (lr 1e-4, 4 steps) is compared to that bound; the losses above match to 1e-5
+        atol = 4e-4 if rel.startswith("pretrained_model") else 1e-5
         for key in ta:
-            assert torch.allclose(ta[key], tb[key], atol=1e-5, rtol=1e-5), (rel, key)
+            diff = (ta[key] - tb[key]).abs().max().item()
+            assert torch.allclose(ta[key], tb[key], atol=atol, rtol=1e-5), (rel, key, diff)
     # only rank 0 wrote: one run folder, no stray temporary checkpoints
     assert sorted(p.name for p in (tmp_path / "two" / "checkpoints").iterdir()) == sorted(
         p.name for p in (tmp_path / "one" / "checkpoints").iterdir())

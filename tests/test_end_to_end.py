@@ -78,7 +78,8 @@ def test_cli_main_form_writes_run_folder(toy_root, tmp_path, capsys):
     assert summary["method"] == "hvd" and summary["policy_steps"] == 4
     assert (out / "summary.md").read_text().startswith("# HVD run: dp / hvd")
     assert json.loads((out / "config.json").read_text())["critic_steps"] == 6
-    assert "weights (clipped" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "- weights (value_baseline 0.5" in printed and "ESS" in printed
 
 
 @pytest.mark.parametrize("args,message", [

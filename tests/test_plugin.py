@@ -98,4 +98,4 @@ def test_the_contract_suite_runs_over_the_plugin(installed_plugin):
          str(REPO / "tests" / "contract"), "-k", PLUGIN],
         capture_output=True, text=True, env=env, cwd=REPO, timeout=600)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
-    assert re.search(r"\b6 passed\b", result.stdout), result.stdout[-2000:]
+    assert re.search(r"\b7 passed\b", result.stdout), result.stdout[-2000:]
