@@ -28,6 +28,10 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds
         "policy_steps": policy.config.policy_steps,
         "last_critic_log": last.get("critics"), "last_policy_log": last.get("policy"),
         "weights": policy.weight_stats,
+        # which actions a sample's weight scores (the critic chunk) and which it trains
+        "chunks": {"critic_chunk": policy.config.chunk_size,
+                   "policy_window": policy.adapter.spec.horizon,
+                   "policy_window_offset": policy.adapter.spec.action_offset},
         "seconds": round(seconds, 1),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "checkpoint": str(out / "checkpoints"),
@@ -53,6 +57,12 @@ def summary_text(s: dict) -> str:
                      f"{c['samples_per_s']:.0f} samples/s")
     if s["weights"]:
         lines.extend(weight_lines(s["weights"]))
+        c = s.get("chunks")
+        if c and c["critic_chunk"] != c["policy_window"]:
+            lines.append(f"  - the critic scores chunks of {c['critic_chunk']} actions, the "
+                         f"policy trains windows of {c['policy_window']} (from step h"
+                         f"{c['policy_window_offset']:+d}): set chunk_size="
+                         f"{c['policy_window']} so a weight scores the actions it weighs")
     if s["last_policy_log"]:
         p = s["last_policy_log"]
         lines.append(f"- policy: loss {p['loss']:.4f} (L_RL {p['loss_rl']:.4f}, L_BC "
