@@ -273,7 +273,8 @@ def run_jobs(
                         "skipped": "the time budget would run out",
                     }
                     log(
-                        f"{job.key}: skipped (estimated {estimate(job):.0f} s would pass the budget)"
+                        f"{job.key}: skipped (estimated {estimate(job):.0f} s"
+                        " would pass the budget)"
                     )
                     continue
                 (work / "runs" / f"{job.key}.eval.json").unlink(missing_ok=True)
@@ -331,7 +332,8 @@ def run_jobs(
                     "key": obj.key,
                     "policy": obj.policy,
                     "labels": obj.labels,
-                    "error": f"exit {proc.returncode}; see {work / 'runs' / obj.key}.train.log / .eval.log",
+                    "error": f"exit {proc.returncode}; "
+                    f"see {work / 'runs' / obj.key}.train.log / .eval.log",
                 }
                 log(f"{obj.key}: FAILED ({res['error']})")
             else:

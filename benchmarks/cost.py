@@ -263,7 +263,8 @@ def lerobot_native_step(root: Path, adapter, batch_size: int, p: dict) -> dict:
     fps = 10
     delta = {"observation.state": [i / fps for i in range(1 - cfg.n_obs_steps, 1)],
              "observation.environment_state": None,
-             "action": [i / fps for i in range(1 - cfg.n_obs_steps, cfg.horizon - cfg.n_obs_steps + 1)]}
+             "action": [i / fps for i in range(1 - cfg.n_obs_steps,
+                                               cfg.horizon - cfg.n_obs_steps + 1)]}
     delta = {k: v for k, v in delta.items() if v is not None}
     dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root, delta_timestamps=delta)
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True,

@@ -79,9 +79,9 @@ PRESETS = {
 
 # Per backbone: its dataset's modality and the CPU-scale settings of its recipes
 # (recipes/<policy>/wb50-sim/*.yaml), the same for every method of a table. The critics read the
-# state (and the task) only, for every backbone: WB-Sim's state holds the task's object points, and in
-# this suite a PointNet critic ran at 28 samples/s against 550 for the state-only one (a wbvima
-# HVD run's phase 1 would have taken 38 of the 90 minutes).
+# state (and the task) only, for every backbone: WB-Sim's state holds the task's object points,
+# and in this suite a PointNet critic ran at 28 samples/s against 550 for the state-only one (a
+# wbvima HVD run's phase 1 would have taken 38 of the 90 minutes).
 STATE_CRITIC = {"critic.use_point_cloud": False, "critic.image_keys": []}
 BACKBONES = {
     "dp": {"modality": {}, "settings": {"policy_options.preset": "cpu"}},

@@ -74,7 +74,9 @@ def explain(run_dir: str | Path, episode: int, compare: str | Path | None = None
     run_dir = Path(run_dir)
     data, weights, names = run_weights(run_dir)
     if not 0 <= episode < data.num_episodes:
-        raise DatasetError(f"episode {episode} does not exist; the run has 0..{data.num_episodes - 1}")
+        raise DatasetError(
+            f"episode {episode} does not exist; the run has 0..{data.num_episodes - 1}"
+        )
     start, end = int(data.episode_start[episode]), int(data.episode_end[episode])
     flat = None
     if compare is not None:

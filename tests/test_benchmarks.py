@@ -86,7 +86,8 @@ def test_credit_assignment_report_on_a_tiny_run(tmp_path):
                         episodes_per_source={0: 1, 1: 2, 2: 1}, log=lambda *_: None)
     run = tmp_path / "run"
     assert main(["--policy", "dp", "--dataset", str(data), "--out", str(run),
-                 "--set", "critic_preset=tiny", "--set", "critic_steps=2", "--set", "policy_steps=1",
+                 "--set", "critic_preset=tiny", "--set", "critic_steps=2",
+                 "--set", "policy_steps=1",
                  "--set", "chunk_size=4", "--set", "policy_options={preset: tiny}",
                  "--set", "progress=false"]) == 0
     out = credit.analyse(run)

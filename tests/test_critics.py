@@ -15,7 +15,9 @@ from hvd_adapters.critics.networks import (
 )
 from hvd_adapters.hierarchy import PRESETS, ActionHierarchy
 
-FEATURES = DatasetFeatures(action_dim=21, state_dim=10, tasks=["wipe the board", "carry the basket"])
+FEATURES = DatasetFeatures(
+    action_dim=21, state_dim=10, tasks=["wipe the board", "carry the basket"]
+)
 
 
 def _obs(b=3, features=FEATURES):
@@ -62,7 +64,8 @@ def test_residual_decomposition_accumulates():
     q = HierarchicalQNetwork(FEATURES, PRESETS["r1_21dof"], 4, cfg).eval()
     obs, a = _obs(), torch.randn(3, 4, 21)
     x = q.decoder(torch.cat([q.encoder(obs), torch.stack([
-        p(a[:, :, d].reshape(3, -1)) for p, d in zip(q.action_tokens, q.level_dims, strict=True)], 1)
+        p(a[:, :, d].reshape(3, -1))
+        for p, d in zip(q.action_tokens, q.level_dims, strict=True)], 1)
         + q.level_embedding], 1), q.allowed)[:, q.encoder.num_tokens:]
     assert torch.allclose(q(obs, a), q.heads(x).cumsum(-1), atol=1e-6)
 
@@ -160,7 +163,8 @@ def test_image_and_point_cloud_tokens():
     out = q(_obs(2, f), torch.randn(2, 4, 21))
     assert out.shape == (2, 3) and torch.isfinite(out).all()
     out.sum().backward()
-    assert q.encoder.images["observation__images__head"].tower.vision_model.embeddings.patch_embedding.weight.grad is not None
+    tower = q.encoder.images["observation__images__head"].tower
+    assert tower.vision_model.embeddings.patch_embedding.weight.grad is not None
 
 
 def test_image_tower_loads_from_a_local_directory(tmp_path):
@@ -175,7 +179,8 @@ def test_image_tower_loads_from_a_local_directory(tmp_path):
     cfg = critic_config("tiny", image_tower_path=str(tmp_path / "siglip"))
     v = ValueNetwork(f, cfg)
     loaded = v.encoder.images["observation__images__head"].tower
-    assert torch.equal(loaded.vision_model.embeddings.patch_embedding.weight, tower.vision_model.embeddings.patch_embedding.weight)
+    assert torch.equal(loaded.vision_model.embeddings.patch_embedding.weight,
+                       tower.vision_model.embeddings.patch_embedding.weight)
     assert not any(p.requires_grad for p in loaded.parameters())  # a pretrained tower is frozen
 
 

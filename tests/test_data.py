@@ -83,7 +83,8 @@ def test_normalisation_stats_from_expert_subset(toy_data):
     back = norm.unnormalize("action", x)
     assert torch.allclose(back, toy_data.action[expert], atol=1e-5)
     again = Normalizer.from_dict(json.loads(json.dumps(norm.to_dict())))
-    assert torch.allclose(again.normalize("action", toy_data.action), norm.normalize("action", toy_data.action))
+    assert torch.allclose(again.normalize("action", toy_data.action),
+                          norm.normalize("action", toy_data.action))
 
 
 def test_label_rewards_scheme():
@@ -126,7 +127,9 @@ def test_label_command_writes_rewards(toy_root, toy_data, tmp_path):
     out = label_dataset(toy_root, path, tmp_path / "labelled")
     labelled = load_lerobot_dataset(out)
     last = labelled.episode_end - 1
-    assert labelled.reward[last].tolist() == [1.0 if e % 2 else 0.0 for e in range(toy_data.num_episodes)]
+    assert labelled.reward[last].tolist() == [
+        1.0 if e % 2 else 0.0 for e in range(toy_data.num_episodes)
+    ]
     assert labelled.done[last].tolist() == [bool(e % 2) for e in range(toy_data.num_episodes)]
     assert torch.equal(labelled.action, toy_data.action)
     # a bad annotation writes nothing
@@ -145,7 +148,8 @@ def test_a_dim_the_experts_never_move_takes_its_scale_from_all_data():
     norm = Normalizer.fit({"action": expert}, {"action": "min_max"}, fallback={"action": everyone})
     x = norm.normalize("action", everyone)
     assert x[:, 1].abs().max().item() <= 1.0 + 1e-5  # not 1e4
-    assert x[:50, 0].min().item() == pytest.approx(-1.0) and x[:50, 0].max().item() == pytest.approx(1.0)
+    assert x[:50, 0].min().item() == pytest.approx(-1.0)
+    assert x[:50, 0].max().item() == pytest.approx(1.0)
     alone = Normalizer.fit({"action": expert}, {"action": "min_max"})
     assert alone.normalize("action", everyone)[:, 1].abs().max().item() > 100  # the old failure
 

@@ -27,8 +27,11 @@ def test_wrap_policy_trains_both_phases_and_round_trips(toy_data, tmp_path):
     assert not list(ckpts.glob(".*tmp*"))  # no half-written checkpoint left over
     stats = policy.weight_stats
     assert set(stats["levels"]) == {"base", "torso", "arms"}
-    assert set(stats["levels"]["arms"]["weight_mean_by_source"]) == {"expert", "imperfect", "rollout"}
-    metrics = [json.loads(x) for x in (tmp_path / "run/logs/metrics.jsonl").read_text().splitlines()]
+    assert set(stats["levels"]["arms"]["weight_mean_by_source"]) == {
+        "expert", "imperfect", "rollout"
+    }
+    metrics_file = tmp_path / "run/logs/metrics.jsonl"
+    metrics = [json.loads(x) for x in metrics_file.read_text().splitlines()]
     phases = [m["phase"] for m in metrics]
     assert phases.count("critics") == 4 and phases.count("policy") == 2 and "weights" in phases
     assert all(np.isfinite(m["loss_q"]) for m in metrics if m["phase"] == "critics")

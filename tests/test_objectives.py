@@ -101,7 +101,8 @@ def test_policy_loss_splits_rl_and_bc():
 
 def test_policy_loss_with_unit_weights_is_the_mean():
     loss = torch.rand(3, 4, 5)
-    total, _, _ = obj.policy_loss(loss, torch.ones_like(loss), torch.zeros(3, dtype=torch.bool), 0.0)
+    no_done = torch.zeros(3, dtype=torch.bool)
+    total, _, _ = obj.policy_loss(loss, torch.ones_like(loss), no_done, 0.0)
     assert total.item() == pytest.approx(loss.mean().item())
 
 

@@ -29,7 +29,9 @@ class Attention(nn.Module):
     def __init__(self, width: int, num_heads: int, num_kv_heads: int, dropout: float):
         super().__init__()
         if width % num_heads or num_heads % num_kv_heads:
-            raise ValueError(f"width {width}, heads {num_heads}, kv heads {num_kv_heads} do not divide")
+            raise ValueError(
+                f"width {width}, heads {num_heads}, kv heads {num_kv_heads} do not divide"
+            )
         self.num_heads, self.num_kv_heads = num_heads, num_kv_heads
         self.head_dim = width // num_heads
         self.q = nn.Linear(width, width, bias=False)

@@ -148,6 +148,8 @@ class Task(ABC):
 
     def update(self, env: WBSimEnv) -> None:
         """Per-step stage logic; call env.end_stage(score) / env.fail(reason)."""
+        # Default: nothing to do; tasks without per-step state need not override it.
+        return None
 
     def partial_score(self, env: WBSimEnv) -> float:
         """Score of the current (unfinished) stage when the episode ends during it."""

@@ -49,9 +49,12 @@ class DiffusionPolicyAdapter(BackboneAdapter):
         for key in image_keys:
             if key not in features.image_shapes:
                 raise AdapterError(
-                    f"dp: image {key!r} is not in the dataset (it has {sorted(features.image_shapes)})"
+                    f"dp: image {key!r} is not in the dataset"
+                    f" (it has {sorted(features.image_shapes)})"
                 )
-            input_features[key] = PolicyFeature(FeatureType.VISUAL, tuple(features.image_shapes[key]))
+            input_features[key] = PolicyFeature(
+                FeatureType.VISUAL, tuple(features.image_shapes[key])
+            )
         if not image_keys:
             # LeRobot's DP refuses a state-only policy; the state doubles as environment state.
             input_features[ENV_STATE] = PolicyFeature(FeatureType.ENV, (features.state_dim,))
@@ -114,7 +117,8 @@ class DiffusionPolicyAdapter(BackboneAdapter):
     def per_element_loss(self, batch: dict[str, Any]) -> torch.Tensor:
         with self._record_loss_terms() as record:
             self.policy.forward(self._lerobot_batch(batch))
-        target = record["noise"] if self.policy.config.prediction_type == "epsilon" else record["clean"]
+        epsilon = self.policy.config.prediction_type == "epsilon"
+        target = record["noise"] if epsilon else record["clean"]
         return (record["pred"] - target).pow(2)
 
     def loss_mask(self, batch: dict[str, Any]) -> torch.Tensor | None:

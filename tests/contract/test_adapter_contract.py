@@ -127,7 +127,9 @@ def test_trainable_parameters_are_the_ones_that_learn(built):
     ids = {id(p) for p in trainable}
     frozen_with_grad = [n for n, p in adapter.named_parameters()
                         if id(p) not in ids and p.grad is not None]
-    assert not frozen_with_grad, f"parameters outside trainable_parameters() got gradients: {frozen_with_grad[:3]}"
+    assert not frozen_with_grad, (
+        f"parameters outside trainable_parameters() got gradients: {frozen_with_grad[:3]}"
+    )
     adapter.zero_grad(set_to_none=True)
 
 

@@ -83,7 +83,8 @@ def test_trained_checkpoint_rolls_out_and_its_summary_shows_it(tmp_path):
     run = tmp_path / "run"
     assert main(["--policy", "dp", "--dataset", str(data), "--out", str(run),
                  "--set", "critic_preset=tiny", "--set", "critic_steps=2", "--set",
-                 "policy_steps=2", "--set", "chunk_size=4", "--set", "policy_options={preset: tiny}",
+                 "policy_steps=2", "--set", "chunk_size=4",
+                 "--set", "policy_options={preset: tiny}",
                  "--set", "progress=false"]) == 0
     assert main(["eval", "--policy-checkpoint", str(run), "--tasks", "CupUpright",
                  "--episodes", "1", "--workers", "1"]) == 0
