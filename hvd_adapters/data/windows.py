@@ -56,8 +56,8 @@ def critic_rows_for_policy(data: OfflineData, action_offset: int) -> torch.Tenso
 
     A backbone's window starts at h + action_offset (AdapterSpec; DP: h - 1, the oldest
     observation's step), so its weight is the advantage of the chunk that starts there (DESIGN
-    item 1: same first frame). At an episode's start the window is padded by repeating the first action,
-    and so is the critic chunk of the episode's first frame.
+    item 1: same first frame). At an episode's start the window is padded by repeating the
+    first action, and so is the critic chunk of the episode's first frame.
     """
     rows, _ = _clamped_rows(data, torch.tensor([action_offset]))
     return rows[:, 0]
