@@ -34,6 +34,8 @@ WEIGHTING_PRESETS: dict[str, dict] = {
 }
 WEIGHTING_SETTINGS = tuple(WEIGHTING_PRESETS["paper"])
 STATS_FROM = ("expert", "all")
+GUIDANCE_RULES = ("argmax", "softmax")  # critic-guided inference (hvd_adapters/guided.py)
+GUIDANCE_LEVELS = ("whole", "hierarchical")
 LOGGERS = ("tensorboard", "wandb")
 
 
@@ -86,6 +88,12 @@ class HVDConfig:
     policy_lr: float | None = None  # None: the adapter's default (the paper's table for it)
     policy_weight_decay: float | None = None
     warmup_steps: int | None = None
+    # --- inference: critic-guided action selection (hvd_adapters/guided.py) ---
+    guidance_samples: int = 1  # N candidate chunks scored by the critic per replan; 1: off
+    guidance_rule: str = "argmax"  # argmax | softmax (draw with p ~ exp(A / temperature))
+    guidance_temperature: float = 1.0  # of the softmax rule
+    guidance_level: str = "whole"  # whole (Q_L of the chunk) | hierarchical (per level, in order)
+    guidance_critics: str | None = None  # another run's critics (an IL run trains none)
     # --- run ---
     seed: int = 0
     device: str = "cpu"
@@ -151,6 +159,7 @@ class HVDConfig:
                     f"loggers: {name!r} was asked for but is not installed; "
                     f"`.venv/bin/pip install {name}` or drop it (CSV/JSONL logs are always written)"
                 )
+        self._validate_guidance()
         if self.alpha <= 0:
             raise ConfigError(f"alpha must be > 0, got {self.alpha}")
         if not 0 < self.tau <= 1:
@@ -158,6 +167,28 @@ class HVDConfig:
         if not 0 < self.gamma <= 1:
             raise ConfigError(f"gamma must be in (0, 1], got {self.gamma}")
         return self
+
+    def _validate_guidance(self) -> None:
+        if self.guidance_samples < 1:
+            raise ConfigError(f"guidance_samples must be >= 1 (1: the backbone's own "
+                              f"inference), got {self.guidance_samples}")
+        if self.guidance_rule not in GUIDANCE_RULES:
+            raise ConfigError(f"guidance_rule {self.guidance_rule!r} is not one of "
+                              f"{GUIDANCE_RULES}")
+        if self.guidance_level not in GUIDANCE_LEVELS:
+            raise ConfigError(f"guidance_level {self.guidance_level!r} is not one of "
+                              f"{GUIDANCE_LEVELS}")
+        if not self.guidance_temperature > 0:
+            raise ConfigError(f"guidance_temperature must be > 0, got "
+                              f"{self.guidance_temperature}")
+        if (self.guidance_samples > 1 and self.method not in CRITIC_METHODS
+                and self.guidance_critics is None):
+            raise ConfigError(
+                f"guidance_samples={self.guidance_samples} needs critics to score the "
+                f"candidates, but method {self.method!r} trains none; guide a run of method "
+                f"{' or '.join(CRITIC_METHODS)}, name the critics of one trained on the same "
+                "data with guidance_critics=RUN (eval: --guidance-critics RUN), or set "
+                "guidance_samples=1")
 
     def weighting_settings(self) -> dict:
         """The weighting settings this run uses: the preset's, overridden by explicit ones.

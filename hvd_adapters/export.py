@@ -12,12 +12,14 @@
                             policy_preprocessor.json / policy_postprocessor.json (+ state files):
                             LeRobot's processor pipelines with HVD's normalisation statistics
     DIR/algorithm/          HVD's critics, normaliser, hierarchy and cached advantages, as trained
-    DIR/hvd_export.json     where it came from and what a user must know to run it
+    DIR/hvd_export.json     where it came from, what a user must know to run it, and the
+                            dataset features the critics were built for
 
 so that LeRobot loads the policy unchanged (`PreTrainedConfig.from_pretrained(DIR/pretrained_model)`
 + `get_policy_class(cfg.type).from_pretrained(...)`, or `make_policy(cfg, ds_meta=...)` with
 `cfg.pretrained_path` set, or `lerobot-eval --policy.path=DIR/pretrained_model`), and normalises
 its inputs with `make_pre_post_processors(cfg, pretrained_path=DIR/pretrained_model)`.
+`hvd_adapters.guided.GuidedPolicy(policy, DIR)` adds critic-guided action selection to it.
 
 Which adapters export: any whose adapter holds a LeRobot `PreTrainedPolicy` as `.policy` (dp, the
 generic lerobot adapter) or hands one back from `merge_lora()` (pi0: LoRA folded into the
@@ -138,6 +140,7 @@ def export_lerobot(run_or_checkpoint_dir: str | Path, out_dir: str | Path) -> Pa
             "lerobot_policy_type": policy.config.type,
             "processors": processors,
             "inputs": sorted(policy.config.input_features),
+            "features": adapter.features.to_dict(),  # the critic's build (guided.GuidedPolicy)
             "notes": _notes(policy.config, processors),
         })
 

@@ -54,6 +54,9 @@ class HVDPolicy:
         self._checkpoint_state: dict | None = None
         self._obs_history: deque | None = None
         self._action_queue: deque = deque()
+        self._guidance_generator: torch.Generator | None = None  # seeded from config.seed
+        self._guidance_scorer = None  # guided.CriticScorer, built on the first guided step
+        self.last_guidance = None  # guided.GuidedChoice of the latest guided replan
 
     # ---- set-up from data --------------------------------------------------------------
     def _prepare(self, data: OfflineData) -> None:
@@ -264,7 +267,10 @@ class HVDPolicy:
             batch["task_index"] = torch.tensor(
                 [tasks.index(frame["task"]) if frame["task"] in tasks else 0])
             self.adapter.eval()
-            actions = self.adapter.sample_actions(batch)[0]  # [n_action_steps, D]
+            if self.config.guidance_samples > 1:
+                actions = self._guided_actions(batch, obs)
+            else:
+                actions = self.adapter.sample_actions(batch)[0]  # [n_action_steps, D]
             actions = self.normalizer.unnormalize("action", actions.float().cpu())
             self._action_queue.extend(actions.numpy().astype(np.float32))
         else:
@@ -273,16 +279,85 @@ class HVDPolicy:
                 self._obs_history.append(self._frame(obs))
         return self._action_queue.popleft()
 
+    # ---- inference: critic-guided (hvd_adapters/guided.py) -----------------------------
+    def configure_guidance(self, samples: int | None = None, rule: str | None = None,
+                           temperature: float | None = None, level: str | None = None,
+                           critics: str | None = None) -> HVDPolicy:
+        """Override the run's guidance settings (None keeps one); validated like a run's
+        settings (a run without critics and no `critics` folder is refused: ConfigError).
+        The guidance RNG restarts from config.seed."""
+        changes = {"guidance_samples": samples, "guidance_rule": rule,
+                   "guidance_temperature": temperature, "guidance_level": level,
+                   "guidance_critics": critics}
+        changes = {k: v for k, v in changes.items() if v is not None}
+        self.config = HVDConfig.from_dict({**self.config.to_dict(), **changes},
+                                          where="guidance settings")
+        self._guidance_generator = None
+        self._guidance_scorer = None
+        return self
+
+    def guidance_scorer(self):
+        """The critic that scores candidates: guidance_critics' target Q, or this run's."""
+        from hvd_adapters.guided import CriticScorer
+
+        if self._guidance_scorer is None:
+            cfg = self.config
+            if cfg.guidance_critics is not None:
+                scorer = CriticScorer.from_checkpoint(cfg.guidance_critics, cfg.device)
+                dims = (scorer.q.encoder.state.mlp[0].in_features,
+                        sum(len(d) for d in scorer.q.level_dims))
+                spec = self.adapter.spec
+                if dims[0] != spec.state_dim or dims[1] > spec.action_dim:
+                    raise AdapterError(
+                        f"guidance_critics {cfg.guidance_critics}: its critic reads a state of "
+                        f"{dims[0]} dims and {dims[1]} action dims, this policy "
+                        f"{spec.state_dim} and {spec.action_dim}; name critics trained on this "
+                        "policy's dataset")
+            elif self.q_target is not None:
+                scorer = CriticScorer(self.q_target, self.normalizer, self.adapter.features.tasks,
+                                      cfg.device)
+            else:
+                raise RuntimeError(
+                    f"guidance_samples={cfg.guidance_samples} but this policy has no critics "
+                    "(phase 1 has not run); train them first or set guidance_samples=1")
+            self._guidance_scorer = scorer
+        return self._guidance_scorer
+
+    def _guided_actions(self, batch: dict[str, Any], obs: dict[str, Any]) -> torch.Tensor:
+        """N candidates in one batched backbone call, the critic's pick: [n_action_steps, D]."""
+        from hvd_adapters.guided import choose_chunk, compose, repeat_batch, seeded_rng
+
+        cfg = self.config
+        scorer = self.guidance_scorer()
+        if self._guidance_generator is None:
+            self._guidance_generator = torch.Generator().manual_seed(cfg.seed)
+        critic_obs = scorer.env_observation(obs)  # a missing camera is named before sampling
+        with seeded_rng(self._guidance_generator, cfg.device):
+            chunks = self.adapter.sample_actions(repeat_batch(batch, cfg.guidance_samples))
+        choice = choose_chunk(scorer.q, critic_obs,
+                              scorer.actions_from(chunks.float(), self.normalizer),
+                              cfg.guidance_rule, cfg.guidance_temperature, cfg.guidance_level,
+                              self._guidance_generator)
+        choice.chunk = compose(chunks, choice.indices, scorer.q.level_dims)  # policy's space
+        self.last_guidance = choice
+        return choice.chunk
+
     def observation_requirements(self) -> dict[str, Any]:
         """What the policy reads besides the state, as an environment is asked for it: cameras
-        (image size), a point cloud (its size). A simulator builds its env from this."""
+        (image size), a point cloud (its size). A simulator builds its env from this. With
+        guidance on, what the guidance critic reads too."""
         features, spec = self.adapter.features, self.adapter.spec
-        shapes = [features.image_shapes[k] for k in spec.image_keys if k in features.image_shapes]
-        out: dict[str, Any] = {"cameras": bool(spec.image_keys),
-                               "point_cloud": bool(spec.use_point_cloud)}
+        image_keys = list(spec.image_keys)
+        point_cloud = bool(spec.use_point_cloud)
+        if self.config.guidance_samples > 1:
+            scorer = self.guidance_scorer()
+            image_keys += [k for k in scorer.image_keys if k not in image_keys]
+            point_cloud = point_cloud or scorer.reads_point_cloud
+        shapes = [features.image_shapes[k] for k in image_keys if k in features.image_shapes]
+        out: dict[str, Any] = {"cameras": bool(image_keys), "point_cloud": point_cloud}
         if shapes:
             out["image_size"] = tuple(shapes[0][1:])
-        if spec.use_point_cloud and features.point_cloud_shape is not None:
+        if point_cloud and features.point_cloud_shape is not None:
             out["n_points"] = int(features.point_cloud_shape[0])
         return out
 

@@ -235,12 +235,20 @@ class HierarchicalQNetwork(nn.Module):
 
     def forward(self, obs: dict[str, torch.Tensor], chunk_actions: torch.Tensor) -> torch.Tensor:
         """chunk_actions [B, k, D] -> Q [B, L], one value per level."""
+        return self.q_from_tokens(self.encoder(obs), chunk_actions)
+
+    def q_from_tokens(self, obs_tokens: torch.Tensor, chunk_actions: torch.Tensor) -> torch.Tensor:
+        """`forward` with the observation already encoded (`self.encoder(obs)`, [B or 1,
+        n_obs_tokens, width]); a batch of 1 is shared by all B chunks, so scoring B candidate
+        chunks of one observation encodes it once (guided inference, hvd_adapters/guided.py)."""
         b = chunk_actions.shape[0]
         level_tokens = torch.stack([
             proj(chunk_actions[:, :, dims].reshape(b, -1))
             for proj, dims in zip(self.action_tokens, self.level_dims, strict=True)
         ], dim=1) + self.level_embedding  # [B, L, width]
-        x = torch.cat([self.encoder(obs), level_tokens], dim=1)
+        if obs_tokens.shape[0] != b:
+            obs_tokens = obs_tokens.expand(b, -1, -1)
+        x = torch.cat([obs_tokens, level_tokens], dim=1)
         x = self.decoder(x, self.allowed)[:, self.encoder.num_tokens:]  # [B, L, width]
         q = self.heads(x)  # [B, L]
         return q.cumsum(dim=-1) if self.config.residual else q

@@ -15,10 +15,12 @@ DATASET_NAMES = ("wb50-sim",)
 
 
 class _CheckpointPolicyFactory:
-    """Picklable factory loading a trained policy in every worker process."""
+    """Picklable factory loading a trained policy in every worker process; `guidance`:
+    HVDPolicy.configure_guidance overrides (eval's --guidance-* flags)."""
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, guidance: dict | None = None):
         self.path = path
+        self.guidance = guidance or {}
 
     def __call__(self):
         import warnings
@@ -28,10 +30,18 @@ class _CheckpointPolicyFactory:
                                 category=FutureWarning)
         from hvd_adapters.wrap import load_policy_for_rollout
 
-        return load_policy_for_rollout(self.path)
+        policy = load_policy_for_rollout(self.path)
+        return policy.configure_guidance(**self.guidance) if self.guidance else policy
 
 
-def check_policy_fits_sim(path: str) -> None:
+def _guidance_overrides(args) -> dict:
+    return {key: value for key, value in (
+        ("samples", args.guidance_samples), ("rule", args.guidance_rule),
+        ("temperature", args.guidance_temperature), ("level", args.guidance_level),
+        ("critics", args.guidance_critics)) if value is not None}
+
+
+def check_policy_fits_sim(path: str, guidance: dict | None = None) -> None:
     """Load the trained policy once here (a damaged or foreign checkpoint is named now, not
     inside a worker) and refuse one whose state / action dims are not WB-Sim's."""
     from hvd_adapters.adapter import AdapterError
@@ -39,7 +49,12 @@ def check_policy_fits_sim(path: str) -> None:
     from hvd_adapters.sim.robot import ACTION_DIM
     from hvd_adapters.wrap import load_policy_for_rollout
 
-    spec = load_policy_for_rollout(path).adapter.spec
+    policy = load_policy_for_rollout(path)
+    if guidance:  # bad guidance settings, or a run without critics, are refused here
+        policy.configure_guidance(**guidance)
+        if policy.config.guidance_samples > 1:
+            policy.guidance_scorer()
+    spec = policy.adapter.spec
     if (spec.state_dim, spec.action_dim) != (STATE_DIM, ACTION_DIM):
         raise AdapterError(
             f"{path}: the policy reads a state of {spec.state_dim} dims and writes actions of "
@@ -103,10 +118,16 @@ def cmd_make_dataset(args) -> int:
 def cmd_eval(args) -> int:
     from hvd_adapters.sim.evaluate import ScriptedPolicyFactory, evaluate, write_report
 
+    guidance = _guidance_overrides(args)
     if args.policy_checkpoint:
-        check_policy_fits_sim(args.policy_checkpoint)  # before any worker starts a rollout
-        factory = _CheckpointPolicyFactory(args.policy_checkpoint)
+        # before any worker starts a rollout
+        check_policy_fits_sim(args.policy_checkpoint, guidance)
+        factory = _CheckpointPolicyFactory(args.policy_checkpoint, guidance)
     else:
+        if guidance:
+            print("error: --guidance-* flags guide a trained policy (--policy-checkpoint), not "
+                  "a scripted source", file=sys.stderr)
+            return 2
         factory = ScriptedPolicyFactory(args.policy, seed=args.seed)
     report = evaluate(
         factory,
@@ -117,8 +138,10 @@ def cmd_eval(args) -> int:
         seed=args.seed,
         max_steps=args.max_steps,
     )
+    if guidance:
+        report["config"]["guidance"] = guidance
     run = Path(args.policy_checkpoint) if args.policy_checkpoint else None
-    in_run = run is not None and (run / "summary.json").is_file()
+    in_run = run is not None and (run / "summary.json").is_file() and not guidance
     out = Path(args.out) if args.out else (run / "eval_report.json" if in_run
                                            else Path("eval_report.json"))
     write_report(report, out)
@@ -181,7 +204,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--perturbations", default="pose,object,distractor")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="JSON report path (default eval_report.json)")
+    p.add_argument("--out", default=None, help="JSON report path (default eval_report.json; "
+                   "with --guidance-* flags: eval_report.json in the working folder)")
+    g = p.add_argument_group("critic-guided inference (override the run's guidance_* settings)")
+    g.add_argument("--guidance-samples", type=int, default=None, metavar="N",
+                   help="candidate chunks the critic chooses among per replan (1: off)")
+    g.add_argument("--guidance-rule", choices=("argmax", "softmax"), default=None)
+    g.add_argument("--guidance-temperature", type=float, default=None, metavar="T",
+                   help="of the softmax rule: p ~ exp(A / T)")
+    g.add_argument("--guidance-level", choices=("whole", "hierarchical"), default=None)
+    g.add_argument("--guidance-critics", default=None, metavar="RUN",
+                   help="score with this run's critics (for a policy trained without them)")
     p.set_defaults(func=cmd_eval)
 
     p = subparsers.add_parser("stats", help="composition and task-complexity metrics of a dataset")
