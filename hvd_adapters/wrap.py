@@ -260,12 +260,7 @@ class HVDPolicy:
             if self._obs_history is None:
                 self._obs_history = deque([frame] * spec.n_obs_steps, maxlen=spec.n_obs_steps)
             self._obs_history.append(frame)
-            batch = {k: torch.stack([f[k] for f in self._obs_history]).unsqueeze(0)
-                     for k in frame if k not in ("task", "task_index")}
-            batch["task"] = [frame["task"]]
-            tasks = self.adapter.features.tasks
-            batch["task_index"] = torch.tensor(
-                [tasks.index(frame["task"]) if frame["task"] in tasks else 0])
+            batch = self._history_batch()
             self.adapter.eval()
             if self.config.guidance_samples > 1:
                 actions = self._guided_actions(batch, obs)
@@ -278,6 +273,17 @@ class HVDPolicy:
             if self._obs_history is not None:
                 self._obs_history.append(self._frame(obs))
         return self._action_queue.popleft()
+
+    def _history_batch(self) -> dict[str, Any]:
+        """The observation history as the adapter's batch of one (adapter.py's convention)."""
+        frames = list(self._obs_history)
+        batch: dict[str, Any] = {k: torch.stack([f[k] for f in frames]).unsqueeze(0)
+                                 for k in frames[-1] if k not in ("task", "task_index")}
+        task = frames[-1]["task"]
+        batch["task"] = [task]
+        tasks = self.adapter.features.tasks
+        batch["task_index"] = torch.tensor([tasks.index(task) if task in tasks else 0])
+        return batch
 
     # ---- inference: critic-guided (hvd_adapters/guided.py) -----------------------------
     def configure_guidance(self, samples: int | None = None, rule: str | None = None,
