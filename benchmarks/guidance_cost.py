@@ -124,7 +124,7 @@ def table(results: list[dict]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--backbones", default="dp,pi0")
-    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=9)
     parser.add_argument("--steps", type=int, default=2, help="replans per variant and round")
     parser.add_argument("--critic", default="cpu")
     parser.add_argument("--chunk-size", type=int, default=16)
