@@ -58,7 +58,9 @@ class DamagedFileError(CheckpointError):
 
 
 def write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=True))
+    """Keys in the order given: some orders mean something (weight_stats' levels are in
+    hierarchy order, and a resumed run's summary lists them so); no sort_keys."""
+    path.write_text(json.dumps(data, indent=2))
 
 
 def read_json(path: Path) -> dict:

@@ -118,12 +118,13 @@ def _resume_settings(args) -> tuple[str, str, object, dict]:
             raise ConfigError(f"--resume: {flag} {given!r} differs from the run's {kept!r} "
                               f"({saved_path}); drop {flag} or start a new run")
     from hvd_adapters.config import HVDConfig
-    from hvd_adapters.recipes import load_recipe, merge_settings, parse_overrides
+    from hvd_adapters.recipes import RECIPE_KEYS, load_recipe, merge_settings, parse_overrides
 
     given = merge_settings(load_recipe(args.recipe), parse_overrides(args.overrides))
     given.pop("policy", None)
     given.pop("dataset", None)
-    config = HVDConfig.from_dict(merge_settings(saved, given), where=args.recipe or "settings")
+    config = HVDConfig.from_dict(merge_settings(saved, given), where=args.recipe or "settings",
+                                 also_allowed=RECIPE_KEYS)
     new, defaults = config.to_dict(), HVDConfig().to_dict()
     # settings a run folder predates take their defaults; progress and keep_last may change
     changed = sorted(k for k in new if k not in RESUME_MAY_CHANGE

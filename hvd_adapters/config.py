@@ -209,17 +209,32 @@ class HVDConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict, where: str = "config") -> HVDConfig:
+    def from_dict(cls, data: dict, where: str = "config",
+                  also_allowed: tuple[str, ...] = ()) -> HVDConfig:
+        """`also_allowed`: keys the caller reads itself (a recipe's policy, dataset): never
+        passed here, but offered as the close match of a misspelt key. Every mistyped value
+        and every unknown key is reported in one message, the mistyped values first."""
+        import difflib
+
         hints = get_type_hints(cls)
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(
-                f"{where}: unknown setting(s) {unknown}; allowed: {sorted(known)}"
-            )
-        values = {}
+        problems, values = [], {}
         for key, value in data.items():
-            values[key] = _check_type(key, value, hints[key], where)
+            if key in known:
+                try:
+                    values[key] = _check_type(key, value, hints[key], where)
+                except ConfigError as err:
+                    problems.append(str(err).removeprefix(f"{where}: "))
+        unknown = sorted(str(k) for k in set(data) - known)
+        if unknown:
+            names = sorted(known | set(also_allowed))
+            close = {k: difflib.get_close_matches(k, names, n=1, cutoff=0.8) for k in unknown}
+            hints_text = ", ".join(f"{k!r} -> {m[0]!r}" for k, m in close.items() if m)
+            problems.append(f"unknown setting(s) {unknown}"
+                            + (f" (did you mean: {hints_text}?)" if hints_text else "")
+                            + f"; allowed: {names}")
+        if problems:
+            raise ConfigError(f"{where}: " + "; ".join(problems))
         return cls(**values).validate()
 
 

@@ -7,12 +7,15 @@ command line with `--set key=value`.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import yaml
 
 from hvd_adapters.adapter import get_adapter_class, registered_adapters
 from hvd_adapters.config import ConfigError, HVDConfig
+
+RECIPE_KEYS = ("policy", "dataset")  # a recipe's keys besides HVDConfig's fields
 
 
 def load_recipe(path: str | None) -> dict:
@@ -53,7 +56,6 @@ def merge_settings(base: dict, extra: dict) -> dict:
     return out
 
 
-
 def resolve_settings(recipe: str | None, overrides: list[str], policy_flag: str | None,
                      dataset_flag: str | None) -> tuple[str, str, HVDConfig, dict]:
     """(policy, dataset, config, settings) from a recipe, --set overrides and CLI flags."""
@@ -63,12 +65,16 @@ def resolve_settings(recipe: str | None, overrides: list[str], policy_flag: str 
     settings.pop("policy", None)
     dataset = dataset_flag or settings.pop("dataset", None)
     settings.pop("dataset", None)
+    where = recipe or "settings"
+    known = {f.name for f in dataclasses.fields(HVDConfig)}
+    if set(settings) - known:  # before "no policy given": a misspelt `polcy:` is named
+        HVDConfig.from_dict(settings, where=where, also_allowed=RECIPE_KEYS)
     if not policy:
         raise ConfigError(f"no policy given; pass --policy, one of {sorted(registered_adapters())}")
     get_adapter_class(policy)  # an unknown name fails here, listing the registered ones
     if not dataset:
         raise ConfigError("no dataset given; pass --dataset PATH (or wb50, wb50-sim, toy)")
-    config = HVDConfig.from_dict(settings, where=recipe or "settings")
+    config = HVDConfig.from_dict(settings, where=where, also_allowed=RECIPE_KEYS)
     return policy, dataset, config, settings
 
 

@@ -27,7 +27,7 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds
                          else 0),
         "policy_steps": policy.config.policy_steps,
         "last_critic_log": last.get("critics"), "last_policy_log": last.get("policy"),
-        "weights": policy.weight_stats,
+        "weights": _in_hierarchy_order(policy.weight_stats, policy.hierarchy),
         # which actions a sample's weight scores (the critic chunk) and which it trains
         "chunks": {"critic_chunk": policy.config.chunk_size,
                    "policy_window": policy.adapter.spec.horizon,
@@ -41,6 +41,18 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "summary.md").write_text(summary_text(summary) + "\n")
     return summary
+
+
+def _in_hierarchy_order(weights: dict, hierarchy) -> dict:
+    """weight_stats with its levels in hierarchy order (checkpoints written while
+    checkpoint.write_json sorted keys hold them alphabetically)."""
+    levels = weights.get("levels") if isinstance(weights, dict) else None
+    if not levels or hierarchy is None:
+        return weights
+    names = [lvl.name for lvl in hierarchy.levels]
+    ordered = {n: levels[n] for n in names if n in levels}
+    ordered.update({n: v for n, v in levels.items() if n not in ordered})
+    return {**weights, "levels": ordered}
 
 
 def summary_text(s: dict) -> str:

@@ -22,7 +22,12 @@ from hvd_adapters.adapter import AdapterError, BackboneAdapter, build_adapter, g
 from hvd_adapters.config import CRITIC_METHODS, HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.normalize import Normalizer
-from hvd_adapters.data.offline import DatasetError, OfflineData, load_lerobot_dataset
+from hvd_adapters.data.offline import (
+    DatasetError,
+    OfflineData,
+    load_lerobot_dataset,
+    no_expert_frames_message,
+)
 from hvd_adapters.data.select import top_return_frames
 from hvd_adapters.data.windows import BatchMaker, build_chunk_windows
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
@@ -82,10 +87,7 @@ class HVDPolicy:
         if self.normalizer is None:
             rows = data.is_expert if cfg.stats_from == "expert" else torch.ones_like(data.is_expert)
             if not rows.any():
-                raise DatasetError(
-                    f"{data.root or 'the dataset'}: stats_from='expert' but the dataset has no "
-                    "expert frames (source 0); set stats_from=all or mark the expert episodes"
-                )
+                raise DatasetError(no_expert_frames_message(data, cfg.chunk_size))
             self.normalizer = Normalizer.fit(
                 {"observation.state": data.state[rows], "action": data.action[rows]},
                 spec.normalization,

@@ -55,6 +55,8 @@ class OfflineData:
     root: str = ""
     episode_index: torch.Tensor | None = None  # long [E]: the dataset's own episode indices
     columns: dict[str, torch.Tensor] = field(default_factory=dict)  # per-frame extras asked for
+    # what drop_short_episodes skipped, per source name: {"episodes", "frames", "longest"}
+    short_skipped: dict[str, dict] = field(default_factory=dict)
 
     def episode_name(self, episode: int) -> str:
         """How the dataset itself numbers our episode `episode` (for messages)."""
@@ -288,20 +290,42 @@ def validate(data: OfflineData) -> None:
         if bad.any():
             bad_rows = bad.reshape(bad.shape[0], -1).any(dim=1)
             row = int(bad_rows.nonzero()[0])
-            episode = int(data.episode[row])
-            frame = row - int(data.episode_start[episode])
             episodes = torch.unique(data.episode[bad_rows])
             raise DatasetError(
                 f"{root}: {name} holds NaN or inf in {int(bad_rows.sum())} frame(s) of "
-                f"{len(episodes)} episode(s), first in {data.episode_name(episode)} at frame "
-                f"{frame}; clean those values or drop the episode(s) from the dataset"
+                f"{len(episodes)} episode(s), first in {_where(data, row)}"
+                f"{_first_bad_dim(tensor[row], bad[row])}; clean those values or drop the "
+                "episode(s) from the dataset"
             )
-    unknown = set(data.source.unique().tolist()) - set(SOURCE_NAMES)
-    if unknown:
+    known = torch.tensor(sorted(SOURCE_NAMES), dtype=data.source.dtype)
+    bad_rows = ~torch.isin(data.source, known)
+    if bad_rows.any():
+        row = int(bad_rows.nonzero()[0])
+        episodes = torch.unique(data.episode[bad_rows])
         raise DatasetError(
-            f"{root}: feature 'source' holds {sorted(unknown)}; allowed: 0 expert, "
-            "1 imperfect, 2 rollout"
+            f"{root}: feature 'source' holds {sorted(data.source[bad_rows].unique().tolist())} in "
+            f"{int(bad_rows.sum())} frame(s) of {len(episodes)} episode(s), first "
+            f"{int(data.source[row])} in {_where(data, row)}; allowed: 0 expert, 1 imperfect, "
+            "2 rollout (fix the column, or drop the episode(s))"
         )
+
+
+def _where(data: OfflineData, row: int) -> str:
+    """'episode_index 7 at frame 3' for a frame row."""
+    episode = int(data.episode[row])
+    return f"{data.episode_name(episode)} at frame {row - int(data.episode_start[episode])}"
+
+
+def _first_bad_dim(values: torch.Tensor, bad: torch.Tensor) -> str:
+    """', dim 5 (inf)' for the first non-finite value of one frame ('' for a scalar column);
+    a point cloud's is 'point P, dim C'."""
+    if values.dim() == 0:
+        return f" ({float(values)})"
+    index = [int(i) for i in bad.nonzero()[0]]
+    value = float(values[tuple(index)])
+    if len(index) == 1:
+        return f", dim {index[0]} ({value})"
+    return f", point {index[0]}, dim {index[1]} ({value})"
 
 
 SHORT_EPISODES = ("skip", "refuse")
@@ -338,5 +362,29 @@ def drop_short_episodes(data: OfflineData, chunk_size: int, mode: str = "skip"
                   skipped=[int(data.episode_index[e]) if data.episode_index is not None
                            else int(e) for e in short.nonzero().reshape(-1)])
     kept = data.select_episodes(~short)
+    ep_source = data.source[data.episode_start]
+    for idx, name in SOURCE_NAMES.items():
+        mask = short & (ep_source == idx)
+        if mask.any():
+            kept.short_skipped[name] = {"episodes": int(mask.sum()),
+                                        "frames": int(lengths[mask].sum()),
+                                        "longest": int(lengths[mask].max())}
     validate(kept)
     return kept, report
+
+
+def no_expert_frames_message(data: OfflineData, chunk_size: int) -> str:
+    """Why stats_from='expert' finds no expert frame: every expert episode was skipped as
+    shorter than one chunk (drop_short_episodes), or the dataset has none."""
+    root = data.root or "the dataset"
+    skipped = data.short_skipped.get("expert")
+    if skipped:
+        longest = skipped["longest"]
+        return (f"{root}: stats_from='expert' but no expert frames are left: all "
+                f"{skipped['episodes']} expert episode(s) (source 0) are shorter than one chunk "
+                f"(chunk_size={chunk_size} frames; the longest has {longest}) and were skipped "
+                f"(short_episodes=skip); lower chunk_size to {longest} or less "
+                f"(--set chunk_size={longest}), or set stats_from=all to train without expert "
+                "statistics (--short-episodes refuse lists the short episodes)")
+    return (f"{root}: stats_from='expert' but the dataset has no expert frames (source 0); set "
+            "stats_from=all or mark the expert episodes")
