@@ -27,7 +27,14 @@ import math
 import sys
 from pathlib import Path
 
-from common import DataSpec, command_line, parse_deadline, run_jobs, write_results
+from common import (
+    DataSpec,
+    command_line,
+    job_result,
+    parse_deadline,
+    run_jobs,
+    write_results,
+)
 from tables import METHODS, PRESETS, RESULTS, _job, _md_table, preset_for
 
 PRESETS["evidence"] = {
@@ -49,6 +56,7 @@ REGIMES = {
     "scarce": ((0, 10), (1, 30), (2, 40)),
 }
 METHODS.update({
+    "hvd": ("HVD, default weighting (normalized)", {"method": "hvd"}),
     "pct_bc": ("%BC (top 25 % by return)", {"method": "pct_bc"}),
     "filtered_bc": ("advantage-filtered BC", {"method": "filtered_bc"}),
     "hvd_paper": ("HVD, paper weighting (Eq. 7, alpha 1)", {"method": "hvd",
@@ -139,6 +147,8 @@ def main() -> int:
     p.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--budget-min", type=float, help="skip runs that would end after this")
     p.add_argument("--work", default="runs/bench", help="datasets and run folders")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the report from the finished runs; start none")
     args = p.parse_args()
     rows = {"core": CORE, "all": ALL}.get(args.rows) or tuple(args.rows.split(","))
     unknown = [r for r in rows if r not in METHODS]
@@ -165,8 +175,11 @@ def main() -> int:
             f"{PRESETS['evidence']['eval_episodes']} perturbed rollouts per run)\n\n{text}\n")
         return text
 
-    results = run_jobs(jobs, work, parallel=args.jobs, deadline=parse_deadline(args.budget_min),
-                       on_result=write)
+    if args.report_only:
+        results = {j.key: r for j in jobs if (r := job_result(j, work)) is not None}
+    else:
+        results = run_jobs(jobs, work, parallel=args.jobs,
+                           deadline=parse_deadline(args.budget_min), on_result=write)
     print(write(results))
     return 0
 
