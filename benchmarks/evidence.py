@@ -37,31 +37,11 @@ from common import (
 )
 from tables import METHODS, PRESETS, RESULTS, _job, _md_table, preset_for
 
-PRESETS["evidence"] = {
-    "tasks": ("CupUpright", "PenInsert"),
-    "expert_episodes": 40,
-    "critic_steps": 2000,
-    "policy_steps": 8000,
-    "eval_episodes": 30,
-    "eval_max_steps": None,
-    "seeds": (1, 2, 3),
-    "table14_total": 100,
-    "log_every": 200,
-    "budget_min": None,
-    "second_task": "PenInsert",
-}
 SEEDS = {"tuning": (0,), "report": (1, 2, 3)}
 REGIMES = {
     "plentiful": None,  # WB-50's composition around 40 expert episodes
     "scarce": ((0, 10), (1, 30), (2, 40)),
 }
-METHODS.update({
-    "hvd": ("HVD, default weighting (normalized)", {"method": "hvd"}),
-    "pct_bc": ("%BC (top 25 % by return)", {"method": "pct_bc"}),
-    "filtered_bc": ("advantage-filtered BC", {"method": "filtered_bc"}),
-    "hvd_paper": ("HVD, paper weighting (Eq. 7, alpha 1)", {"method": "hvd",
-                                                            "weighting": "paper"}),
-})
 CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
 ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
        "hvd_arms_first", "hvd_residual")

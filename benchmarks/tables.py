@@ -62,6 +62,21 @@ PRESETS = {
         "budget_min": 90,
         "second_task": "PenInsert",
     },
+    # benchmarks/evidence.py: two tasks, 8,000 policy steps (DESIGN.md's learning curve: IL on
+    # Cup Upright's expert part 0.05 success at 3,000 steps, 0.50 at 8,000), 30 rollouts a run
+    "evidence": {
+        "tasks": ("CupUpright", "PenInsert"),
+        "expert_episodes": 40,
+        "critic_steps": 2000,
+        "policy_steps": 8000,
+        "eval_episodes": 30,
+        "eval_max_steps": None,
+        "seeds": (1, 2, 3),
+        "table14_total": 100,
+        "log_every": 200,
+        "budget_min": None,
+        "second_task": "PenInsert",
+    },
     "paper": {
         "tasks": ALL_TASKS,
         "expert_episodes": 100,
@@ -107,7 +122,11 @@ COMMON = {
 METHODS = {
     "il_expert": ("IL (expert part)", {"method": "il_expert"}),
     "il_all": ("IL (all, unweighted)", {"method": "il_all"}),
-    "hvd": ("HVD (all)", {"method": "hvd"}),
+    "hvd": ("HVD, default weighting (normalized)", {"method": "hvd"}),
+    "hvd_paper": ("HVD, paper weighting (Eq. 7, alpha 1)", {"method": "hvd",
+                                                            "weighting": "paper"}),
+    "pct_bc": ("%BC (top 25 % by return)", {"method": "pct_bc"}),
+    "filtered_bc": ("advantage-filtered BC", {"method": "filtered_bc"}),
     "hvd_flat": ("HVD, flat critic (all)", {"method": "hvd", "hierarchy": "flat"}),
     "hvd_std": (
         "HVD, std-normalised advantages",

@@ -99,3 +99,25 @@ def test_credit_assignment_report_on_a_tiny_run(tmp_path):
     assert credit.auc(np.array([1.0, 2.0]), np.array([0.0])) == 1.0
     assert credit.auc(np.array([1.0]), np.array([1.0])) == 0.5
     assert "AUC" in credit.table([out])
+
+
+def test_evidence_cells_pool_seeds_with_a_wilson_interval():
+    import evidence
+
+    lo, hi = evidence.wilson(0, 30)
+    assert lo == 0.0 and hi == pytest.approx(0.1135, abs=1e-3)
+    lo, hi = evidence.wilson(11, 30)
+    assert lo < 11 / 30 < hi and hi - lo == pytest.approx(0.334, abs=0.01)
+    jobs = evidence.jobs_for(["CupUpright"], ["scarce", "plentiful"], evidence.CORE, (1, 2, 3))
+    assert len(jobs) == 2 * len(evidence.CORE) * 3 and len({j.key for j in jobs}) == len(jobs)
+    scarce = [j for j in jobs if j.labels["regime"] == "scarce"]
+    assert all(dict(j.data.episodes_per_source or ()) == {0: 10, 1: 30, 2: 40} for j in scarce)
+    paper = next(j for j in jobs if j.labels["method"] == "hvd_paper")
+    assert paper.settings["weighting"] == "paper"
+    results = {j.key: {"tasks": {"CupUpright": {"success_rate": 0.5, "episodes": 30,
+                                                "stage_score": 0.6}}}
+               for j in jobs if j.labels["method"] == "il_expert"}
+    cells = {(c["regime"], c["row"]): c for c in evidence.pooled(jobs, results)}
+    pooled = cells[("scarce", "il_expert")]
+    assert pooled["successes"] == 45 and pooled["rollouts"] == 90 and pooled["seeds"] == [1, 2, 3]
+    assert cells[("scarce", "hvd")]["success_rate"] is None
