@@ -19,7 +19,6 @@ reports per level:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -27,7 +26,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hvd_adapters.config import WEIGHTING_SETTINGS
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.explain import run_frames
 from hvd_adapters.train import advantage_weights
@@ -79,8 +77,7 @@ def analyse(run_dir: Path) -> dict:
            "mean_advantage_z": {}, "auc": {}}
     # the weights phase 2 uses (the run's own settings), and those of weighting=normalized
     own, _ = advantage_weights(policy.advantages, policy.config, policy.values)
-    normalized_config = dataclasses.replace(
-        policy.config, weighting="normalized", **dict.fromkeys(WEIGHTING_SETTINGS))
+    normalized_config = policy.config.reweighted(weighting="normalized")
     normalized, _ = advantage_weights(policy.advantages, normalized_config, policy.values)
     out["mean_weight"], out["mean_weight_normalized"] = {}, {}
     masks = {SOURCES[s]: source == s for s in SOURCES}

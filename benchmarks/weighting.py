@@ -15,7 +15,6 @@ weights separate sources only as far as its advantages do.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -60,7 +59,7 @@ def sweep(run_dir: Path) -> dict:
     levels = list(policy.hierarchy.names)
     rows = []
     for label, overrides in SETTINGS.items():
-        config = dataclasses.replace(policy.config, **overrides).validate()
+        config = policy.config.reweighted(**overrides)
         weights, stats = advantage_weights(policy.advantages, config, policy.values)
         w = weights.numpy()
         ess = effective_sample_size(weights).tolist()

@@ -190,6 +190,13 @@ class HVDConfig:
                 "data with guidance_critics=RUN (eval: --guidance-critics RUN), or set "
                 "guidance_samples=1")
 
+    def reweighted(self, **changes: Any) -> HVDConfig:
+        """A copy whose weighting settings are all reset to their preset's (None), then
+        `changes` applied (a weighting, method or any other field): what another weighting
+        would make of the same critics (benchmarks/credit.py, benchmarks/weighting.py)."""
+        return dataclasses.replace(self, **{**dict.fromkeys(WEIGHTING_SETTINGS),
+                                            **changes}).validate()
+
     def weighting_settings(self) -> dict:
         """The weighting settings this run uses: the preset's, overridden by explicit ones.
         filtered_bc is its own weighting: 1 where u > 0, scaled to mean 1 (BC on the kept)."""

@@ -412,7 +412,7 @@ class HVDPolicy:
         finally:
             self._checkpoint_state = None
         ckpt.point_last(checkpoints, name)
-        ckpt.prune(Path(run_dir), getattr(self.config, "keep_last", 0))
+        ckpt.prune(Path(run_dir), self.config.keep_last)
         return path
 
     def save_pretrained(self, directory: str | Path) -> Path:

@@ -221,3 +221,10 @@ def test_value_baseline_compares_q_with_the_mean_value():
     assert half[2, 0].item() == pytest.approx(torch.exp(torch.tensor(0.5)).item())
     with pytest.raises(ValueError, match="cached"):
         advantage_weights(u, cfg)
+
+
+def test_reweighted_resets_every_weighting_setting_then_applies_the_changes():
+    cfg = _cfg(weighting="paper", advantage_normalization="std", weight_alpha=3.0)
+    other = cfg.reweighted(weighting="normalized")
+    assert other.weighting_settings() == HVDConfig().weighting_settings()
+    assert other.alpha == cfg.alpha and cfg.weight_alpha == 3.0
