@@ -313,13 +313,50 @@ def _init_distributed() -> tuple[int, int]:
     return dist.get_rank(), dist.get_world_size()
 
 
+def list_text() -> str:
+    """What `hvd-wrap list` prints: what --policy, --set hierarchy=, --set critic_preset= and
+    --recipe can name, with each hierarchy preset's layout."""
+    from importlib.metadata import entry_points
+
+    from hvd_adapters.hierarchy import DEFAULT_PRESET, example_hierarchy
+
+    lines = [f"adapters (--policy NAME): {', '.join(sorted(registered_adapters()))}"]
+    for family in sorted(ep.name for ep in entry_points(group="hvd_adapters.families")):
+        if family == "lerobot":
+            lines.append("  lerobot:<type>  any LeRobot 0.6 policy type, fresh (e.g. lerobot:act, "
+                         "lerobot:diffusion, lerobot:smolvla, lerobot:pi05)")
+            lines.append("  lerobot:/abs/path/to/pretrained_model  your trained LeRobot "
+                         "checkpoint (config.json + model.safetensors)")
+        else:
+            lines.append(f"  {family}:<argument>  (the {family!r} adapter family)")
+    example = "{" + ", ".join(f"{k}: '{v}'" for k, v in example_hierarchy(7).items()) + "}"
+    lines.append("hierarchies (--set hierarchy=NAME, or your own: --set "
+                 f"\"hierarchy={example}\" for a 7-dim action):")
+    width = max(len(name) for name in [*HIERARCHY_PRESETS, "flat"])
+    for name in sorted(HIERARCHY_PRESETS):
+        preset = HIERARCHY_PRESETS[name]
+        default = "; the default" if name == DEFAULT_PRESET else ""
+        lines.append(f"  {name:<{width}}  {preset.layout()} ({preset.action_dim} action dims"
+                     f"{default})")
+    lines.append(f"  {'flat':<{width}}  one level holding every action dim (any action size)")
+    lines.append(f"critic presets (--set critic_preset=NAME): {', '.join(sorted(CRITIC_PRESETS))}"
+                 " (paper: the default, Table 10; tiny: seconds on a CPU)")
+    folders: dict[str, list[str]] = {}
+    for path in sorted(RECIPES.rglob("*.yaml")):
+        folders.setdefault(str(path.parent.relative_to(RECIPES)), []).append(path.stem)
+    if folders:
+        lines.append(f"recipes (--recipe {RECIPES}/FOLDER/NAME.yaml):")
+        lines.extend(f"  {folder}: {', '.join(names)}" for folder, names in folders.items())
+    return "\n".join(lines)
+
+
 def run_list(_args) -> int:
-    print("adapters:", ", ".join(sorted(registered_adapters())))
-    print("hierarchy presets:", ", ".join([*sorted(HIERARCHY_PRESETS), "flat"]))
-    print("critic presets:", ", ".join(sorted(CRITIC_PRESETS)))
-    recipes = sorted(str(p.relative_to(RECIPES)) for p in RECIPES.rglob("*.yaml"))
-    if recipes:
-        print(f"recipes ({RECIPES}):", ", ".join(recipes))
+    try:
+        print(list_text(), flush=True)
+    except BrokenPipeError:
+        # `hvd-wrap list | head`: the reader closed the pipe; what it read is what it asked for.
+        # Point stdout at /dev/null so the interpreter's final flush raises nothing either.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return EXIT_OK
 
 

@@ -204,9 +204,12 @@ def _notes(config, processors: str) -> list[str]:
 
 # ---- HVD's weights for lerobot-train ------------------------------------------------------------
 def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Path,
-                          dataset_root: str | Path | None = None) -> Path:
+                          dataset_root: str | Path | None = None,
+                          expert_episodes: list[int] | None = None) -> Path:
     """Per-frame HVD weights for LeRobot's `SampleWeighter` (see the module docstring), keyed by
-    the dataset's global frame `index` (what LeRobot's batches carry)."""
+    the dataset's global frame `index` (what LeRobot's batches carry). `expert_episodes`: for a
+    dataset without a `source` column; default: the ones the run was trained with (its
+    config.json, from `--expert-episodes`)."""
     source = resolve_checkpoint(run_or_checkpoint_dir)
     meta = ckpt.read_json(source / ALGORITHM / "hvd.json")
     if not meta.get("has_critics"):
@@ -216,12 +219,15 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
     hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
     cached = ckpt.load_tensors(source / ALGORITHM / "advantages.safetensors")
     advantages, values = cached["advantages"], cached.get("values")
+    run_config = source.parent.parent / "config.json"
+    run_settings = json.loads(run_config.read_text()) if run_config.is_file() else {}
     if dataset_root is None:
-        run_config = source.parent.parent / "config.json"
-        if not run_config.is_file():
+        if "dataset" not in run_settings:
             raise ExportError(f"which dataset was {source} trained on? pass --dataset ROOT")
-        dataset_root = json.loads(run_config.read_text())["dataset"]
-    index, data = _frame_index_and_data(Path(dataset_root))
+        dataset_root = run_settings["dataset"]
+    if expert_episodes is None:  # the run's own --expert-episodes, as training read them
+        expert_episodes = _episode_list(run_settings.get("expert_episodes"))
+    index, data = _frame_index_and_data(Path(dataset_root), expert_episodes)
     is_expert = data.is_expert
     if len(index) != advantages.shape[0]:
         raise ExportError(f"{dataset_root} has {len(index)} frames but {source} was trained on "
@@ -249,7 +255,17 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
     return out
 
 
-def _frame_index_and_data(root: Path) -> tuple[torch.Tensor, OfflineData]:
+def _episode_list(value) -> list[int] | None:
+    """A run's saved expert episodes: "0,3,7" (the flag as typed) or [0, 3, 7]."""
+    if value is None or value == "" or value == []:
+        return None
+    if isinstance(value, str):
+        return [int(x) for x in value.split(",")]
+    return [int(x) for x in value]
+
+
+def _frame_index_and_data(root: Path, expert_episodes: list[int] | None = None,
+                          ) -> tuple[torch.Tensor, OfflineData]:
     """The dataset's `index` column in the order hvd-adapters holds frames (episode, then
     frame_index: hvd_adapters/data/offline.py), and the frames (without images)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -258,7 +274,7 @@ def _frame_index_and_data(root: Path) -> tuple[torch.Tensor, OfflineData]:
     episode = np.asarray(hf["episode_index"]).reshape(-1)
     order = np.lexsort((np.asarray(hf["frame_index"]).reshape(-1), episode))
     index = torch.from_numpy(np.asarray(hf["index"]).reshape(-1)[order].astype(np.int64))
-    return index, load_lerobot_dataset(root, load_images=False)
+    return index, load_lerobot_dataset(root, expert_episodes=expert_episodes, load_images=False)
 
 
 class HVDSampleWeighter(SampleWeighter):
@@ -339,18 +355,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help=f"also write OUT/{WEIGHTS_FILE} for lerobot-train's SampleWeighter")
     parser.add_argument("--dataset", help="the run's dataset root (default: from the run's "
                         "config.json); needed with --weights")
+    parser.add_argument("--expert-episodes", metavar="0,1,5",
+                        help="with --weights, for a dataset without a 'source' column: the "
+                        "expert episodes' episode_index values (default: the run's own "
+                        "--expert-episodes, from its config.json)")
     parser.set_defaults(func=run_export)
 
 
 def run_export(args) -> int:
+    import tempfile
+
+    from hvd_adapters.config import ConfigError
+    from hvd_adapters.data.offline import DatasetError
+
     try:
-        pretrained = export_lerobot(args.run, args.out)
-        print(f"wrote {pretrained} (load it with LeRobot's from_pretrained / make_policy)")
-        if args.weights:
-            weights = export_sample_weights(args.run, Path(args.out) / WEIGHTS_FILE, args.dataset)
-            print(f"wrote {weights} (python -m hvd_adapters.export lerobot-train "
-                  f"--sample_weighting.type=hvd --sample_weighting.progress_path={weights} ...)")
-    except (ExportError, AdapterError, ckpt.CheckpointError, FileExistsError) as err:
+        out = Path(args.out)
+        if out.exists() and any(out.iterdir()):  # before any work: a retry names it at once
+            raise FileExistsError(f"export folder {out} is not empty; choose another --out")
+        with tempfile.TemporaryDirectory(prefix="hvd-export-") as staging:
+            weights = None
+            if args.weights:  # first: weights that cannot be made leave no export folder
+                from hvd_adapters.cli import parse_expert_episodes
+
+                weights = export_sample_weights(
+                    args.run, Path(staging) / WEIGHTS_FILE, args.dataset,
+                    parse_expert_episodes(getattr(args, "expert_episodes", None)))
+            pretrained = export_lerobot(args.run, out)
+            print(f"wrote {pretrained} (load it with LeRobot's from_pretrained / make_policy)")
+            if weights is not None:
+                weights = Path(shutil.move(weights, out / WEIGHTS_FILE))
+                print(f"wrote {weights} (python -m hvd_adapters.export lerobot-train "
+                      f"--sample_weighting.type=hvd --sample_weighting.progress_path={weights} "
+                      "...)")
+    except (ExportError, AdapterError, ckpt.CheckpointError, FileExistsError, DatasetError,
+            ConfigError) as err:
         print(f"hvd-wrap: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -132,15 +132,23 @@ class ActionHierarchy:
         if over:
             raise HierarchyError(
                 f"hierarchy uses action dims {over} but the action has {action_dim} dims "
-                f"(valid: 0..{action_dim - 1}); fix the level ranges or pick another preset"
+                f"(valid: 0..{action_dim - 1}); fix the level ranges or pick another preset. "
+                + how_to_give_a_hierarchy(action_dim)
             )
         missing = sorted(set(range(action_dim)) - set(covered))
         if missing:
             raise HierarchyError(
                 f"action dims {missing} belong to no level; add them to a level or list them "
-                "under 'ignored'"
+                "under 'ignored'. " + how_to_give_a_hierarchy(action_dim)
             )
         return self
+
+    def layout(self) -> str:
+        """'base 0:3, torso 3:7, arms 7:21' (`hvd-wrap list`, error messages)."""
+        parts = [f"{lvl.name} {_dims_text(lvl.dims)}" for lvl in self.levels]
+        if self.ignored:
+            parts.append(f"ignored {_dims_text(self.ignored)}")
+        return ", ".join(parts)
 
     def reordered(self, order: Sequence[str]) -> ActionHierarchy:
         """The same groups in another decomposition order (paper Table 15)."""
@@ -181,6 +189,40 @@ class ActionHierarchy:
                                data.get("ignored") or ())
 
 
+def _dims_text(dims: Sequence[int]) -> str:
+    """'0:3' for a run of consecutive dims (stop excluded, as the settings write it), else the
+    list."""
+    dims = list(dims)
+    if dims and dims == list(range(dims[0], dims[-1] + 1)):
+        return f"{dims[0]}:{dims[-1] + 1}"
+    return str(dims)
+
+
+def example_hierarchy(action_dim: int) -> dict[str, str]:
+    """A two-level hierarchy for an action of `action_dim` dims: the first min(3, D - 1) dims (a
+    mobile base), then the rest (an arm)."""
+    split = min(3, action_dim - 1)
+    return {"base": f"0:{split}", "arm": f"{split}:{action_dim}"}
+
+
+def how_to_give_a_hierarchy(action_dim: int) -> str:
+    """The fix for a hierarchy that does not fit, for this action size: the exact lines."""
+    flat = "--set hierarchy=flat (one level: HVD without the hierarchy)"
+    if action_dim < 2:
+        return f"An action of {action_dim} dim has one level only: {flat}."
+    example = example_hierarchy(action_dim)
+    as_yaml = "{" + ", ".join(f"{name}: '{dims}'" for name, dims in example.items()) + "}"
+    return (
+        f"Name your robot's parts, which action dims form each (0..{action_dim - 1}), in "
+        f'decomposition order, e.g. --set "hierarchy={as_yaml}" (\'start:stop\' excludes stop, '
+        "'first-last' includes both, or a list of dims; an ignored: [...] key lists dims of no "
+        f"level), or {flat}. In a recipe: hierarchy: {as_yaml}; in Python: "
+        f"wrap_policy(..., hierarchy={example})."
+    )
+
+
+DEFAULT_PRESET = "r1_21dof"  # HVDConfig.hierarchy's default
+
 PRESETS: dict[str, ActionHierarchy] = {
     # Galaxea R1 as in WB-50 and our simulator: holonomic base, 4-joint torso, two 6-DoF arms
     # with grippers.
@@ -200,9 +242,18 @@ def resolve_hierarchy(spec: object, action_dim: int) -> ActionHierarchy:
     elif isinstance(spec, str):
         if spec not in PRESETS:
             raise HierarchyError(
-                f"unknown hierarchy preset {spec!r}; known: {sorted(PRESETS)} or 'flat'"
+                f"unknown hierarchy preset {spec!r}; known: {sorted(PRESETS)} or 'flat'. "
+                + how_to_give_a_hierarchy(action_dim)
             )
         hierarchy = PRESETS[spec]
+        if hierarchy.action_dim != action_dim:
+            # the usual first failure on a robot other than R1: the default preset
+            default = " (the default)" if spec == DEFAULT_PRESET else ""
+            raise HierarchyError(
+                f"hierarchy preset {spec!r}{default} is {hierarchy.layout()}: "
+                f"{hierarchy.action_dim} action dims, but this dataset's action has "
+                f"{action_dim}. " + how_to_give_a_hierarchy(action_dim)
+            )
     elif isinstance(spec, Mapping) and "levels" in spec:
         hierarchy = ActionHierarchy.from_dict(spec)
     elif isinstance(spec, Mapping):

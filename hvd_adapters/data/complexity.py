@@ -9,9 +9,11 @@ each averaged over a task's expert trajectories, min-max normalised across tasks
 into C_final.
 
 ``dataset_stats(root)`` reads a LeRobotDataset v3 folder (parquet under ``data/``) — the joint
-states are ``observation.state[:, :21]`` (wb50-sim: base odometry, torso, arms, grippers) —
-and also reports frames and episodes by source and by success/failure when the dataset carries
-the wb50-sim episode summary (``meta/wbsim_episodes.json``).
+states are ``observation.state[:, :21]`` (wb50-sim: base odometry, torso, arms, grippers; a
+smaller state is used whole) — and also reports frames and episodes by source (the ``source``
+column, or ``expert_episodes`` for a dataset without one, as training reads them), each source's
+mean return and terminal episodes, and success/failure where the dataset carries the wb50-sim
+episode summary (``meta/wbsim_episodes.json``; no other dataset records success).
 """
 
 from __future__ import annotations
@@ -24,7 +26,9 @@ from typing import Any
 import numpy as np
 
 METRICS = ("C_time", "C_kinematic", "C_control", "C_coord")
-SOURCE_NAMES = {0: "expert", 1: "imperfect_teleop", 2: "policy_rollout"}
+UNLABELLED = -1  # no `source` column and no --expert-episodes: the source is not known
+SOURCE_NAMES = {0: "expert", 1: "imperfect_teleop", 2: "policy_rollout", UNLABELLED: "unlabelled"}
+REWARD, DONE = "next.reward", "next.done"
 
 
 def trajectory_metrics(q: np.ndarray, dt: float = 0.1, eps: float = 1e-4) -> dict[str, float]:
@@ -83,14 +87,42 @@ def _read_frames(root: Path):
     return df.sort_values(["episode_index", "frame_index"]), names
 
 
+def _episode_outcomes(g, summary: Mapping[str, Any]) -> dict[str, Any]:
+    """What a dataset records of one episode's outcome: WB-Sim's success flag where its episode
+    summary has one, and for every dataset the return and whether the last frame is terminal."""
+    rewards = np.asarray(np.stack(g[REWARD].to_numpy()), np.float64).reshape(-1) \
+        if REWARD in g else None
+    done = np.asarray(np.stack(g[DONE].to_numpy())).reshape(-1) if DONE in g else None
+    return {
+        "success": summary.get("success"),
+        "return": float(rewards.sum()) if rewards is not None else None,
+        "terminal": bool(done[-1]) if done is not None else None,
+    }
+
+
 def dataset_stats(
-    root: str | Path, dt: float | None = None, n_joints: int = 21, eps: float = 1e-4
+    root: str | Path, dt: float | None = None, n_joints: int = 21, eps: float = 1e-4,
+    expert_episodes: Iterable[int] | None = None,
 ) -> dict[str, Any]:
-    """Complexity table (expert episodes only, as the paper) and composition of a dataset."""
+    """Complexity table (expert episodes only, as the paper) and composition of a dataset.
+
+    Which episodes are expert: the `source` column, else `expert_episodes` (the others count as
+    imperfect, as training counts them), else none is known: every episode is "unlabelled" and
+    the complexity table is over all of them (`complexity_over` says which)."""
     root = Path(root)
     info = json.loads((root / "meta" / "info.json").read_text())
     dt = dt or 1.0 / float(info.get("fps", 10))
     df, task_names = _read_frames(root)
+    has_source = "source" in df.columns
+    experts = None if expert_episodes is None else {int(e) for e in expert_episodes}
+    if has_source and experts is not None:
+        raise ValueError(f"{root}: the dataset has a 'source' column, which already says which "
+                         "episodes are expert; drop --expert-episodes")
+    if experts is not None:
+        unknown = sorted(experts - set(df["episode_index"].astype(int).unique().tolist()))
+        if unknown:
+            raise ValueError(f"{root}: --expert-episodes names episode(s) {unknown[:20]}, which "
+                             f"the dataset does not have")
     summary_path = root / "meta" / "wbsim_episodes.json"
     summaries = {}
     if summary_path.exists():
@@ -99,25 +131,25 @@ def dataset_stats(
     episodes = []
     for ep, g in df.groupby("episode_index", sort=True):
         q = np.stack(g["observation.state"].to_numpy())[:, :n_joints]
-        src = int(g["source"].iloc[0]) if "source" in g else 0
+        if has_source:
+            src = int(np.asarray(g["source"].iloc[0]).reshape(-1)[0])
+        elif experts is not None:
+            src = 0 if int(ep) in experts else 1  # as load_lerobot_dataset(expert_episodes=...)
+        else:
+            src = UNLABELLED
         s = summaries.get(int(ep), {})
         task = s.get("task") or task_names.get(int(g["task_index"].iloc[0]), "?")
-        episodes.append(
-            {
-                "episode": int(ep),
-                "task": task,
-                "source": src,
-                "q": q,
-                "frames": len(g),
-                "success": s.get("success"),
-            }
-        )
-    expert = [(e["task"], e["q"]) for e in episodes if e["source"] == 0]
+        episodes.append({"episode": int(ep), "task": task, "source": src, "q": q,
+                         "frames": len(g), **_episode_outcomes(g, s)})
+    labelled = has_source or experts is not None
+    expert = [(e["task"], e["q"]) for e in episodes if e["source"] == 0 or not labelled]
     complexity = task_complexity(expert, dt, eps)
     total = sum(e["frames"] for e in episodes)
     comp: dict[str, Any] = {
         "frames": total,
         "episodes": len(episodes),
+        "expert_from": ("source column" if has_source else
+                        "--expert-episodes" if experts is not None else None),
         "by_source": {},
         "by_task": {},
     }
@@ -133,53 +165,74 @@ def dataset_stats(
         row: dict[str, Any] = {}
         for src in sorted({e["source"] for e in episodes}):
             es = [e for e in episodes if e["task"] == task and e["source"] == src]
+            returns = [e["return"] for e in es if e["return"] is not None]
             row[SOURCE_NAMES.get(src, str(src))] = {
                 "success_frames": sum(e["frames"] for e in es if e["success"]),
                 "failure_frames": sum(e["frames"] for e in es if e["success"] is False),
                 "unknown_frames": sum(e["frames"] for e in es if e["success"] is None),
                 "episodes": len(es),
+                "success_known": any(e["success"] is not None for e in es),
+                "mean_return": float(np.mean(returns)) if returns else None,
+                "terminal_episodes": sum(1 for e in es if e["terminal"]),
             }
         comp["by_task"][task] = row
-    return {"root": str(root), "dt": dt, "complexity": complexity, "composition": comp}
+    return {"root": str(root), "dt": dt, "complexity": complexity,
+            "complexity_over": "expert episodes" if labelled else "all episodes",
+            "composition": comp}
 
 
 def format_stats(stats: Mapping[str, Any]) -> str:
+    cx = stats["complexity"]
+    over = stats.get("complexity_over", "expert episodes")
+    # min-max normalisation across tasks (Table 5) needs two tasks; one task shows raw values
+    normalised = len(cx) > 1
+    how = ("min-max normalised across tasks" if normalised else
+           "raw values: normalisation across tasks needs two or more")
     lines = [
-        "Task complexity (expert episodes; min-max normalised across tasks, paper Table 5)",
+        f"Task complexity ({over}; {how}; paper Table 5)",
         f"{'task':<14}" + "".join(f"{m:>13}" for m in METRICS) + f"{'C_final':>10}",
     ]
-    for task, r in stats["complexity"].items():
-        lines.append(
-            f"{task:<14}"
-            + "".join(f"{r[m + '_norm']:>13.2f}" for m in METRICS)
-            + f"{r['C_final']:>10.2f}"
-        )
-    lines.append(
-        "raw: "
-        + "; ".join(
-            f"{t}: " + ", ".join(f"{m}={r[m]:.2f}" for m in METRICS)
-            for t, r in stats["complexity"].items()
-        )
-    )
+    for task, r in cx.items():
+        if normalised:
+            cells = "".join(f"{r[m + '_norm']:>13.2f}" for m in METRICS) + f"{r['C_final']:>10.2f}"
+        else:
+            cells = "".join(f"{r[m]:>13.2f}" for m in METRICS) + f"{'n/a':>10}"
+        lines.append(f"{task:<14}" + cells)
+    if normalised:
+        lines.append("raw: " + "; ".join(
+            f"{t}: " + ", ".join(f"{m}={r[m]:.2f}" for m in METRICS) for t, r in cx.items()))
     c = stats["composition"]
     lines.append(f"\nComposition: {c['frames']} frames, {c['episodes']} episodes")
+    if c.get("expert_from") is None:
+        lines.append("  no 'source' column: which episodes are expert is not known here; pass "
+                     "--expert-episodes 0,1,... (the episode_index values, as for training)")
+    elif c["expert_from"] == "--expert-episodes":
+        lines.append("  expert: the episodes --expert-episodes names; the others count as "
+                     "imperfect, as training counts them")
     for src, r in c["by_source"].items():
         lines.append(
             f"  {src:<18}{r['frames']:>8} frames ({100 * r['frame_fraction']:.1f}%), "
             f"{r['episodes']} episodes"
         )
     for task, row in c["by_task"].items():
-        parts = [
-            f"{src}: {v['success_frames']} ok / {v['failure_frames']} failed"
-            for src, v in row.items()
-        ]
+        parts = []
+        for src, v in row.items():
+            if v.get("success_known", True):
+                text = f"{v['success_frames']} ok / {v['failure_frames']} failed frames"
+            else:  # only WB-Sim datasets record success (meta/wbsim_episodes.json)
+                text = f"{v['episodes']} episodes"
+            if v.get("mean_return") is not None:
+                text += (f", mean return {v['mean_return']:.3f}, "
+                         f"{v['terminal_episodes']} end terminal (next.done)")
+            parts.append(f"{src}: {text}")
         lines.append(f"  {task:<14} " + "; ".join(parts))
     return "\n".join(lines)
 
 
 def plot_stats(stats: Mapping[str, Any], path: str | Path) -> Path:
-    """Two panels: frames per task by source and success/failure (Fig. 20), and the normalised
-    complexity metrics per task (Table 5). Writes a PNG."""
+    """Two panels: frames per task by source and success/failure (Fig. 20; frames whose outcome
+    the dataset does not record are drawn as "outcome unknown"), and the complexity metrics per
+    task (Table 5: normalised across tasks; one task: its raw values). Writes a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -192,20 +245,20 @@ def plot_stats(stats: Mapping[str, Any], path: str | Path) -> Path:
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
     bottom = np.zeros(len(tasks))
     colors = {
-        "expert": ("#2b7a0b", "#9bd17f"),
-        "imperfect_teleop": ("#b36b00", "#ffc870"),
-        "policy_rollout": ("#1f4e9c", "#8fb3ee"),
+        "expert": ("#2b7a0b", "#9bd17f", "#5fa83e"),
+        "imperfect_teleop": ("#b36b00", "#ffc870", "#e09a35"),
+        "policy_rollout": ("#1f4e9c", "#8fb3ee", "#5580c8"),
+        SOURCE_NAMES[UNLABELLED]: ("#555555", "#bbbbbb", "#888888"),
     }
-    for src in ("expert", "imperfect_teleop", "policy_rollout"):
-        for k, kind in enumerate(("success_frames", "failure_frames")):
+    sources = [s for s in colors if any(s in comp[t] for t in tasks)]
+    kinds = (("success_frames", "success"), ("failure_frames", "failure"),
+             ("unknown_frames", "outcome unknown"))
+    for src in sources:
+        for k, (kind, label) in enumerate(kinds):
             vals = np.array([comp[t].get(src, {}).get(kind, 0) for t in tasks], float)
-            ax1.bar(
-                tasks,
-                vals,
-                bottom=bottom,
-                color=colors[src][k],
-                label=f"{src} {'success' if k == 0 else 'failure'}",
-            )
+            if not vals.any():
+                continue
+            ax1.bar(tasks, vals, bottom=bottom, color=colors[src][k], label=f"{src} {label}")
             bottom += vals
     ax1.set_ylabel("frames")
     ax1.set_title("composition by source and outcome")
@@ -213,15 +266,22 @@ def plot_stats(stats: Mapping[str, Any], path: str | Path) -> Path:
     ax1.tick_params(axis="x", rotation=20)
     cx = stats["complexity"]
     ctasks = list(cx)
-    width = 0.16
-    for k, m in enumerate([*METRICS, "C_final"]):
-        key = m if m == "C_final" else f"{m}_norm"
-        ax2.bar(
-            np.arange(len(ctasks)) + (k - 2) * width, [cx[t][key] for t in ctasks], width, label=m
-        )
-    ax2.set_xticks(np.arange(len(ctasks)), ctasks, rotation=20)
-    ax2.set_title("task complexity (normalised)")
-    ax2.legend(fontsize=7)
+    if len(ctasks) > 1:
+        width = 0.16
+        for k, m in enumerate([*METRICS, "C_final"]):
+            key = m if m == "C_final" else f"{m}_norm"
+            ax2.bar(np.arange(len(ctasks)) + (k - 2) * width, [cx[t][key] for t in ctasks],
+                    width, label=m)
+        ax2.set_xticks(np.arange(len(ctasks)), ctasks, rotation=20)
+        ax2.set_title(f"task complexity, normalised ({stats.get('complexity_over', 'experts')})")
+        ax2.legend(fontsize=7)
+    elif ctasks:  # one task: nothing to normalise against; its raw metrics (log scale)
+        raw = [cx[ctasks[0]][m] for m in METRICS]
+        bars = ax2.bar(METRICS, raw, color="#5580c8")
+        ax2.bar_label(bars, fmt="%.2f", fontsize=7)
+        ax2.set_yscale("log")
+        ax2.set_title(f"task complexity of {ctasks[0]!r}, raw (one task: nothing to normalise "
+                      "against)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -154,10 +154,16 @@ def cmd_eval(args) -> int:
 
 
 def cmd_stats(args) -> int:
+    from hvd_adapters.cli import parse_expert_episodes
+    from hvd_adapters.config import ConfigError
     from hvd_adapters.data.complexity import dataset_stats, format_stats, plot_stats
 
     try:
-        stats = dataset_stats(args.dataset)
+        experts = parse_expert_episodes(args.expert_episodes)
+        stats = dataset_stats(args.dataset, expert_episodes=experts)
+    except (ConfigError, ValueError) as e:  # a bad --expert-episodes: bad input
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (FileNotFoundError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -219,6 +225,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("stats", help="composition and task-complexity metrics of a dataset")
     p.add_argument("dataset", help="LeRobot v3 dataset root")
+    p.add_argument("--expert-episodes", default=None, metavar="0,1,5",
+                   help="for a dataset without a 'source' column: the expert episodes' "
+                   "episode_index values (as for training); without either, every episode is "
+                   "'unlabelled'")
     p.add_argument("--plot", default=None, help="write a PNG here")
     p.add_argument("--json", default=None, help="write the statistics as JSON here")
     p.set_defaults(func=cmd_stats)
