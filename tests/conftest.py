@@ -10,6 +10,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def frame_cache_dir(tmp_path_factory):
+    """Camera frame caches (hvd_adapters/data/frame_cache.py) in the session's temporary folder,
+    not the user's ~/.cache (subprocesses inherit it)."""
+    os.environ.setdefault("HVD_FRAME_CACHE", str(tmp_path_factory.mktemp("frame_cache")))
+    return os.environ["HVD_FRAME_CACHE"]
+
+
 @pytest.fixture(scope="session")
 def toy_root(tmp_path_factory):
     """A small mixed-quality dataset written with LeRobot's own LeRobotDataset.create."""

@@ -3,7 +3,8 @@
 LeRobot's per-item loader decodes and collates every sample on each step (measured 0.22 s of a
 0.47 s DP step here, DESIGN.md). HVD reads the numeric columns once into contiguous tensors and
 gathers batches by index, so the data share of a training step is a few index operations.
-Images are decoded once too (uint8, kept as is until a batch is gathered).
+Camera frames are decoded once into an on-disk uint8 cache (frame_cache.py) and read per batch,
+so memory does not grow with the number of frames.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 import torch
 
 from hvd_adapters.adapter import DatasetFeatures
+from hvd_adapters.data.frame_cache import FrameStore, open_frame_cache
 
 SOURCE_NAMES = {0: "expert", 1: "imperfect", 2: "rollout"}
 SOURCE_IDS = {name: idx for idx, name in SOURCE_NAMES.items()}
@@ -49,7 +51,8 @@ class OfflineData:
     episode_start: torch.Tensor  # long [E]
     episode_end: torch.Tensor  # long [E]
     stage: torch.Tensor | None = None  # long [N] where annotated
-    images: dict[str, torch.Tensor] = field(default_factory=dict)  # key -> uint8 [N, 3, H, W]
+    # key -> uint8 [N, 3, H, W]: a FrameStore (the on-disk cache) or a tensor
+    images: dict[str, FrameStore | torch.Tensor] = field(default_factory=dict)
     point_cloud: torch.Tensor | None = None  # float [N, P, 6]
     fps: float = 10.0
     root: str = ""
@@ -116,7 +119,8 @@ class OfflineData:
             task_index=self.task_index[rows], tasks=self.tasks,
             episode_start=end - lengths, episode_end=end,
             stage=self.stage[rows] if self.stage is not None else None,
-            images={k: v[rows] for k, v in self.images.items()},
+            images={k: v.select(rows) if isinstance(v, FrameStore) else v[rows]
+                    for k, v in self.images.items()},
             point_cloud=self.point_cloud[rows] if self.point_cloud is not None else None,
             fps=self.fps, root=self.root,
             episode_index=self.episode_index[keep] if self.episode_index is not None else None,
@@ -133,6 +137,7 @@ def load_lerobot_dataset(
     expert_episodes: list[int] | None = None,
     load_images: bool = True,
     columns: tuple[str, ...] = (),
+    frame_cache: str | Path | None = None,
 ) -> OfflineData:
     """Read a LeRobotDataset v3 from a local folder (never the hub).
 
@@ -140,7 +145,9 @@ def load_lerobot_dataset(
     every episode end is a truncation), `source` (or `expert_episodes`, the indices of the
     expert episodes, for the "optimal dataset + mixed dataset" set-up), `stage`, images and
     `observation.point_cloud` are read where present. `columns` names further per-frame scalar
-    columns to read into `OfflineData.columns` (e.g. WB-Sim's `error_part`).
+    columns to read into `OfflineData.columns` (e.g. WB-Sim's `error_part`). Camera frames are
+    decoded once into the frame cache under `frame_cache` (default: $HVD_FRAME_CACHE, else
+    ~/.cache/hvd_adapters/frames; see frame_cache.py) and read from it per batch.
     """
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
@@ -201,7 +208,9 @@ def load_lerobot_dataset(
     else:
         raise DatasetError(
             f"{root}: no 'source' column says which episodes are expert demos; add one "
-            "(0 expert, 1 imperfect, 2 rollout) or name the expert episodes (--expert-episodes)"
+            "(0 expert, 1 imperfect, 2 rollout) or name the expert episodes by episode_index: "
+            "--expert-episodes 0,1,5 on the command line, "
+            "load_lerobot_dataset(root, expert_episodes=[0, 1, 5]) in Python"
         )
     stage = col("stage", np.int64).reshape(-1) if "stage" in feats else None
     missing = [name for name in columns if name not in feats]
@@ -216,9 +225,12 @@ def load_lerobot_dataset(
 
     images = {}
     if load_images:
-        for key, spec in feats.items():
-            if key.startswith(IMAGE_PREFIX) and spec["dtype"] in ("image", "video"):
-                images[key] = _decode_frames(dataset, key, order)
+        keys = [key for key, spec in feats.items()
+                if key.startswith(IMAGE_PREFIX) and spec["dtype"] in ("image", "video")]
+        try:
+            images = open_frame_cache(dataset, root, keys, order, frame_cache)
+        except ValueError as err:  # a frame that does not match info.json, named there
+            raise DatasetError(f"{root}: {err}") from err
     point_cloud = col(POINT_CLOUD, np.float32) if POINT_CLOUD in feats else None
 
     data = OfflineData(
@@ -265,15 +277,6 @@ def _unreadable_dataset(root: Path, err: Exception) -> DatasetError:
                 "from a copy of the dataset, or regenerate the dataset")
     return DatasetError(f"{root}: LeRobot could not read the dataset ({type(err).__name__}: "
                         f"{str(err)[:300]}); check it with `hvd-wrap stats {root}`")
-
-
-def _decode_frames(dataset, key: str, order: np.ndarray) -> torch.Tensor:
-    """uint8 [N, 3, H, W] for one camera, decoded once through LeRobot's own reader."""
-    frames = []
-    for row in order:
-        image = dataset[int(row)][key]  # float [3, H, W] in [0, 1]
-        frames.append((image * 255).round().to(torch.uint8))
-    return torch.stack(frames)
 
 
 def validate(data: OfflineData) -> None:

@@ -122,7 +122,13 @@ def _monte_carlo_returns(data: OfflineData, gamma: float, reward_scale: float,
 
 
 class BatchMaker:
-    """Gathers normalised batches for the critics and for a backbone from in-memory data."""
+    """Gathers normalised batches for the critics and for a backbone.
+
+    The numeric columns are normalised once and kept on the device. Camera frames stay where
+    the data keeps them (the on-disk frame cache, or a CPU tensor): each batch reads its rows as
+    uint8 (into pinned memory where the device is CUDA), moves them to the device and scales
+    them there, so device memory holds one batch of frames, not the dataset's.
+    """
 
     def __init__(self, data: OfflineData, normalizer: Normalizer, windows: ChunkWindows,
                  spec: AdapterSpec | None = None, device: str | torch.device = "cpu"):
@@ -133,7 +139,8 @@ class BatchMaker:
         # Normalise once, up front: a step then only gathers.
         self.state = normalizer.normalize("observation.state", data.state).to(self.device)
         self.action = normalizer.normalize("action", data.action).to(self.device)
-        self.images = {k: v.to(self.device) for k, v in data.images.items()}
+        self.images = data.images
+        self.pin_memory = self.device.type == "cuda"
         self.point_cloud = (data.point_cloud.to(self.device)
                             if data.point_cloud is not None else None)
         self.task_index = data.task_index.to(self.device)
@@ -144,11 +151,23 @@ class BatchMaker:
             self.act_rows, self.act_is_pad = _clamped_rows(data, act_offsets)
             self.critic_rows = critic_rows_for_policy(data, spec.action_offset)
 
+    def frames(self, key: str, rows: torch.Tensor) -> torch.Tensor:
+        """Camera `key` at frame rows `rows` (any shape S): float [*S, 3, H, W] in [0, 1] on the
+        device."""
+        store = self.images[key]
+        if isinstance(store, torch.Tensor):
+            uint8 = store[rows]
+            if self.pin_memory:
+                uint8 = uint8.pin_memory()
+        else:
+            uint8 = store.gather(rows, pin_memory=self.pin_memory)
+        return uint8.to(self.device, non_blocking=self.pin_memory).float() / 255.0
+
     def observation(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
         """The critic's view of frames `rows` [B] (single step): state, images, point cloud."""
         obs = {"observation.state": self.state[rows], "task_index": self.task_index[rows]}
-        for key, frames in self.images.items():
-            obs[key] = frames[rows].float() / 255.0
+        for key in self.images:
+            obs[key] = self.frames(key, rows)
         if self.point_cloud is not None:
             obs["observation.point_cloud"] = self.point_cloud[rows]
         return obs
@@ -182,7 +201,7 @@ class BatchMaker:
             "task": [self.data.tasks[int(t)] for t in self.data.task_index[idx]],
         }
         for key in self.spec.image_keys:
-            batch[key] = self.images[key][rows].float() / 255.0
+            batch[key] = self.frames(key, rows)
         if self.spec.use_point_cloud and self.point_cloud is not None:
             batch["observation.point_cloud"] = self.point_cloud[rows]
         if with_actions:

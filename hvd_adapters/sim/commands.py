@@ -87,6 +87,16 @@ def _episode_counts(value: str) -> dict[int, int]:
             f"{value!r}: write source=count pairs, e.g. 0=20,1=21,2=59") from err
 
 
+def _image_size(value: str) -> tuple[int, int]:
+    try:
+        height, width = (int(v) for v in value.lower().split("x"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{value!r}: write HEIGHTxWIDTH, e.g. 96x96") from err
+    if height < 1 or width < 1:
+        raise argparse.ArgumentTypeError(f"{value!r}: height and width must be >= 1")
+    return height, width
+
+
 def cmd_make_dataset(args) -> int:
     from hvd_adapters.sim.dataset import make_dataset
 
@@ -106,6 +116,7 @@ def cmd_make_dataset(args) -> int:
             cameras=args.cameras,
             point_cloud=args.point_cloud,
             perturbations=tuple(args.perturbations.split(",")) if args.perturbations else (),
+            image_size=args.image_size,
             overwrite=args.overwrite,
             episodes_per_source=args.episodes_per_source,
         )
@@ -186,6 +197,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cameras", action="store_true", help="record head + wrist RGB images")
     p.add_argument("--point-cloud", action="store_true", help="record head-camera point clouds")
+    p.add_argument("--image-size", type=_image_size, default=(96, 128), metavar="HxW",
+                   help="every camera's image size (default 96x128)")
     p.add_argument("--perturbations", default="pose,object,distractor")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--episodes-per-source", type=_episode_counts, default=None,

@@ -18,7 +18,7 @@ from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
 from hvd_adapters.adapter import AdapterError, AdapterSpec, BackboneAdapter, DatasetFeatures
-from policies.dp.config import OPTIMIZER, PRESETS
+from policies.dp.config import OPTIMIZER, PRESETS, default_crop_shape
 
 STATE = "observation.state"
 ENV_STATE = "observation.environment_state"
@@ -55,6 +55,8 @@ class DiffusionPolicyAdapter(BackboneAdapter):
             input_features[key] = PolicyFeature(
                 FeatureType.VISUAL, tuple(features.image_shapes[key])
             )
+        if image_keys and not {"crop_shape", "resize_shape"} & set(fields):
+            fields["crop_shape"] = default_crop_shape(features.image_shapes[image_keys[0]])
         if not image_keys:
             # LeRobot's DP refuses a state-only policy; the state doubles as environment state.
             input_features[ENV_STATE] = PolicyFeature(FeatureType.ENV, (features.state_dim,))
@@ -62,7 +64,6 @@ class DiffusionPolicyAdapter(BackboneAdapter):
             input_features=input_features,
             output_features={"action": PolicyFeature(FeatureType.ACTION, (features.action_dim,))},
             pretrained_backbone_weights=None,  # no hub downloads; load a checkpoint instead
-            crop_shape=None,
             device="cpu",
             **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()},
         )

@@ -44,6 +44,19 @@ PRESETS: dict[str, dict] = {
     },
 }
 
+# LeRobot's image augmentation for DP: a random crop in training, the centre crop in evaluation
+# (DiffusionRgbEncoder; `crop_is_random` keeps LeRobot's default, True). LeRobot 0.6 derives
+# `crop_shape` from `resize_shape` x `crop_ratio`; its crop-only configs and the DP paper crop
+# 96x96 images to 84x84. An image DP whose options set neither crop_shape nor resize_shape crops
+# each side to this share; `diffusion: {crop_shape: null}` turns the crop off.
+IMAGE_CROP_RATIO = 84 / 96
+
+
+def default_crop_shape(image_shape: tuple[int, int, int]) -> tuple[int, int]:
+    """(H', W') crop of a (3, H, W) camera image: IMAGE_CROP_RATIO of each side."""
+    return int(image_shape[1] * IMAGE_CROP_RATIO), int(image_shape[2] * IMAGE_CROP_RATIO)
+
+
 # Paper Table 8's optimiser; warm-up as LeRobot's diffusion default.
 OPTIMIZER = {"lr": 1e-4, "betas": (0.9, 0.95), "eps": 1e-8, "weight_decay": 1e-4,
              "warmup_steps": 500, "min_lr": 0.0}
