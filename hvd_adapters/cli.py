@@ -2,6 +2,9 @@
 
     hvd-wrap --policy dp --dataset PATH            # both phases, writes a run folder
     hvd-wrap train --policy dp --dataset PATH ...  # the same, spelled out
+    hvd-wrap --policy.type=dp --dataset.root=PATH --output_dir=DIR --critic_steps=500
+                                                   # LeRobot's spelling (draccus), same run
+    hvd-wrap train --help                          # every setting, its type and default
     hvd-wrap list                                  # registered adapters and presets
     hvd-wrap label DATASET --annotations FILE --out DIR
     hvd-wrap demo                                  # the README's main job
@@ -21,12 +24,17 @@ import warnings
 from pathlib import Path
 
 from hvd_adapters.adapter import AdapterError, registered_adapters
-from hvd_adapters.config import ConfigError
+from hvd_adapters.config import ALIASES, ConfigError, HVDTrainConfig, settings_help
 from hvd_adapters.critics.networks import CRITIC_PRESETS
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
 from hvd_adapters.hierarchy import HierarchyError
-from hvd_adapters.recipes import resolve_settings
+from hvd_adapters.recipes import (
+    layer_settings,
+    load_recipe,
+    parse_overrides,
+    resolve_train_config,
+)
 from hvd_adapters.report import add_evaluation, summary_text, write_summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
@@ -75,32 +83,139 @@ def resolve_dataset(name: str) -> Path:
     )
 
 
+class _HelpListsSettings(argparse.ArgumentParser):
+    """`hvd-wrap train --help`: the flags, then every setting with its type and default
+    (built when asked for: it reads the config classes' comments)."""
+
+    lists_settings = False
+
+    def format_help(self) -> str:
+        text = super().format_help()
+        return f"{text}\n{settings_help()}\n" if self.lists_settings else text
+
+
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--policy", help="registered adapter name (see `hvd-wrap list`)")
-    parser.add_argument("--dataset", help="LeRobot v3 folder, or wb50 / wb50-sim / toy")
-    parser.add_argument("--recipe", help="YAML recipe (settings of HVDConfig, policy, dataset)")
+    parser.add_argument("--policy", help="registered adapter name (see `hvd-wrap list`); "
+                        "the same as --policy.type")
+    parser.add_argument("--dataset", help="LeRobot v3 folder, or wb50 / wb50-sim / toy; the "
+                        "same as --dataset.root")
+    parser.add_argument("--recipe", help="YAML recipe (the settings below, policy, dataset; "
+                        "`base: FILE` starts from another recipe)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="KEY=VALUE", help="override a setting (repeatable)")
-    parser.add_argument("--out", help="run folder (default runs/<policy>-<method>-<time>)")
+                        metavar="KEY=VALUE", help="override a setting (repeatable); the same "
+                        "as --KEY=VALUE")
+    parser.add_argument("--out", help="run folder (default runs/<policy>-<method>-<time>); the "
+                        "same as --output_dir")
     parser.add_argument("--expert-episodes", help="comma-separated expert episode indices, for "
-                        "datasets without a 'source' column")
+                        "datasets without a 'source' column (--dataset.expert_episodes)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its checkpoints/last (settings, "
                         "policy and dataset come from the run folder)")
-    parser.add_argument("--short-episodes", choices=("skip", "refuse"), default="skip",
+    parser.add_argument("--short-episodes", choices=("skip", "refuse"), default=None,
                         help="episodes shorter than one chunk (chunk_size frames): skip them "
-                        "(counted in the summary) or refuse the dataset (default: skip)")
+                        "(counted in the summary) or refuse the dataset (default: skip; "
+                        "--dataset.short_episodes)")
+    parser.set_defaults(settings_args=[])
+    parser.lists_settings = True
 
 
-def _resume_settings(args) -> tuple[str, str, object, dict]:
-    """policy, dataset, config and the saved run settings of `--out RUN --resume`."""
+def _settings_names(cls: type = HVDTrainConfig, prefix: str = "") -> set[str]:
+    """Every setting's dotted name (policy.type, critic_steps, ...)."""
+    import dataclasses
+    from typing import get_type_hints
+
+    names = set()
+    for name, hint in get_type_hints(cls).items():
+        if dataclasses.is_dataclass(hint):
+            names |= _settings_names(hint, f"{prefix}{name}.")
+        else:
+            names.add(prefix + name)
+    return names
+
+
+def parse_long_forms(items: list[str]) -> tuple[dict, str | None]:
+    """`--name=value`, `--name value`, `--block.name=value` (LeRobot's spelling): the settings
+    tree draccus parses from them (values read as YAML, as --set's), and a `--config_path`
+    (lerobot-train's name for --recipe). A name that is no setting is kept in the tree, so the
+    settings check names it with its close match and the allowed ones."""
+    import draccus.argparsing
+    from draccus import cfgparsing, utils
+
+    class TreeParser(draccus.argparsing.ArgumentParser):
+        """draccus's parser of HVDTrainConfig, giving back what was written as a tree (not
+        yet a config), to lay over a recipe and --set."""
+
+        def _postprocessing(self, parsed_args):
+            values = {k: cfgparsing.parse_string(v) for k, v in vars(parsed_args).items()}
+            return utils.deflatten(values, sep=".")
+
+    known, recipe = _settings_names(), None
+    parsed, loose, i = [], [], 0
+    while i < len(items):
+        item = items[i]
+        if not item.startswith("--") or item == "--":
+            raise ConfigError(f"{item!r}: write settings as --name=value (or --set name=value)")
+        name, has_value, value = item[2:].partition("=")
+        if not has_value and i + 1 < len(items) and not items[i + 1].startswith("--"):
+            value, i = items[i + 1], i + 1
+        elif not has_value:
+            value = "true"  # a bare --wandb.enable
+        i += 1
+        name = ALIASES.get(name, name)
+        if name == "config_path":
+            recipe = value
+        elif name in known:
+            parsed.append(f"--{name}={value}")
+        else:  # a key of a mapping setting (critic.width, policy_options.preset): as --set
+            #      reads it, then checked against its schema; or no setting at all: named
+            loose.append(f"{name}={value}")
+    parser = TreeParser(HVDTrainConfig, exit_on_error=False)
+    for action in parser.parser._actions:
+        action.choices = None  # a value's choices are checked with the settings' types
+    try:
+        tree = parser.parse_args(parsed)
+    except (argparse.ArgumentError, draccus.utils.DraccusException) as err:
+        raise ConfigError(f"command line: {err}") from err
+    from hvd_adapters.recipes import merge_settings
+
+    return merge_settings(tree, parse_overrides(loose)), recipe
+
+
+def train_config_from_args(args) -> HVDTrainConfig:
+    """The run's config from --recipe, --set, --name=value and the short flags (--policy,
+    --dataset, --out, --expert-episodes, --short-episodes), later ones winning; with --resume,
+    from the run folder."""
+    long_forms, config_path = parse_long_forms(getattr(args, "settings_args", []))
+    if config_path and not args.recipe:
+        args.recipe = config_path
+    flags: dict = {}
+    if args.out:
+        flags["output_dir"] = args.out
+    if args.expert_episodes:
+        flags["dataset"] = {"expert_episodes": parse_expert_episodes(args.expert_episodes)}
+    if getattr(args, "short_episodes", None):
+        flags.setdefault("dataset", {})["short_episodes"] = args.short_episodes
+    extra = [(long_forms, "command line"), (flags, "command line")]
+    if args.resume:
+        return _resume_settings(args, extra)
+    return resolve_train_config(args.recipe, args.overrides, args.policy, args.dataset, extra)
+
+
+def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
+    """The train config of `--out RUN --resume`: the run folder's settings, with what may
+    change (RESUME_MAY_CHANGE) taken from the command line; anything else given must agree."""
     from hvd_adapters.checkpoint import CheckpointError
+    from hvd_adapters.config import HVDConfig
 
-    if not args.out:
+    where = args.recipe or "settings"
+    given, shown = layer_settings([(load_recipe(args.recipe), where),
+                                   (parse_overrides(args.overrides), "--set"), *extra])
+    out = given.pop("output_dir", None)
+    if not out:
         raise ConfigError("--resume needs --out RUN, the run folder to continue")
-    saved_path = Path(args.out) / "config.json"
+    saved_path = Path(out) / "config.json"
     if not saved_path.is_file():
-        raise CheckpointError(f"{saved_path} is missing: {args.out} is not an hvd-wrap run "
+        raise CheckpointError(f"{saved_path} is missing: {out} is not an hvd-wrap run "
                               "folder to resume (drop --resume to start a new run)")
     try:
         saved = json.loads(saved_path.read_text())
@@ -112,27 +227,28 @@ def _resume_settings(args) -> tuple[str, str, object, dict]:
             "checkpoints/<step>/algorithm/hvd.json under 'config'): restore it from a copy, or "
             "start the run again in a new --out") from err
     run_flags = {k: saved.pop(k) for k in ("expert_episodes", "short_episodes") if k in saved}
-    for flag, given, kept in (("--policy", args.policy, policy_name),
-                              ("--dataset", args.dataset, dataset_name)):
-        if given and given != kept and Path(given).resolve() != Path(kept).resolve():
-            raise ConfigError(f"--resume: {flag} {given!r} differs from the run's {kept!r} "
+    given_policy = dict(given.pop("policy", None) or {})
+    given_dataset = dict(given.pop("dataset", None) or {})  # its flags are the run's
+    for flag, name, kept in (("--policy", args.policy or given_policy.pop("type", None),
+                              policy_name),
+                             ("--dataset", args.dataset or given_dataset.get("root"),
+                              dataset_name)):
+        if name and name != kept and Path(name).resolve() != Path(kept).resolve():
+            raise ConfigError(f"--resume: {flag} {name!r} differs from the run's {kept!r} "
                               f"({saved_path}); drop {flag} or start a new run")
-    from hvd_adapters.config import HVDConfig
-    from hvd_adapters.recipes import RECIPE_KEYS, load_recipe, merge_settings, parse_overrides
-
-    given = merge_settings(load_recipe(args.recipe), parse_overrides(args.overrides))
-    given.pop("policy", None)
-    given.pop("dataset", None)
-    config = HVDConfig.from_dict(merge_settings(saved, given), where=args.recipe or "settings",
-                                 also_allowed=RECIPE_KEYS)
-    new, defaults = config.to_dict(), HVDConfig().to_dict()
+    saved_tree = {**saved, **run_flags, "policy": policy_name, "dataset": dataset_name,
+                  "output_dir": str(out)}
+    tree, _ = layer_settings([(saved_tree, str(saved_path)),
+                              ({**given, "policy": given_policy}, where)])
+    train = HVDTrainConfig.from_dict(tree, where=where, shown=shown)
+    new, defaults = train.algorithm().to_dict(), HVDConfig().to_dict()
     # settings a run folder predates take their defaults; progress and keep_last may change
     changed = sorted(k for k in new if k not in RESUME_MAY_CHANGE
                      and new[k] != saved.get(k, defaults.get(k)))
     if changed:
         raise ConfigError(f"--resume: settings {changed} differ from the run's "
                           f"({saved_path}); a resumed run keeps its settings")
-    return policy_name, dataset_name, config, run_flags
+    return train
 
 
 def run_training(args) -> int:
@@ -146,14 +262,13 @@ def run_training(args) -> int:
     rank, world = _init_distributed()
     main_rank = rank == 0
     args.resume = getattr(args, "resume", False)
-    run_flags = {"expert_episodes": args.expert_episodes,
-                 "short_episodes": getattr(args, "short_episodes", "skip")}
-    if args.resume:
-        policy_name, dataset_name, config, saved_flags = _resume_settings(args)
-        run_flags.update(saved_flags)
-    else:
-        policy_name, dataset_name, config, _ = resolve_settings(
-            args.recipe, args.overrides, args.policy, args.dataset)
+    train_config = train_config_from_args(args)  # every setting checked: nothing written yet
+    config = train_config.algorithm()
+    policy_name, dataset_name = train_config.policy.type, train_config.dataset.root
+    experts = train_config.dataset.expert_episodes
+    # config.json keeps the form explain/export/--resume read: "0,3,7"
+    run_flags = {"expert_episodes": ",".join(map(str, experts)) if experts else None,
+                 "short_episodes": train_config.dataset.short_episodes}
     if world > 1:
         for name in ("critic_batch_size", "policy_batch_size"):
             if getattr(config, name) % world:
@@ -161,9 +276,9 @@ def run_training(args) -> int:
                                   f"{world} processes it must be a multiple of {world}")
     _check_device_available(config.device)
     safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", policy_name).strip("_")
-    out = Path(args.out or f"runs/{safe_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = Path(train_config.output_dir
+               or f"runs/{safe_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
     check_out_folder(out)  # before the dataset is read: a bad --out fails in a second
-    experts = parse_expert_episodes(run_flags["expert_episodes"])
     root = resolve_dataset(dataset_name).resolve()
     if not root.is_dir():
         raise DatasetError(f"dataset {dataset_name!r} resolves to {root}, which is not a folder; "
@@ -203,8 +318,13 @@ def run_training(args) -> int:
         print(f"hvd-wrap: {out} has no complete checkpoint yet; restarting the run from step 0")
         shutil.rmtree(out / "logs", ignore_errors=True)
     if main_rank and not args.resume:
+        import dataclasses
+
+        resolved = dataclasses.replace(
+            train_config, output_dir=str(out),
+            dataset=dataclasses.replace(train_config.dataset, root=str(root)))
         _start_run_folder(out, {"policy": policy_name, "dataset": str(root), **run_flags,
-                                **config.to_dict()})
+                                **config.to_dict()}, resolved.to_dict())
     try:
         with train.stop_on_sigint():
             policy.fit(data, run_dir=out, resume=resume,
@@ -247,22 +367,31 @@ def check_out_folder(out: Path) -> None:
                           "no permission); choose an --out where you can write")
 
 
-def _start_run_folder(out: Path, settings: dict) -> None:
-    """Create the run folder with its config.json, or nothing: a failure (read-only, full
-    disk) removes what was made and is reported as bad --out."""
+def _start_run_folder(out: Path, settings: dict, train_settings: dict | None = None) -> None:
+    """Create the run folder with its config.json (the flat HVDConfig fields, policy and
+    dataset: what --resume, explain and export read) and train_config.json (the resolved
+    HVDTrainConfig, nested as parsed), or nothing: a failure (read-only, full disk) removes
+    what was made and is reported as bad --out."""
     made = [p for p in [out, *out.parents] if not p.exists()]
+    files = {"config.json": settings}
+    if train_settings is not None:
+        files["train_config.json"] = train_settings
     try:
         out.mkdir(parents=True, exist_ok=True)
-        tmp = out / ".config.json.tmp"
-        tmp.write_text(json.dumps(settings, indent=2))
-        os.replace(tmp, out / "config.json")
+        for name, content in files.items():
+            tmp = out / f".{name}.tmp"
+            tmp.write_text(json.dumps(content, indent=2))
+            os.replace(tmp, out / name)
     except OSError as err:
         import shutil
 
         for path in made:  # deepest first: only folders this call created
             shutil.rmtree(path, ignore_errors=True)
         if out.is_dir():
-            (out / ".config.json.tmp").unlink(missing_ok=True)
+            for name in files:
+                (out / f".{name}.tmp").unlink(missing_ok=True)
+                if not made:
+                    (out / name).unlink(missing_ok=True)
         raise ConfigError(f"--out {out}: cannot write the run folder ({err.strerror or err}); "
                           "choose an --out on a writable filesystem") from err
 
@@ -427,7 +556,7 @@ def run_demo(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hvd-wrap", description="Retrain an imitation-learning policy with HVD.")
-    sub = parser.add_subparsers(dest="command")
+    sub = parser.add_subparsers(dest="command", parser_class=_HelpListsSettings)
     train_p = sub.add_parser("train", help="train critics then the policy (the default command)")
     add_train_arguments(train_p)
     train_p.set_defaults(func=run_training)
@@ -440,7 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
     policy_p.add_argument("--out", required=True, help="the run folder `hvd-wrap critics` wrote")
     policy_p.set_defaults(func=run_training, resume=True, policy=None, dataset=None,
                           recipe=None, overrides=[], expert_episodes=None,
-                          short_episodes="skip")
+                          short_episodes=None, settings_args=[])
     sub.add_parser("list", help="registered adapters and presets").set_defaults(func=run_list)
     label_p = sub.add_parser("label", help="per-step rewards from subtask annotations")
     label_p.add_argument("dataset", help="LeRobot v3 folder")
@@ -486,7 +615,11 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] not in SUBCOMMANDS and argv[0] not in ("-h", "--help"):
         argv = ["train", *argv]  # `hvd-wrap --policy X --dataset Y` is the main form
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, settings_args = parser.parse_known_args(argv)
+    if settings_args and args.command in ("train", "critics"):
+        args.settings_args = settings_args  # --name=value: parsed by draccus (run_training)
+    elif settings_args:
+        parser.error(f"unrecognized arguments: {' '.join(settings_args)}")
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_BAD_INPUT

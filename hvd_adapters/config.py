@@ -1,22 +1,38 @@
-"""HVDConfig: every setting of an HVD run, with the paper's defaults (DESIGN.md, Table 10).
+"""The settings of an HVD run, typed, with the paper's defaults (DESIGN.md, Table 10).
 
-A recipe or `--set key=value` fills it; unknown keys and wrong types are refused with the
-allowed values, before any work starts.
+Two dataclasses, one set of algorithm fields (HVDSettings):
+- HVDConfig: the algorithm block the engine, checkpoints and exports read (cfg.critic_steps,
+  cfg.weighting_settings(), ...); saved in every checkpoint's hvd.json and in a run's
+  config.json, so its field names do not change.
+- HVDTrainConfig: what `hvd-wrap train` parses (draccus, as LeRobot's `lerobot-train`), with
+  LeRobot's names where the meaning is the same: `policy.{type,path,device}`, `dataset.root`,
+  `output_dir`, `save_freq`, `log_freq`, `wandb.enable`. `.algorithm()` is its HVDConfig.
+
+A recipe, `--set key=value` or `--key=value` fills them; every value is checked against its
+field's type (typing.get_type_hints, not the annotation's text), every preset name against the
+presets, and unknown keys are refused with the allowed ones, before any work starts.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import importlib.util
+import types
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, get_type_hints
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
-METHODS = ("hvd", "il_expert", "il_all", "pct_bc", "filtered_bc")
+Method = Literal["hvd", "il_expert", "il_all", "pct_bc", "filtered_bc"]
+METHODS = get_args(Method)
 # Methods that train critics (phase 1); the others are IL baselines with weights 1.
 CRITIC_METHODS = ("hvd", "filtered_bc")
-ADVANTAGE_NORMALIZATION = ("none", "std", "standardize")
-WEIGHT_FUNCTIONS = ("eq7", "exp", "filter")
-WEIGHT_NORMALIZATION = ("none", "mean")
+AdvantageNormalization = Literal["none", "std", "standardize"]
+ADVANTAGE_NORMALIZATION = get_args(AdvantageNormalization)
+WeightFunction = Literal["eq7", "exp", "filter"]
+WEIGHT_FUNCTIONS = get_args(WeightFunction)
+WeightNormalization = Literal["none", "mean"]
+WEIGHT_NORMALIZATION = get_args(WeightNormalization)
 # How advantages become weights (DESIGN items 4-5). Each preset fills the weighting settings a
 # run leaves at None; an explicit setting wins. "paper" is Eq. 6/7 exactly. "normalized" is what
 # offline RL users expect from AWR: centred per-level standardised advantages, an exponential
@@ -32,11 +48,16 @@ WEIGHTING_PRESETS: dict[str, dict] = {
                    "weight_function": "exp", "weight_alpha": None, "target_ess": 0.5,
                    "weight_normalization": "mean"},
 }
+Weighting = Literal["normalized", "paper"]  # the keys of WEIGHTING_PRESETS (a test holds them)
 WEIGHTING_SETTINGS = tuple(WEIGHTING_PRESETS["paper"])
-STATS_FROM = ("expert", "all")
-GUIDANCE_RULES = ("argmax", "softmax")  # critic-guided inference (hvd_adapters/guided.py)
-GUIDANCE_LEVELS = ("whole", "hierarchical")
+StatsFrom = Literal["expert", "all"]
+STATS_FROM = get_args(StatsFrom)
+GuidanceRule = Literal["argmax", "softmax"]  # critic-guided inference (hvd_adapters/guided.py)
+GUIDANCE_RULES = get_args(GuidanceRule)
+GuidanceLevel = Literal["whole", "hierarchical"]
+GUIDANCE_LEVELS = get_args(GuidanceLevel)
 LOGGERS = ("tensorboard", "wandb")
+ShortEpisodes = Literal["skip", "refuse"]
 
 
 class ConfigError(ValueError):
@@ -44,14 +65,18 @@ class ConfigError(ValueError):
 
 
 @dataclass
-class HVDConfig:
+class HVDSettings:
+    """The algorithm's settings, shared by HVDConfig and HVDTrainConfig."""
+
     # --- method (DESIGN.md "The method, precisely"; variants of item 7) ---
-    method: str = "hvd"  # hvd | il_expert (weights 1, expert data only) | il_all (weights 1, all)
-    #   | pct_bc (weights 1 on the top pct_bc_fraction of episodes by return, per task)
-    #   | filtered_bc (critics, then weight 1 where a level's advantage is > 0, else 0)
+    # hvd | il_expert (weights 1, expert data only) | il_all (weights 1, all data) | pct_bc
+    # (weights 1 on the top pct_bc_fraction of episodes by return, per task) | filtered_bc
+    # (critics, then weight 1 where a level's advantage is > 0, else 0)
+    method: Method = "hvd"
     pct_bc_fraction: float = 0.25  # %BC: share of each task's episodes kept, best return first
-    hierarchy: Any = "r1_21dof"  # preset name, "flat", or {level: indices}; see hierarchy.py
-    level_order: list[str] | None = None  # a decomposition order (Table 15); None keeps it
+    # a preset (r1_21dof, behavior_r1_23), "flat" (one level), {level: dims} or {levels: [...]}
+    hierarchy: str | dict = "r1_21dof"
+    level_order: list[str] | None = None  # a decomposition order of the levels (Table 15)
     chunk_size: int = 20  # k: the critic's action chunk (paper: 20)
     gamma: float = 1.0  # discount (paper: 1)
     alpha: float = 1.0  # temperature of Eq. 6 (and of Eq. 7 unless weight_alpha is set; paper: 1)
@@ -60,61 +85,62 @@ class HVDConfig:
     mc_mix: float = 0.0  # target = (1 - mc_mix) * Eq. 4's TD target + mc_mix * observed return
     w_max: float = 100.0  # clip of the weights (before weight_normalization)
     # --- weighting: a preset (WEIGHTING_PRESETS) and its settings; None takes the preset's ---
-    weighting: str = "normalized"  # normalized (the product's default) | paper (Eq. 7 exactly)
+    weighting: Weighting = "normalized"  # normalized (the default) | paper (Eq. 7 exactly)
     # share of V(s) in what Q_i is compared with: 1 is Eq. 7's u_i = Q_i - V(s); below 1 the
     # rest is the dataset's mean value, so chunks from states that go well weigh more (as in
     # reward-weighted regression); 0: u_i = Q_i - mean V
-    value_baseline: float | None = None
-    advantage_normalization: str | None = None  # none | std (u/std) | standardize ((u-mean)/std)
-    weight_function: str | None = None  # eq7 | exp (AWR: exp(weight_alpha*u)) | filter (u > 0)
+    value_baseline: float | None = None  # share of V(s) in the baseline of u_i; None: preset's
+    # none | std (u/std) | standardize ((u-mean)/std); None: the preset's
+    advantage_normalization: AdvantageNormalization | None = None
+    # eq7 | exp (AWR: exp(weight_alpha*u)) | filter (u > 0); None: the preset's
+    weight_function: WeightFunction | None = None
     weight_alpha: float | None = None  # temperature of the weights; None: alpha (or target_ess)
     target_ess: float | None = None  # choose weight_alpha per level so ESS/N is this (0, 1]
-    weight_normalization: str | None = None  # none | mean (each level's weights to mean 1)
+    # none | mean (each level's weights to mean 1); None: the preset's
+    weight_normalization: WeightNormalization | None = None
     tau: float = 0.005  # EMA rate of the target Q copy
-    stats_from: str = "expert"  # normalisation statistics from the expert subset or all data
-    tasks: list | None = None  # train on these tasks (prompts or task indices); None: all
-    #   (all tasks = one language-conditioned critic and policy: multi-task, Table 3)
+    stats_from: StatsFrom = "expert"  # normalisation statistics from the expert subset or all
+    # train on these tasks (prompts or task indices); None: all tasks = one language-conditioned
+    # critic and policy (multi-task, Table 3)
+    tasks: list[int | str] | None = None  # task indices or prompts; None: every task
     # --- phase 1: critics ---
-    critic_preset: str = "paper"  # paper (Table 10) | cpu | tiny
-    critic: dict = field(default_factory=dict)  # CriticConfig overrides
-    critic_steps: int = 30_000  # paper: 30k
-    critic_batch_size: int = 32
-    critic_lr: float = 1e-4
-    critic_weight_decay: float = 1e-4
+    critic_preset: str = "paper"  # the critics' size: paper (Table 10) | cpu | tiny
+    critic: dict = field(default_factory=dict)  # overrides of the preset's CriticConfig fields
+    critic_steps: int = 30_000  # phase 1 steps (paper: 30k)
+    critic_batch_size: int = 32  # the global batch of phase 1
+    critic_lr: float = 1e-4  # AdamW learning rate of the critics
+    critic_weight_decay: float = 1e-4  # AdamW weight decay of the critics
     # --- phase 2: policy ---
     policy_options: dict = field(default_factory=dict)  # the adapter's own options (preset ...)
-    policy_steps: int = 50_000
-    policy_batch_size: int = 32
+    policy_steps: int = 50_000  # phase 2 steps
+    policy_batch_size: int = 32  # the global batch of phase 2
     policy_lr: float | None = None  # None: the adapter's default (the paper's table for it)
-    policy_weight_decay: float | None = None
-    warmup_steps: int | None = None
+    policy_weight_decay: float | None = None  # None: the adapter's default
+    warmup_steps: int | None = None  # learning-rate warm-up; None: the adapter's default
     # --- inference: critic-guided action selection (hvd_adapters/guided.py) ---
     guidance_samples: int = 1  # N candidate chunks scored by the critic per replan; 1: off
-    guidance_rule: str = "argmax"  # argmax | softmax (draw with p ~ exp(A / temperature))
+    guidance_rule: GuidanceRule = "argmax"  # argmax | softmax (draw with p ~ exp(A / temp))
     guidance_temperature: float = 1.0  # of the softmax rule
-    guidance_level: str = "whole"  # whole (Q_L of the chunk) | hierarchical (per level, in order)
+    guidance_level: GuidanceLevel = "whole"  # whole (Q_L of the chunk) | hierarchical (per level)
     guidance_critics: str | None = None  # another run's critics (an IL run trains none)
     # --- run ---
-    seed: int = 0
-    device: str = "cpu"
-    log_every: int = 50
-    save_every: int = 0  # 0: only at the end of each phase
+    seed: int = 0  # every random draw of the run (initialisation, batches, guidance)
     keep_last: int = 0  # keep only the newest N checkpoints (0: all); the newest intact one stays
-    progress: bool = True
-    loggers: list[str] = field(default_factory=list)  # "tensorboard", "wandb" (CSV/JSONL always)
+    progress: bool = True  # a progress bar per phase
+    loggers: list[str] = field(default_factory=list)  # tensorboard, wandb (CSV/JSONL always)
+
+
+@dataclass
+class HVDConfig(HVDSettings):
+    device: str = "cpu"  # cpu | cuda | cuda:N | mps
+    log_every: int = 50  # log the losses every N steps
+    save_every: int = 0  # checkpoint every N steps; 0: only at the end of each phase
 
     def validate(self) -> HVDConfig:
-        if self.method not in METHODS:
-            raise ConfigError(f"method {self.method!r} is not one of {METHODS}")
-        if self.weighting not in WEIGHTING_PRESETS:
-            raise ConfigError(f"weighting {self.weighting!r} is not one of "
-                              f"{tuple(WEIGHTING_PRESETS)}")
-        for name, allowed in (("advantage_normalization", ADVANTAGE_NORMALIZATION),
-                              ("weight_function", WEIGHT_FUNCTIONS),
-                              ("weight_normalization", WEIGHT_NORMALIZATION)):
-            value = getattr(self, name)
-            if value is not None and value not in allowed:
-                raise ConfigError(f"{name} {value!r} is not one of {allowed}")
+        _check_types(self)
+        for name, allowed in (("method", METHODS), ("weighting", tuple(WEIGHTING_PRESETS))):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{name} {getattr(self, name)!r} is not one of {allowed}")
         if self.value_baseline is not None and not 0 <= self.value_baseline <= 1:
             raise ConfigError(f"value_baseline must be in [0, 1], got {self.value_baseline}")
         if self.weight_alpha is not None and self.weight_alpha <= 0:
@@ -130,26 +156,18 @@ class HVDConfig:
             raise ConfigError(f"reward_scale must be > 0, got {self.reward_scale}")
         if self.w_max <= 0:
             raise ConfigError(f"w_max must be > 0, got {self.w_max}")
-        if self.stats_from not in STATS_FROM:
-            raise ConfigError(f"stats_from {self.stats_from!r} is not one of {STATS_FROM}")
         for name in ("chunk_size", "critic_batch_size", "policy_batch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("critic_steps", "policy_steps", "log_every", "save_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
-        from hvd_adapters.critics.networks import check_critic_settings  # (imports torch)
-
-        try:
-            check_critic_settings(self.critic_preset, self.critic)
-        except ValueError as err:
-            raise ConfigError(str(err)) from err
+        check_critic_settings(self.critic_preset, self.critic)
+        check_hierarchy_setting(self.hierarchy, self.level_order)
         _check_device(self.device)
         if self.keep_last < 0:
             raise ConfigError(f"keep_last must be >= 0 (0 keeps every checkpoint), got "
                               f"{self.keep_last}")
-        if isinstance(self.loggers, str):
-            self.loggers = [self.loggers]
         unknown_loggers = set(self.loggers) - set(LOGGERS)
         if unknown_loggers:
             raise ConfigError(f"loggers {sorted(unknown_loggers)} unknown; allowed: {LOGGERS}")
@@ -172,12 +190,6 @@ class HVDConfig:
         if self.guidance_samples < 1:
             raise ConfigError(f"guidance_samples must be >= 1 (1: the backbone's own "
                               f"inference), got {self.guidance_samples}")
-        if self.guidance_rule not in GUIDANCE_RULES:
-            raise ConfigError(f"guidance_rule {self.guidance_rule!r} is not one of "
-                              f"{GUIDANCE_RULES}")
-        if self.guidance_level not in GUIDANCE_LEVELS:
-            raise ConfigError(f"guidance_level {self.guidance_level!r} is not one of "
-                              f"{GUIDANCE_LEVELS}")
         if not self.guidance_temperature > 0:
             raise ConfigError(f"guidance_temperature must be > 0, got "
                               f"{self.guidance_temperature}")
@@ -216,33 +228,379 @@ class HVDConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict, where: str = "config",
+    def from_dict(cls, data: Mapping, where: str = "config",
                   also_allowed: tuple[str, ...] = ()) -> HVDConfig:
         """`also_allowed`: keys the caller reads itself (a recipe's policy, dataset): never
         passed here, but offered as the close match of a misspelt key. Every mistyped value
         and every unknown key is reported in one message, the mistyped values first."""
-        import difflib
+        if isinstance(data.get("loggers"), str):  # loggers=tensorboard: one logger
+            data = {**data, "loggers": [data["loggers"]]}
+        return cls(**typed_fields(cls, data, where, also_allowed)).validate()
 
-        hints = get_type_hints(cls)
-        known = {f.name for f in dataclasses.fields(cls)}
-        problems, values = [], {}
-        for key, value in data.items():
-            if key in known:
-                try:
-                    values[key] = _check_type(key, value, hints[key], where)
-                except ConfigError as err:
-                    problems.append(str(err).removeprefix(f"{where}: "))
-        unknown = sorted(str(k) for k in set(data) - known)
-        if unknown:
-            names = sorted(known | set(also_allowed))
-            close = {k: difflib.get_close_matches(k, names, n=1, cutoff=0.8) for k in unknown}
-            hints_text = ", ".join(f"{k!r} -> {m[0]!r}" for k, m in close.items() if m)
-            problems.append(f"unknown setting(s) {unknown}"
-                            + (f" (did you mean: {hints_text}?)" if hints_text else "")
-                            + f"; allowed: {names}")
-        if problems:
-            raise ConfigError(f"{where}: " + "; ".join(problems))
+    @classmethod
+    def for_wrap_policy(cls, hierarchy: Any, critic: str | Mapping | None,
+                        settings: Mapping) -> HVDConfig:
+        """wrap_policy's arguments: `critic` a critic preset name, or a mapping of CriticConfig
+        overrides (optionally with its "preset"), never both that and critic_preset/critic."""
+        settings = dict(settings)
+        if hasattr(hierarchy, "to_dict"):  # an ActionHierarchy
+            hierarchy = hierarchy.to_dict()
+        if critic is not None:
+            if "critic_preset" in settings:
+                raise ConfigError("wrap_policy: give the critic preset once, as critic='cpu' "
+                                  "or critic_preset='cpu', not both")
+            if isinstance(critic, str):
+                settings["critic_preset"] = critic
+            elif isinstance(critic, Mapping):
+                overrides = dict(critic)
+                if "preset" in overrides:
+                    settings["critic_preset"] = overrides.pop("preset")
+                settings["critic"] = overrides
+            else:
+                raise ConfigError(f"wrap_policy: critic must be a critic preset name "
+                                  f"({critic_preset_names()}) or a mapping of CriticConfig "
+                                  f"overrides, got {critic!r}")
+        return cls.from_dict({"hierarchy": hierarchy, **settings}, where="wrap_policy")
+
+
+# ---- the training command's config: LeRobot's names, nested as lerobot-train's ------------
+@dataclass
+class PolicyConfig:
+    type: str | None = None  # a registered adapter: dp, pi0, wbvima, lerobot:<type>, a plug-in
+    path: str | None = None  # a pretrained checkpoint folder to start from (lerobot:*, pi0)
+    device: str = "cpu"  # cpu | cuda | cuda:N | mps
+
+
+@dataclass
+class DatasetConfig:
+    root: str | None = None  # a LeRobot v3 dataset folder, or wb50 / wb50-sim / toy
+    expert_episodes: list[int] | None = None  # expert episode indices (no 'source' column)
+    short_episodes: ShortEpisodes = "skip"  # episodes shorter than one chunk: skip | refuse
+
+
+@dataclass
+class WandBConfig:
+    enable: bool = False  # log to Weights & Biases too (the same as loggers: [wandb])
+
+
+# The options that hold a pretrained checkpoint to start from, by adapter family
+# (policy.path, as LeRobot's --policy.path); other adapters train from scratch.
+START_FROM_OPTION = {"lerobot": "path", "pi0": "checkpoint"}
+
+
+@dataclass
+class HVDTrainConfig(HVDSettings):
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    output_dir: str | None = None  # the run folder; None: runs/<policy>-<method>-<time>
+    save_freq: int = 0  # checkpoint every N steps; 0: only at the end of each phase
+    log_freq: int = 50  # log the losses every N steps
+    wandb: WandBConfig = field(default_factory=WandBConfig)
+
+    def algorithm(self) -> HVDConfig:
+        """The HVDConfig of this run (what the engine and the checkpoints read)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(HVDSettings)}
+        loggers = list(self.loggers)
+        if self.wandb.enable and "wandb" not in loggers:
+            loggers.append("wandb")
+        policy_options = dict(self.policy_options)
+        if self.policy.path is not None:
+            family = (self.policy.type or "").split(":")[0]
+            option = START_FROM_OPTION.get(family)
+            if option is None:
+                raise ConfigError(
+                    f"policy.path: the {self.policy.type!r} policy does not start from a "
+                    f"checkpoint; policy.path is read by {sorted(START_FROM_OPTION)} "
+                    "(e.g. --policy lerobot --policy.path=FOLDER), or drop it")
+            if policy_options.get(option) not in (None, self.policy.path):
+                raise ConfigError(f"policy.path {self.policy.path!r} and policy_options."
+                                  f"{option} {policy_options[option]!r} differ; give one")
+            policy_options[option] = self.policy.path
+        values.update(loggers=loggers, policy_options=policy_options)
+        return HVDConfig(**values, device=self.policy.device, log_every=self.log_freq,
+                         save_every=self.save_freq)
+
+    def validate(self) -> HVDTrainConfig:
+        _check_types(self)
+        self.algorithm().validate()
+        if any(e < 0 for e in self.dataset.expert_episodes or ()):
+            raise ConfigError(f"dataset.expert_episodes must be episode indices >= 0, got "
+                              f"{self.dataset.expert_episodes}")
+        return self
+
+    def to_dict(self) -> dict:
+        """The resolved config, nested as it is parsed (train_config.json)."""
+        import draccus
+
+        return draccus.encode(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping, where: str = "settings",
+                  shown: Mapping[str, str] | None = None) -> HVDTrainConfig:
+        """From a recipe's / --set's / train_config.json's tree; HVDConfig's names
+        (device, log_every, save_every) and the short forms (policy: NAME, dataset: NAME,
+        expert_episodes, short_episodes at the top) are read as the nested settings.
+        `shown`: {nested name: the name the user wrote}, for messages."""
+        data, names = normalize_settings(data, where)
+        shown = {**names, **(shown or {})}
+        values = typed_fields(cls, data, where, shown=shown)
+        for name, block in (("policy", PolicyConfig), ("dataset", DatasetConfig),
+                            ("wandb", WandBConfig)):
+            values[name] = block(**values.get(name, {}))
         return cls(**values).validate()
+
+
+# settings an older run folder or recipe writes under HVDConfig's name / at the top level
+ALIASES = {"device": "policy.device", "log_every": "log_freq", "save_every": "save_freq",
+           "expert_episodes": "dataset.expert_episodes",
+           "short_episodes": "dataset.short_episodes"}
+
+
+def normalize_settings(data: Mapping, where: str) -> tuple[dict, dict]:
+    """The settings tree with `policy: NAME` -> policy.type, `dataset: NAME` -> dataset.root
+    and the ALIASES moved to their nested place; and {nested name: the name the user wrote}
+    for messages."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: the settings must be a mapping, got {data!r}")
+    out, shown = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in data.items()}, {}
+    for key, inner in (("policy", "type"), ("dataset", "root")):
+        if isinstance(out.get(key), str):
+            out[key] = {inner: out[key]}
+            shown[f"{key}.{inner}"] = key
+    if isinstance(out.get("loggers"), str):  # loggers=tensorboard: one logger
+        out["loggers"] = [out["loggers"]]
+    saved = out.get("expert_episodes")
+    if isinstance(saved, str) and all(x.strip().isdigit() for x in saved.split(",")):
+        out["expert_episodes"] = [int(x) for x in saved.split(",")]  # config.json's "0,3,7"
+    for old, new in ALIASES.items():
+        if old not in out:
+            continue
+        value = out.pop(old)
+        block, _, name = new.rpartition(".")
+        target = out.setdefault(block, {}) if block else out
+        if not isinstance(target, dict):
+            continue  # `policy: 5`: reported as the block's type
+        if name in target and target[name] != value:
+            raise ConfigError(f"{where}: {old} and {new} are the same setting and differ "
+                              f"({value!r} vs {target[name]!r}); give one")
+        target[name] = value
+        shown[new] = old
+    return out, shown
+
+
+def typed_fields(cls: type, data: Mapping, where: str, also_allowed: tuple[str, ...] = (),
+                 shown: Mapping[str, str] | None = None) -> dict:
+    """{field: value} of the dataclass `cls` from `data`, each value checked against its
+    field's type (ints are accepted for floats; nested dataclasses are checked field by field
+    and returned as dicts). All problems are raised as one ConfigError, the mistyped values
+    first, then the unknown keys with their close matches."""
+    problems: list[str] = []
+    values = _typed_fields(cls, data, "", problems, also_allowed, shown or {})
+    if problems:
+        raise ConfigError(f"{where}: " + "; ".join(problems))
+    return values
+
+
+def _typed_fields(cls: type, data: Mapping, prefix: str, problems: list[str],
+                  also_allowed: tuple[str, ...], shown: Mapping[str, str]) -> dict:
+    hints = get_type_hints(cls)
+    values = {}
+    for key, value in data.items():
+        if key not in hints:
+            continue
+        dotted = prefix + key
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            if isinstance(value, Mapping):
+                values[key] = _typed_fields(hint, value, dotted + ".", problems, (), shown)
+            else:
+                names = [f.name for f in dataclasses.fields(hint)]
+                problems.append(f"{shown.get(dotted, dotted)} must be a mapping of {names}, "
+                                f"got {value!r}")
+            continue
+        try:
+            values[key] = _typed(value, hint)
+        except _Mismatch:
+            problems.append(_mismatch_text(shown.get(dotted, dotted), value, hint))
+    unknown = sorted(str(k) for k in data if k not in hints)
+    if unknown:
+        names = sorted(set(hints) | set(also_allowed))
+        problems.append(_unknown_text(prefix.rstrip("."), unknown, names))
+    return values
+
+
+def _unknown_text(block: str, unknown: list[str], names: list[str]) -> str:
+    close = {k: difflib.get_close_matches(k, names, n=1, cutoff=0.8) for k in unknown}
+    hints_text = ", ".join(f"{k!r} -> {m[0]!r}" for k, m in close.items() if m)
+    return ((f"{block}: " if block else "") + f"unknown setting(s) {unknown}"
+            + (f" (did you mean: {hints_text}?)" if hints_text else "") + f"; allowed: {names}")
+
+
+class _Mismatch(Exception):
+    """A value that does not fit a type."""
+
+
+def _typed(value: Any, hint: Any) -> Any:
+    """`value` as the type `hint` names (an int for a float becomes a float), or _Mismatch."""
+    if hint is Any:
+        return value
+    if hint is type(None):
+        if value is None:
+            return None
+        raise _Mismatch
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, types.UnionType):
+        for arg in args:
+            try:
+                return _typed(value, arg)
+            except _Mismatch:
+                pass
+        raise _Mismatch
+    if origin is Literal:
+        if any(value == a and type(value) is type(a) for a in args):
+            return value
+        raise _Mismatch
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise _Mismatch
+    if hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise _Mismatch
+    if hint in (list, tuple) or origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise _Mismatch
+        if not args:
+            return list(value)
+        if origin is tuple and not (len(args) == 2 and args[1] is Ellipsis):
+            if len(args) != len(value):
+                raise _Mismatch
+            return [_typed(v, a) for v, a in zip(value, args, strict=True)]
+        return [_typed(v, args[0]) for v in value]
+    if hint is dict or origin is dict:
+        if not isinstance(value, Mapping):
+            raise _Mismatch
+        if not args:
+            return dict(value)
+        return {_typed(k, args[0]): _typed(v, args[1]) for k, v in value.items()}
+    if isinstance(hint, type) and isinstance(value, hint):
+        return value
+    raise _Mismatch
+
+
+def type_text(hint: Any) -> str:
+    """How a type is written in messages and in --help: int, float | None, list[str], ..."""
+    if hint is type(None):
+        return "None"
+    if hint is Any:
+        return "any"
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, types.UnionType):
+        return " | ".join(type_text(a) for a in args)
+    if origin is Literal:
+        return "{" + ",".join(str(a) for a in args) + "}"
+    if origin in (list, tuple, dict) and args:
+        inner = ", ".join("..." if a is Ellipsis else type_text(a) for a in args)
+        return f"{origin.__name__}[{inner}]"
+    return getattr(hint, "__name__", str(hint))
+
+
+def _literal_choices(hint: Any) -> tuple | None:
+    if get_origin(hint) is Literal:
+        return get_args(hint)
+    if get_origin(hint) in (Union, types.UnionType):
+        for arg in get_args(hint):
+            if get_origin(arg) is Literal:
+                return get_args(arg)
+    return None
+
+
+def _mismatch_text(key: str, value: Any, hint: Any) -> str:
+    choices = _literal_choices(hint)
+    if choices is not None and isinstance(value, str):
+        return f"{key} {value!r} is not one of {choices}"
+    return f"{key} must be {type_text(hint)}, got {value!r} ({type(value).__name__})"
+
+
+def _check_types(config: Any, prefix: str = "") -> None:
+    """Every field of a constructed (nested) config fits its type: a config built in code
+    (HVDConfig(level_order="arms")) is held to the same types as a parsed one."""
+    problems = []
+    for f, hint in ((f, get_type_hints(type(config))[f.name]) for f in dataclasses.fields(config)):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(hint) and dataclasses.is_dataclass(value):
+            _check_types(value, f"{prefix}{f.name}.")
+            continue
+        try:
+            _typed(value, hint)
+        except _Mismatch:
+            problems.append(_mismatch_text(prefix + f.name, value, hint))
+    if problems:
+        raise ConfigError("; ".join(problems))
+
+
+# ---- presets: critics, hierarchies ---------------------------------------------------------
+def critic_preset_names() -> list[str]:
+    from hvd_adapters.critics.networks import CRITIC_PRESETS  # (imports torch)
+
+    return sorted(CRITIC_PRESETS)
+
+
+def check_critic_settings(preset: object, overrides: object) -> None:
+    """critic_preset names a preset; `critic` holds CriticConfig fields, each of its type
+    (ints >= 1, floats >= 0): checked before a run writes anything."""
+    from hvd_adapters.critics.networks import CRITIC_PRESETS, CriticConfig
+
+    if not isinstance(preset, str) or preset not in CRITIC_PRESETS:
+        raise ConfigError(f"critic_preset {preset!r} is unknown; known: {sorted(CRITIC_PRESETS)}")
+    if not isinstance(overrides, Mapping):
+        raise ConfigError(f"critic must be dict, got {overrides!r} "
+                          f"({type(overrides).__name__}): a mapping of CriticConfig fields")
+    hints = get_type_hints(CriticConfig)
+    unknown = sorted(str(k) for k in overrides if k not in hints)
+    if unknown:
+        raise ConfigError(_unknown_text("critic", unknown, sorted(hints)))
+    for key, value in overrides.items():
+        hint, bound = hints[key], ""
+        try:
+            typed = _typed(value, hint)
+            if hint is int:
+                bound = " >= 1"
+                if typed < 1:
+                    raise _Mismatch
+            if hint is float:
+                bound = " >= 0"
+                if typed < 0:
+                    raise _Mismatch
+        except _Mismatch:
+            raise ConfigError(f"critic.{key} must be {type_text(hint)}{bound}, got {value!r}"
+                              ) from None
+
+
+def hierarchy_names(spec: str | Mapping) -> tuple[str, ...] | None:
+    """The level names a hierarchy setting gives (None for "flat": one level named by the
+    action's size); HierarchyError for an unknown preset or a malformed one, before any data
+    is read (the dims are checked against the action when the data is)."""
+    from hvd_adapters.hierarchy import PRESETS, ActionHierarchy, HierarchyError
+
+    if spec == "flat":
+        return None
+    if isinstance(spec, str):
+        if spec not in PRESETS:
+            raise HierarchyError(
+                f"unknown hierarchy preset {spec!r}; known: {sorted(PRESETS)} or 'flat'")
+        return PRESETS[spec].names
+    if "levels" in spec:
+        return ActionHierarchy.from_dict(spec).names
+    return ActionHierarchy.from_groups(spec).names
+
+
+def check_hierarchy_setting(spec: str | Mapping, level_order: list[str] | None) -> None:
+    names = hierarchy_names(spec)
+    if level_order is not None and names is not None and sorted(level_order) != sorted(names):
+        raise ConfigError(f"level_order {level_order} must name each level of the hierarchy "
+                          f"{spec!r} once: {list(names)}")
 
 
 def _check_device(device: object) -> None:
@@ -257,22 +615,41 @@ def _check_device(device: object) -> None:
                           "mps") from err
 
 
-def _check_type(key: str, value: Any, hint: Any, where: str) -> Any:
-    """Accept a value when it fits the field's annotation (ints for floats too)."""
-    text = hint.__name__ if isinstance(hint, type) else str(hint)
-    if hint is Any:
-        return value
-    allowed: list[type] = []
-    for name, typ in (("int", int), ("float", float), ("str", str), ("bool", bool),
-                      ("dict", dict), ("list", list)):
-        if name in text:
-            allowed.append(typ)
-    if value is None and "None" in text:
-        return None
-    if float in allowed and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if isinstance(value, bool) and bool not in allowed:
-        raise ConfigError(f"{where}: {key} must be {text}, got {value!r}")
-    if not any(isinstance(value, t) for t in allowed):
-        raise ConfigError(f"{where}: {key} must be {text}, got {value!r} ({type(value).__name__})")
-    return value
+# ---- --help: every setting with its type and default ---------------------------------------
+def settings_help() -> str:
+    """One line per setting of HVDTrainConfig (nested ones as block.name), then the critic's
+    fields (critic.*): `--name TYPE (default: X)  what it is`."""
+    from draccus.wrappers.docstring import get_attribute_docstring
+
+    from hvd_adapters.critics.networks import CRITIC_PRESETS, CriticConfig
+
+    lines = ["settings (--name=VALUE, --set name=VALUE, or a recipe's name: VALUE; "
+             "nested ones as block.name):"]
+
+    def describe(cls: type, prefix: str, defaults: Any) -> None:
+        hints = get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(hints[f.name]):
+                describe(hints[f.name], f"{prefix}{f.name}.", getattr(defaults, f.name))
+                continue
+            owner = next(c for c in cls.__mro__ if f.name in getattr(c, "__annotations__", {}))
+            doc = get_attribute_docstring(owner, f.name)
+            text = doc.comment_inline or " ".join(
+                line.strip() for line in doc.comment_above.splitlines()
+                if line.strip() and not line.strip().startswith("---"))
+            default = getattr(defaults, f.name)
+            lines.append(f"  --{prefix}{f.name} {type_text(hints[f.name])} "
+                         f"(default: {default!r})  {text.strip()}")
+
+    describe(HVDTrainConfig, "", HVDTrainConfig())
+    lines.append(f"critic.* (overrides of critic_preset's values; presets "
+                 f"{sorted(CRITIC_PRESETS)}; defaults are the paper preset's):")
+    hints, paper = get_type_hints(CriticConfig), CriticConfig()
+    for f in dataclasses.fields(CriticConfig):
+        doc = get_attribute_docstring(CriticConfig, f.name)
+        lines.append(f"  --critic.{f.name} {type_text(hints[f.name])} "
+                     f"(default: {getattr(paper, f.name)!r})  {doc.comment_inline.strip()}")
+    lines.append("policy_options.*: the adapter's own options (see `hvd-wrap list` and the "
+                 "adapter's docs)")
+    lines.append("aliases: " + ", ".join(f"{old} = {new}" for old, new in ALIASES.items()))
+    return "\n".join(lines)

@@ -1,36 +1,65 @@
-"""Recipes: YAML files of settings (HVDConfig fields plus `policy` and `dataset`).
+"""Recipes: YAML files of settings (HVDTrainConfig's: HVDConfig's fields, `policy`, `dataset`).
 
-A recipe is data, never code: read with yaml.safe_load, validated by HVDConfig.from_dict
+A recipe is data, never code: read with yaml.safe_load, validated by HVDTrainConfig.from_dict
 (unknown keys and wrong types are refused with the allowed values), overridable from the
-command line with `--set key=value`.
+command line with `--set key=value` or `--key=value`. `base: FILE` (or a list of files) names
+recipes it starts from, resolved relative to the recipe's own folder; its own keys then
+override theirs (mappings such as policy_options and critic merge key by key; a hierarchy is
+replaced whole). A base is only ever another YAML file: nothing is imported.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import yaml
 
 from hvd_adapters.adapter import get_adapter_class, registered_adapters
-from hvd_adapters.config import ConfigError, HVDConfig
+from hvd_adapters.config import (
+    ALIASES,
+    ConfigError,
+    HVDConfig,
+    HVDTrainConfig,
+    normalize_settings,
+    typed_fields,
+)
 
-RECIPE_KEYS = ("policy", "dataset")  # a recipe's keys besides HVDConfig's fields
+BASE_KEY = "base"
+RECIPE_KEYS = ("policy", "dataset", BASE_KEY)  # a recipe's keys besides HVDConfig's fields
+REPLACED_WHOLE = ("hierarchy",)  # a later layer's value replaces, never merges into, these
 
 
-def load_recipe(path: str | None) -> dict:
+def load_recipe(path: str | Path | None, _inheriting: tuple[Path, ...] = ()) -> dict:
+    """The recipe's settings, its `base:` recipes merged under them."""
     if path is None:
         return {}
     file = Path(path)
     if not file.is_file():
-        raise ConfigError(f"recipe {path} does not exist")
+        via = f" (the base of {_inheriting[-1]})" if _inheriting else ""
+        raise ConfigError(f"recipe {path}{via} does not exist")
     try:
         data = yaml.safe_load(file.read_text()) or {}
     except yaml.YAMLError as err:
         raise ConfigError(f"recipe {path} is not valid YAML: {err}") from err
     if not isinstance(data, dict):
         raise ConfigError(f"recipe {path} must be a mapping of settings, got {type(data).__name__}")
-    return data
+    bases = data.pop(BASE_KEY, None)
+    if bases is None:
+        return data
+    if isinstance(bases, str):
+        bases = [bases]
+    if not isinstance(bases, list) or not all(isinstance(b, str) for b in bases):
+        raise ConfigError(f"recipe {path}: {BASE_KEY} must name a recipe file (relative to "
+                          f"{file.parent}) or a list of them, got {bases!r}")
+    here = file.resolve()
+    merged: dict = {}
+    for base in bases:
+        base_file = (file.parent / base).resolve()
+        if base_file in (*_inheriting, here):
+            chain = " -> ".join(str(p) for p in (*_inheriting, here, base_file))
+            raise ConfigError(f"recipe {path}: {BASE_KEY} {base!r} inherits from itself ({chain})")
+        merged = merge_settings(merged, load_recipe(base_file, (*_inheriting, here)))
+    return merge_settings(merged, data)
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -44,37 +73,67 @@ def parse_overrides(items: list[str]) -> dict:
         parts = key.split(".")
         for part in parts[:-1]:
             target = target.setdefault(part, {})
-        target[parts[-1]] = yaml.safe_load(value)
+            if not isinstance(target, dict):
+                raise ConfigError(f"--set {item!r}: {part} is given both as a value and as a "
+                                  "mapping")
+        try:
+            target[parts[-1]] = yaml.safe_load(value)
+        except yaml.YAMLError as err:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML ({err})") from err
     return out
 
 
-def merge_settings(base: dict, extra: dict) -> dict:
+def merge_settings(base: dict, extra: dict, top: bool = True) -> dict:
     out = dict(base)
     for key, value in extra.items():
         both_dicts = isinstance(value, dict) and isinstance(out.get(key), dict)
-        out[key] = merge_settings(out[key], value) if both_dicts else value
+        if both_dicts and not (top and key in REPLACED_WHOLE):
+            out[key] = merge_settings(out[key], value, top=False)
+        else:
+            out[key] = value
     return out
 
 
-def resolve_settings(recipe: str | None, overrides: list[str], policy_flag: str | None,
-                     dataset_flag: str | None) -> tuple[str, str, HVDConfig, dict]:
-    """(policy, dataset, config, settings) from a recipe, --set overrides and CLI flags."""
-    loaded = load_recipe(recipe)
-    settings = merge_settings(loaded, parse_overrides(overrides))
-    policy = policy_flag or settings.pop("policy", None)
-    settings.pop("policy", None)
-    dataset = dataset_flag or settings.pop("dataset", None)
-    settings.pop("dataset", None)
+def layer_settings(layers: list[tuple[dict, str]]) -> tuple[dict, dict]:
+    """Settings trees, later ones winning, each read with HVDConfig's and the short names
+    (normalize_settings) first; and {nested name: the name written} for messages."""
+    tree: dict = {}
+    shown: dict = {}
+    for layer, where in layers:
+        normal, names = normalize_settings(layer, where)
+        tree = merge_settings(tree, normal)
+        shown.update(names)
+    return tree, shown
+
+
+def resolve_train_config(recipe: str | None, overrides: list[str], policy_flag: str | None,
+                         dataset_flag: str | None, extra: list[tuple[dict, str]] = ()
+                         ) -> HVDTrainConfig:
+    """The run's config from a recipe, --set overrides, `extra` layers (--key=value, --out,
+    ...) and the --policy / --dataset flags, in that order of precedence (the last wins)."""
     where = recipe or "settings"
-    known = {f.name for f in dataclasses.fields(HVDConfig)}
-    if set(settings) - known:  # before "no policy given": a misspelt `polcy:` is named
-        HVDConfig.from_dict(settings, where=where, also_allowed=RECIPE_KEYS)
-    if not policy:
+    layers = [(load_recipe(recipe), where), (parse_overrides(overrides), "--set"), *extra]
+    if policy_flag:
+        layers.append(({"policy": {"type": policy_flag}}, "--policy"))
+    if dataset_flag:
+        layers.append(({"dataset": {"root": dataset_flag}}, "--dataset"))
+    tree, shown = layer_settings(layers)
+    # every mistyped or unknown key first: a misspelt `polcy:` is named, not "no policy given"
+    typed_fields(HVDTrainConfig, tree, where, also_allowed=(*RECIPE_KEYS, *ALIASES), shown=shown)
+    policy = tree.get("policy", {})
+    if policy.get("path") and not policy.get("type"):
+        policy["type"] = f"lerobot:{policy['path']}"  # LeRobot's --policy.path alone
+    if not policy.get("type"):
         raise ConfigError(f"no policy given; pass --policy, one of {sorted(registered_adapters())}")
-    get_adapter_class(policy)  # an unknown name fails here, listing the registered ones
-    if not dataset:
+    get_adapter_class(policy["type"])  # an unknown name fails here, listing the registered ones
+    if not tree.get("dataset", {}).get("root"):
         raise ConfigError("no dataset given; pass --dataset PATH (or wb50, wb50-sim, toy)")
-    config = HVDConfig.from_dict(settings, where=where, also_allowed=RECIPE_KEYS)
-    return policy, dataset, config, settings
+    return HVDTrainConfig.from_dict(tree, where=where, shown=shown)
 
 
+def resolve_settings(recipe: str | None, overrides: list[str], policy_flag: str | None,
+                     dataset_flag: str | None) -> tuple[str, str, HVDConfig, HVDTrainConfig]:
+    """(policy, dataset, the algorithm's config, the whole train config) from a recipe,
+    --set overrides and the CLI flags."""
+    train = resolve_train_config(recipe, overrides, policy_flag, dataset_flag)
+    return train.policy.type, train.dataset.root, train.algorithm(), train

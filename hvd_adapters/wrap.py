@@ -590,15 +590,15 @@ def _flatten(prefix: str, tree: dict) -> dict:
 
 
 def wrap_policy(policy_or_adapter: BackboneAdapter | str, hierarchy: Any = "r1_21dof",
-                critic: str = "paper", **hvd: Any) -> HVDPolicy:
+                critic: str | dict | None = None, **hvd: Any) -> HVDPolicy:
     """Wrap a backbone (an adapter instance or a registered name) with HVD.
 
-    `hierarchy`: a preset, "flat" or {level: indices}; `critic`: a critic preset; any other
-    HVDConfig field as a keyword (critic_steps=..., alpha=..., method="il_expert", ...).
+    `hierarchy`: a preset, "flat", {level: indices} or an ActionHierarchy; `critic`: a critic
+    preset name ("paper", "cpu", "tiny"), or CriticConfig overrides ({"width": 64}, with
+    "preset" to start from another than critic_preset's); any other HVDConfig field as a
+    keyword (critic_steps=..., alpha=..., method="il_expert", ...).
     """
-    config = HVDConfig.from_dict({"hierarchy": hierarchy, "critic_preset": critic, **hvd},
-                                 where="wrap_policy")
-    return HVDPolicy(policy_or_adapter, config)
+    return HVDPolicy(policy_or_adapter, HVDConfig.for_wrap_policy(hierarchy, critic, hvd))
 
 
 def load_policy_for_rollout(path: str | Path) -> HVDPolicy:

@@ -7,9 +7,11 @@ import yaml
 
 from hvd_adapters.cli import main
 from hvd_adapters.config import ConfigError
-from hvd_adapters.recipes import resolve_settings
+from hvd_adapters.recipes import load_recipe, resolve_settings
 
-RECIPES = sorted((Path(__file__).resolve().parent.parent / "recipes").rglob("*.yaml"))
+RECIPE_DIR = Path(__file__).resolve().parent.parent / "recipes"
+BASES = sorted((RECIPE_DIR / "base").glob("*.yaml"))  # what the recipes start from
+RECIPES = sorted(r for r in RECIPE_DIR.rglob("*.yaml") if r not in BASES)
 SMALL = [r for r in RECIPES if r.parent.name == "wb50-sim"]
 FEW_STEPS = ["--set", "critic_steps=2", "--set", "policy_steps=2", "--set", "critic_preset=tiny",
              "--set", "policy_options.preset=tiny", "--set", "log_every=1", "--set",
@@ -39,6 +41,65 @@ def test_recipe_validates(recipe):
         assert config.tasks is None
     if recipe.stem == "residual":
         assert config.critic["residual"] is True
+
+
+def test_recipes_are_a_base_and_each_variants_few_lines():
+    """Each backbone/dataset's hvd.yaml starts from base/<dataset>.yaml; every other variant
+    starts from its hvd.yaml and holds only what it changes (a few lines)."""
+    assert sorted(b.stem for b in BASES) == ["wb50", "wb50-sim"]
+    for recipe in RECIPES:
+        data = yaml.safe_load(recipe.read_text())
+        expected = f"../../base/{recipe.parts[-2]}.yaml" if recipe.stem == "hvd" else "hvd.yaml"
+        assert data["base"] == expected, recipe
+        settings = [line for line in recipe.read_text().splitlines()
+                    if line.strip() and not line.startswith("#")]
+        assert len(settings) <= (8 if recipe.stem == "hvd" else 4), (recipe, settings)
+
+
+def test_a_variant_resolves_to_its_base_plus_its_lines():
+    hvd = load_recipe(RECIPE_DIR / "dp" / "wb50-sim" / "hvd.yaml")
+    flat = load_recipe(RECIPE_DIR / "dp" / "wb50-sim" / "hvd_flat.yaml")
+    assert flat == {**hvd, "hierarchy": "flat"}
+    assert hvd["critic_preset"] == "cpu" and hvd["policy"] == "dp"  # from base/ and its own
+    residual = load_recipe(RECIPE_DIR / "pi0" / "wb50-sim" / "residual.yaml")
+    assert residual["critic"] == {"residual": True}
+    assert residual["policy_options"] == {"preset": "tiny", "pi0": {"max_state_dim": 64}}
+
+
+def test_base_is_resolved_relative_to_the_recipe_and_merges(tmp_path):
+    (tmp_path / "shared").mkdir()
+    (tmp_path / "shared" / "root.yaml").write_text(
+        "policy: dp\ndataset: toy\ncritic: {width: 64, depth: 2}\n"
+        "hierarchy: {base: [0, 1], arm: [2, 3]}\npolicy_options: {preset: tiny}\n")
+    (tmp_path / "mid.yaml").write_text("base: shared/root.yaml\ncritic: {depth: 1}\n")
+    (tmp_path / "leaf.yaml").write_text("base: mid.yaml\nhierarchy: {all: '0:4'}\n"
+                                        "policy_options: {diffusion: {horizon: 8}}\n")
+    leaf = load_recipe(tmp_path / "leaf.yaml")
+    assert leaf["critic"] == {"width": 64, "depth": 1}  # mappings merge key by key
+    assert leaf["hierarchy"] == {"all": "0:4"}  # a hierarchy is replaced whole, not merged
+    assert leaf["policy_options"] == {"preset": "tiny", "diffusion": {"horizon": 8}}
+    assert "base" not in leaf
+    (tmp_path / "two.yaml").write_text("base: [shared/root.yaml, mid.yaml]\nseed: 3\n")
+    assert load_recipe(tmp_path / "two.yaml")["seed"] == 3
+
+
+@pytest.mark.parametrize("text, message", [
+    ("base: nowhere.yaml\n", "nowhere.yaml (the base of "),
+    ("base: os.system\n", "os.system (the base of "),  # a name is a file, never code
+    ("base: {a: 1}\n", "base must name a recipe file"),
+    ("base: loop.yaml\n", "inherits from itself"),
+])
+def test_a_bad_base_is_refused(tmp_path, text, message):
+    recipe = tmp_path / "loop.yaml"
+    recipe.write_text(text)
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(")):
+        load_recipe(recipe)
+
+
+def test_every_base_loads_but_is_no_recipe_alone():
+    for base in BASES:
+        with pytest.raises(ConfigError, match="no policy given"):
+            resolve_settings(str(base), [], None, None)
 
 
 @pytest.mark.parametrize("recipe", SMALL, ids=lambda p: "/".join(p.parts[-3:]))

@@ -1,14 +1,4 @@
 # dp on wb50-sim: %BC (return-filtered BC, Chen et al. 2021): imitation on each task's top 25 % of episodes by return; the baseline HVD must beat.
-# CPU scale on the simulated WB-50.
-# Single-task: task 0 of the dataset; pick another with --set tasks=[2] (or a prompt).
-policy: dp
-dataset: wb50-sim
+base: hvd.yaml
 method: pct_bc
 pct_bc_fraction: 0.25
-hierarchy: r1_21dof
-tasks: [0]
-chunk_size: 16
-policy_options: {preset: cpu}
-policy_steps: 3000
-policy_batch_size: 64
-policy_lr: 0.001

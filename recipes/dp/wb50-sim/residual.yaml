@@ -1,18 +1,3 @@
 # dp on wb50-sim: Residual decomposition (Table 16): Q_i = Q_{i-1} + delta_i.
-# CPU scale on the simulated WB-50.
-# Single-task: task 0 of the dataset; pick another with --set tasks=[2] (or a prompt).
-policy: dp
-dataset: wb50-sim
-method: hvd
-hierarchy: r1_21dof
-tasks: [0]
-critic_preset: cpu
-critic_steps: 2000
-critic_batch_size: 64
-chunk_size: 16
-critic_lr: 0.0003
-policy_options: {preset: cpu}
-policy_steps: 3000
-policy_batch_size: 64
-policy_lr: 0.001
+base: hvd.yaml
 critic: {residual: true}

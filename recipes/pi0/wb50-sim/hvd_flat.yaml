@@ -1,19 +1,3 @@
 # pi0 on wb50-sim: HVD without hierarchy (Table 2): one critic level holding all 21 dims.
-# CPU scale on the simulated WB-50.
-# Single-task: task 0 of the dataset; pick another with --set tasks=[2] (or a prompt).
-policy: pi0
-dataset: wb50-sim-small-rgb
-method: hvd
+base: hvd.yaml
 hierarchy: flat
-tasks: [0]
-critic_preset: cpu
-critic_steps: 2000
-critic_batch_size: 64
-chunk_size: 16
-critic_lr: 0.0003
-policy_options:
-  preset: tiny
-  pi0: {max_state_dim: 64}
-policy_steps: 2000
-policy_batch_size: 32
-policy_lr: 0.001

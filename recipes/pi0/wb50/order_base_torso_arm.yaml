@@ -1,18 +1,3 @@
 # pi0 on wb50: Decomposition order base -> torso -> arm (Table 15; the default).
-# full scale, the paper's settings (Table 9, Table 10).
-# Single-task: task 0 of the dataset; pick another with --set tasks=[2] (or a prompt).
-policy: pi0
-dataset: wb50
-method: hvd
-hierarchy: r1_21dof
-tasks: [0]
-critic_preset: paper
-critic_steps: 30000
-critic_batch_size: 32
-chunk_size: 20
-policy_options:
-  preset: full
-  pi0: {chunk_size: 20, n_action_steps: 20}
-policy_steps: 50000
-policy_batch_size: 32
+base: hvd.yaml
 level_order: [base, torso, arms]

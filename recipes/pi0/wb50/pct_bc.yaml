@@ -1,15 +1,4 @@
 # pi0 on wb50: %BC (return-filtered BC, Chen et al. 2021): imitation on each task's top 25 % of episodes by return; the baseline HVD must beat.
-# full scale, the paper's settings (Table 9, Table 10).
-# Single-task: task 0 of the dataset; pick another with --set tasks=[2] (or a prompt).
-policy: pi0
-dataset: wb50
+base: hvd.yaml
 method: pct_bc
 pct_bc_fraction: 0.25
-hierarchy: r1_21dof
-tasks: [0]
-chunk_size: 20
-policy_options:
-  preset: full
-  pi0: {chunk_size: 20, n_action_steps: 20}
-policy_steps: 50000
-policy_batch_size: 32

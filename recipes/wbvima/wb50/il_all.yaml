@@ -1,12 +1,3 @@
 # wbvima on wb50: Imitation on all data, unweighted: separates what HVD gains from more data from what it gains from reweighting.
-# full scale, the paper's settings (Tables 6-7, Table 10).
-# Single-task: task 0 of the dataset; pick another with --set tasks=[2] (or a prompt).
-policy: wbvima
-dataset: wb50
+base: hvd.yaml
 method: il_all
-hierarchy: r1_21dof
-tasks: [0]
-chunk_size: 20
-policy_options: {preset: full}
-policy_steps: 300000
-policy_batch_size: 32

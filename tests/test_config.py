@@ -1,0 +1,274 @@
+"""The typed, nested config (issue 15): LeRobot's names parsed by draccus beside the short
+forms, every setting and preset checked with real types before a run folder exists,
+`hvd-wrap train --help` listing every setting, train_config.json, old run folders, and
+wrap_policy's `critic`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import get_args, get_type_hints
+
+import pytest
+
+from hvd_adapters.cli import _settings_names, build_parser, main, train_config_from_args
+from hvd_adapters.config import (
+    WEIGHTING_PRESETS,
+    ConfigError,
+    HVDConfig,
+    HVDTrainConfig,
+    Weighting,
+    type_text,
+)
+from hvd_adapters.critics.networks import CRITIC_PRESETS, CriticConfig
+from hvd_adapters.hierarchy import HierarchyError
+
+
+def _config(argv: list[str]) -> HVDTrainConfig:
+    """The train config `hvd-wrap ARGV` would run with (nothing is read or written)."""
+    parser = build_parser()
+    args, rest = parser.parse_known_args(["train", *argv])
+    args.settings_args = rest
+    args.resume = getattr(args, "resume", False)
+    return train_config_from_args(args)
+
+
+# ---- refused before anything is written: the issue's "Done when" -----------------------------
+@pytest.mark.parametrize("setting, names", [
+    (["--set", "critic.widht=64"],
+     ["critic: unknown setting(s) ['widht'] (did you mean: 'widht' -> 'width'?); allowed: [",
+      "'width'"]),
+    (["--critic.widht=64"], ["critic: unknown setting(s) ['widht']", "'width'"]),
+    (["--set", "critic_preset=huge"],
+     ["critic_preset 'huge' is unknown; known: ['cpu', 'paper', 'tiny']"]),
+    (["--set", "weighting=papr"], ["weighting 'papr' is not one of ('normalized', 'paper')"]),
+    (["--set", "hierarchy=r2"],
+     ["unknown hierarchy preset 'r2'; known: ['behavior_r1_23', 'r1_21dof'] or 'flat'"]),
+    (["--set", "method=hvdd"], ["method 'hvdd' is not one of ('hvd', "]),
+    (["--set", "level_order=arms"], ["level_order must be list[str] | None, got 'arms' (str)"]),
+    (["--set", "level_order=[arms, base]"], ["level_order ['arms', 'base'] must name each "
+                                             "level of the hierarchy 'r1_21dof' once"]),
+    (["--set", "policy.typ=dp"], ["policy: unknown setting(s) ['typ'] (did you mean: "
+                                  "'typ' -> 'type'?); allowed: ['device', 'path', 'type']"]),
+    (["--save_freq=often"], ["save_freq must be int, got 'often' (str)"]),
+    (["--set", "save_every=often"], ["save_every must be int, got 'often' (str)"]),
+    (["--wandb.enable=maybe"], ["wandb.enable must be bool, got 'maybe' (str)"]),
+    (["--critc_steps=3"], ["unknown setting(s) ['critc_steps'] (did you mean: 'critc_steps' "
+                           "-> 'critic_steps'?)"]),
+    (["--dataset.short_episodes=keep"], ["dataset.short_episodes 'keep' is not one of "
+                                         "('skip', 'refuse')"]),
+])
+def test_bad_setting_exits_2_naming_it_and_writes_nothing(toy_root, tmp_path, capsys, setting,
+                                                          names):
+    out = tmp_path / "never"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), "--out", str(out),
+                 *setting]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("hvd-wrap: error: ") and "Traceback" not in err
+    for name in names:
+        assert name in err, err
+    assert not out.exists() and not any(tmp_path.iterdir())
+
+
+def test_types_are_the_annotations_not_their_text():
+    with pytest.raises(ConfigError, match="level_order must be list"):
+        HVDConfig.from_dict({"level_order": "arms"})
+    with pytest.raises(ConfigError, match=r"tasks must be list\[int \| str\] \| None"):
+        HVDConfig.from_dict({"tasks": 3})
+    with pytest.raises(ConfigError, match="progress must be bool, got 1"):
+        HVDConfig.from_dict({"progress": 1})
+    with pytest.raises(ConfigError, match="chunk_size must be int, got True"):
+        HVDConfig.from_dict({"chunk_size": True})
+    with pytest.raises(ConfigError, match="critic_steps must be int, got 2.5"):
+        HVDConfig.from_dict({"critic_steps": 2.5})
+    assert HVDConfig.from_dict({"alpha": 2}).alpha == 2.0  # an int is a float
+    assert isinstance(HVDConfig.from_dict({"alpha": 2}).alpha, float)
+    # a config built in code is held to the same types
+    with pytest.raises(ConfigError, match="level_order must be list"):
+        HVDConfig(level_order="arms").validate()
+    with pytest.raises(ConfigError, match=r"critic.value_mlp must be tuple\[int, \.\.\.\]"):
+        HVDConfig(critic={"value_mlp": [32, "x"]}).validate()
+    with pytest.raises(ConfigError, match="critic.width must be int >= 1, got 0"):
+        HVDConfig(critic={"width": 0}).validate()
+    with pytest.raises(HierarchyError, match="'levels' must be a list"):
+        HVDConfig(hierarchy={"levels": [{"name": "a"}]}).validate()
+
+
+def test_the_literal_types_are_the_presets():
+    assert set(get_args(Weighting)) == set(WEIGHTING_PRESETS)
+    for preset in CRITIC_PRESETS:
+        assert HVDConfig(critic_preset=preset).validate().critic_preset == preset
+
+
+# ---- LeRobot's names and the short forms: one config ------------------------------------------
+def test_lerobot_names_and_short_forms_give_the_same_config(tmp_path, monkeypatch):
+    import importlib.util
+
+    find_spec = importlib.util.find_spec  # wandb need not be installed to parse its switch
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: object() if name == "wandb" else find_spec(name, *a))
+    short = _config(["--policy", "dp", "--dataset", "toy", "--out", str(tmp_path / "r"),
+                     "--set", "save_every=5", "--set", "log_every=7", "--set", "device=cpu",
+                     "--set", "critic.width=64", "--set", "policy_options.preset=tiny",
+                     "--expert-episodes", "0,3", "--short-episodes", "refuse",
+                     "--set", "loggers=[wandb]"])
+    lerobot = _config(["--policy.type=dp", "--dataset.root", "toy",
+                       f"--output_dir={tmp_path / 'r'}", "--save_freq=5", "--log_freq", "7",
+                       "--policy.device=cpu", "--critic.width=64",
+                       "--policy_options.preset=tiny", "--dataset.expert_episodes=[0, 3]",
+                       "--dataset.short_episodes=refuse", "--wandb.enable=true"])
+    assert short.algorithm() == lerobot.algorithm()
+    assert dataclasses.replace(short, loggers=[], wandb=lerobot.wandb) == lerobot
+    algo = lerobot.algorithm()
+    assert (algo.save_every, algo.log_every, algo.device) == (5, 7, "cpu")
+    assert algo.critic == {"width": 64} and algo.loggers == ["wandb"]
+    assert lerobot.dataset.expert_episodes == [0, 3]
+    assert lerobot.output_dir == str(tmp_path / "r")
+
+
+def test_the_documented_set_forms_parse(tmp_path):
+    config = _config(["--policy", "dp", "--dataset", "toy",
+                      "--set", "hierarchy={base: [0,1,2], arm: [3,4,5,6]}",
+                      "--set", "critic.width=64", "--set", "policy_options={preset: tiny}"])
+    assert config.hierarchy == {"base": [0, 1, 2], "arm": [3, 4, 5, 6]}
+    assert config.critic == {"width": 64} and config.policy_options == {"preset": "tiny"}
+    config = _config(["--policy", "dp", "--dataset", "toy", "--set",
+                      "hierarchy={levels: [{name: base, dims: '0:3'}, {name: arm, dims: '3:7'}],"
+                      " ignored: [7]}"])
+    assert config.hierarchy["ignored"] == [7]
+
+
+def test_recipe_then_set_then_long_forms_then_flags(tmp_path):
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text("policy: dp\ndataset: toy\ncritic_steps: 10\nseed: 1\nalpha: 3\n"
+                      "hierarchy: {a: '0:3', b: '3:21'}\n")
+    config = _config(["--recipe", str(recipe), "--set", "critic_steps=20", "--set", "seed=2",
+                      "--seed=3", "--policy", "pi0", "--set", "hierarchy={all: '0:21'}"])
+    assert (config.critic_steps, config.seed, config.alpha) == (20, 3, 3.0)
+    assert config.policy.type == "pi0"
+    assert config.hierarchy == {"all": "0:21"}  # replaced whole, not merged with the recipe's
+    # lerobot-train's --config_path is the recipe
+    assert _config([f"--config_path={recipe}"]).critic_steps == 10
+
+
+def test_an_alias_and_its_name_must_agree():
+    with pytest.raises(ConfigError, match="save_every and save_freq are the same setting and "
+                                          "differ"):
+        HVDTrainConfig.from_dict({"save_every": 1, "save_freq": 2})
+    assert HVDTrainConfig.from_dict({"save_every": 2, "save_freq": 2}).save_freq == 2
+
+
+def test_policy_path_goes_to_the_adapters_checkpoint_option(tmp_path):
+    folder = str(tmp_path)
+    lerobot = HVDTrainConfig.from_dict({"policy": {"type": "lerobot:act", "path": folder}})
+    assert lerobot.algorithm().policy_options["path"] == folder
+    pi0 = HVDTrainConfig.from_dict({"policy": {"type": "pi0", "path": folder}})
+    assert pi0.algorithm().policy_options["checkpoint"] == folder
+    with pytest.raises(ConfigError, match="policy.path: the 'dp' policy does not start from "
+                                          "a checkpoint"):
+        HVDTrainConfig.from_dict({"policy": {"type": "dp", "path": folder}})
+    with pytest.raises(ConfigError, match="give one"):
+        HVDTrainConfig.from_dict({"policy": {"type": "pi0", "path": folder},
+                                  "policy_options": {"checkpoint": "/elsewhere"}})
+    # --policy.path alone: a LeRobot checkpoint folder, as `--policy lerobot:FOLDER`
+    assert _config([f"--policy.path={folder}", "--dataset", "toy"]).policy.type \
+        == f"lerobot:{folder}"
+
+
+# ---- --help ------------------------------------------------------------------------------------
+def test_train_help_lists_every_setting_with_type_and_default(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for flag in ("--policy", "--dataset", "--recipe", "--set", "--out", "--resume",
+                 "--expert-episodes", "--short-episodes"):
+        assert flag in text
+    lines = {line.split()[0]: line for line in text.splitlines()
+             if line.startswith("  --") and "(default: " in line}
+    defaults = HVDTrainConfig()
+    for name in _settings_names():
+        line = lines[f"--{name}"]
+        value = defaults
+        for part in name.split("."):
+            value = getattr(value, part)
+        assert f"(default: {value!r})" in line, line
+    hints, paper = get_type_hints(CriticConfig), CriticConfig()
+    for f in dataclasses.fields(CriticConfig):
+        assert lines[f"--critic.{f.name}"].startswith(
+            f"  --critic.{f.name} {type_text(hints[f.name])} "
+            f"(default: {getattr(paper, f.name)!r})")
+    assert lines["--critic.width"].startswith("  --critic.width int (default: 256)")
+    assert "--critic.value_mlp tuple[int, ...] (default: (128, 256, 64))" in text
+    assert lines["--level_order"].startswith("  --level_order list[str] | None (default: None)")
+    assert "--method {hvd,il_expert,il_all,pct_bc,filtered_bc} (default: 'hvd')" in text
+
+
+def test_help_comes_from_the_main_form_too(capsys):
+    with pytest.raises(SystemExit):
+        main(["--policy", "dp", "--help"])
+    assert "--critic_steps int (default: 30000)" in capsys.readouterr().out
+
+
+# ---- the run folder: config.json as before, train_config.json beside it ------------------------
+FEW = ["--set", "critic_steps=1", "--set", "policy_steps=1", "--set", "critic_preset=tiny",
+       "--set", "policy_options.preset=tiny", "--set", "progress=false", "--set",
+       "critic_batch_size=8", "--set", "policy_batch_size=4", "--set", "chunk_size=4"]
+
+
+def test_run_saves_train_config_and_config_and_resumes(toy_root, tmp_path):
+    out = tmp_path / "run"
+    assert main(["critics", "--policy.type=dp", f"--dataset.root={toy_root}",
+                 f"--output_dir={out}", "--log_freq=1", "--critic.width=16", *FEW]) == 0
+    saved = json.loads((out / "train_config.json").read_text())
+    assert saved["policy"] == {"type": "dp", "path": None, "device": "cpu"}
+    assert saved["dataset"]["root"] == str(toy_root.resolve())
+    assert saved["log_freq"] == 1 and saved["critic"] == {"width": 16}
+    again = HVDTrainConfig.from_dict(saved, where="train_config.json")
+    flat = json.loads((out / "config.json").read_text())  # what explain/export/--resume read
+    assert flat["policy"] == "dp" and flat["log_every"] == 1 and flat["critic"] == {"width": 16}
+    assert again.algorithm().to_dict() == {k: v for k, v in flat.items()
+                                           if k in HVDConfig().to_dict()}
+    # a resumed run takes its settings from the folder; one that differs is refused
+    assert main(["--out", str(out), "--resume", "--set", "alpha=2"]) == 2
+    assert main(["policy", "--out", str(out)]) == 0
+
+
+def test_an_old_run_folders_config_json_still_resumes(tmp_path):
+    """A config.json written before the nested config (flat, device/log_every/save_every,
+    expert_episodes as "0,3"): --resume reads it into the same settings."""
+    run = tmp_path / "old"
+    run.mkdir()
+    old = {"policy": "dp", "dataset": "/data/x", "expert_episodes": "0,3",
+           "short_episodes": "refuse", **HVDConfig(critic_steps=7, device="cpu", log_every=3,
+                                                   save_every=2, critic={"width": 8}).to_dict()}
+    del old["guidance_level"]  # a setting the folder predates: takes its default
+    (run / "config.json").write_text(json.dumps(old))
+    config = _config(["--out", str(run), "--resume", "--set", "keep_last=2"])
+    algo = config.algorithm()
+    assert (algo.critic_steps, algo.log_every, algo.save_every, algo.keep_last) == (7, 3, 2, 2)
+    assert algo.critic == {"width": 8} and algo.guidance_level == "whole"
+    assert config.dataset.expert_episodes == [0, 3]
+    assert config.dataset.short_episodes == "refuse" and config.policy.type == "dp"
+    with pytest.raises(ConfigError, match=r"settings \['log_every'\] differ from the run's"):
+        _config(["--out", str(run), "--resume", "--log_freq=9"])
+
+
+# ---- wrap_policy(critic=...) --------------------------------------------------------------------
+def test_wrap_policy_critic_is_a_preset_or_overrides():
+    from hvd_adapters.wrap import wrap_policy
+
+    assert wrap_policy("dp", critic="cpu").config.critic_preset == "cpu"
+    overrides = wrap_policy("dp", critic={"width": 64}).config
+    assert (overrides.critic_preset, overrides.critic) == ("paper", {"width": 64})
+    both = wrap_policy("dp", critic={"preset": "tiny", "depth": 2}).config
+    assert (both.critic_preset, both.critic) == ("tiny", {"depth": 2})
+    assert wrap_policy("dp", critic_preset="tiny").config.critic_preset == "tiny"
+    with pytest.raises(ConfigError, match="give the critic preset once"):
+        wrap_policy("dp", critic="cpu", critic_preset="tiny")
+    with pytest.raises(ConfigError, match=r"critic: unknown setting\(s\) \['widht'\]"):
+        wrap_policy("dp", critic={"widht": 64})
+    with pytest.raises(ConfigError, match="critic_preset 'huge' is unknown"):
+        wrap_policy("dp", critic="huge")
+    with pytest.raises(ConfigError, match="critic must be a critic preset name"):
+        wrap_policy("dp", critic=5)
