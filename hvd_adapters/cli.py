@@ -133,10 +133,10 @@ def _settings_names(cls: type = HVDTrainConfig, prefix: str = "") -> set[str]:
     return names
 
 
-def parse_long_forms(items: list[str]) -> tuple[dict, str | None]:
+def parse_long_forms(items: list[str]) -> tuple[dict, dict]:
     """`--name=value`, `--name value`, `--block.name=value` (LeRobot's spelling): the settings
-    tree draccus parses from them (values read as YAML, as --set's), and a `--config_path`
-    (lerobot-train's name for --recipe). A name that is no setting is kept in the tree, so the
+    tree draccus parses from them (values read as YAML, as --set's), and {"config_path": FILE}
+    for lerobot-train's name of --recipe. A name that is no setting is kept in the tree, so the
     settings check names it with its close match and the allowed ones."""
     import draccus.argparsing
     from draccus import cfgparsing, utils
@@ -149,7 +149,7 @@ def parse_long_forms(items: list[str]) -> tuple[dict, str | None]:
             values = {k: cfgparsing.parse_string(v) for k, v in vars(parsed_args).items()}
             return utils.deflatten(values, sep=".")
 
-    known, recipe = _settings_names(), None
+    known, words = _settings_names(), {}
     parsed, loose, i = [], [], 0
     while i < len(items):
         item = items[i]
@@ -163,7 +163,7 @@ def parse_long_forms(items: list[str]) -> tuple[dict, str | None]:
         i += 1
         name = ALIASES.get(name, name)
         if name == "config_path":
-            recipe = value
+            words[name] = value
         elif name in known:
             parsed.append(f"--{name}={value}")
         else:  # a key of a mapping setting (critic.width, policy_options.preset): as --set
@@ -178,16 +178,16 @@ def parse_long_forms(items: list[str]) -> tuple[dict, str | None]:
         raise ConfigError(f"command line: {err}") from err
     from hvd_adapters.recipes import merge_settings
 
-    return merge_settings(tree, parse_overrides(loose)), recipe
+    return merge_settings(tree, parse_overrides(loose)), words
 
 
 def train_config_from_args(args) -> HVDTrainConfig:
     """The run's config from --recipe, --set, --name=value and the short flags (--policy,
     --dataset, --out, --expert-episodes, --short-episodes), later ones winning; with --resume,
     from the run folder."""
-    long_forms, config_path = parse_long_forms(getattr(args, "settings_args", []))
-    if config_path and not args.recipe:
-        args.recipe = config_path
+    long_forms, words = parse_long_forms(getattr(args, "settings_args", []))
+    if "config_path" in words and not args.recipe:
+        args.recipe = words["config_path"]
     flags: dict = {}
     if args.out:
         flags["output_dir"] = args.out
@@ -574,8 +574,11 @@ def build_parser() -> argparse.ArgumentParser:
     label_p = sub.add_parser("label", help="per-step rewards from subtask annotations")
     label_p.add_argument("dataset", help="LeRobot v3 folder")
     label_p.add_argument("--annotations", required=True,
-                         help="JSON: {episode_index: {stage_end_frames: [...], "
-                         "stage_scores: [...]}}")
+                         help="JSON, one entry per episode (every episode): {episode_index: "
+                         "{stage_end_frames: [...], stage_scores: [...], terminal: bool}}; "
+                         "frames counted from the episode's first (0), scores 0 / 0.5 / 1; "
+                         "reward = the stage's score on its end frame, -0.001 elsewhere "
+                         "(docs/BRING_YOUR_OWN_POLICY.md, 'Your dataset')")
     label_p.add_argument("--out", required=True, help="folder for the labelled copy")
     label_p.set_defaults(func=run_label)
     explain_p = sub.add_parser("explain",
@@ -614,6 +617,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] not in SUBCOMMANDS and argv[0] not in ("-h", "--help"):
         argv = ["train", *argv]  # `hvd-wrap --policy X --dataset Y` is the main form
+    # lerobot-train's --resume=true / --resume=false: our --resume flag, or none
+    argv = [a for a in argv if a != "--resume=false"]
+    argv = ["--resume" if a == "--resume=true" else a for a in argv]
     parser = build_parser()
     args, settings_args = parser.parse_known_args(argv)
     if settings_args and args.command in ("train", "critics"):

@@ -562,17 +562,13 @@ def check_critic_settings(preset: object, overrides: object) -> None:
     if unknown:
         raise ConfigError(_unknown_text("critic", unknown, sorted(hints)))
     for key, value in overrides.items():
-        hint, bound = hints[key], ""
+        hint = hints[key]
+        least = {int: 1, float: 0}.get(hint)  # sizes are >= 1, rates (dropout) >= 0
+        bound = f" >= {least}" if least is not None else ""
         try:
-            typed = _typed(value, hint)
-            if hint is int:
-                bound = " >= 1"
-                if typed < 1:
-                    raise _Mismatch
-            if hint is float:
-                bound = " >= 0"
-                if typed < 0:
-                    raise _Mismatch
+            if (typed := _typed(value, hint)) is not None and least is not None \
+                    and typed < least:
+                raise _Mismatch
         except _Mismatch:
             raise ConfigError(f"critic.{key} must be {type_text(hint)}{bound}, got {value!r}"
                               ) from None

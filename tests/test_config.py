@@ -216,7 +216,7 @@ FEW = ["--set", "critic_steps=1", "--set", "policy_steps=1", "--set", "critic_pr
        "critic_batch_size=8", "--set", "policy_batch_size=4", "--set", "chunk_size=4"]
 
 
-def test_run_saves_train_config_and_config_and_resumes(toy_root, tmp_path):
+def test_run_saves_train_config_and_config_and_resumes(toy_root, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["critics", "--policy.type=dp", f"--dataset.root={toy_root}",
                  f"--output_dir={out}", "--log_freq=1", "--critic.width=16", *FEW]) == 0
@@ -231,6 +231,8 @@ def test_run_saves_train_config_and_config_and_resumes(toy_root, tmp_path):
                                            if k in HVDConfig().to_dict()}
     # a resumed run takes its settings from the folder; one that differs is refused
     assert main(["--out", str(out), "--resume", "--set", "alpha=2"]) == 2
+    assert main([f"--output_dir={out}", "--resume=true", "--alpha=2"]) == 2  # lerobot-train's
+    assert "--resume: settings ['alpha'] differ from the run's" in capsys.readouterr().err
     assert main(["policy", "--out", str(out)]) == 0
 
 

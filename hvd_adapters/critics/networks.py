@@ -77,41 +77,6 @@ def critic_config(preset: str = "paper", **overrides) -> CriticConfig:
     return CriticConfig.from_dict({**CRITIC_PRESETS[preset], **overrides})
 
 
-def check_critic_settings(preset: object, overrides: object) -> None:
-    """Refuse (ValueError) an unknown preset, unknown `critic` keys and values of the wrong
-    type, as HVDConfig.validate asks before a run writes anything."""
-    if not isinstance(preset, str) or preset not in CRITIC_PRESETS:
-        raise ValueError(f"critic_preset {preset!r} is unknown; known: {sorted(CRITIC_PRESETS)}")
-    if not isinstance(overrides, dict):
-        raise ValueError(f"critic must be a mapping of CriticConfig fields, got {overrides!r}")
-    known = {f.name: f for f in dataclasses.fields(CriticConfig)}
-    unknown = sorted(str(k) for k in overrides if k not in known)
-    if unknown:
-        raise ValueError(f"critic: unknown setting(s) {unknown}; allowed: {sorted(known)}")
-    for key, value in overrides.items():
-        default = getattr(CriticConfig(), key)
-        kind = str(known[key].type)
-        if value is None and "None" in kind:
-            continue
-        if isinstance(default, bool) or "bool" == kind:
-            ok = isinstance(value, bool)
-        elif isinstance(default, int):
-            ok = isinstance(value, int) and not isinstance(value, bool) and value >= 1
-        elif isinstance(default, float):
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0
-        elif kind.startswith("tuple"):
-            item = int if "int" in kind else str
-            ok = isinstance(value, (list, tuple)) and all(
-                isinstance(v, item) and not isinstance(v, bool) for v in value)
-        elif isinstance(default, dict):
-            ok = isinstance(value, dict)
-        else:  # str | None
-            ok = isinstance(value, str)
-        if not ok:
-            raise ValueError(f"critic.{key} must be {kind}"
-                             f"{' >= 1' if kind == 'int' else ''}, got {value!r}")
-
-
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for a, b in zip(sizes[:-1], sizes[1:], strict=True):
