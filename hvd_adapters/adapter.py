@@ -34,6 +34,9 @@ from safetensors.torch import load_file, save_file
 
 ENTRY_POINT_GROUP = "hvd_adapters.backbones"
 CONFIG_NAME = "config.json"
+# hvd-adapters' own metadata of an adapter whose folder is a LeRobot checkpoint (whose
+# config.json is LeRobot's): adapter name, spec, features, options
+HVD_ADAPTER_NAME = "hvd_adapter.json"
 WEIGHTS_NAME = "model.safetensors"
 
 
@@ -146,6 +149,13 @@ class BackboneAdapter(torch.nn.Module, ABC):
     def reset(self) -> None:
         """Forget any per-episode state before a rollout."""
 
+    def lerobot_processors(self, dataset_stats: dict[str, dict[str, torch.Tensor]]):
+        """LeRobot's (pre-processor, post-processor) pipelines for the LeRobot checkpoint that
+        `save_pretrained` writes, normalising with `dataset_stats` (HVD's statistics in LeRobot's
+        form, {feature: {mean, std, min, max}}); None for an adapter whose folder is no LeRobot
+        checkpoint. The core saves them beside the policy."""
+        return None
+
     # ---- persistence: safetensors + JSON ------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> None:
         directory = Path(directory)
@@ -199,9 +209,15 @@ def _untie(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def read_adapter_config(directory: Path) -> dict:
-    path = directory / CONFIG_NAME
+    """hvd-adapters' metadata of an adapter folder: hvd_adapter.json beside a LeRobot checkpoint,
+    or config.json (backbones of their own format, and LeRobot-based ones saved before their
+    folder was a LeRobot checkpoint)."""
+    path = directory / HVD_ADAPTER_NAME
     if not path.is_file():
-        raise AdapterError(f"{directory} is not an adapter checkpoint: {CONFIG_NAME} is missing")
+        path = directory / CONFIG_NAME
+    if not path.is_file():
+        raise AdapterError(f"{directory} is not an adapter checkpoint: {HVD_ADAPTER_NAME} and "
+                           f"{CONFIG_NAME} are missing")
     try:
         config = json.loads(path.read_text())
     except json.JSONDecodeError as err:

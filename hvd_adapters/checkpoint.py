@@ -1,16 +1,24 @@
 """Checkpoint files: safetensors for tensors, JSON for everything else; never pickle.
 
-Layout of a run folder (LeRobot-like):
-    checkpoints/<step>/pretrained_model/   the policy (the adapter's save_pretrained)
-    checkpoints/<step>/algorithm/          critics, normaliser, hierarchy, HVD config, weights
-    checkpoints/<step>/training_state/     optimiser, scheduler, RNG, phase and step
-    checkpoints/last                       a text file naming the newest complete checkpoint
-    checkpoints/<step>/checksums.json      sha256 and size of every file above, written last
+Layout of a run folder (LeRobot's, `lerobot/common/train_utils.py`'s `save_checkpoint`):
+    checkpoints/<phase>-<step>/    one checkpoint (`<step>` below):
+    <step>/pretrained_model/       the policy: for a LeRobot-based backbone a LeRobot checkpoint
+                                   (config.json with its `type`, model.safetensors,
+                                   policy_pre/postprocessor.json carrying HVD's normalisation
+                                   statistics) with HVD's adapter metadata beside it
+                                   (hvd_adapter.json); other backbones: their own save_pretrained
+    <step>/algorithm/              critics, normaliser, hierarchy, HVD config, weights
+    <step>/training_state/         optimiser, scheduler, RNG, phase and step
+    <step>/checksums.json          sha256 and size of every file above, written last
+    checkpoints/last               a relative symlink to the newest complete checkpoint, as
+                                   LeRobot's `update_last_checkpoint` makes it (runs written before
+                                   it was a symlink hold a text file naming it; both are read)
 A checkpoint is written into a temporary folder and renamed into place; `last` is replaced
-(write + rename) only after that, so a crash never leaves a half-written checkpoint behind.
-Loading verifies checksums.json first (`verify_checksums`), so a file damaged later (cut short
-by a full disk, changed by a copy) is named before anything reads it; `--resume` then falls back
-to the newest intact checkpoint (`intact_checkpoints`). `prune` keeps the newest `keep_last`.
+(a new symlink renamed over it) only after that, so a crash never leaves a half-written
+checkpoint behind. Loading verifies checksums.json first (`verify_checksums`), so a file damaged
+later (cut short by a full disk, changed by a copy) is named before anything reads it;
+`--resume` then falls back to the newest intact checkpoint (`intact_checkpoints`). `prune`
+keeps the newest `keep_last`.
 """
 
 from __future__ import annotations
@@ -95,6 +103,32 @@ def load_adapter(adapter_cls, directory: Path):
         raise DamagedFileError(
             f"{directory}: a file of the policy cannot be read ({type(err).__name__}: {err}); "
             "the checkpoint is damaged") from err
+
+
+def lerobot_stats(normalizer) -> dict[str, dict[str, torch.Tensor]]:
+    """HVD's normalisation statistics in LeRobot's `dataset_stats` form
+    ({feature: {mean, std, min, max}}, float32 tensors)."""
+    return {key: {name: torch.tensor(v, dtype=torch.float32) for name, v in values.items()}
+            for key, values in normalizer.stats.items()}
+
+
+def save_lerobot_processors(adapter, normalizer, directory: Path) -> bool:
+    """LeRobot's pre/post-processor pipelines of an adapter whose folder is a LeRobot checkpoint
+    (`BackboneAdapter.lerobot_processors`), with HVD's statistics and its epsilon, saved into
+    `directory` beside the policy; False (nothing written) for any other adapter."""
+    from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep
+
+    from hvd_adapters.data.normalize import EPS
+
+    made = adapter.lerobot_processors(lerobot_stats(normalizer))
+    if made is None:
+        return False
+    for pipeline in made:
+        for step in pipeline.steps:
+            if isinstance(step, (NormalizerProcessorStep, UnnormalizerProcessorStep)):
+                step.eps = EPS  # hvd-adapters' normaliser: (x - mean) / (std + 1e-6)
+        pipeline.save_pretrained(directory)
+    return True
 
 
 # ---- checksums ----------------------------------------------------------------------------
@@ -207,17 +241,28 @@ def atomic_dir(final: Path, write: Callable[[Path], None]) -> Path:
 
 
 def point_last(checkpoints: Path, name: str) -> None:
-    tmp = checkpoints / ".last.tmp"
-    tmp.write_text(name + "\n")
-    os.replace(tmp, checkpoints / "last")
+    """Make `checkpoints/last` a relative symlink to `name`, atomically (a new link renamed over
+    the old link, or over the text file of a run written before `last` was a link)."""
+    tmp, last = checkpoints / ".last.tmp", checkpoints / "last"
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    tmp.symlink_to(name, target_is_directory=True)
+    if last.is_dir() and not last.is_symlink():  # a copy that followed the link: a duplicate
+        shutil.rmtree(last)
+    os.replace(tmp, last)
 
 
 def last_checkpoint(run_dir: Path) -> Path | None:
+    """The checkpoint folder `checkpoints/last` names: a symlink's target, or (a run written
+    before `last` was a symlink) the name in the text file; None when it names none."""
     pointer = Path(run_dir) / "checkpoints" / "last"
-    if not pointer.is_file():
-        return None
-    try:
-        name = pointer.read_text().strip()
+    try:  # (a real folder `last`: a copy that followed the link; it names no checkpoint)
+        if pointer.is_symlink():
+            name = Path(os.readlink(pointer)).name
+        elif pointer.is_file():
+            name = pointer.read_text().strip()
+        else:
+            return None
     except (OSError, UnicodeDecodeError):
         return None
     path = Path(run_dir) / "checkpoints" / name
@@ -269,7 +314,7 @@ def resolve(run_or_checkpoint: Path) -> Path:
     verified against its checksums, with the run's newest intact checkpoint as the fix."""
     path = Path(run_or_checkpoint)
     pointer = path / "checkpoints" / "last"
-    if pointer.exists() or (path / "checkpoints").is_dir():
+    if pointer.is_symlink() or pointer.exists() or (path / "checkpoints").is_dir():
         last = last_checkpoint(path)
         if last is None:
             intact, _ = intact_checkpoints(path)

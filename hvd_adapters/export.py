@@ -1,4 +1,4 @@
-"""Back to LeRobot: an HVD-trained policy as a LeRobot checkpoint, and HVD's weights for
+"""Back to LeRobot: a run's policy as a plain LeRobot checkpoint folder, and HVD's weights for
 `lerobot-train`.
 
     hvd-wrap export RUN_OR_CHECKPOINT --out DIR                # export_lerobot
@@ -6,28 +6,23 @@
     python -m hvd_adapters.export lerobot-train --sample_weighting.type=hvd \\
         --sample_weighting.progress_path=DIR/hvd_weights.safetensors ...   # lerobot-train + HVD
 
-`export_lerobot` writes, in LeRobot's own checkpoint layout:
+Every checkpoint of a LeRobot-based backbone is a LeRobot checkpoint already
+(`RUN/checkpoints/last/pretrained_model`: hvd_adapters/checkpoint.py), which LeRobot loads with
+`PreTrainedConfig.from_pretrained` + `get_policy_class(cfg.type).from_pretrained(...)`,
+`make_policy` or `lerobot-eval --policy.path=...`, and whose processors
+(`make_pre_post_processors(cfg, pretrained_path=...)`) carry HVD's statistics; a state-only
+policy is fed `observation.state` alone. `export_lerobot` remains for what a checkpoint is not:
 
-    DIR/pretrained_model/   config.json + model.safetensors (the policy's own `save_pretrained`)
-                            policy_preprocessor.json / policy_postprocessor.json (+ state files):
-                            LeRobot's processor pipelines with HVD's normalisation statistics
+    DIR/pretrained_model/   the policy as one plain LeRobot checkpoint: pi0's LoRA merged into
+                            its weights (`merge_lora()`; a run's pi0 checkpoint is peft's adapter
+                            over its base, or the merged weights beside the base), every other
+                            LeRobot-based backbone's checkpoint folder as it is
     DIR/algorithm/          HVD's critics, normaliser, hierarchy and cached advantages, as trained
-    DIR/hvd_export.json     where it came from, what a user must know to run it, and the
-                            dataset features the critics were built for
+    DIR/hvd_export.json     where it came from, and the dataset features the critics were built
+                            for (`hvd_adapters.guided.GuidedPolicy(policy, DIR)`)
 
-so that LeRobot loads the policy unchanged (`PreTrainedConfig.from_pretrained(DIR/pretrained_model)`
-+ `get_policy_class(cfg.type).from_pretrained(...)`, or `make_policy(cfg, ds_meta=...)` with
-`cfg.pretrained_path` set, or `lerobot-eval --policy.path=DIR/pretrained_model`), and normalises
-its inputs with `make_pre_post_processors(cfg, pretrained_path=DIR/pretrained_model)`.
-`hvd_adapters.guided.GuidedPolicy(policy, DIR)` adds critic-guided action selection to it.
-
-Which adapters export: any whose adapter holds a LeRobot `PreTrainedPolicy` as `.policy` (dp, the
-generic lerobot adapter) or hands one back from `merge_lora()` (pi0: LoRA folded into the
-weights). The exported config's `normalization_mapping` is set to what HVD trained with (its
-adapter's spec): images un-normalised in [0, 1] (VISUAL: IDENTITY), the state and action modes of
-the spec, and a state-only policy's `observation.environment_state` (the state fed twice, as the
-dp and act adapters do for LeRobot's "at least one image or the environment state" rule)
-normalised like the state; a user feeding such an export must put the state under both keys.
+A backbone with no LeRobot policy (an adapter holding no `PreTrainedPolicy` as `.policy` nor
+handing one back from `merge_lora()`, e.g. wbvima) is refused.
 
 `HVDSampleWeighter` is LeRobot 0.6.1's `SampleWeighter` interface
 (`lerobot.utils.sample_weighting`) over the weights file. LeRobot's factory
@@ -68,7 +63,7 @@ from hvd_adapters.adapter import (
     read_adapter_config,
 )
 from hvd_adapters.config import HVDConfig
-from hvd_adapters.data.normalize import EPS, Normalizer
+from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.data.offline import OfflineData, load_lerobot_dataset
 from hvd_adapters.data.windows import critic_rows_for_policy
 from hvd_adapters.hierarchy import ActionHierarchy
@@ -78,8 +73,6 @@ PRETRAINED = "pretrained_model"
 ALGORITHM = "algorithm"
 EXPORT_INFO = "hvd_export.json"
 WEIGHTS_FILE = "hvd_weights.safetensors"
-STATE = "observation.state"
-ENV_STATE = "observation.environment_state"
 
 
 class ExportError(ValueError):
@@ -117,89 +110,35 @@ def lerobot_policy_of(adapter: BackboneAdapter):
 
 
 def export_lerobot(run_or_checkpoint_dir: str | Path, out_dir: str | Path) -> Path:
-    """Write the trained backbone as a LeRobot checkpoint (see the module docstring); returns
-    `out_dir/pretrained_model`, the folder LeRobot's `from_pretrained` takes."""
+    """Write the trained backbone as one plain LeRobot checkpoint (see the module docstring);
+    returns `out_dir/pretrained_model`, the folder LeRobot's `from_pretrained` takes."""
     source = resolve_checkpoint(run_or_checkpoint_dir)
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"export folder {out} is not empty; choose another --out")
     meta = ckpt.read_json(source / ALGORITHM / "hvd.json")
     adapter = ckpt.load_adapter(get_adapter_class(meta["adapter"]), source / PRETRAINED)
+    merges = hasattr(adapter, "merge_lora")
     policy = lerobot_policy_of(adapter)
-    normalizer = Normalizer.from_dict(meta["normalizer"])
-    _align_normalization(policy.config, adapter.spec.normalization)
-    stats = lerobot_stats(normalizer, policy.config)
 
     def write(tmp: Path) -> None:
-        policy.save_pretrained(tmp / PRETRAINED)
-        processors = _save_processors(policy.config, stats, tmp / PRETRAINED)
+        if merges:  # the merged weights, LeRobot's processors with the run's statistics
+            policy.save_pretrained(tmp / PRETRAINED)
+            ckpt.save_lerobot_processors(adapter, Normalizer.from_dict(meta["normalizer"]),
+                                         tmp / PRETRAINED)
+        else:  # the checkpoint is LeRobot's already
+            shutil.copytree(source / PRETRAINED, tmp / PRETRAINED)
         shutil.copytree(source / ALGORITHM, tmp / ALGORITHM)
         ckpt.write_json(tmp / EXPORT_INFO, {
             "source_checkpoint": str(source.resolve()),
             "adapter": meta["adapter"],
             "lerobot_policy_type": policy.config.type,
-            "processors": processors,
             "inputs": sorted(policy.config.input_features),
             "features": adapter.features.to_dict(),  # the critic's build (guided.GuidedPolicy)
-            "notes": _notes(policy.config, processors),
         })
 
     ckpt.atomic_dir(out, write)
     return out / PRETRAINED
-
-
-def _align_normalization(config, spec_modes: dict[str, str]) -> None:
-    """The exported config normalises as HVD trained: its adapter's modes, images untouched."""
-    from lerobot.configs.types import NormalizationMode
-
-    modes = {"mean_std": NormalizationMode.MEAN_STD, "min_max": NormalizationMode.MIN_MAX,
-             "identity": NormalizationMode.IDENTITY}
-    mapping = dict(config.normalization_mapping)
-    mapping["VISUAL"] = NormalizationMode.IDENTITY
-    mapping["STATE"] = modes[spec_modes.get(STATE, "identity")]
-    mapping["ENV"] = mapping["STATE"]
-    mapping["ACTION"] = modes[spec_modes.get("action", "identity")]
-    config.normalization_mapping = mapping
-
-
-def lerobot_stats(normalizer: Normalizer, config) -> dict[str, dict[str, torch.Tensor]]:
-    """HVD's statistics in LeRobot's `dataset_stats` form ({feature: {mean, std, min, max}})."""
-    stats = {}
-    for key, values in normalizer.stats.items():
-        stats[key] = {name: torch.tensor(v, dtype=torch.float32) for name, v in values.items()}
-    if config.env_state_feature is not None and STATE in stats:
-        stats[ENV_STATE] = dict(stats[STATE])
-    return stats
-
-
-def _save_processors(config, stats: dict, directory: Path) -> str:
-    """LeRobot's own pre/post-processor pipelines for the policy, with HVD's statistics and its
-    epsilon; "written", or why they could not be (then the user normalises, see the notes)."""
-    from lerobot.policies.factory import make_pre_post_processors
-    from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep
-
-    try:
-        pre, post = make_pre_post_processors(config, dataset_stats=stats)
-    except (OSError, ValueError, ImportError) as err:  # e.g. a tokenizer only the hub has
-        return f"not written: {err}"
-    for step in [*pre.steps, *post.steps]:
-        if isinstance(step, (NormalizerProcessorStep, UnnormalizerProcessorStep)):
-            step.eps = EPS  # hvd-adapters' normaliser: (x - mean) / (std + 1e-6)
-    pre.save_pretrained(directory)
-    post.save_pretrained(directory)
-    return "written"
-
-
-def _notes(config, processors: str) -> list[str]:
-    notes = []
-    if config.env_state_feature is not None and not config.image_features:
-        notes.append(f"feed the state under both {STATE!r} and {ENV_STATE!r}: the policy was "
-                     "built state-only and LeRobot's class needs an image or environment state")
-    if processors != "written":
-        notes.append("no processors: normalise inputs and unnormalise actions yourself with "
-                     f"{ALGORITHM}/hvd.json's normalizer (modes and statistics per feature; "
-                     "mean_std is (x - mean) / (std + 1e-6), min_max maps [min, max] to [-1, 1])")
-    return notes
 
 
 # ---- HVD's weights for lerobot-train ------------------------------------------------------------

@@ -424,6 +424,7 @@ class HVDPolicy:
 
     def _write_files(self, directory: Path) -> None:
         self.adapter.save_pretrained(directory / "pretrained_model")
+        ckpt.save_lerobot_processors(self.adapter, self.normalizer, directory / "pretrained_model")
         algo = directory / "algorithm"
         algo.mkdir()
         ckpt.write_json(algo / "hvd.json", {

@@ -131,7 +131,7 @@ def test_ddp_kill_and_resume_is_bit_identical(toy_root, tmp_path):
     run = tmp_path / "run"
     killed = _run([*launch, *args, "--out", str(run)], HVD_STOP_AFTER_STEP="policy:3")
     assert killed.returncode != 0
-    assert (run / "checkpoints" / "last").read_text().strip() == "policy-000002"
+    assert (run / "checkpoints" / "last").resolve().name == "policy-000002"
     resumed = _run([*launch, "--out", str(run), "--resume"])
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     for rel in ("pretrained_model/model.safetensors", "algorithm/q.safetensors",

@@ -18,7 +18,7 @@ def test_wrap_policy_trains_both_phases_and_round_trips(toy_data, tmp_path):
     policy = wrap_policy("dp", **FAST)
     policy.fit(toy_data, run_dir=tmp_path / "run")
     ckpts = tmp_path / "run" / "checkpoints"
-    assert (ckpts / "last").read_text().strip() == "policy-000006"
+    assert (ckpts / "last").resolve().name == "policy-000006"
     final = ckpts / "policy-000006"
     for rel in ("pretrained_model/config.json", "pretrained_model/model.safetensors",
                 "algorithm/hvd.json", "algorithm/q.safetensors", "algorithm/v.safetensors",

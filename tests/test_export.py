@@ -1,6 +1,6 @@
 """Export back to LeRobot (hvd_adapters/export.py): LeRobot's own API loads the exported policy
-and its processors, and acts as the HVD policy does; HVD's weights through LeRobot's
-SampleWeighter."""
+(a checkpoint's own LeRobot folder, pi0's LoRA merged) and its processors, and acts as the HVD
+policy does; HVD's weights through LeRobot's SampleWeighter."""
 
 from __future__ import annotations
 
@@ -19,8 +19,6 @@ from hvd_adapters.adapter import DatasetFeatures
 from hvd_adapters.config import HVDConfig
 from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.export import (
-    ENV_STATE,
-    STATE,
     ExportError,
     HVDSampleWeighter,
     export_lerobot,
@@ -30,6 +28,8 @@ from hvd_adapters.export import (
 )
 from hvd_adapters.hierarchy import resolve_hierarchy
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
+
+STATE = "observation.state"
 
 FAST = dict(critic="tiny", critic_steps=6, policy_steps=4, chunk_size=4, log_every=2,
             critic_batch_size=16, policy_batch_size=8, policy_options={"preset": "tiny"},
@@ -43,8 +43,9 @@ def dp_run(toy_data, tmp_path_factory):
     return run
 
 
-def _lerobot_actor(pretrained, env_state: bool):
-    """LeRobot's way: its config, policy class and processors; one select_action per step."""
+def _lerobot_actor(pretrained):
+    """LeRobot's way: its config, policy class and processors; one select_action per step, fed
+    the state alone."""
     cfg = PreTrainedConfig.from_pretrained(pretrained)
     policy = get_policy_class(cfg.type).from_pretrained(pretrained)
     pre, post = make_pre_post_processors(cfg, pretrained_path=str(pretrained))
@@ -54,8 +55,6 @@ def _lerobot_actor(pretrained, env_state: bool):
         out = []
         for _ in range(steps):
             obs = {STATE: torch.from_numpy(state)}
-            if env_state:
-                obs[ENV_STATE] = torch.from_numpy(state)
             out.append(post(policy.select_action(pre(obs)))[0].numpy())
         return np.stack(out)
 
@@ -88,10 +87,9 @@ def test_exported_dp_loads_in_lerobot_and_acts_like_the_hvd_policy(dp_run, toy_d
     assert (pretrained / "policy_preprocessor.json").is_file()
     assert (tmp_path / "export" / "algorithm" / "q.safetensors").is_file()  # critics beside it
     info = json.loads((tmp_path / "export" / "hvd_export.json").read_text())
-    assert info["lerobot_policy_type"] == "diffusion" and info["processors"] == "written"
-    assert any(ENV_STATE in note for note in info["notes"])
-    _same_actions(_hvd_actor(dp_run), _lerobot_actor(pretrained, env_state=True),
-                  toy_data.state[5].numpy(), steps=3)
+    assert info["lerobot_policy_type"] == "diffusion" and info["inputs"][-1] == STATE
+    _same_actions(_hvd_actor(dp_run), _lerobot_actor(pretrained), toy_data.state[5].numpy(),
+                  steps=3)
 
 
 def test_make_policy_loads_the_export_with_the_datasets_features(dp_run, toy_root, tmp_path):
@@ -111,8 +109,8 @@ def test_exported_lerobot_act_acts_like_the_hvd_policy(toy_data, tmp_path):
     run = tmp_path / "act"
     wrap_policy("lerobot:act", **{**FAST, "method": "il_expert"}).fit(toy_data, run_dir=run)
     pretrained = export_lerobot(run, tmp_path / "export")
-    _same_actions(_hvd_actor(run), _lerobot_actor(pretrained, env_state=True),
-                  toy_data.state[2].numpy(), steps=2)
+    _same_actions(_hvd_actor(run), _lerobot_actor(pretrained), toy_data.state[2].numpy(),
+                  steps=2)
 
 
 def test_exported_pi0_has_its_lora_merged(tmp_path):

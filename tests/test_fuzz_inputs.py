@@ -187,7 +187,7 @@ def test_fuzz_damaged_checkpoint(small_run, tmp_path_factory, capsys, damage):
     kind, pick, where, command = damage
     work = tmp_path_factory.mktemp("case")
     run = work / "run"
-    shutil.copytree(small_run, run)
+    shutil.copytree(small_run, run, symlinks=True)
     last = ckpt.last_checkpoint(run)
     files = sorted(p for p in last.rglob("*") if p.is_file() and p.name != ckpt.CHECKSUMS)
     target = files[pick % len(files)]

@@ -192,7 +192,7 @@ def test_guided_lerobot_export_picks_the_highest_q_chunk(hvd_run, toy_data, tmp_
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    from hvd_adapters.export import ENV_STATE, export_lerobot
+    from hvd_adapters.export import export_lerobot
 
     pretrained = export_lerobot(hvd_run, tmp_path / "export")
     cfg = PreTrainedConfig.from_pretrained(pretrained)
@@ -202,7 +202,7 @@ def test_guided_lerobot_export_picks_the_highest_q_chunk(hvd_run, toy_data, tmp_
     def actions(policy, steps: int):
         policy.reset()
         torch.manual_seed(0)
-        return [post(policy.select_action(pre({STATE: state, ENV_STATE: state})))[0]
+        return [post(policy.select_action(pre({STATE: state})))[0]
                 for _ in range(steps)]
 
     plain = get_policy_class(cfg.type).from_pretrained(pretrained)

@@ -153,11 +153,11 @@ def test_critics_then_policy_subcommands(toy_root, tmp_path):
     out = tmp_path / "phased"
     assert main(["critics", "--policy", "dp", "--dataset", str(toy_root), "--out", str(out),
                  *FEW_STEPS]) == 0
-    assert (out / "checkpoints" / "last").read_text().strip().startswith("critics-")
+    assert (out / "checkpoints" / "last").resolve().name.startswith("critics-")
     phases = {json.loads(x)["phase"] for x in (out / "logs/metrics.jsonl").read_text().splitlines()}
     assert "policy" not in phases
     assert main(["policy", "--out", str(out)]) == 0
-    assert (out / "checkpoints" / "last").read_text().strip() == "policy-000002"
+    assert (out / "checkpoints" / "last").resolve().name == "policy-000002"
 
 
 def test_tensorboard_logger_writes_events(toy_root, tmp_path):

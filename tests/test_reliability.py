@@ -75,11 +75,11 @@ def test_kill_in_both_phases_then_resume_is_bit_identical(toy_root, tmp_path):
     run = tmp_path / "killed"
     first = _cli([*args, "--out", str(run)], HVD_STOP_AFTER_STEP="critics:7")
     assert first.returncode == 137
-    assert (run / "checkpoints" / "last").read_text().strip() == "critics-000006"
+    assert (run / "checkpoints" / "last").resolve().name == "critics-000006"
     second = _cli(["--out", str(run), "--resume", "--set", "progress=false"],
                   HVD_STOP_AFTER_STEP="policy:5")
     assert second.returncode == 137, second.stderr[-2000:]
-    assert (run / "checkpoints" / "last").read_text().strip() == "policy-000003"
+    assert (run / "checkpoints" / "last").resolve().name == "policy-000003"
     third = _cli(["--out", str(run), "--resume"])
     assert third.returncode == 0, third.stderr[-2000:]
 
@@ -139,7 +139,7 @@ def test_sigint_saves_a_checkpoint_and_exits_130(toy_root, tmp_path):
                       r" continue with --resume", err)
     assert match, err[-2000:]
     step = int(match.group(1))
-    assert (run / "checkpoints" / "last").read_text().strip() == f"critics-{step:06d}"
+    assert (run / "checkpoints" / "last").resolve().name == f"critics-{step:06d}"
     policy, state = HVDPolicy.resume(run)
     assert (state["phase"], state["step"], state["complete"]) == ("critics", step, False)
     assert state["optimizer"] is not None and state["scheduler"]["last_epoch"] == step
@@ -169,7 +169,7 @@ def test_nan_policy_loss_stops_with_the_last_good_checkpoint(toy_root, tmp_path,
     assert code == 1
     assert "policy step 4: the policy loss is not finite" in err
     assert "the last good state (step 3) is saved at" in err and "lower the learning rate" in err
-    assert (out / "checkpoints" / "last").read_text().strip() == "policy-000003"
+    assert (out / "checkpoints" / "last").resolve().name == "policy-000003"
     for tensors in _tensors(out / "checkpoints" / "policy-000003").values():
         assert all(torch.isfinite(t.float()).all() for t in tensors.values())
     policy, state = HVDPolicy.resume(out)  # and it can be resumed from there
@@ -186,7 +186,7 @@ def test_nan_critic_loss_stops_with_the_last_good_checkpoint(toy_root, tmp_path,
                  "--set", "policy_steps=2", "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 1 and "critics step 6: the critic loss is not finite" in err
-    assert (out / "checkpoints" / "last").read_text().strip() == "critics-000005"
+    assert (out / "checkpoints" / "last").resolve().name == "critics-000005"
     assert not (out / "summary.json").exists()
 
 
@@ -217,7 +217,7 @@ def test_value_loss_clipping_is_logged(toy_data, tmp_path):
 
 # ---- 1. bad input: refused before any work, nothing written ------------------------------
 def _edit_dataset(src: Path, dst: Path, drop: str | None = None, edit=None) -> Path:
-    shutil.copytree(src, dst)
+    shutil.copytree(src, dst, symlinks=True)
     data_file = next((dst / "data").rglob("*.parquet"))
     frame = pd.read_parquet(data_file)
     if drop is not None:
@@ -369,7 +369,7 @@ def finished_run(toy_root, tmp_path_factory):
 
 def test_checkpoint_of_another_backbone_is_refused(finished_run, tmp_path, capsys):
     run = tmp_path / "run"
-    shutil.copytree(finished_run, run)
+    shutil.copytree(finished_run, run, symlinks=True)
     before = _snapshot(run)
     assert main(["--out", str(run), "--resume", "--policy", "wbvima"]) == 2
     assert "--policy 'wbvima' differs from the run's 'dp'" in capsys.readouterr().err
@@ -378,7 +378,7 @@ def test_checkpoint_of_another_backbone_is_refused(finished_run, tmp_path, capsy
         HVDPolicy.from_pretrained(run, expect_adapter="wbvima")
     # the adapter's own config says another backbone than the algorithm folder
     last = ckpt.last_checkpoint(run)
-    cfg_file = last / "pretrained_model" / "config.json"
+    cfg_file = last / "pretrained_model" / "hvd_adapter.json"
     cfg = json.loads(cfg_file.read_text())
     cfg["adapter"] = "wbvima"
     cfg_file.write_text(json.dumps(cfg))
@@ -391,7 +391,7 @@ def test_checkpoint_of_another_backbone_is_refused(finished_run, tmp_path, capsy
 
 def test_checkpoint_of_another_version_is_refused(finished_run, tmp_path, capsys):
     run = tmp_path / "run"
-    shutil.copytree(finished_run, run)
+    shutil.copytree(finished_run, run, symlinks=True)
     meta_file = ckpt.last_checkpoint(run) / "algorithm" / "hvd.json"
     meta = json.loads(meta_file.read_text())
     meta_file.write_text(json.dumps({**meta, "format_version": 99}))
@@ -459,7 +459,7 @@ def test_resume_before_the_first_checkpoint_restarts_the_run(toy_root, tmp_path)
 
 def test_resume_of_a_finished_run_changes_no_weights(finished_run, tmp_path):
     run = tmp_path / "run"
-    shutil.copytree(finished_run, run)
+    shutil.copytree(finished_run, run, symlinks=True)
     assert main(["--out", str(run), "--resume"]) == 0
     _assert_bit_identical(ckpt.last_checkpoint(finished_run), ckpt.last_checkpoint(run))
 
@@ -484,7 +484,7 @@ def test_pickle_files_in_a_checkpoint_are_never_read(finished_run, tmp_path, mon
     import pickle
 
     run = tmp_path / "run"
-    shutil.copytree(finished_run, run)
+    shutil.copytree(finished_run, run, symlinks=True)
     sentinel = tmp_path / "pwned"
 
     class Exploit:

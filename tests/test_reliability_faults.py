@@ -46,13 +46,14 @@ def saved_run(toy_root, tmp_path_factory):
 
 def _copy(run: Path, tmp_path: Path) -> Path:
     dst = tmp_path / "run"
-    shutil.copytree(run, dst)
+    shutil.copytree(run, dst, symlinks=True)
     return dst
 
 
 # ---- checksums -----------------------------------------------------------------------------
 def test_every_checkpoint_carries_checksums_of_its_files(saved_run):
-    names = sorted(p.name for p in (saved_run / "checkpoints").iterdir() if p.is_dir())
+    names = sorted(p.name for p in (saved_run / "checkpoints").iterdir()
+                   if p.is_dir() and not p.is_symlink())
     assert names == ["critics-000002", "critics-000004", "policy-000002", "policy-000004"]
     for name in names:
         folder = saved_run / "checkpoints" / name
@@ -74,7 +75,7 @@ def test_resume_falls_back_to_the_newest_intact_checkpoint(saved_run, tmp_path, 
     assert "were written (cut short or overwritten)); resuming from " in err
     assert f"{run / 'checkpoints' / 'policy-000002'}, the newest intact one" in err
     # the resumed run redid steps 3-4 and wrote policy-000004 again, as it was
-    assert (run / "checkpoints" / "last").read_text().strip() == "policy-000004"
+    assert (run / "checkpoints" / "last").resolve().name == "policy-000004"
     assert ckpt.checksum_problems(run / "checkpoints" / "policy-000004") == []
     resumed = _weights(run / "checkpoints" / "policy-000004")
     assert set(resumed) == set(reference)
@@ -131,7 +132,7 @@ def test_checkpoint_without_checksums_damaged_is_named(saved_run, tmp_path, caps
     """A checkpoint written before checksums existed: the file that cannot be read is named."""
     run = _copy(saved_run, tmp_path)
     for folder in (run / "checkpoints").iterdir():
-        if folder.is_dir():
+        if folder.is_dir() and not folder.is_symlink():
             (folder / ckpt.CHECKSUMS).unlink()
     model = run / "checkpoints" / "policy-000004" / "pretrained_model" / "model.safetensors"
     _cut(model, 0.3)
@@ -145,7 +146,8 @@ def test_checkpoint_without_checksums_damaged_is_named(saved_run, tmp_path, caps
 
 def test_damaged_last_pointer_and_config(saved_run, tmp_path, capsys):
     run = _copy(saved_run, tmp_path)
-    (run / "checkpoints" / "last").write_text("\x00garbage")
+    (run / "checkpoints" / "last").unlink()
+    (run / "checkpoints" / "last").write_text("\x00garbage")  # a text pointer of an older run
     with pytest.raises(ckpt.CheckpointError, match="last is missing or names no checkpoint "
                        "folder .* the newest intact checkpoint is .*policy-000004"):
         HVDPolicy.from_pretrained(run)
@@ -166,7 +168,8 @@ def test_keep_last_prunes_old_checkpoints(toy_root, tmp_path):
     assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=3",
                  "--set", "policy_steps=3", "--set", "save_every=1", "--set", "keep_last=2",
                  "--out", str(out)]) == 0
-    names = sorted(p.name for p in (out / "checkpoints").iterdir() if p.is_dir())
+    names = sorted(p.name for p in (out / "checkpoints").iterdir()
+                   if p.is_dir() and not p.is_symlink())
     assert names == ["policy-000002", "policy-000003"]
     assert json.loads((out / "config.json").read_text())["keep_last"] == 2
 
@@ -175,7 +178,8 @@ def test_keep_last_never_prunes_the_newest_intact_checkpoint(saved_run, tmp_path
     run = _copy(saved_run, tmp_path)
     _cut(run / "checkpoints" / "policy-000004" / "algorithm" / "hvd.json")
     deleted = ckpt.prune(run, 1)
-    left = sorted(p.name for p in (run / "checkpoints").iterdir() if p.is_dir())
+    left = sorted(p.name for p in (run / "checkpoints").iterdir()
+                  if p.is_dir() and not p.is_symlink())
     assert left == ["policy-000002", "policy-000004"]  # the newest, and the newest intact
     assert sorted(p.name for p in deleted) == ["critics-000002", "critics-000004"]
     assert ckpt.prune(run, 0) == []

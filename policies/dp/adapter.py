@@ -1,27 +1,50 @@
 """Diffusion Policy adapter, built on LeRobot 0.6's `DiffusionPolicy`.
 
-LeRobot's `DiffusionModel.compute_loss` forms `F.mse_loss(pred, target, reduction="none")` and
-reduces it before returning. Rather than copy that function, `per_element_loss` runs it as it is
-and records the two tensors the element-wise loss is made of: the U-Net's prediction (a forward
-hook) and the noise it was asked to predict (the scheduler's `add_noise` input). One forward pass,
-LeRobot's own noising and timestep sampling, and `native_loss` is exactly its mean.
+The element-wise loss is LeRobot's own, read by the diffusion recorder of
+policies/lerobot_generic/recorders.py (one forward pass, LeRobot's own noising and timestep
+sampling; `native_loss` is exactly its mean).
+
+The adapter's folder is a LeRobot checkpoint (policies/lerobot_generic/checkpoint.py). A
+state-only DP is declared with a zero-width environment state (that module's docstring), so
+LeRobot's DP reads `observation.state` alone; DPs saved before that (no option `env_state`)
+fed the state twice, as `observation.environment_state` too, and still load so
+(`env_state: "state"`).
 """
 
 from __future__ import annotations
 
-import contextlib
+from pathlib import Path
 from typing import Any
 
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from safetensors.torch import load_file
 
-from hvd_adapters.adapter import AdapterError, AdapterSpec, BackboneAdapter, DatasetFeatures
+from hvd_adapters.adapter import (
+    HVD_ADAPTER_NAME,
+    AdapterError,
+    AdapterSpec,
+    BackboneAdapter,
+    DatasetFeatures,
+    read_adapter_config,
+)
 from policies.dp.config import OPTIMIZER, PRESETS, default_crop_shape
+from policies.lerobot_generic.checkpoint import (
+    align_normalization,
+    default_processors,
+    empty_env_state_feature,
+    load_lerobot_weights,
+    save_lerobot_checkpoint,
+)
+from policies.lerobot_generic.recorders import ELEMENT_LOSSES
 
 STATE = "observation.state"
 ENV_STATE = "observation.environment_state"
+# a state-only DP's environment state: zero-width ("empty"), or the state doubled ("state": DPs
+# saved before the zero-width one)
+ENV_STATE_MODES = ("empty", "state")
 
 
 class DiffusionPolicyAdapter(BackboneAdapter):
@@ -40,10 +63,13 @@ class DiffusionPolicyAdapter(BackboneAdapter):
             raise AdapterError(f"unknown dp preset {preset_name!r}; known: {sorted(PRESETS)}")
         fields = {**PRESETS[preset_name], **options.pop("diffusion", {})}
         image_keys = tuple(options.pop("image_keys", sorted(features.image_shapes)))
+        env_state = options.pop("env_state", "empty")
+        if env_state not in ENV_STATE_MODES:
+            raise AdapterError(f"dp option env_state={env_state!r}: one of {ENV_STATE_MODES}")
         if options:
             raise AdapterError(
                 f"unknown dp options {sorted(options)}; allowed: preset, diffusion (DiffusionConfig"
-                " fields), image_keys"
+                " fields), image_keys, env_state"
             )
         input_features = {STATE: PolicyFeature(FeatureType.STATE, (features.state_dim,))}
         for key in image_keys:
@@ -58,8 +84,10 @@ class DiffusionPolicyAdapter(BackboneAdapter):
         if image_keys and not {"crop_shape", "resize_shape"} & set(fields):
             fields["crop_shape"] = default_crop_shape(features.image_shapes[image_keys[0]])
         if not image_keys:
-            # LeRobot's DP refuses a state-only policy; the state doubles as environment state.
-            input_features[ENV_STATE] = PolicyFeature(FeatureType.ENV, (features.state_dim,))
+            # LeRobot's DP wants an image or an environment state: a zero-width one (the module
+            # docstring), or, for a DP saved before, the state doubled
+            input_features[ENV_STATE] = (empty_env_state_feature() if env_state == "empty" else
+                                         PolicyFeature(FeatureType.ENV, (features.state_dim,)))
         config = DiffusionConfig(
             input_features=input_features,
             output_features={"action": PolicyFeature(FeatureType.ACTION, (features.action_dim,))},
@@ -68,6 +96,8 @@ class DiffusionPolicyAdapter(BackboneAdapter):
             **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()},
         )
         policy = DiffusionPolicy(config)
+        normalization = {STATE: "mean_std", "action": "min_max"}
+        align_normalization(config, normalization)
         spec = AdapterSpec(
             action_dim=features.action_dim,
             state_dim=features.state_dim,
@@ -76,11 +106,11 @@ class DiffusionPolicyAdapter(BackboneAdapter):
             n_obs_steps=config.n_obs_steps,
             action_offset=1 - config.n_obs_steps,  # DP's window starts at the oldest observation
             image_keys=image_keys,
-            normalization={STATE: "mean_std", "action": "min_max"},
+            normalization=normalization,
         )
         saved = {"preset": preset_name, "diffusion": {k: list(v) if isinstance(v, tuple) else v
                                                       for k, v in fields.items()},
-                 "image_keys": list(image_keys)}
+                 "image_keys": list(image_keys), "env_state": env_state}
         return cls(policy, spec, features, saved)
 
     def _lerobot_batch(self, batch: dict[str, Any]) -> dict[str, Any]:
@@ -88,44 +118,19 @@ class DiffusionPolicyAdapter(BackboneAdapter):
         for key in self.spec.image_keys:
             out[key] = batch[key]
         if not self.spec.image_keys:
-            out[ENV_STATE] = batch[STATE]
+            state = batch[STATE]
+            out[ENV_STATE] = state.new_zeros((*state.shape[:-1], 0)) \
+                if self.options["env_state"] == "empty" else state
         if "action" in batch:
             out["action"] = batch["action"]
             out["action_is_pad"] = batch["action_is_pad"]
         return out
 
-    @contextlib.contextmanager
-    def _record_loss_terms(self):
-        model = self.policy.diffusion
-        record: dict[str, torch.Tensor] = {}
-        add_noise = model.noise_scheduler.add_noise
-
-        def recording_add_noise(original, noise, timesteps):
-            record["noise"] = noise
-            record["clean"] = original
-            return add_noise(original, noise, timesteps)
-
-        handle = model.unet.register_forward_hook(
-            lambda _m, _inp, out: record.__setitem__("pred", out)
-        )
-        model.noise_scheduler.add_noise = recording_add_noise
-        try:
-            yield record
-        finally:
-            handle.remove()
-            del model.noise_scheduler.add_noise  # back to the class's method
-
     def per_element_loss(self, batch: dict[str, Any]) -> torch.Tensor:
-        with self._record_loss_terms() as record:
-            self.policy.forward(self._lerobot_batch(batch))
-        epsilon = self.policy.config.prediction_type == "epsilon"
-        target = record["noise"] if epsilon else record["clean"]
-        return (record["pred"] - target).pow(2)
+        return ELEMENT_LOSSES["diffusion"].compute(self.policy, self._lerobot_batch(batch))
 
     def loss_mask(self, batch: dict[str, Any]) -> torch.Tensor | None:
-        if not self.policy.config.do_mask_loss_for_padding:
-            return None
-        return (~batch["action_is_pad"]).unsqueeze(-1).expand(-1, -1, self.spec.action_dim).float()
+        return ELEMENT_LOSSES["diffusion"].mask(self.policy, self._lerobot_batch(batch))
 
     def native_loss(self, batch: dict[str, Any]) -> torch.Tensor:
         loss, _ = self.policy.forward(self._lerobot_batch(batch))
@@ -144,3 +149,35 @@ class DiffusionPolicyAdapter(BackboneAdapter):
 
     def reset(self) -> None:
         self.policy.reset()
+
+    # ---- persistence: a LeRobot checkpoint + hvd_adapter.json ---------------------------
+    def save_pretrained(self, directory: str | Path) -> None:
+        save_lerobot_checkpoint(self, self.policy, Path(directory))
+
+    def lerobot_processors(self, dataset_stats):
+        return default_processors(self.policy.config, dataset_stats)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> DiffusionPolicyAdapter:
+        directory = Path(directory)
+        config = read_adapter_config(directory)
+        if config["adapter"] != cls.name:
+            raise AdapterError(f"{directory} holds a {config['adapter']!r} checkpoint, not "
+                               f"'dp'; load it with --policy {config['adapter']}")
+        features = DatasetFeatures.from_dict(config["features"])
+        # a DP saved before the crop default (config.IMAGE_CROP_RATIO) was built without a crop
+        config["options"].setdefault("diffusion", {}).setdefault("crop_shape", None)
+        if (directory / HVD_ADAPTER_NAME).is_file():
+            adapter = cls.build(features, config["options"])
+            load_lerobot_weights(adapter.policy, directory)
+            return adapter
+        # saved before the folder was a LeRobot checkpoint: the adapter's own state dict, and a
+        # state-only DP fed the state twice
+        adapter = cls.build(features, {"env_state": "state", **config["options"]})
+        missing, unexpected = adapter.load_state_dict(
+            load_file(str(directory / "model.safetensors")), strict=False)
+        if missing or unexpected:
+            raise AdapterError(f"{directory / 'model.safetensors'} does not fit the dp network "
+                               f"its config describes (missing {sorted(missing)[:5]}, unexpected "
+                               f"{sorted(unexpected)[:5]})")
+        return adapter

@@ -12,10 +12,11 @@ its normalisation steps are left out because the HVD core normalises (adapter.py
 
 Two loss modes, reported as `adapter.loss_mode`:
 
-- "element": hvd-adapters knows how to expose the policy's IL loss per element
-  (`ELEMENT_LOSSES`; ACT so far) and HVD's per-level weights apply per action dim (Eq. 8).
+- "element": the policy's class has an element-wise loss recorder (policies/lerobot_generic/
+  recorders.py: ACT, Diffusion, pi0 and their subclasses) and HVD's per-level weights apply per
+  action dim (Eq. 8).
 - "sample": the policy offers only `forward(batch, reduction="none")`, a loss per sample
-  (SmolVLA, pi0, pi0.5, ...). `per_element_loss` is that loss broadcast over [T, D], so the core's
+  (SmolVLA, pi0.5, ...). `per_element_loss` is that loss broadcast over [T, D], so the core's
   weighted mean gives each sample `l_b * mean_{t,d} W[b,t,d]`: **the dim-share-weighted mean of
   its level weights**, `sum_i (|D_i| / D) * w_i[b]`, times its loss (ignored dims count with
   weight 1, as everywhere in HVD). `native_loss` is `forward(batch, reduction="none").mean()`,
@@ -26,18 +27,9 @@ Two loss modes, reported as `adapter.loss_mode`:
 
 A policy with neither is refused, naming the method it lacks.
 
-ACT's element loss: `ACTPolicy.forward` computes `F.l1_loss(action, actions_hat, "none")` and
-reduces it at once. `per_element_loss` runs that forward as it is and records the inner model's
-output (a forward hook on `policy.model`: `actions_hat` and the VAE's `mu`, `log_sigma_x2`), then
-returns `|action - actions_hat|` per element. ACT's KL term (`kl_weight * mean_b KL_b`) is a
-per-sample term; it is spread over each sample's unpadded elements, scaled so that the masked
-mean with unit weights is exactly ACT's loss: element (b, t, d) carries
-`kl_weight * KL_b * N / (B * n_b)` (N: unpadded elements of the batch, n_b: of sample b), so under
-HVD a sample's KL is weighted by the mean of its element weights.
-
-Persistence: the LeRobot policy is saved with its own `save_pretrained` into `lerobot/` (a
-LeRobot checkpoint that `PreTrainedPolicy.from_pretrained` loads unchanged), with hvd-adapters'
-config.json beside it.
+Persistence: the adapter's folder is the LeRobot checkpoint itself (the policy's own
+`save_pretrained`, LeRobot's processors with HVD's statistics, hvd_adapter.json beside them:
+policies/lerobot_generic/checkpoint.py); folders saved before hold it in `lerobot/` and still load.
 """
 
 from __future__ import annotations
@@ -46,8 +38,6 @@ import dataclasses
 import importlib.util
 import inspect
 import json
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -70,53 +60,27 @@ from hvd_adapters.adapter import (
     DatasetFeatures,
     read_adapter_config,
 )
+from policies.lerobot_generic.checkpoint import (
+    default_processors,
+    derived_env_state_width,
+    empty_env_state_feature,
+    save_lerobot_checkpoint,
+)
 from policies.lerobot_generic.config import (
     CONTRACT_FEATURES,
+    CONTRACT_TYPES,
     LOSS_MODES,
     OPTION_KEYS,
+    PRESET_TYPES,
     PRESETS,
+    ZERO_WIDTH_ENV_STATE,
 )
+from policies.lerobot_generic.recorders import ELEMENT_LOSSES, element_loss_for
 
 STATE = "observation.state"
 ENV_STATE = "observation.environment_state"
-LEROBOT_DIR = "lerobot"  # the policy in LeRobot's own checkpoint format
+HERE = "."  # the saved option path of a folder that is the LeRobot checkpoint itself
 NORMALIZATION = {"MEAN_STD": "mean_std", "MIN_MAX": "min_max", "IDENTITY": "identity"}
-
-
-# ---- element-wise losses hvd-adapters knows how to expose -----------------------------------
-@dataclass(frozen=True)
-class ElementLoss:
-    """How to read a policy's IL loss per element without copying its code."""
-
-    compute: Callable[[PreTrainedPolicy, dict[str, Any]], torch.Tensor]  # -> [B, T, D]
-    mask: Callable[[PreTrainedPolicy, dict[str, Any]], torch.Tensor | None]  # -> [B, T, D]
-
-
-def _act_element_loss(policy: PreTrainedPolicy, batch: dict[str, Any]) -> torch.Tensor:
-    record: dict[str, Any] = {}
-    handle = policy.model.register_forward_hook(lambda _m, _i, out: record.__setitem__("out", out))
-    try:
-        policy.forward(batch)
-    finally:
-        handle.remove()
-    actions_hat, (mu, log_sigma_x2) = record["out"]
-    elements = (batch["action"] - actions_hat).abs()
-    if policy.config.use_vae and log_sigma_x2 is not None:
-        kld = (-0.5 * (1 + log_sigma_x2 - mu.pow(2) - log_sigma_x2.exp())).sum(-1)  # [B]
-        valid = (~batch["action_is_pad"]).sum(1).to(elements.dtype)  # unpadded steps per sample
-        share = valid.sum() / (len(valid) * valid.clamp(min=1))  # N / (B n_b), dims cancel
-        elements = elements + (policy.config.kl_weight * kld * share).view(-1, 1, 1)
-    return elements
-
-
-def _valid_steps_mask(policy: PreTrainedPolicy, batch: dict[str, Any]) -> torch.Tensor:
-    valid = ~batch["action_is_pad"]
-    return valid.unsqueeze(-1).expand(-1, -1, batch["action"].shape[-1]).float()
-
-
-ELEMENT_LOSSES: dict[str, ElementLoss] = {
-    "act": ElementLoss(_act_element_loss, _valid_steps_mask),
-}
 
 
 def has_per_sample_loss(policy_cls: type) -> bool:
@@ -127,7 +91,8 @@ def has_per_sample_loss(policy_cls: type) -> bool:
 def resolve_loss_mode(policy_type: str, policy_cls: type, requested: str = "auto") -> str:
     if requested not in LOSS_MODES:
         raise AdapterError(f"lerobot: loss_mode {requested!r} is not one of {LOSS_MODES}")
-    element, sample = policy_type in ELEMENT_LOSSES, has_per_sample_loss(policy_cls)
+    element = element_loss_for(policy_cls) is not None
+    sample = has_per_sample_loss(policy_cls)
     if requested == "element" and not element:
         raise AdapterError(
             f"lerobot:{policy_type}: no element-wise loss is known for {policy_cls.__name__} "
@@ -149,7 +114,7 @@ def resolve_loss_mode(policy_type: str, policy_cls: type, requested: str = "auto
         f"neither an element-wise loss (hvd-adapters knows how for {sorted(ELEMENT_LOSSES)}) nor "
         f"a per-sample one ({policy_cls.__name__}.forward lacks the `reduction` argument of "
         "LeRobot's `forward(batch, reduction=\"none\")`). Add an ElementLoss for it in "
-        "policies/lerobot_generic/adapter.py, or write an adapter (docs/PLUGINS.md)"
+        "policies/lerobot_generic/recorders.py, or write an adapter (docs/PLUGINS.md)"
     )
 
 
@@ -171,6 +136,9 @@ class LeRobotAdapter(BackboneAdapter):
         super().__init__(spec, features, options)
         self.policy = policy
         self.loss_mode = loss_mode  # "element" | "sample"
+        self._element = element_loss_for(type(policy)) if loss_mode == "element" else None
+        width = derived_env_state_width(policy.config)  # (None: the state itself, as before)
+        self._env_state_width = width if width is not None else spec.state_dim
         self._language = language  # LeRobot's text pre-processing steps, or None
 
     @classmethod
@@ -186,6 +154,11 @@ class LeRobotAdapter(BackboneAdapter):
                  "bound_path": argument if is_path else None},
             )
         return cls._bound[argument]
+
+    @classmethod
+    def contract_arguments(cls) -> tuple[str, ...]:
+        """The `lerobot:<type>` names the contract suite runs besides the registered adapters."""
+        return CONTRACT_TYPES
 
     @classmethod
     def contract_features(cls) -> DatasetFeatures:
@@ -207,7 +180,7 @@ class LeRobotAdapter(BackboneAdapter):
         image_keys = _image_keys(features, options.get("image_keys"))
         if path is not None:
             config = _read_checkpoint_config(Path(path), policy_type)
-            policy_type = config.type
+            policy_type = policy_type or config.type
             preset = None
         elif policy_type is None:
             raise AdapterError(
@@ -222,8 +195,11 @@ class LeRobotAdapter(BackboneAdapter):
                     f"lerobot:{policy_type}: unknown preset {preset!r}; known: "
                     f"{sorted(known_presets)}"
                 )
+        lerobot_type = config.type if path is not None else PRESET_TYPES.get(
+            (policy_type, preset), policy_type)
+        _register_hvd_types(lerobot_type)
         try:
-            policy_cls = get_policy_class(policy_type)
+            policy_cls = get_policy_class(lerobot_type)
         except (ValueError, ImportError) as err:
             raise AdapterError(f"lerobot: cannot load the LeRobot policy {policy_type!r}: {err}") \
                 from err
@@ -235,7 +211,7 @@ class LeRobotAdapter(BackboneAdapter):
             policy = policy_cls.from_pretrained(str(path), config=config)
         else:
             fields = {**_preset_fields(policy_type, preset), **overrides}
-            policy = _fresh_policy(policy_type, policy_cls, fields, features, image_keys)
+            policy = _fresh_policy(lerobot_type, policy_cls, fields, features, image_keys)
         config = policy.config
         image_keys = tuple(k for k in config.image_features)
         delta = config.action_delta_indices
@@ -272,8 +248,8 @@ class LeRobotAdapter(BackboneAdapter):
             return (x[:, -1] if config.n_obs_steps == 1 else x).to(device)
 
         out: dict[str, Any] = {STATE: obs(batch[STATE]), "task": list(batch["task"])}
-        if config.env_state_feature is not None:
-            out[ENV_STATE] = out[STATE]  # built state-only: the state doubles as env state
+        if config.env_state_feature is not None:  # built state-only: derived from the state
+            out[ENV_STATE] = out[STATE][..., : self._env_state_width]
         for key in self.spec.image_keys:
             if key in batch:
                 out[key] = obs(batch[key])
@@ -294,15 +270,14 @@ class LeRobotAdapter(BackboneAdapter):
     def per_element_loss(self, batch: dict[str, Any]) -> torch.Tensor:
         lerobot_batch = self._lerobot_batch(batch)
         if self.loss_mode == "element":
-            return ELEMENT_LOSSES[self.policy.config.type].compute(self.policy, lerobot_batch)
+            return self._element.compute(self.policy, lerobot_batch)
         per_sample, _ = self.policy.forward(lerobot_batch, reduction="none")  # [B]
         return per_sample.view(-1, 1, 1).expand(-1, self.spec.horizon, self.spec.action_dim)
 
     def loss_mask(self, batch: dict[str, Any]) -> torch.Tensor | None:
         if self.loss_mode == "sample":
             return None
-        mask = ELEMENT_LOSSES[self.policy.config.type].mask
-        return mask(self.policy, self._lerobot_batch(batch))
+        return self._element.mask(self.policy, self._lerobot_batch(batch))
 
     def native_loss(self, batch: dict[str, Any]) -> torch.Tensor:
         lerobot_batch = self._lerobot_batch(batch)
@@ -342,19 +317,13 @@ class LeRobotAdapter(BackboneAdapter):
     def reset(self) -> None:
         self.policy.reset()
 
-    # ---- persistence: LeRobot's own checkpoint + our config.json ------------------------
+    # ---- persistence: the folder is LeRobot's checkpoint, hvd_adapter.json beside it ----
     def save_pretrained(self, directory: str | Path) -> None:
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        self.policy.save_pretrained(directory / LEROBOT_DIR)
-        config = {
-            "adapter": self.name,
-            "format_version": 1,
-            "spec": self.spec.to_dict(),
-            "features": self.features.to_dict(),
-            "options": {**self.options, "path": LEROBOT_DIR},
-        }
-        (directory / CONFIG_NAME).write_text(json.dumps(config, indent=2))
+        save_lerobot_checkpoint(self, self.policy, Path(directory),
+                                options={**self.options, "path": HERE})
+
+    def lerobot_processors(self, dataset_stats):
+        return default_processors(self.policy.config, dataset_stats)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path) -> LeRobotAdapter:
@@ -372,7 +341,8 @@ class LeRobotAdapter(BackboneAdapter):
         saved_path = options.get("path")
         if saved_path is None or not (directory / saved_path / CONFIG_NAME).is_file():
             raise AdapterError(
-                f"{directory} lacks {LEROBOT_DIR}/: not a lerobot adapter checkpoint"
+                f"{directory} holds no LeRobot checkpoint (config.json): not a lerobot adapter "
+                "checkpoint"
             )
         # the saved LeRobot config already holds the overrides; load it as it is
         adapter = cls.build(DatasetFeatures.from_dict(config["features"]),
@@ -424,8 +394,9 @@ def _preset_fields(policy_type: str, preset: str) -> dict[str, Any]:
 def _fresh_policy(policy_type: str, policy_cls: type, fields: dict[str, Any],
                   features: DatasetFeatures, image_keys: tuple[str, ...]) -> PreTrainedPolicy:
     """LeRobot's config class filled from the dataset; a policy that refuses to run on the state
-    alone ("at least one image or the environment state", as ACT and DP say) gets the state as
-    its environment state too."""
+    alone ("at least one image or the environment state", as ACT and DP say) gets an environment
+    state derived from it (checkpoint.py's docstring): zero-width for the types of
+    `ZERO_WIDTH_ENV_STATE`, the state itself otherwise."""
     inputs = {STATE: PolicyFeature(FeatureType.STATE, (features.state_dim,))}
     for key in image_keys:
         inputs[key] = PolicyFeature(FeatureType.VISUAL, tuple(features.image_shapes[key]))
@@ -447,7 +418,9 @@ def _fresh_policy(policy_type: str, policy_cls: type, fields: dict[str, Any],
     except ValueError as err:
         if "environment state" not in str(err) or image_keys:
             raise AdapterError(f"lerobot:{policy_type}: {err}") from err
-        return make({**inputs, ENV_STATE: PolicyFeature(FeatureType.ENV, (features.state_dim,))})
+        env = empty_env_state_feature() if policy_type in ZERO_WIDTH_ENV_STATE else \
+            PolicyFeature(FeatureType.ENV, (features.state_dim,))
+        return make({**inputs, ENV_STATE: env})
 
 
 def _read_checkpoint_config(path: Path, policy_type: str | None) -> PreTrainedConfig:
@@ -455,10 +428,20 @@ def _read_checkpoint_config(path: Path, policy_type: str | None) -> PreTrainedCo
         raise AdapterError(
             f"lerobot: {path} is not a LeRobot checkpoint folder ({CONFIG_NAME} is missing)"
         )
+    saved_type = json.loads((path / CONFIG_NAME).read_text()).get("type")
+    _register_hvd_types(saved_type)
     config = PreTrainedConfig.from_pretrained(str(path))
-    if policy_type is not None and config.type != policy_type:
+    if policy_type is not None and config.type != policy_type and not issubclass(
+            get_policy_class(config.type), get_policy_class(policy_type)):
         raise AdapterError(f"lerobot: {path} holds a {config.type!r} policy, not {policy_type!r}")
     return config
+
+
+def _register_hvd_types(policy_type: str | None) -> None:
+    """LeRobot policy types that hvd-adapters registers itself (policies/pi0/model.py's sized
+    pi0) are known to LeRobot once their module is imported."""
+    if policy_type in set(PRESET_TYPES.values()):
+        import policies.pi0.model  # noqa: F401  (registers the type with LeRobot)
 
 
 def _replace(config: PreTrainedConfig, fields: dict[str, Any], policy_type: str):

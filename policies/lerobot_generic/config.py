@@ -33,6 +33,20 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                  "n_decoder_layers": 1, "n_vae_encoder_layers": 1, "latent_dim": 8,
                  "use_vae": True},
     },
+    "diffusion": {
+        # no torchvision download of the ImageNet ResNet; no crop (HVD feeds whole frames)
+        "default": {"pretrained_backbone_weights": None, "crop_shape": None},
+        # the smallest U-Net LeRobot's DiffusionConfig accepts (as policies/dp's tiny preset)
+        "tiny": {"pretrained_backbone_weights": None, "crop_shape": None, "n_obs_steps": 2,
+                 "horizon": 8, "n_action_steps": 4, "down_dims": (16, 32),
+                 "diffusion_step_embed_dim": 16, "n_groups": 4, "num_train_timesteps": 10,
+                 "spatial_softmax_num_keypoints": 4, "use_group_norm": True},
+    },
+    "pi0": {
+        # a ~0.13 M-parameter pi0 (policies/pi0/model.py's sized config, PRESET_TYPES)
+        "tiny": {"chunk_size": 8, "n_action_steps": 4, "num_inference_steps": 3,
+                 "image_resolution": (16, 16), "tokenizer_max_length": 16},
+    },
     "smolvla": {
         "default": {"load_vlm_weights": False},
         # vlm_model_name is filled in with policies/lerobot_generic/tiny_vlm.py's folder
@@ -43,8 +57,24 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
+# (type, preset) -> the LeRobot type that preset builds: LeRobot's PI0Config fixes the released
+# sizes, so the tiny pi0 is policies/pi0/model.py's `SizedPI0Policy` (a PI0Policy whose sizes
+# are config fields; every method LeRobot's)
+PRESET_TYPES: dict[tuple[str, str], str] = {("pi0", "tiny"): "hvd_pi0_sized"}
+
+# types whose state-only policy gets a zero-width environment state (checkpoint.py's docstring):
+# the U-Net is conditioned on the state alone. ACT turns an environment state into an encoder
+# token of its own, so a state-only ACT keeps the state itself as that token, as it always had.
+ZERO_WIDTH_ENV_STATE = ("diffusion",)
+
+# the `lerobot:<type>` names the contract suite runs (ACT and SmolVLA are registered adapters)
+CONTRACT_TYPES = ("diffusion", "pi0")
+
 # what the contract suite builds each proven policy for (None: the suite's state-only robot)
 CONTRACT_FEATURES: dict[str, DatasetFeatures] = {
+    "pi0": DatasetFeatures(action_dim=21, state_dim=24,
+                           image_shapes={"observation.images.head": (3, 16, 16)},
+                           tasks=["insert the pen into the holder"]),
     "smolvla": DatasetFeatures(action_dim=21, state_dim=24,
                                image_shapes={"observation.images.head": (3, 16, 16)},
                                tasks=["insert the pen into the holder"]),

@@ -3,7 +3,8 @@
 The loss is LeRobot's own: `PI0Policy.forward` samples the noise and the flow time, and its inner
 `PI0Pytorch.forward` returns the velocity MSE unreduced, [B, chunk, max_action_dim], before
 `PI0Policy.forward` drops the padding dims and averages. `per_element_loss` runs that path as it is
-and records the inner tensor (a forward hook), cut to the real action dims; `native_loss` is
+through the pi0 recorder of policies/lerobot_generic/recorders.py (the one `lerobot:pi0` uses),
+which records the inner tensor, cut to the real action dims; `native_loss` is
 `PI0Policy.forward`'s mean. Sampling is `PI0Policy.predict_action_chunk` (Euler integration with
 the config's `num_inference_steps`).
 
@@ -13,17 +14,23 @@ appended, padded right to `tokenizer_max_length`) with the tokenizer from a loca
 "observation.language.attention_mask" already. The tiny preset builds a character-level tokenizer
 in-process when none is given.
 
-Persistence is peft's own format (adapter_model.safetensors + adapter_config.json) next to
-hvd-adapters' config.json. The frozen base is referenced by the "checkpoint" path it was loaded
-from; a base that was random-initialised travels with the adapter as a LeRobot pi0 checkpoint in
-`base/`. `merge_lora()` folds LoRA into the weights and hands back a plain LeRobot policy.
+Persistence: the adapter's folder is a LeRobot checkpoint, laid out as LeRobot's own trainer
+writes one (`lerobot/common/train_utils.py`'s `save_checkpoint`). With a base from a
+"checkpoint": LeRobot's PEFT layout, peft's adapter_model.safetensors + adapter_config.json (whose
+`base_model_name_or_path` is that checkpoint) and LeRobot's config.json with `use_peft`, which
+`make_policy` / `lerobot-eval --policy.path` load as LeRobot loads a PEFT run. A random-initialised
+base (no checkpoint holds it; LeRobot never trains PEFT without one): config.json +
+model.safetensors with the LoRA merged, a plain LeRobot checkpoint, and the frozen base in `base/`
+beside the peft files, from which the adapter itself reloads. Either way LeRobot's processors
+carry HVD's statistics (`lerobot_processors`), hvd_adapter.json holds hvd-adapters' metadata, and
+`tokenizer/` the tokenizer when one is configured. `merge_lora()` folds LoRA into the weights and
+hands back a plain LeRobot policy (`hvd-wrap export`).
 """
 
 from __future__ import annotations
 
-import contextlib
+import copy
 import dataclasses
-import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -32,6 +39,7 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+from lerobot.processor import TokenizerProcessorStep
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from peft import LoraConfig, PeftModel, get_peft_model, set_peft_model_state_dict
 from safetensors.torch import load_file, save_file
@@ -44,6 +52,8 @@ from hvd_adapters.adapter import (
     DatasetFeatures,
     read_adapter_config,
 )
+from policies.lerobot_generic.checkpoint import save_lerobot_checkpoint
+from policies.lerobot_generic.recorders import ELEMENT_LOSSES
 from policies.pi0.config import (
     CAMERA_ORDER,
     LORA_DEFAULTS,
@@ -52,7 +62,13 @@ from policies.pi0.config import (
     PRESETS,
     SIZED_PRESETS,
 )
-from policies.pi0.model import SizedPI0Config, check_lerobot_version, policy_class_for
+from policies.pi0.model import (
+    SizedPI0Config,
+    char_tokenizer,
+    check_lerobot_version,
+    pi0_processors,
+    policy_class_for,
+)
 
 STATE = "observation.state"
 IMAGE_PREFIX = "observation.images."
@@ -60,13 +76,23 @@ LEROBOT_WEIGHTS = "model.safetensors"
 PEFT_WEIGHTS = "adapter_model.safetensors"
 BASE_DIR = "base"  # a random-initialised base saved with the adapter, as a LeRobot checkpoint
 TOKENIZER_DIR = "tokenizer"
+PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # what LeRobot's pi0 processors name
 # pi0 never calls its language-model heads; LeRobot checkpoints may omit them
 UNUSED_KEYS = ("model.paligemma_with_expert.paligemma.lm_head.weight",
                "model.paligemma_with_expert.gemma_expert.lm_head.weight")
 OPTION_KEYS = ("preset", "checkpoint", "tokenizer", "pi0", "image_keys", "lora", "bf16_autocast",
                "gradient_checkpointing", "mask_padding")
 
+PI0_LOSS = ELEMENT_LOSSES["pi0"]  # the registry's recorder of LeRobot's pi0 loss
+
 log = logging.getLogger(__name__)
+
+
+class _ConfigOnly:
+    """A policy stand-in holding a config, for a checkpoint whose weights peft writes."""
+
+    def __init__(self, config: PI0Config):
+        self.config = config
 
 
 class Pi0Adapter(BackboneAdapter):
@@ -222,34 +248,12 @@ class Pi0Adapter(BackboneAdapter):
         return torch.autocast(device_type, dtype=torch.bfloat16,
                               enabled=self.options["bf16_autocast"])
 
-    @contextlib.contextmanager
-    def _record_element_loss(self):
-        """Capture `PI0Pytorch.forward`'s output: the velocity MSE, [B, chunk, max_action_dim].
-        `PI0Policy.forward` calls `self.model.forward(...)` directly, which no module hook sees,
-        so the instance's `forward` is wrapped for the duration and then restored."""
-        record: dict[str, torch.Tensor] = {}
-        model = self.policy.model
-        shadowed = model.__dict__.get("forward")  # set when LeRobot compiled it
-        inner = model.forward
-
-        def recording_forward(*args, **kwargs):
-            record["loss"] = inner(*args, **kwargs)
-            return record["loss"]
-
-        model.forward = recording_forward
-        try:
-            yield record
-        finally:
-            if shadowed is None:
-                del model.forward
-            else:
-                model.forward = shadowed
-
     # ---- the contract -------------------------------------------------------------------
     def per_element_loss(self, batch: dict[str, Any]) -> torch.Tensor:
-        with self._autocast(), self._record_element_loss() as record:
-            self.policy.forward(self._lerobot_batch(batch), reduction="none")
-        return record["loss"][:, :, : self.spec.action_dim].float()
+        """LeRobot's velocity MSE per element, read by the pi0 recorder of
+        policies/lerobot_generic/recorders.py."""
+        with self._autocast():
+            return PI0_LOSS.compute(self.policy, self._lerobot_batch(batch)).float()
 
     def loss_mask(self, batch: dict[str, Any]) -> torch.Tensor | None:
         """None (LeRobot's pi0 averages padded steps too) unless the option mask_padding is set."""
@@ -264,9 +268,7 @@ class Pi0Adapter(BackboneAdapter):
                 loss, _ = self.policy.forward(self._lerobot_batch(batch))
             return loss.float()
         # LeRobot's pi0 has no padding mask: its element loss, averaged over the unpadded steps
-        with self._autocast(), self._record_element_loss() as record:
-            self.policy.forward(self._lerobot_batch(batch))
-        elements = record["loss"][:, :, : self.spec.action_dim].float()
+        elements = self.per_element_loss(batch)
         mask = mask.to(elements.device)
         return (elements * mask).sum() / mask.sum().clamp(min=1)
 
@@ -309,11 +311,11 @@ class Pi0Adapter(BackboneAdapter):
                 "its own save_pretrained, or reload the adapter with Pi0Adapter.from_pretrained"
             )
 
-    # ---- persistence: peft's format + our config.json -----------------------------------
+    # ---- persistence: a LeRobot checkpoint (module docstring) ---------------------------
     def save_pretrained(self, directory: str | Path) -> None:
-        """adapter_model.safetensors + adapter_config.json (peft), config.json (hvd-adapters),
-        tokenizer/ (when one is configured) and, for a base that no checkpoint holds, base/ (a
-        LeRobot pi0 checkpoint of the frozen weights)."""
+        """peft's adapter_model.safetensors + adapter_config.json, tokenizer/ (when one is
+        configured), LeRobot's config.json (+ model.safetensors and base/ for a base that no
+        checkpoint holds) and hvd_adapter.json (the module docstring)."""
         self._require_unmerged("save")
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
@@ -328,14 +330,23 @@ class Pi0Adapter(BackboneAdapter):
             self.tokenizer.save_pretrained(directory / TOKENIZER_DIR)
             options["tokenizer"] = TOKENIZER_DIR
         self.net.save_pretrained(str(directory))
-        config = {
-            "adapter": self.name,
-            "format_version": 1,
-            "spec": self.spec.to_dict(),
-            "features": self.features.to_dict(),
-            "options": options,
-        }
-        (directory / CONFIG_NAME).write_text(json.dumps(config, indent=2))
+        if self.owns_base:  # a plain LeRobot checkpoint: the LoRA merged into a copy
+            merged = copy.deepcopy(self.net).merge_and_unload()
+            save_lerobot_checkpoint(self, merged, directory, options)
+        else:  # LeRobot's PEFT layout over the base checkpoint
+            config = copy.copy(self.policy.config)
+            config.use_peft = True
+            save_lerobot_checkpoint(self, _ConfigOnly(config), directory, options, weights=False)
+
+    def lerobot_processors(self, dataset_stats):
+        """LeRobot's pi0 processors with this adapter's tokenizer: the sized model's by object
+        (a LeRobot user passes it back), the released one's by the name LeRobot's pi0 gives."""
+        processors = pi0_processors(self.policy.config, dataset_stats, self.tokenizer)
+        if not isinstance(self.policy.config, SizedPI0Config):
+            for step in processors[0].steps:
+                if isinstance(step, TokenizerProcessorStep):
+                    step.tokenizer, step.tokenizer_name = None, PALIGEMMA_TOKENIZER
+        return processors
 
     def _save_base(self, directory: Path) -> None:
         """The frozen base weights, without LoRA, as LeRobot's `PI0Policy.save_pretrained` would."""
@@ -503,22 +514,3 @@ def load_tokenizer(directory: Path):
             f"cannot load a tokenizer from {directory} ({err}); it must hold tokenizer.json or the "
             "files AutoTokenizer.save_pretrained writes"
         ) from err
-
-
-def char_tokenizer():
-    """A deterministic character-level tokenizer (printable ASCII + newline, 99 ids) for the
-    tiny preset, built in-process so tests need no files."""
-    from tokenizers import Regex, Tokenizer, pre_tokenizers, processors
-    from tokenizers.models import WordLevel
-    from transformers import PreTrainedTokenizerFast
-
-    specials = ["<pad>", "<unk>", "<bos>"]
-    chars = [chr(i) for i in range(32, 127)] + ["\n"]
-    vocab = {tok: i for i, tok in enumerate(specials + chars)}
-    model = Tokenizer(WordLevel(vocab, unk_token="<unk>"))
-    model.pre_tokenizer = pre_tokenizers.Split(Regex(r"[\s\S]"), behavior="isolated")
-    model.post_processor = processors.TemplateProcessing(
-        single="<bos> $A", special_tokens=[("<bos>", vocab["<bos>"])]
-    )
-    return PreTrainedTokenizerFast(tokenizer_object=model, pad_token="<pad>", unk_token="<unk>",
-                                   bos_token="<bos>")

@@ -24,6 +24,7 @@ The constructors mirror lerobot 0.6's; `check_lerobot_version` refuses any other
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import lerobot
 from torch import nn
@@ -218,6 +219,75 @@ class SizedPI0Policy(PI0Policy):
             self.model.gradient_checkpointing_enable()
         self.model.to(config.device)
         self.reset()
+
+
+def pi0_processors(config: PI0Config, dataset_stats: dict | None, tokenizer):
+    """LeRobot 0.6.1's `make_pi0_pre_post_processors` (lerobot/policies/pi0/processor_pi0.py):
+    the same steps in the same order, with `tokenizer` (a tokenizer object, or a local folder
+    AutoTokenizer reads) where LeRobot's names the hub's PaliGemma tokenizer. A step built from
+    an object saves no tokenizer name: a LeRobot user loading the processors passes it back,
+    `preprocessor_overrides={"tokenizer_processor": {"tokenizer": ...}}`."""
+    from lerobot.policies.pi0.processor_pi0 import Pi0NewLineProcessor
+    from lerobot.processor import (
+        AbsoluteActionsProcessorStep,
+        RelativeActionsProcessorStep,
+        TokenizerProcessorStep,
+        make_default_policy_processor_steps,
+        make_policy_processor_pipelines,
+    )
+
+    relative_step = RelativeActionsProcessorStep(
+        enabled=config.use_relative_actions,
+        exclude_joints=getattr(config, "relative_exclude_joints", []),
+        action_names=getattr(config, "action_feature_names", None),
+    )
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    source = {"tokenizer_name": str(tokenizer)} if isinstance(tokenizer, (str, Path)) else \
+        {"tokenizer": tokenizer}
+    input_steps = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        Pi0NewLineProcessor(),
+        TokenizerProcessorStep(max_length=config.tokenizer_max_length, padding_side="right",
+                               padding="max_length", **source),
+        steps.to_device,
+        relative_step,
+        steps.normalize,
+    ]
+    output_steps = [
+        steps.unnormalize,
+        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions,
+                                     relative_step=relative_step),
+        steps.to_cpu,
+    ]
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+
+
+def make_hvd_pi0_sized_pre_post_processors(config: SizedPI0Config,
+                                           dataset_stats: dict | None = None):
+    """The processors LeRobot's `make_pre_post_processors` finds for the sized type (by its
+    naming convention, in the config's module): pi0's, with the character tokenizer the sized
+    models are built for (`char_tokenizer`)."""
+    return pi0_processors(config, dataset_stats, char_tokenizer())
+
+
+def char_tokenizer():
+    """A deterministic character-level tokenizer (printable ASCII + newline, 99 ids) for the
+    sized test models, built in-process so tests need no files."""
+    from tokenizers import Regex, Tokenizer, pre_tokenizers, processors
+    from tokenizers.models import WordLevel
+    from transformers import PreTrainedTokenizerFast
+
+    specials = ["<pad>", "<unk>", "<bos>"]
+    chars = [chr(i) for i in range(32, 127)] + ["\n"]
+    vocab = {tok: i for i, tok in enumerate(specials + chars)}
+    model = Tokenizer(WordLevel(vocab, unk_token="<unk>"))
+    model.pre_tokenizer = pre_tokenizers.Split(Regex(r"[\s\S]"), behavior="isolated")
+    model.post_processor = processors.TemplateProcessing(
+        single="<bos> $A", special_tokens=[("<bos>", vocab["<bos>"])]
+    )
+    return PreTrainedTokenizerFast(tokenizer_object=model, pad_token="<pad>", unk_token="<unk>",
+                                   bos_token="<bos>")
 
 
 def policy_class_for(config: PI0Config) -> type[PI0Policy]:

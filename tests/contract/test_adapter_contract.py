@@ -3,10 +3,14 @@ adapter, built-in or plug-in. An adapter opts into it by registering under the e
 `hvd_adapters.backbones` and building a small network from the options {"preset": "tiny"}.
 
 An adapter may declare `contract_features()` (a classmethod returning DatasetFeatures) when it
-needs inputs other than the default state-only 21-dof robot (e.g. images for pi0).
+needs inputs other than the default state-only 21-dof robot (e.g. images for pi0). A family
+(entry-point group `hvd_adapters.families`) names the members it proves with
+`contract_arguments()` (e.g. `lerobot:diffusion`, `lerobot:pi0`); they run here too.
 """
 
 from __future__ import annotations
+
+from importlib.metadata import entry_points
 
 import pytest
 import torch
@@ -20,7 +24,9 @@ from hvd_adapters.adapter import (
 from hvd_adapters.hierarchy import PRESETS
 from hvd_adapters.objectives import per_element_weights, policy_loss
 
-ADAPTERS = sorted(registered_adapters())
+ADAPTERS = sorted(registered_adapters()) + sorted(
+    f"{ep.name}:{argument}" for ep in entry_points(group="hvd_adapters.families")
+    for argument in getattr(ep.load(), "contract_arguments", tuple)())
 
 
 def default_features() -> DatasetFeatures:

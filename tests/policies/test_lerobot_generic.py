@@ -119,15 +119,63 @@ def test_a_lerobot_checkpoint_folder_loads_through_lerobot_colon_path(tmp_path):
         get_adapter_class(f"lerobot:{tmp_path / 'act_ckpt'}").build(wrong, {})
 
 
-def test_adapter_checkpoint_holds_a_lerobot_checkpoint(tmp_path):
+def test_adapter_checkpoint_is_a_lerobot_checkpoint(tmp_path):
     from lerobot.policies.act.modeling_act import ACTPolicy
 
     adapter = ACTAdapter.build(STATE_ONLY, TINY)
     adapter.save_pretrained(tmp_path / "adapter")
-    policy = ACTPolicy.from_pretrained(tmp_path / "adapter" / "lerobot")
+    policy = ACTPolicy.from_pretrained(tmp_path / "adapter")
     for a, b in zip(policy.state_dict().values(), adapter.policy.state_dict().values(),
                     strict=True):
         assert torch.equal(a, b)
+    assert json.loads((tmp_path / "adapter" / "hvd_adapter.json").read_text())["adapter"] == "act"
+
+
+def test_an_adapter_folder_saved_with_its_lerobot_checkpoint_in_lerobot_still_loads(tmp_path):
+    """The layout before the folder was the LeRobot checkpoint: lerobot/ + hvd's config.json."""
+    torch.manual_seed(0)
+    adapter = ACTAdapter.build(STATE_ONLY, TINY)
+    folder = tmp_path / "old"
+    adapter.policy.save_pretrained(folder / "lerobot")
+    (folder / "config.json").write_text(json.dumps({
+        "adapter": "act", "format_version": 1, "spec": adapter.spec.to_dict(),
+        "features": adapter.features.to_dict(), "options": {**adapter.options, "path": "lerobot"}}))
+    loaded = ACTAdapter.from_pretrained(folder)
+    obs = example_batch(adapter.spec, STATE_ONLY, 2, seed=6, with_actions=False)
+    assert torch.allclose(adapter.sample_actions(obs), loaded.sample_actions(obs))
+
+
+def test_diffusion_and_pi0_run_in_element_mode_through_the_recorder_registry():
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    from policies.lerobot_generic.recorders import ELEMENT_LOSSES, element_loss_for
+    from policies.pi0.model import SizedPI0Policy
+
+    diffusion = get_adapter_class("lerobot:diffusion").build(STATE_ONLY, TINY)
+    assert diffusion.loss_mode == "element"
+    # state-only: a zero-width environment state, so the U-Net reads the state once
+    assert tuple(diffusion.policy.config.env_state_feature.shape) == (0,)
+    features = LeRobotAdapter.bind("pi0").contract_features()
+    pi0 = get_adapter_class("lerobot:pi0").build(features, TINY)
+    assert pi0.loss_mode == "element" and isinstance(pi0.policy, SizedPI0Policy)
+    assert element_loss_for(SizedPI0Policy) is ELEMENT_LOSSES["pi0"]  # a subclass: the same
+    assert element_loss_for(SmolVLAPolicy) is None
+
+
+def test_the_dp_adapter_and_lerobot_diffusion_record_the_same_element_loss():
+    """One recorder for both: the same LeRobot network and batch give the same elements."""
+    from policies.dp.adapter import DiffusionPolicyAdapter
+
+    torch.manual_seed(0)
+    dp = DiffusionPolicyAdapter.build(STATE_ONLY, {"preset": "tiny"})
+    generic = get_adapter_class("lerobot:diffusion").build(STATE_ONLY, TINY)
+    generic.policy.load_state_dict(dp.policy.state_dict())
+    batch = example_batch(dp.spec, STATE_ONLY, 3, seed=2)
+    torch.manual_seed(4)
+    ours = dp.per_element_loss(batch)
+    torch.manual_seed(4)
+    theirs = generic.per_element_loss(batch)
+    assert ours.shape == (3, dp.spec.horizon, 21) and torch.equal(ours, theirs)
 
 
 FAST = dict(critic="tiny", critic_steps=6, policy_steps=4, chunk_size=4, log_every=2,

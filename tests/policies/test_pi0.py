@@ -171,7 +171,9 @@ def test_peft_format_round_trip_after_training(tmp_path):
     adapter.save_pretrained(tmp_path / "ckpt")
     files = {p.name for p in (tmp_path / "ckpt").iterdir()}
     assert {"adapter_model.safetensors", "adapter_config.json", "config.json", "base"} <= files
-    assert "model.safetensors" not in files  # the frozen base is not duplicated per adapter
+    # a base no checkpoint holds: the folder is also a plain LeRobot checkpoint, LoRA merged
+    merged = SizedPI0Policy.from_pretrained(tmp_path / "ckpt")
+    assert not any("lora" in k for k in merged.state_dict())
     saved = load_file(str(tmp_path / "ckpt" / "adapter_model.safetensors"))
     assert saved and all("lora_" in k or ".action_out_proj." in k for k in saved)
     assert json.loads((tmp_path / "ckpt" / "adapter_config.json").read_text())["r"] == 32
@@ -187,6 +189,9 @@ def test_peft_format_round_trip_after_training(tmp_path):
     torch.manual_seed(5)
     theirs = peft_policy.get_base_model().predict_action_chunk(restored._lerobot_batch(batch))
     assert torch.allclose(_actions(adapter), theirs[:, : adapter.spec.n_action_steps], atol=1e-6)
+    torch.manual_seed(5)
+    plain = merged.predict_action_chunk(restored._lerobot_batch(batch))
+    assert torch.allclose(_actions(adapter), plain[:, : adapter.spec.n_action_steps], atol=1e-5)
 
 
 def test_adapter_on_a_checkpoint_references_it_instead_of_copying(lerobot_checkpoint,
