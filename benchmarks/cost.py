@@ -30,6 +30,7 @@ import torch
 from hvd_adapters import objectives
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.offline import load_lerobot_dataset
+from hvd_adapters.engine import batch_maker, build_critics
 from hvd_adapters.hierarchy import ActionHierarchy
 from hvd_adapters.train import critic_losses, make_optimizer
 from hvd_adapters.wrap import wrap_policy
@@ -97,9 +98,9 @@ def main() -> None:
     policy = wrap_policy(args.backbone, critic=p["critic"], chunk_size=chunk, critic_steps=0,
                          policy_steps=0, policy_options=BACKBONES[args.backbone]["options"],
                          progress=False)
-    policy._prepare(data)
-    policy._build_critics(data)
-    batches = policy._batches(data)
+    policy.prepare(data)
+    build_critics(policy, data)
+    batches = batch_maker(policy, data)
     adapter = policy.adapter
     b = p["batch"]
     gen = torch.Generator().manual_seed(0)

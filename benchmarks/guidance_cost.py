@@ -28,6 +28,7 @@ import torch
 
 from hvd_adapters.data.offline import load_lerobot_dataset
 from hvd_adapters.data.toy import make_toy_dataset
+from hvd_adapters.engine import build_critics
 from hvd_adapters.guided import repeat_batch
 from hvd_adapters.wrap import wrap_policy
 
@@ -46,8 +47,8 @@ def build(backbone: str, critic: str, chunk: int):
     policy = wrap_policy(backbone, critic=critic, chunk_size=chunk, critic_steps=0,
                          policy_steps=0, policy_options=BACKBONES[backbone]["options"],
                          progress=False)
-    policy._prepare(data)
-    policy._build_critics(data)
+    policy.prepare(data)
+    build_critics(policy, data)
     obs = {"observation.state": data.state[0].numpy(), "task": data.tasks[0]}
     obs.update({k: v[0].permute(1, 2, 0).numpy() for k, v in data.images.items()})
     return policy, obs

@@ -306,7 +306,7 @@ def run_training(args) -> int:
     else:
         policy = HVDPolicy(policy_name, config)
     policy.data_report = data_report
-    policy._prepare(data)  # every check (dims, hierarchy) before anything is written
+    policy.prepare(data)  # every check (dims, hierarchy) before anything is written
     if not args.resume and out.exists() and any(out.iterdir()):
         raise FileExistsError(f"run folder {out} is not empty; choose another --out "
                               "(or add --resume to continue the run in it)")

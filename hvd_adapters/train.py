@@ -1,98 +1,26 @@
-"""The two phases of HVD (Algorithm 1): phase 1 trains V and the hierarchical Q (target copy by
-EMA); phase 2 freezes them, computes every sample's per-level weights once, and trains the
-policy with the reweighted loss. Each step is one short function over a gathered batch.
+"""HVD's training math (Algorithm 1), apart from the loop that runs it (engine.py): the critic
+losses of phase 1 (Eq. 4-6), every sample's advantages and per-level weights for phase 2 (Eq. 7,
+with the run's weighting settings), the sample stream, the optimiser and schedule, and how
+training stops (SIGINT, a non-finite loss, the test-only kill switch).
 """
 
 from __future__ import annotations
 
-import csv
 import hashlib
-import json
 import math
 import os
 import signal
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import torch
-from tqdm.auto import tqdm
 
 from hvd_adapters import objectives
 from hvd_adapters.config import HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork
 from hvd_adapters.data.offline import SOURCE_NAMES
 from hvd_adapters.data.windows import BatchMaker
-
-
-class RunLog:
-    """Metrics to `logs/metrics.jsonl` and `logs/metrics.csv` (one CSV per phase)."""
-
-    def __init__(self, run_dir: Path | None, loggers: list[str] | tuple[str, ...] = ()):
-        self.dir = run_dir / "logs" if run_dir is not None and is_main_process() else None
-        if self.dir is not None:
-            self.dir.mkdir(parents=True, exist_ok=True)
-        self.history: list[dict] = []
-        self.sinks = [_external_sink(name, self.dir) for name in loggers] if self.dir else []
-
-    def truncate_after(self, phase: str, step: int) -> None:
-        """On resume: drop the records a killed run wrote after its last checkpoint."""
-        if self.dir is None or not (self.dir / "metrics.jsonl").is_file():
-            return
-        order = {name: i for i, name in enumerate(PHASE_ORDER)}
-        limit = (order[phase], step)
-        lines = (self.dir / "metrics.jsonl").read_text().splitlines()
-        records = [json.loads(x) for x in lines if x]
-        keep = [r for r in records if (order.get(r["phase"], 0), r["step"]) <= limit]
-        (self.dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in keep))
-        for name in PHASE_ORDER:
-            path = self.dir / f"{name}.csv"
-            path.unlink(missing_ok=True)
-            rows = [r for r in keep if r["phase"] == name]
-            if rows:
-                with open(path, "w", newline="") as f:
-                    writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-                    writer.writeheader()
-                    writer.writerows(rows)
-
-    def log(self, record: dict) -> None:
-        record = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in record.items()}
-        self.history.append(record)
-        if self.dir is None:
-            return
-        with open(self.dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(record) + "\n")
-        path = self.dir / f"{record['phase']}.csv"
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(record))
-            if new:
-                writer.writeheader()
-            writer.writerow(record)
-        scalars = {f"{record['phase']}/{k}": v for k, v in record.items()
-                   if isinstance(v, int | float) and not isinstance(v, bool) and k != "step"}
-        for sink in self.sinks:
-            sink(scalars, record["step"])
-
-
-def _external_sink(name: str, log_dir: Path):
-    """TensorBoard or Weights & Biases, beside the CSV/JSONL logs (HVDConfig.loggers; the
-    config checked that the package is installed before the run started)."""
-    if name == "tensorboard":
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(log_dir=str(log_dir / "tensorboard"))
-
-        def to_tensorboard(scalars: dict, step: int) -> None:
-            for key, value in scalars.items():
-                writer.add_scalar(key, value, step)
-            writer.flush()
-        return to_tensorboard
-    import wandb
-
-    run = wandb.run or wandb.init(project="hvd-adapters", dir=str(log_dir))
-    return lambda scalars, step: run.log(scalars)
 
 
 def make_optimizer(params, lr: float, weight_decay: float, betas=(0.9, 0.95), eps: float = 1e-8,
@@ -159,51 +87,18 @@ def stop_on_sigint():
         _STOP["requested"] = False
 
 
-def _stop_after() -> tuple[str, int] | None:
+def stop_requested() -> bool:
+    """Whether SIGINT asked the loop to stop (under stop_on_sigint)."""
+    return _STOP["requested"]
+
+
+def stop_after_step() -> tuple[str, int] | None:
     """HVD_STOP_AFTER_STEP=phase:step (tests only): die like SIGKILL after that step."""
     value = os.environ.get("HVD_STOP_AFTER_STEP")
     if not value:
         return None
     phase, step = value.split(":")
     return phase, int(step)
-
-
-# ---- distributed (torchrun / accelerate launch; gloo on CPU) ------------------------------
-def dist_info() -> tuple[int, int]:
-    """(rank, world size); (0, 1) outside torch.distributed."""
-    import torch.distributed as dist
-
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def is_main_process() -> bool:
-    return dist_info()[0] == 0
-
-
-def shard(idx: torch.Tensor) -> torch.Tensor:
-    """This rank's contiguous share of a global batch (the whole batch on one process)."""
-    rank, world = dist_info()
-    if world == 1:
-        return idx
-    return torch.tensor_split(idx, world)[rank]
-
-
-def _all_reduce_sum(values: torch.Tensor) -> torch.Tensor:
-    import torch.distributed as dist
-
-    out = values.detach().clone().double()
-    dist.all_reduce(out)
-    return out
-
-
-def _rank_rng(seed: int, phase: str, step: int) -> None:
-    """Under DDP each rank draws its own noise, from an RNG reseeded every step from
-    (seed, phase, rank, step): a resumed DDP run draws what the uninterrupted one drew."""
-    rank, world = dist_info()
-    if world > 1:
-        torch.manual_seed(stream_seed(seed, f"{phase}-rank{rank}", step))
 
 
 # ---- the sample stream: a pure function of (seed, phase, step) ----------------------------
@@ -233,73 +128,6 @@ def sample_indices(pool: torch.Tensor, batch_size: int, seed: int, phase: str,
         position, epoch = 0, epoch + 1
 
 
-def _grad_norm(params) -> torch.Tensor:
-    grads = [p.grad for p in params if p.grad is not None]
-    if not grads:
-        return torch.zeros(())
-    return torch.nn.utils.get_total_norm(grads)
-
-
-def _finish_step(phase: str, done: int, total: int, cfg: HVDConfig, on_save,
-                 stop_after) -> None:
-    """After a step: checkpoint every save_every steps, honour SIGINT, the test kill switch."""
-    if on_save is not None and cfg.save_every and done % cfg.save_every == 0 and done < total:
-        on_save(phase, done)
-    rank, world = dist_info()
-    stop = _STOP["requested"]
-    if world > 1:  # every rank stops at the same step
-        stop = bool(_all_reduce_sum(torch.tensor([float(stop)]))[0] > 0)
-    if stop and done < total:
-        path = on_save(phase, done) if on_save is not None else None
-        raise Interrupted(f"interrupted at {phase} step {done}; a checkpoint was saved"
-                          + (f" at {path}; continue with --resume" if path else ""),
-                          phase, done, path)
-    if stop_after == (phase, done):
-        os._exit(137)
-
-
-def _non_finite(phase: str, step: int, what: str, stats: dict, on_save,
-                rng_before: torch.Tensor) -> None:
-    torch.set_rng_state(rng_before)  # the checkpoint is the state before the bad step
-    path = on_save(phase, step) if on_save is not None and step > 0 else None
-    shown = {k: v for k, v in stats.items() if k.startswith("loss")}
-    raise NonFiniteLoss(
-        f"{phase} step {step + 1}: the {what} is not finite ({shown}); the step was not applied"
-        + (f"; the last good state (step {step}) is saved at {path}" if path else "")
-        + ". Check the data for outliers, lower the learning rate, or lower alpha/w_max",
-        phase, step, path)
-
-
-class CriticLoss(torch.nn.Module):
-    """Q and V as one module whose forward is the phase-1 loss (so DDP hooks fire)."""
-
-    def __init__(self, q: HierarchicalQNetwork, v: ValueNetwork):
-        super().__init__()
-        self.q, self.v = q, v
-
-    def forward(self, q_target, batch: dict, cfg: HVDConfig):
-        return critic_losses(self.q, q_target, self.v, batch, cfg)
-
-
-class PolicyLoss(torch.nn.Module):
-    """The adapter as a module whose forward is per_element_loss (so DDP hooks fire)."""
-
-    def __init__(self, adapter):
-        super().__init__()
-        self.adapter = adapter
-
-    def forward(self, batch: dict) -> torch.Tensor:
-        return self.adapter.per_element_loss(batch)
-
-
-def _ddp(module: torch.nn.Module, find_unused: bool) -> torch.nn.Module:
-    if dist_info()[1] == 1:
-        return module
-    from torch.nn.parallel import DistributedDataParallel
-
-    return DistributedDataParallel(module, find_unused_parameters=find_unused)
-
-
 def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: ValueNetwork,
                   batch: dict, cfg: HVDConfig) -> tuple[torch.Tensor, dict]:
     """L_Q (Eq. 5) against the chunk target (Eq. 4) + L_V (Eq. 6) against the target copy.
@@ -327,58 +155,6 @@ def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Va
         stats[f"q_{name}_mean"] = q_values[:, i].mean().item()
         stats[f"adv_{name}_mean"] = (q_tgt[:, i] - value).mean().item()
     return loss_q + loss_v, stats
-
-
-def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog,
-                optimizer: torch.optim.Optimizer, scheduler, start_step: int = 0,
-                on_save=None) -> None:
-    """Phase 1. `on_save(phase, step) -> Path` writes a checkpoint (every save_every steps, on
-    SIGINT, and of the last good state on a non-finite loss). Under torch.distributed each
-    rank trains on its shard of every global batch and DDP averages the gradients."""
-    q.train()
-    v.train()
-    _, world = dist_info()
-    model = _ddp(CriticLoss(q, v), find_unused=False)
-    # a truncated episode's last frame has no state after it, hence no TD target (DESIGN item 1)
-    pool = batches.windows.has_target.nonzero().squeeze(1)
-    stream = sample_indices(pool, cfg.critic_batch_size, cfg.seed, "critics", start_step)
-    params = list(q.parameters()) + list(v.parameters())
-    stop_after = _stop_after()
-    bar = tqdm(range(start_step, cfg.critic_steps), desc="phase 1: critics", unit="step",
-               disable=not cfg.progress or not is_main_process(), initial=start_step,
-               total=cfg.critic_steps)
-    started = time.perf_counter()
-    for step in bar:
-        _rank_rng(cfg.seed, "critics", step)
-        rng_before = torch.get_rng_state()
-        batch = batches.critic_batch(shard(next(stream)), monte_carlo=cfg.mc_mix > 0)
-        loss, stats = model(q_target, batch, cfg)
-        loss_value = loss.detach()
-        stats["loss"] = loss_value.item()
-        if world > 1:  # every stat is a mean over an equal shard: average them for the log
-            names = sorted(stats)
-            means = _all_reduce_sum(torch.tensor([stats[k] for k in names])) / world
-            stats = dict(zip(names, means.tolist(), strict=True))
-            loss_value = torch.tensor(stats["loss"])
-        if not torch.isfinite(loss_value):
-            _non_finite("critics", step, "critic loss", stats, on_save, rng_before)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = _grad_norm(params)
-        if not torch.isfinite(grad_norm):
-            _non_finite("critics", step, "critic gradient", {"loss": loss_value.item()},
-                        on_save, rng_before)
-        optimizer.step()
-        scheduler.step()
-        objectives.ema_update(q_target, q, cfg.tau)
-        done = step + 1
-        if done % cfg.log_every == 0 or done == cfg.critic_steps:
-            elapsed = time.perf_counter() - started
-            log.log({"phase": "critics", "step": done, "lr": scheduler.get_last_lr()[0],
-                     "samples_per_s": (done - start_step) * cfg.critic_batch_size / elapsed,
-                     "grad_norm": grad_norm.item(), **stats})
-            bar.set_postfix(loss_q=f"{stats['loss_q']:.4f}", loss_v=f"{stats['loss_v']:.4f}")
-        _finish_step("critics", done, cfg.critic_steps, cfg, on_save, stop_after)
 
 
 @torch.no_grad()
@@ -535,64 +311,3 @@ def weight_diagnostics(advantages: torch.Tensor, weights: torch.Tensor, source: 
         out["levels"][name] = level
     out["nearly_flat"] = bool((weights.std(dim=0) < FLAT_WEIGHT_STD).all())
     return out
-
-
-def fit_policy(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights_of, is_expert,
-               cfg: HVDConfig, beta: float, log: RunLog, optimizer, scheduler,
-               start_step: int = 0, on_save=None) -> None:
-    """Phase 2: L = L_RL + beta L_BC (Eq. 8-10) over the samples in `pool`.
-
-    `element_weights_of(idx)` gives W [B, T, D] for samples idx (cached Eq. 7 weights, or ones
-    for the IL baselines); `is_expert` [N] bool marks D^E. Under torch.distributed each rank
-    takes its shard of every global batch; both means of Eq. 10 are rescaled to the global
-    batch's element counts, so the averaged gradient is the single-process one.
-    """
-    adapter.train()
-    _, world = dist_info()
-    model = _ddp(PolicyLoss(adapter), find_unused=True)
-    stream = sample_indices(pool, cfg.policy_batch_size, cfg.seed, "policy", start_step)
-    stop_after = _stop_after()
-    bar = tqdm(range(start_step, cfg.policy_steps), desc="phase 2: policy", unit="step",
-               disable=not cfg.progress or not is_main_process(), initial=start_step,
-               total=cfg.policy_steps)
-    started = time.perf_counter()
-    params = list(adapter.trainable_parameters())
-    for step in bar:
-        _rank_rng(cfg.seed, "policy", step)
-        rng_before = torch.get_rng_state()
-        idx = shard(next(stream))
-        batch = batches.policy_batch(idx)
-        elements = model(batch)
-        mask = adapter.loss_mask(batch)
-        expert = is_expert[idx].to(elements.device)
-        loss, l_rl, l_bc = objectives.policy_loss(
-            elements, element_weights_of(idx).to(elements.device), expert, beta, mask)
-        if world > 1:
-            m = (mask if mask is not None else torch.ones_like(elements)).to(elements.dtype)
-            local = torch.stack([m.sum(), (m * expert.to(m.dtype).view(-1, 1, 1)).sum()])
-            total = _all_reduce_sum(local).to(elements.dtype).clamp(min=1)
-            scale = local * world / total
-            l_rl, l_bc = l_rl * scale[0], l_bc * scale[1]
-            loss = l_rl + beta * l_bc
-            logged = _all_reduce_sum(torch.stack([loss.detach(), l_rl.detach(), l_bc.detach()]))
-            logged = (logged / world).float()
-        else:
-            logged = torch.stack([loss.detach(), l_rl.detach(), l_bc.detach()])
-        stats = {"loss": logged[0].item(), "loss_rl": logged[1].item(), "loss_bc": logged[2].item()}
-        if not torch.isfinite(logged).all():
-            _non_finite("policy", step, "policy loss", stats, on_save, rng_before)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, 10.0)
-        if not torch.isfinite(grad_norm):
-            _non_finite("policy", step, "policy gradient", stats, on_save, rng_before)
-        optimizer.step()
-        scheduler.step()
-        done = step + 1
-        if done % cfg.log_every == 0 or done == cfg.policy_steps:
-            elapsed = time.perf_counter() - started
-            log.log({"phase": "policy", "step": done, "lr": scheduler.get_last_lr()[0], **stats,
-                     "grad_norm": grad_norm.item(),
-                     "samples_per_s": (done - start_step) * cfg.policy_batch_size / elapsed})
-            bar.set_postfix(loss=f"{stats['loss']:.4f}")
-        _finish_step("policy", done, cfg.policy_steps, cfg, on_save, stop_after)

@@ -17,21 +17,18 @@ import numpy as np
 import torch
 
 from hvd_adapters import checkpoint as ckpt
-from hvd_adapters import train
+from hvd_adapters import engine
 from hvd_adapters.adapter import AdapterError, BackboneAdapter, build_adapter, get_adapter_class
-from hvd_adapters.config import CRITIC_METHODS, HVDConfig
+from hvd_adapters.config import HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.data.offline import (
     DatasetError,
     OfflineData,
-    load_lerobot_dataset,
     no_expert_frames_message,
 )
-from hvd_adapters.data.select import top_return_frames
-from hvd_adapters.data.windows import BatchMaker, build_chunk_windows
+from hvd_adapters.distributed import is_main_process
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
-from hvd_adapters.objectives import per_element_weights
 
 CHECKPOINT_FORMAT = 1
 
@@ -55,8 +52,6 @@ class HVDPolicy:
         self.weight_stats: dict = {}
         self.generator = torch.Generator().manual_seed(config.seed)
         self.data_report: dict | None = None  # what loading skipped (short episodes ...)
-        self._active = None  # (phase, optimizer, scheduler) while a phase trains
-        self._checkpoint_state: dict | None = None
         self._obs_history: deque | None = None
         self._action_queue: deque = deque()
         self._guidance_generator: torch.Generator | None = None  # seeded from config.seed
@@ -64,7 +59,10 @@ class HVDPolicy:
         self.last_guidance = None  # guided.GuidedChoice of the latest guided replan
 
     # ---- set-up from data --------------------------------------------------------------
-    def _prepare(self, data: OfflineData) -> None:
+    def prepare(self, data: OfflineData) -> None:
+        """Build what the dataset decides before training: the adapter (when given by name),
+        the hierarchy, the normaliser; refuse a dataset whose dims the policy does not fit.
+        Idempotent; nothing is written."""
         features = data.features()
         cfg = self.config
         if self.adapter is None:
@@ -94,156 +92,23 @@ class HVDPolicy:
                 fallback={"observation.state": data.state, "action": data.action})
         self.adapter.to(cfg.device)
 
-    def _batches(self, data: OfflineData) -> BatchMaker:
-        windows = build_chunk_windows(data, self.config.chunk_size, self.config.gamma,
-                                      self.config.reward_scale)
-        return BatchMaker(data, self.normalizer, windows, self.adapter.spec, self.config.device)
-
-    def _build_critics(self, data: OfflineData) -> None:
-        cfg = self.config
-        ccfg = critic_config(cfg.critic_preset, **cfg.critic)
-        torch.manual_seed(cfg.seed + 1)
-        features = data.features()
-        self.q = HierarchicalQNetwork(features, self.hierarchy, cfg.chunk_size, ccfg).to(cfg.device)
-        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
-        self.v = ValueNetwork(features, ccfg).to(cfg.device)
-
-    # ---- phase 1 -----------------------------------------------------------------------
-    def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
-                    resume: dict | None = None) -> None:
-        """Phase 1. `resume`: the training state of a checkpoint (see `HVDPolicy.resume`)."""
-        data = _as_data(data)
-        self._prepare(data)
-        cfg = self.config
-        if cfg.method not in CRITIC_METHODS:
-            return  # the IL baselines have no critics
-        if resume is not None and (resume["phase"] != "critics" or resume["complete"]):
-            return  # phase 1 finished before the checkpoint
-        if self.q is None:
-            self._build_critics(data)
-        batches = self._batches(data)
-        params = list(self.q.parameters()) + list(self.v.parameters())
-        optimizer = train.make_optimizer(params, cfg.critic_lr, cfg.critic_weight_decay)
-        scheduler = train.cosine_schedule(optimizer, 0, cfg.critic_steps, 0.1)
-        run = Path(run_dir) if run_dir is not None else None
-        log = train.RunLog(run, cfg.loggers)
-        start = self._restore_phase(resume, optimizer, scheduler, log)
-        self._active = ("critics", optimizer, scheduler)
-        try:
-            train.fit_critics(self.q, self.q_target, self.v, batches, cfg, log, optimizer,
-                              scheduler, start_step=start, on_save=self._saver(run))
-        finally:
-            self._active = None
-        self.advantages, self.values = train.compute_advantages(self.q_target, self.v, batches)
-        weights, clip_stats = train.advantage_weights(self.advantages, cfg, self.values)
-        self.weight_stats = train.weight_diagnostics(
-            self.advantages, weights, data.source, self.hierarchy.names, clip_stats)
-        log.log({"phase": "weights", "step": cfg.critic_steps,
-                 **_flatten("w", self.weight_stats)})
-        if run is not None:
-            self.save_checkpoint(run, "critics", cfg.critic_steps, complete=True)
-
-    def _restore_phase(self, resume: dict | None, optimizer, scheduler, log) -> int:
-        """Load a checkpoint's optimiser, schedule and RNG into this phase; its start step."""
-        if resume is None:
-            return 0
-        if not resume["complete"]:  # before the log is touched: a misfit then changes nothing
-            ckpt.load_optimizer(optimizer, resume["optimizer"], resume["optimizer_tensors"],
-                                Path(resume["checkpoint"]) / "training_state")
-        done_phase = "weights" if resume["phase"] == "critics" and resume["complete"] else None
-        log.truncate_after(done_phase or resume["phase"], resume["step"])
-        if resume["complete"]:  # the previous phase finished: this one starts from step 0
-            torch.set_rng_state(resume["rng"]["torch"])
-            self.generator.set_state(resume["rng"]["generator"])
-            return 0
-        scheduler.load_state_dict(resume["scheduler"])
-        torch.set_rng_state(resume["rng"]["torch"])
-        self.generator.set_state(resume["rng"]["generator"])
-        return int(resume["step"])
-
-    def _saver(self, run: Path | None):
-        if run is None:
-            return None
-
-        def on_save(phase: str, step: int) -> Path | None:
-            return self.save_checkpoint(run, phase, step)
-        return on_save
-
-    # ---- phase 2 -----------------------------------------------------------------------
-    def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
-                   resume: dict | None = None) -> None:
-        data = _as_data(data)
-        self._prepare(data)
-        cfg = self.config
-        if resume is not None and resume["phase"] == "policy" and resume["complete"]:
-            return  # the run had finished
-        if resume is not None and resume["phase"] == "critics" and not resume["complete"]:
-            raise RuntimeError("fit_critics must finish the checkpoint's phase 1 first")
-        if resume is not None and cfg.method in CRITIC_METHODS and resume["phase"] == "policy" \
-                and self.advantages is None:
-            raise ckpt.CheckpointError(f"{resume['checkpoint']}: phase-2 checkpoint without "
-                                       "algorithm/advantages.safetensors; it is damaged")
-        batches = self._batches(data)
-        spec = self.adapter.spec
-        if cfg.method in CRITIC_METHODS:
-            if self.advantages is None:
-                raise RuntimeError(f"fit_critics must run before fit_policy for method "
-                                   f"{cfg.method!r}")
-            if self.advantages.shape[0] != data.num_frames:
-                raise ValueError("fit_policy got another dataset than the critics were fitted on")
-            critic_weights, _ = train.advantage_weights(self.advantages, cfg, self.values)
-            # policy sample h trains the window from h + action_offset: the critic chunk there
-            weights = critic_weights[batches.critic_rows]
-            pool = torch.arange(data.num_frames)
-            beta = cfg.beta if cfg.method == "hvd" else 0.0  # filtered BC: the kept ones only
-        else:
-            weights = torch.ones(data.num_frames, self.hierarchy.num_levels)
-            if cfg.method == "il_expert":
-                pool = data.is_expert.nonzero().squeeze(1)
-            elif cfg.method == "pct_bc":
-                pool = top_return_frames(data, cfg.pct_bc_fraction).nonzero().squeeze(1)
-            else:
-                pool = torch.arange(data.num_frames)
-            beta = 0.0  # plain IL: the mean loss over the pool
-            if len(pool) == 0:
-                raise ValueError("method il_expert needs expert episodes (source 0); none found")
-        level_of_dim = self.hierarchy.level_of_dim(spec.action_dim)
-
-        def element_weights_of(idx: torch.Tensor) -> torch.Tensor:
-            return per_element_weights(weights[idx], level_of_dim, spec.horizon)
-
-        opt = self.adapter.default_optimizer()
-        lr = cfg.policy_lr if cfg.policy_lr is not None else opt["lr"]
-        wd = cfg.policy_weight_decay if cfg.policy_weight_decay is not None else opt["weight_decay"]
-        warmup = cfg.warmup_steps if cfg.warmup_steps is not None else opt["warmup_steps"]
-        warmup = min(warmup, cfg.policy_steps // 10)
-        optimizer = train.make_optimizer(self.adapter.trainable_parameters(), lr, wd,
-                                         opt["betas"], opt["eps"])
-        scheduler = train.cosine_schedule(optimizer, warmup, cfg.policy_steps,
-                                          opt["min_lr"] / lr if lr else 0.0)
-        run = Path(run_dir) if run_dir is not None else None
-        log = train.RunLog(run, cfg.loggers)
-        start = self._restore_phase(resume, optimizer, scheduler, log)
-        self._active = ("policy", optimizer, scheduler)
-        try:
-            train.fit_policy(self.adapter, batches, pool, element_weights_of, data.is_expert,
-                             cfg, beta, log, optimizer, scheduler, start_step=start,
-                             on_save=self._saver(run))
-        finally:
-            self._active = None
-        if run is not None:
-            self.save_checkpoint(run, "policy", cfg.policy_steps, complete=True)
-
+    # ---- training: the engine's (engine.Trainer), started from here -------------------
     def fit(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
             resume: dict | None = None, phases: tuple[str, ...] = ("critics", "policy")) -> None:
         """Both phases; `phases=("critics",)` stops after phase 1 (a later `--resume` of the
-        run folder continues with phase 2)."""
-        data = _as_data(data)
-        self.fit_critics(data, run_dir, resume)
-        if resume is not None and resume["phase"] == "critics" and not resume["complete"]:
-            resume = None  # phase 1 was resumed and finished here: phase 2 starts afresh
-        if "policy" in phases:
-            self.fit_policy(data, run_dir, resume)
+        run folder continues with phase 2). `resume`: the training state of a checkpoint
+        (`HVDPolicy.resume`)."""
+        engine.Trainer(self, data, run_dir).fit(resume, phases)
+
+    def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
+                    resume: dict | None = None) -> None:
+        """Phase 1 alone (the critics, then every sample's advantages, cached)."""
+        engine.Trainer(self, data, run_dir).fit_critics(resume)
+
+    def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
+                   resume: dict | None = None) -> None:
+        """Phase 2 alone (after fit_critics for the methods with critics)."""
+        engine.Trainer(self, data, run_dir).fit_policy(resume)
 
     # ---- inference: the backbone's own -------------------------------------------------
     def reset(self) -> None:
@@ -396,21 +261,19 @@ class HVDPolicy:
         return frame
 
     # ---- persistence -------------------------------------------------------------------
-    def save_checkpoint(self, run_dir: Path, phase: str, step: int,
-                        complete: bool = False) -> Path | None:
+    def save_checkpoint(self, run_dir: Path, phase: str, step: int, complete: bool = False,
+                        training: engine.TrainingState | None = None) -> Path | None:
         """checkpoints/<phase>-<step>/ (atomic), then move `last`. Only rank 0 writes.
 
         `complete`: the phase has finished (for phase 1: the advantages are cached); otherwise
-        the training state holds the phase's optimiser and schedule to resume mid-phase."""
-        if not train.is_main_process():
+        `training` (the phase's optimiser and schedule) is saved to resume mid-phase."""
+        if not is_main_process():
             return None
         checkpoints = Path(run_dir) / "checkpoints"
         name = f"{phase}-{step:06d}"
-        self._checkpoint_state = {"phase": phase, "step": step, "complete": complete}
-        try:
-            path = ckpt.atomic_dir(checkpoints / name, self._write)
-        finally:
-            self._checkpoint_state = None
+        where = {"phase": phase, "step": step, "complete": complete}
+        path = ckpt.atomic_dir(checkpoints / name,
+                               lambda directory: self._write(directory, where, training))
         ckpt.point_last(checkpoints, name)
         ckpt.prune(Path(run_dir), self.config.keep_last)
         return path
@@ -418,11 +281,15 @@ class HVDPolicy:
     def save_pretrained(self, directory: str | Path) -> Path:
         return ckpt.atomic_dir(Path(directory), self._write)
 
-    def _write(self, directory: Path) -> None:
-        self._write_files(directory)
+    def _write(self, directory: Path, where: dict | None = None,
+               training: engine.TrainingState | None = None) -> None:
+        self._write_files(directory, where, training)
         ckpt.write_checksums(directory)  # last: it covers every file written above
 
-    def _write_files(self, directory: Path) -> None:
+    def _write_files(self, directory: Path, where: dict | None = None,
+                     training: engine.TrainingState | None = None) -> None:
+        """`where`: the checkpoint's phase, step and completeness (None: a save_pretrained
+        folder, without training_state/state.json)."""
         self.adapter.save_pretrained(directory / "pretrained_model")
         ckpt.save_lerobot_processors(self.adapter, self.normalizer, directory / "pretrained_model")
         algo = directory / "algorithm"
@@ -450,16 +317,14 @@ class HVDPolicy:
         state_dir.mkdir()
         ckpt.save_tensors(state_dir / "rng.safetensors", {
             "torch": torch.get_rng_state(), "generator": self.generator.get_state()})
-        where = getattr(self, "_checkpoint_state", None)
         if where is None:
             return
         state = {"format_version": CHECKPOINT_FORMAT, **where, "optimizer": None,
                  "scheduler": None}
-        active = getattr(self, "_active", None)
-        if not where["complete"] and active is not None and active[0] == where["phase"]:
-            meta, tensors = ckpt.optimizer_to_files(active[1])
+        if not where["complete"] and training is not None:
+            meta, tensors = ckpt.optimizer_to_files(training.optimizer)
             ckpt.save_tensors(state_dir / "optimizer.safetensors", tensors)
-            state["optimizer"], state["scheduler"] = meta, active[2].state_dict()
+            state["optimizer"], state["scheduler"] = meta, training.scheduler.state_dict()
         ckpt.write_json(state_dir / "state.json", state)
 
     @classmethod
@@ -573,21 +438,6 @@ def _load_state(module: torch.nn.Module, path: Path) -> None:
         raise ckpt.CheckpointError(
             f"{path} does not fit the network its config describes ({str(err)[:300]}); was "
             "it written by another version?") from err
-
-
-def _as_data(data: OfflineData | str | Path) -> OfflineData:
-    return data if isinstance(data, OfflineData) else load_lerobot_dataset(data)
-
-
-def _flatten(prefix: str, tree: dict) -> dict:
-    out = {}
-    for key, value in tree.items():
-        name = f"{prefix}_{key}"
-        if isinstance(value, dict):
-            out.update(_flatten(name, value))
-        else:
-            out[name] = value
-    return out
 
 
 def wrap_policy(policy_or_adapter: BackboneAdapter | str, hierarchy: Any = "r1_21dof",

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from hvd_adapters.cli import main
+from hvd_adapters.engine import batch_maker, build_critics
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
 
 FAST = dict(critic="tiny", critic_steps=12, policy_steps=6, chunk_size=4, log_every=3,
@@ -52,11 +53,11 @@ def test_wrap_policy_trains_both_phases_and_round_trips(toy_data, tmp_path):
 def test_critics_learn_the_chunk_return(toy_data):
     """After training, Q of the last level tracks the chunk TD target better than at init."""
     policy = wrap_policy("dp", **{**FAST, "critic_steps": 150, "policy_steps": 0})
-    policy._prepare(toy_data)
-    policy._build_critics(toy_data)
+    policy.prepare(toy_data)
+    build_critics(policy, toy_data)
     from hvd_adapters.train import critic_losses
 
-    batches = policy._batches(toy_data)
+    batches = batch_maker(policy, toy_data)
     batch = batches.critic_batch(torch.arange(toy_data.num_frames))
     before, _ = critic_losses(policy.q, policy.q_target, policy.v, batch, policy.config)
     policy.fit_critics(toy_data)

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from hvd_adapters.config import ConfigError
+from hvd_adapters.engine import batch_maker
 from hvd_adapters.guided import (
     CriticScorer,
     GuidedPolicy,
@@ -254,7 +255,7 @@ def test_the_critic_reads_the_cameras_and_point_cloud_a_state_only_policy_does_n
     policy.reset()
     policy.select_action(obs)
     # the critic saw frame 2 as training's BatchMaker.observation builds it
-    batches = policy._batches(data)
+    batches = batch_maker(policy, data)
     critic_obs = repeat_batch(batches.observation(torch.tensor([2])), 3)
     with torch.no_grad():
         q = policy.q_target(critic_obs, fit_chunk(calls[0][1], policy.config.chunk_size))

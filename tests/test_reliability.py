@@ -21,6 +21,7 @@ from safetensors.torch import load_file
 
 from hvd_adapters import checkpoint as ckpt
 from hvd_adapters.cli import main
+from hvd_adapters.engine import batch_maker
 from hvd_adapters.wrap import HVDPolicy
 
 REPO = Path(__file__).resolve().parent.parent
@@ -199,7 +200,7 @@ def test_value_loss_clipping_is_logged(toy_data, tmp_path):
     policy.fit_critics(toy_data, run_dir=tmp_path / "run")
     from hvd_adapters.train import critic_losses
 
-    batch = policy._batches(toy_data).critic_batch(torch.arange(16))
+    batch = batch_maker(policy, toy_data).critic_batch(torch.arange(16))
     _, stats = critic_losses(policy.q, policy.q_target, policy.v, batch, policy.config)
     assert 0.0 <= stats["u_clipped"] <= 1.0
     with torch.no_grad():  # V far below Q: every alpha*u is beyond U_CLIP
@@ -316,7 +317,7 @@ def test_action_dim_differing_from_the_adapter_is_refused(toy_data):
     adapter = build_adapter("dp", features, {"preset": "tiny"})
     policy = HVDPolicy(adapter, HVDConfig(chunk_size=4))
     with pytest.raises(AdapterError, match=r"expects action dim 14 .* has 21 \(feature 'action'\)"):
-        policy._prepare(toy_data)
+        policy.prepare(toy_data)
 
 
 def test_unknown_dataset_name_lists_the_known_ones(tmp_path, capsys):
