@@ -121,29 +121,28 @@ class FrameStore:
     def gather(self, index: torch.Tensor, pin_memory: bool = False) -> torch.Tensor:
         """uint8 [*index.shape, 3, H, W]; `pin_memory` puts it in page-locked memory (a fast,
         asynchronous copy to a CUDA device)."""
-        flat = index.reshape(-1)
-        if flat.numel() and (int(flat.min()) < -len(self) or int(flat.max()) >= len(self)):
+        flat = np.asarray(index.reshape(-1), dtype=np.int64)
+        if flat.size and (flat.min() < -len(self) or flat.max() >= len(self)):
             raise IndexError(f"frame index out of range for {len(self)} frames")
-        flat = torch.where(flat < 0, flat + len(self), flat)
-        file_rows = flat if self.rows is None else self.rows[flat]
-        unique, inverse = torch.unique(file_rows, return_inverse=True)  # sorted
-        out = torch.empty((int(unique.numel()), *self.frame_shape), dtype=torch.uint8,
+        flat = np.where(flat < 0, flat + len(self), flat)
+        file_rows = flat if self.rows is None else self.rows.numpy()[flat]
+        out = torch.empty((flat.size, *self.frame_shape), dtype=torch.uint8,
                           pin_memory=pin_memory)
-        self._read_rows(unique.numpy(), out.numpy())
-        if not torch.equal(unique, file_rows):
-            out = out[inverse]
+        self._read_rows(file_rows, out.numpy())
         return out.reshape(*index.shape, *self.frame_shape)
 
     def _read_rows(self, rows: np.ndarray, out: np.ndarray) -> None:
-        """Read sorted unique `rows` into `out`, one preadv per run of consecutive rows."""
+        """Read file rows `rows` into `out` in their order, one preadv per run of consecutive
+        rows (a window's frames h-1, h are one run). Numpy only: torch's threaded copies stall
+        on a busy machine."""
         if rows.size == 0:
             return
         fd = self._descriptor()
         breaks = np.flatnonzero(np.diff(rows) != 1) + 1
-        starts = np.concatenate([[0], breaks])
-        ends = np.concatenate([breaks, [rows.size]])
+        starts = np.concatenate([[0], breaks]).tolist()
+        ends = np.concatenate([breaks, [rows.size]]).tolist()
         flat_out = out.reshape(rows.size, self.frame_bytes)
-        for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
+        for s, e in zip(starts, ends, strict=True):
             buffer = memoryview(flat_out[s:e]).cast("B")
             got = os.preadv(fd, [buffer], int(rows[s]) * self.frame_bytes)
             if got != buffer.nbytes:
