@@ -11,35 +11,27 @@
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
 
 import torch
 
 from hvd_adapters.data.offline import DatasetError, OfflineData
-from hvd_adapters.data.select import training_data
+from hvd_adapters.frames import training_frames
 
 
 def run_frames(run_dir: Path, columns: tuple[str, ...] = ()):
     """A trained HVD run and its training frames, in the rows of its cached advantages:
-    (HVDPolicy, OfflineData). `columns`: extra per-frame dataset columns to read along."""
+    (HVDPolicy, OfflineData) (hvd_adapters.frames.training_frames). `columns`: extra per-frame
+    dataset columns to read along."""
     from hvd_adapters.wrap import HVDPolicy
 
     run_dir = Path(run_dir)
     policy = HVDPolicy.from_pretrained(run_dir)
     if policy.advantages is None:
         raise DatasetError(f"{run_dir} has no critics (an IL run?); explain needs an HVD run")
-    config = json.loads((run_dir / "config.json").read_text())
-    experts = config.get("expert_episodes")
-    data, _ = training_data(config["dataset"], policy.config.tasks, policy.config.chunk_size,
-                            config.get("short_episodes", "skip"),
-                            [int(x) for x in experts.split(",")] if experts else None, columns)
-    if data.num_frames != policy.advantages.shape[0]:
-        raise DatasetError(
-            f"{run_dir} was trained on {policy.advantages.shape[0]} frames but "
-            f"{config['dataset']} now gives {data.num_frames}; was the dataset changed?"
-        )
-    return policy, data
+    frames = training_frames(run_dir, policy.config.tasks, policy.config.chunk_size,
+                             num_frames=policy.advantages.shape[0], columns=columns)
+    return policy, frames.data
 
 
 def run_weights(run_dir: Path) -> tuple[OfflineData, torch.Tensor, tuple[str, ...]]:

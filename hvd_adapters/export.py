@@ -49,7 +49,6 @@ import shutil
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 from lerobot.utils.sample_weighting import SampleWeighter
 from safetensors import safe_open
@@ -64,8 +63,9 @@ from hvd_adapters.adapter import (
 )
 from hvd_adapters.config import HVDConfig
 from hvd_adapters.data.normalize import Normalizer
-from hvd_adapters.data.offline import OfflineData, load_lerobot_dataset
+from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.data.windows import critic_rows_for_policy
+from hvd_adapters.frames import training_frames
 from hvd_adapters.hierarchy import ActionHierarchy
 from hvd_adapters.train import advantage_weights
 
@@ -158,19 +158,12 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
     hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
     cached = ckpt.load_tensors(source / ALGORITHM / "advantages.safetensors")
     advantages, values = cached["advantages"], cached.get("values")
-    run_config = source.parent.parent / "config.json"
-    run_settings = json.loads(run_config.read_text()) if run_config.is_file() else {}
-    if dataset_root is None:
-        if "dataset" not in run_settings:
-            raise ExportError(f"which dataset was {source} trained on? pass --dataset ROOT")
-        dataset_root = run_settings["dataset"]
-    if expert_episodes is None:  # the run's own --expert-episodes, as training read them
-        expert_episodes = _episode_list(run_settings.get("expert_episodes"))
-    index, data = _frame_index_and_data(Path(dataset_root), expert_episodes)
-    is_expert = data.is_expert
-    if len(index) != advantages.shape[0]:
-        raise ExportError(f"{dataset_root} has {len(index)} frames but {source} was trained on "
-                          f"{advantages.shape[0]}: not its dataset")
+    try:  # the frames (and expert flags) the run trained on, in its advantages' rows
+        frames = training_frames(source, config.tasks, config.chunk_size, advantages.shape[0],
+                                 dataset_root, expert_episodes)
+    except DatasetError as err:
+        raise ExportError(str(err)) from err
+    index, data, is_expert = frames.index, frames.data, frames.is_expert
     level_weights, _ = advantage_weights(advantages, config, values)  # [N, L], per critic chunk
     spec = read_adapter_config(source / PRETRAINED)["spec"]
     # frame h's sample trains the window from h + action_offset: the critic chunk there
@@ -192,28 +185,6 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
                                   "formula": "mean_d w_level(d) + beta * expert / p_expert, "
                                              "scaled to mean 1"})
     return out
-
-
-def _episode_list(value) -> list[int] | None:
-    """A run's saved expert episodes: "0,3,7" (the flag as typed) or [0, 3, 7]."""
-    if value is None or value == "" or value == []:
-        return None
-    if isinstance(value, str):
-        return [int(x) for x in value.split(",")]
-    return [int(x) for x in value]
-
-
-def _frame_index_and_data(root: Path, expert_episodes: list[int] | None = None,
-                          ) -> tuple[torch.Tensor, OfflineData]:
-    """The dataset's `index` column in the order hvd-adapters holds frames (episode, then
-    frame_index: hvd_adapters/data/offline.py), and the frames (without images)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    hf = LeRobotDataset(repo_id=f"local/{root.name}", root=root).hf_dataset
-    episode = np.asarray(hf["episode_index"]).reshape(-1)
-    order = np.lexsort((np.asarray(hf["frame_index"]).reshape(-1), episode))
-    index = torch.from_numpy(np.asarray(hf["index"]).reshape(-1)[order].astype(np.int64))
-    return index, load_lerobot_dataset(root, expert_episodes=expert_episodes, load_images=False)
 
 
 class HVDSampleWeighter(SampleWeighter):

@@ -44,11 +44,14 @@ def select_tasks(data: OfflineData, tasks: list | None) -> OfflineData:
 
 def training_data(root, tasks: list | None, chunk_size: int, short_episodes: str = "skip",
                   expert_episodes: list[int] | None = None,
-                  columns: tuple[str, ...] = ()) -> tuple[OfflineData, dict]:
-    """The frames a run trains on, the same way every time it is asked (training, explain):
-    load, keep the run's tasks, drop (or refuse) episodes shorter than one chunk. `columns`:
-    extra per-frame columns to carry along (OfflineData.columns)."""
-    data = load_lerobot_dataset(root, expert_episodes=expert_episodes, columns=columns)
+                  columns: tuple[str, ...] = (), load_images: bool = True
+                  ) -> tuple[OfflineData, dict]:
+    """The frames a run trains on, the same way every time it is asked (training, and through
+    hvd_adapters.frames explain, credit, export): load, keep the run's tasks, drop (or refuse)
+    episodes shorter than one chunk. `columns`: extra per-frame columns to carry along
+    (OfflineData.columns); `load_images`: False for the numbers alone."""
+    data = load_lerobot_dataset(root, expert_episodes=expert_episodes, columns=columns,
+                                load_images=load_images)
     data = select_tasks(data, tasks)
     return drop_short_episodes(data, chunk_size, short_episodes)
 

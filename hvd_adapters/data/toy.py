@@ -101,9 +101,11 @@ def render_observations(state: np.ndarray) -> dict[str, np.ndarray]:
 def make_toy_dataset(
     root: str | Path, episodes: tuple[int, int, int] = (12, 6, 12), seed: int = 0,
     overwrite: bool = False, images: bool = False, point_cloud: bool = False,
+    tasks: tuple[str, ...] = (TASK,),
 ) -> Path:
     """Write (expert, imperfect, rollout) episodes as a LeRobotDataset v3 at `root`, with a
-    head-camera image and/or a point cloud per frame when asked."""
+    head-camera image and/or a point cloud per frame when asked. With several `tasks`, the
+    episodes of each source take them in turn (a multi-task dataset; the dynamics are one)."""
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -134,13 +136,14 @@ def make_toy_dataset(
         ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=10, features=features,
                                    root=staging, use_videos=False)
         for source, count in enumerate(episodes):
-            for _ in range(count):
+            for i in range(count):
                 ep = _rollout(rng, source)
                 for t in range(len(ep["action"])):
                     frame = {
                         "observation.state": ep["state"][t], "action": ep["action"][t],
                         "next.reward": ep["reward"][t:t + 1], "next.done": ep["done"][t:t + 1],
-                        "source": np.array([source]), "stage": np.array([0]), "task": TASK,
+                        "source": np.array([source]), "stage": np.array([0]),
+                        "task": tasks[i % len(tasks)],
                     }
                     if images or point_cloud:
                         extra = render_observations(ep["state"][t])
