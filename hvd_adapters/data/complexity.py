@@ -230,16 +230,26 @@ def format_stats(stats: Mapping[str, Any]) -> str:
 
 
 def plot_stats(stats: Mapping[str, Any], path: str | Path) -> Path:
+    """`stats_figure` written as a PNG."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig = stats_figure(stats)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def stats_figure(stats: Mapping[str, Any]):
     """Two panels: frames per task by source and success/failure (Fig. 20; frames whose outcome
     the dataset does not record are drawn as "outcome unknown"), and the complexity metrics per
-    task (Table 5: normalised across tasks; one task: its raw values). Writes a PNG."""
+    task (Table 5: normalised across tasks; one task: its raw values)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     comp = stats["composition"]["by_task"]
     tasks = list(comp)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
@@ -283,6 +293,4 @@ def plot_stats(stats: Mapping[str, Any], path: str | Path) -> Path:
         ax2.set_title(f"task complexity of {ctasks[0]!r}, raw (one task: nothing to normalise "
                       "against)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig

@@ -1,10 +1,14 @@
 """`hvd-wrap label`: a labelled copy of a LeRobot dataset, rewards from subtask annotations.
 
 Annotations are JSON: {"<episode_index>": {"stage_end_frames": [...], "stage_scores": [...],
-"terminal": optional bool}}, frames counted from the episode's start. Every episode must be
-annotated. `next.done` is set on an episode's last frame when it is terminal (default: every
-stage scored 1, i.e. the task succeeded). The copy is written with LeRobot's own writer into a
-temporary folder and renamed into place, so a bad annotation never leaves half a dataset.
+"terminal": optional bool}}. `stage_end_frames` are the frames at which each subtask ends,
+counted from the episode's first frame (0, its `frame_index`), increasing; `stage_scores` the
+rubric score of each stage (0, 0.5 or 1). Every episode must be annotated. The rewards
+(data/rewards.py, paper App. B.7) are the stage's score on its end frame and -0.001 on every
+other frame. `next.done` is set on an episode's last frame when it is terminal (default: every
+stage scored 1, i.e. the task succeeded); the other episodes end truncated. The copy is written
+with LeRobot's own writer into a temporary folder and renamed into place, so a bad annotation
+never leaves half a dataset. (docs/BRING_YOUR_OWN_POLICY.md, "Your dataset", for users.)
 """
 
 from __future__ import annotations
@@ -58,8 +62,14 @@ def label_dataset(root: str | Path, annotations: str | Path, out: str | Path) ->
     lengths = {e: int(n) for e, n in zip(*np.unique(
         np.asarray(source.hf_dataset.with_format("numpy")["episode_index"]).reshape(-1),
         return_counts=True), strict=True)}
-    rewards = {e: label_rewards(lengths[e], notes[e]["stage_end_frames"], notes[e]["stage_scores"])
-               for e in episodes}  # validates every annotation before anything is written
+    rewards = {}
+    for e in episodes:  # validates every annotation before anything is written
+        try:
+            rewards[e] = label_rewards(lengths[e], notes[e]["stage_end_frames"],
+                                       notes[e]["stage_scores"])
+        except (ValueError, TypeError) as err:
+            raise DatasetError(f"{annotations}: episode {e} ({lengths[e]} frames, 0.."
+                               f"{lengths[e] - 1}): {err}") from err
     features = {k: v for k, v in source.meta.features.items() if k not in SKIP}
     features[REWARD] = {"dtype": "float32", "shape": (1,), "names": None}
     features[DONE] = {"dtype": "bool", "shape": (1,), "names": None}
