@@ -1,6 +1,8 @@
 """The third-party plug-in path: the template package of docs/PLUGINS.md, made in a temporary
 folder and registered as an installed distribution (a dist-info with its entry points), is found
-by hvd-wrap, trained end to end and passes the contract suite, with no edit to hvd-adapters."""
+by hvd-wrap, trained end to end and passes the contract suite, with no edit to hvd-adapters:
+its own test file (hvd_adapters.testing) run from its folder, and this repository's
+tests/contract."""
 
 from __future__ import annotations
 
@@ -57,13 +59,14 @@ def installed_plugin(tmp_path, monkeypatch):
     site = tmp_path / "site"
     register_as_distribution(package_root, site)
     monkeypatch.syspath_prepend(str(site))
-    yield site
+    yield site, package_root
     for name in [m for m in sys.modules if m.startswith("hvd_mlp_chunk")]:
         del sys.modules[name]  # forget the plug-in once its folder is gone
 
 
 def test_the_docs_template_has_the_files_a_plugin_needs():
-    assert set(template_files()) == {"pyproject.toml", "hvd_mlp_chunk/adapter.py"}
+    assert set(template_files()) == {"pyproject.toml", "hvd_mlp_chunk/adapter.py",
+                                     "tests/test_contract.py"}
 
 
 def test_an_installed_plugin_is_registered(installed_plugin):
@@ -89,9 +92,23 @@ def test_hvd_wrap_trains_a_plugin_end_to_end(installed_plugin, toy_root, tmp_pat
     assert restored.select_action({"observation.state": [0.0] * state_dim}).shape == (21,)
 
 
-def test_the_contract_suite_runs_over_the_plugin(installed_plugin):
+def test_the_plugin_runs_the_contract_suite_in_its_own_folder(installed_plugin):
+    """The plug-in's tests/test_contract.py (PLUGINS.md) under pytest, from the plug-in's folder
+    outside this repository: hvd_adapters.testing is all it needs, not this repo's tests/."""
+    site, package_root = installed_plugin
+    assert REPO not in package_root.parents
+    env = {**os.environ, "PYTHONPATH": str(site), "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests"],
+        capture_output=True, text=True, env=env, cwd=package_root, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+    assert re.search(r"\b7 passed\b", result.stdout), result.stdout[-2000:]
+
+
+def test_the_repository_contract_suite_picks_up_the_plugin(installed_plugin):
+    site, _ = installed_plugin
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(installed_plugin), str(REPO), os.environ.get("PYTHONPATH", "")]),
+        [str(site), str(REPO), os.environ.get("PYTHONPATH", "")]),
         "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",

@@ -1,171 +1,21 @@
-"""The adapter contract suite (DESIGN.md "The adapter contract"), run over every registered
-adapter, built-in or plug-in. An adapter opts into it by registering under the entry-point group
-`hvd_adapters.backbones` and building a small network from the options {"preset": "tiny"}.
+"""The adapter contract suite (hvd_adapters.testing.AdapterContract, DESIGN.md "The adapter
+contract") over every registered adapter, built-in or plug-in, and the members families name
+with `contract_arguments()` (e.g. `lerobot:diffusion`, `lerobot:pi0`). An adapter opts in by
+registering under the entry-point group `hvd_adapters.backbones` and building a small network
+from the options {"preset": "tiny"}; `-k NAME` selects one.
 
-An adapter may declare `contract_features()` (a classmethod returning DatasetFeatures) when it
-needs inputs other than the default state-only 21-dof robot (e.g. images for pi0). A family
-(entry-point group `hvd_adapters.families`) names the members it proves with
-`contract_arguments()` (e.g. `lerobot:diffusion`, `lerobot:pi0`); they run here too.
+A plug-in in its own repository runs the same checks without this file (docs/PLUGINS.md):
+`class TestMine(AdapterContract): adapter = "mine"`.
 """
 
 from __future__ import annotations
 
-from importlib.metadata import entry_points
-
 import pytest
-import torch
 
-from hvd_adapters.adapter import (
-    DatasetFeatures,
-    example_batch,
-    get_adapter_class,
-    registered_adapters,
-)
-from hvd_adapters.hierarchy import PRESETS
-from hvd_adapters.objectives import per_element_weights, policy_loss
-
-ADAPTERS = sorted(registered_adapters()) + sorted(
-    f"{ep.name}:{argument}" for ep in entry_points(group="hvd_adapters.families")
-    for argument in getattr(ep.load(), "contract_arguments", tuple)())
+from hvd_adapters.testing import AdapterContract, contract_adapters
 
 
-def default_features() -> DatasetFeatures:
-    return DatasetFeatures(action_dim=21, state_dim=24, tasks=["insert the pen into the holder"])
-
-
-@pytest.fixture(scope="module", params=ADAPTERS)
-def built(request):
-    cls = get_adapter_class(request.param)
-    features = cls.contract_features() if hasattr(cls, "contract_features") else default_features()
-    torch.manual_seed(0)
-    adapter = cls.build(features, {"preset": "tiny"})
-    return adapter, features
-
-
-def _batch(adapter, features, b=4, seed=0, **kw):
-    return example_batch(adapter.spec, features, b, seed=seed, **kw)
-
-
-def test_per_element_loss_shape(built):
-    adapter, features = built
-    loss = adapter.per_element_loss(_batch(adapter, features))
-    assert loss.shape == (4, adapter.spec.horizon, adapter.spec.action_dim)
-    assert torch.isfinite(loss).all()
-    assert (loss >= 0).all()
-
-
-def test_unit_weights_reproduce_native_loss(built):
-    adapter, features = built
-    adapter.train()
-    batch = _batch(adapter, features)
-    torch.manual_seed(123)
-    elements = adapter.per_element_loss(batch)
-    ones = torch.ones_like(elements)
-    reduced, _, _ = policy_loss(elements, ones, torch.zeros(4, dtype=torch.bool), beta=0.0,
-                                element_mask=adapter.loss_mask(batch))
-    torch.manual_seed(123)
-    native = adapter.native_loss(batch)
-    assert reduced.item() == pytest.approx(native.item(), rel=1e-6, abs=1e-6)
-
-
-def test_zero_weight_on_a_level_gives_it_zero_gradient(built):
-    adapter, features = built
-    if adapter.spec.action_dim != 21:
-        pytest.skip("the 21-dof preset applies to 21-dim actions only")
-    hierarchy = PRESETS["r1_21dof"]
-    level_of_dim = hierarchy.level_of_dim(21)
-    batch = _batch(adapter, features)
-    torch.manual_seed(7)
-    elements = adapter.per_element_loss(batch)
-    weights = torch.ones(4, hierarchy.num_levels)
-    weights[:, 1] = 0.0  # torso
-    w = per_element_weights(weights, level_of_dim, adapter.spec.horizon)
-    loss, _, _ = policy_loss(elements, w, torch.zeros(4, dtype=torch.bool), beta=0.0)
-    torso = list(hierarchy.levels[1].dims)
-    grad = torch.autograd.grad(loss, elements, retain_graph=True)[0]
-    assert torch.count_nonzero(grad[:, :, torso]) == 0
-    others = [d for d in range(21) if d not in torso]
-    assert torch.count_nonzero(grad[:, :, others]) > 0
-    params = [p for p in adapter.trainable_parameters()]
-    param_grads = torch.autograd.grad(loss, params, allow_unused=True)
-    assert any(g is not None and torch.count_nonzero(g) > 0 for g in param_grads)
-
-
-def test_sample_actions_shape_and_finite(built):
-    adapter, features = built
-    adapter.eval()
-    obs = _batch(adapter, features, b=3, with_actions=False)
-    actions = adapter.sample_actions(obs)
-    assert actions.shape == (3, adapter.spec.n_action_steps, adapter.spec.action_dim)
-    assert torch.isfinite(actions).all()
-    adapter.train()
-
-
-def test_save_load_round_trip_gives_identical_outputs(built, tmp_path):
-    adapter, features = built
-    adapter.save_pretrained(tmp_path / "ckpt")
-    restored = type(adapter).from_pretrained(tmp_path / "ckpt")
-    adapter.eval()
-    restored.eval()
-    obs = _batch(adapter, features, b=2, with_actions=False, seed=3)
-    torch.manual_seed(5)
-    a = adapter.sample_actions(obs)
-    torch.manual_seed(5)
-    b = restored.sample_actions(obs)
-    assert torch.equal(a, b)
-    batch = _batch(adapter, features, seed=4)
-    torch.manual_seed(9)
-    la = adapter.per_element_loss(batch)
-    torch.manual_seed(9)
-    lb = restored.per_element_loss(batch)
-    assert torch.allclose(la, lb, atol=1e-6)
-    adapter.train()
-
-
-def test_trainable_parameters_are_the_ones_that_learn(built):
-    adapter, features = built
-    trainable = list(adapter.trainable_parameters())
-    assert trainable, "an adapter must train something"
-    assert all(p.requires_grad for p in trainable)
-    batch = _batch(adapter, features)
-    adapter.per_element_loss(batch).mean().backward()
-    assert any(p.grad is not None and torch.count_nonzero(p.grad) > 0 for p in trainable)
-    ids = {id(p) for p in trainable}
-    frozen_with_grad = [n for n, p in adapter.named_parameters()
-                        if id(p) not in ids and p.grad is not None]
-    assert not frozen_with_grad, (
-        f"parameters outside trainable_parameters() got gradients: {frozen_with_grad[:3]}"
-    )
-    adapter.zero_grad(set_to_none=True)
-
-
-def test_critic_chunk_is_the_window_the_sample_trains(built):
-    """DESIGN item 1: a policy sample's weight is the advantage of the actions it learns. With
-    k = the backbone's horizon, the critic chunk read for sample h holds the actions of h's
-    training window; only a truncated episode's last action (no state after it, so no critic
-    chunk can hold it) may be missing."""
-    from hvd_adapters.data.normalize import Normalizer
-    from hvd_adapters.data.offline import OfflineData
-    from hvd_adapters.data.windows import BatchMaker, build_chunk_windows
-
-    adapter, features = built
-    spec = adapter.spec
-    lengths = torch.tensor([spec.horizon + 5, 3, 2 * spec.horizon])
-    n, end = int(lengths.sum()), torch.cumsum(lengths, 0)
-    episode = torch.repeat_interleave(torch.arange(3), lengths)
-    done = torch.zeros(n, dtype=torch.bool)
-    done[end[0] - 1] = True  # episode 0 terminal; 1 and 2 truncated
-    data = OfflineData(
-        state=torch.zeros(n, spec.state_dim), action=torch.zeros(n, spec.action_dim),
-        reward=torch.zeros(n), done=done, episode=episode, source=torch.zeros(n, dtype=torch.long),
-        task_index=torch.zeros(n, dtype=torch.long), tasks=list(features.tasks),
-        episode_start=end - lengths, episode_end=end)
-    windows = build_chunk_windows(data, spec.horizon, 1.0)
-    batches = BatchMaker(data, Normalizer(modes={}), windows, spec)
-    for h in range(n):
-        trained = batches.act_rows[h][~batches.act_is_pad[h]].tolist()
-        c = batches.critic_rows[h]
-        scored = windows.chunk_rows[c][~windows.chunk_is_pad[c]].tolist()
-        m = min(len(trained), len(scored))
-        assert trained[:m] == scored[:m], (h, trained, scored)
-        assert m >= len(trained) - 1, (h, trained, scored)
+class TestAdapterContract(AdapterContract):
+    @pytest.fixture(scope="class", params=contract_adapters())
+    def adapter_name(self, request) -> str:
+        return request.param
