@@ -31,6 +31,7 @@ from hvd_adapters.distributed import is_main_process
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
 
 CHECKPOINT_FORMAT = 1
+PRETRAINED = "pretrained_model"
 
 
 class HVDPolicy:
@@ -263,10 +264,13 @@ class HVDPolicy:
     # ---- persistence -------------------------------------------------------------------
     def save_checkpoint(self, run_dir: Path, phase: str, step: int, complete: bool = False,
                         training: engine.TrainingState | None = None) -> Path | None:
-        """checkpoints/<phase>-<step>/ (atomic), then move `last`. Only rank 0 writes.
+        """Write checkpoints/<phase>-<step>/ (atomically), then point `checkpoints/last` at it (a
+        relative symlink) and prune to `keep_last`; only rank 0 writes (others return None).
+        Returns the folder.
 
-        `complete`: the phase has finished (for phase 1: the advantages are cached); otherwise
-        `training` (the phase's optimiser and schedule) is saved to resume mid-phase."""
+        `complete`: the phase has finished (for phase 1: the advantages are cached). `training`:
+        the phase's optimiser and LR schedule, written to training_state/ so that the run resumes
+        mid-phase (ignored once the phase is complete); None writes none."""
         if not is_main_process():
             return None
         checkpoints = Path(run_dir) / "checkpoints"
@@ -288,10 +292,12 @@ class HVDPolicy:
 
     def _write_files(self, directory: Path, where: dict | None = None,
                      training: engine.TrainingState | None = None) -> None:
-        """`where`: the checkpoint's phase, step and completeness (None: a save_pretrained
-        folder, without training_state/state.json)."""
-        self.adapter.save_pretrained(directory / "pretrained_model")
-        ckpt.save_lerobot_processors(self.adapter, self.normalizer, directory / "pretrained_model")
+        """pretrained_model/ (the adapter's folder: for a LeRobot-based backbone a LeRobot
+        checkpoint, with LeRobot's processors carrying this run's statistics), algorithm/,
+        training_state/ (the RNG; with `where`, the checkpoint's phase, step and completeness,
+        state.json and `training`'s optimiser and schedule; None: a save_pretrained folder)."""
+        self.adapter.save_pretrained(directory / PRETRAINED)
+        ckpt.save_lerobot_processors(self.adapter, self.normalizer, directory / PRETRAINED)
         algo = directory / "algorithm"
         algo.mkdir()
         ckpt.write_json(algo / "hvd.json", {
@@ -359,7 +365,7 @@ class HVDPolicy:
             raise ckpt.CheckpointError(
                 f"{directory / 'algorithm' / 'hvd.json'}: adapter {name!r} is not installed "
                 f"({err})") from err
-        adapter = ckpt.load_adapter(adapter_cls, directory / "pretrained_model")
+        adapter = ckpt.load_adapter(adapter_cls, directory / PRETRAINED)
         policy = cls(adapter, HVDConfig.from_dict(meta["config"], where=str(directory)))
         policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
         policy.normalizer = Normalizer.from_dict(meta["normalizer"])
