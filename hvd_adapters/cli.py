@@ -429,17 +429,13 @@ def _check_device_available(device: str) -> None:
 
 
 def _init_distributed() -> tuple[int, int]:
-    """Join the process group torchrun / accelerate launch set up (WORLD_SIZE > 1)."""
+    """Join the processes `accelerate launch` (or torchrun) started, WORLD_SIZE > 1, through
+    accelerate (hvd_adapters.distributed.init); (0, 1) for one process."""
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         return 0, 1
-    import torch
-    import torch.distributed as dist
+    from hvd_adapters.distributed import init
 
-    if not dist.is_initialized():
-        if torch.cuda.is_available():
-            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return dist.get_rank(), dist.get_world_size()
+    return init()
 
 
 def list_text() -> str:

@@ -1,5 +1,5 @@
-"""Scale-out (issue 8): `hvd-wrap` under torchrun, 2 CPU processes (gloo), matches one process
-with the same global batch.
+"""Scale-out (issues 8, 15): `hvd-wrap` under `accelerate launch` (as LeRobot's lerobot-train is
+launched), 2 CPU processes (gloo), matches one process with the same global batch.
 
 Phase 1 is deterministic, so it is compared as it runs. Phase 2's diffusion loss draws noise
 per process (a rank's shard cannot draw the rows the single process drew for it), so both runs
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -50,6 +51,16 @@ sys.exit(main(sys.argv[1:]))
 '''
 
 
+def _launch(*script: str) -> list[str]:
+    """`accelerate launch` of 2 processes (on this CPU-only machine over gloo), on a free port."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    return [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes",
+            "2", "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
+            "--main_process_port", str(port), *script]
+
+
 def _run(cmd: list[str], **extra: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     env.pop("HVD_STOP_AFTER_STEP", None)
@@ -71,8 +82,7 @@ def test_two_process_ddp_matches_one_process(toy_root, tmp_path):
             "--set", "policy_steps=4", "--set", "save_every=3"]
     one = _run([sys.executable, str(entry), *args, "--out", str(tmp_path / "one")])
     assert one.returncode == 0, one.stderr[-3000:]
-    two = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1",
-                "--nproc_per_node", "2", str(entry), *args, "--out", str(tmp_path / "two")])
+    two = _run([*_launch(str(entry)), *args, "--out", str(tmp_path / "two")])
     assert two.returncode == 0, two.stderr[-3000:]
 
     a, b = _records(tmp_path / "one"), _records(tmp_path / "two")  # rank 0 alone writes logs
@@ -80,9 +90,18 @@ def test_two_process_ddp_matches_one_process(toy_root, tmp_path):
     keys = ("loss", "loss_q", "loss_v", "loss_rl", "loss_bc", "v_mean", "lr")
     for ra, rb in zip(a, b, strict=True):
         for key in keys:
-            if key in ra:
+            if key in ra and ra["phase"] == "critics":  # phase 1 to 1e-6 (the log's rounding)
+                assert abs(ra[key] - rb[key]) <= 1e-6 + 1e-9, (ra, rb, key)
+            elif key in ra:
                 assert abs(ra[key] - rb[key]) <= 1e-5 + 1e-5 * abs(ra[key]), (ra, rb, key)
     assert any(r["phase"] == "policy" and r["loss_bc"] > 0 for r in a)
+    for rel in ("algorithm/q.safetensors", "algorithm/v.safetensors",
+                "algorithm/advantages.safetensors"):  # the critics at the end of phase 1
+        ta = load_file(str(tmp_path / "one" / "checkpoints" / "critics-000006" / rel))
+        tb = load_file(str(tmp_path / "two" / "checkpoints" / "critics-000006" / rel))
+        for key in ta:
+            diff = (ta[key] - tb[key]).abs().max().item()
+            assert diff <= 1e-6, (rel, key, diff)
 
     final = "checkpoints/policy-000004"
     files = ["pretrained_model/model.safetensors", "algorithm/q.safetensors",
@@ -106,8 +125,7 @@ def test_two_process_ddp_matches_one_process(toy_root, tmp_path):
 
 def test_ddp_needs_a_global_batch_divisible_by_the_world(toy_root, tmp_path):
     out = tmp_path / "never"
-    two = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1",
-                "--nproc_per_node", "2", "-m", "hvd_adapters.cli", "--policy", "dp",
+    two = _run([*_launch("-m", "hvd_adapters.cli"), "--policy", "dp",
                 "--dataset", str(toy_root), "--set", "policy_batch_size=7", "--out", str(out)])
     assert two.returncode != 0
     assert "policy_batch_size=7 is the global batch; under 2 processes it must be a multiple" \
@@ -124,8 +142,7 @@ def test_ddp_kill_and_resume_is_bit_identical(toy_root, tmp_path):
             "policy_batch_size=8", "--set", "policy_options.preset=tiny", "--set",
             "progress=false", "--set", "log_every=1", "--set", "critic_steps=4",
             "--set", "policy_steps=5", "--set", "save_every=2"]
-    launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1",
-              "--nproc_per_node", "2", "-m", "hvd_adapters.cli"]
+    launch = _launch("-m", "hvd_adapters.cli")
     ref = _run([*launch, *args, "--out", str(tmp_path / "ref")])
     assert ref.returncode == 0, ref.stderr[-3000:]
     run = tmp_path / "run"
