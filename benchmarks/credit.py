@@ -1,5 +1,5 @@
-"""Credit assignment on WB-Sim (the paper's Figure 5 / DESIGN.md "the diagnostics must show whether
-they do"): does a level's advantage flag the chunks in which *its* body part made the mistake?
+"""Credit assignment on WB-Sim (the paper's Figure 5): does a level's advantage flag the chunks
+in which *its* body part made the mistake?
 
     python benchmarks/credit.py RUN [RUN ...] [--out benchmarks/results/credit.json]
 

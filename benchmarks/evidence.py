@@ -14,7 +14,7 @@ ablations with the default weighting. Seeds 0 are for tuning (the weighting swee
 seeds are 1-3. Every run is rolled out with the paper's perturbations (pose, object,
 distractor); success is pooled over seeds x rollouts with a Wilson 95 % interval.
 
-Budget: the DP cpu U-Net at 8,000 policy steps (DESIGN.md's learning curve on Cup Upright: 3,000
+Budget: the DP cpu U-Net at 8,000 policy steps (a learning curve measured on Cup Upright: 3,000
 steps 0.05 success, 8,000 steps 0.50), 30 rollouts per run. Writes
 benchmarks/results/evidence_<seeds>.{json,md}, rewritten as each run finishes; finished runs
 are reused by a later call with the same settings.

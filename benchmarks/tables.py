@@ -5,7 +5,7 @@
     table2     HVD without hierarchy (a flat critic), same data and budget (paper Table 2)
     table14    100 episodes of one task at 20 / 50 / 80 % expert: IL vs HVD (paper Table 14)
     ablations  multi-task vs single-task (Table 3), decomposition order (Table 15), residual
-               decomposition (Table 16), and the advantage-normalisation switch (DESIGN.md)
+               decomposition (Table 16), and the advantage-normalisation switch
 
 Each table's script (`table1.py`, `table14.py`, `ablations.py`) or `suite.py` (all of them,
 sharing runs) builds these jobs and runs them with `common.run_jobs`.
@@ -62,7 +62,7 @@ PRESETS = {
         "budget_min": 90,
         "second_task": "PenInsert",
     },
-    # benchmarks/evidence.py: two tasks, 8,000 policy steps (DESIGN.md's learning curve: IL on
+    # benchmarks/evidence.py: two tasks, 8,000 policy steps (a learning curve measured here: IL on
     # Cup Upright's expert part 0.05 success at 3,000 steps, 0.50 at 8,000), 30 rollouts a run
     "evidence": {
         "tasks": ("CupUpright", "PenInsert"),
@@ -202,7 +202,7 @@ def _job(
 def table1_jobs(preset_name: str, policies=("dp", "wbvima", "pi0"), methods=None,
                 task: str | None = None) -> list[Job]:
     """IL (expert), HVD, IL (all) per backbone; for dp also HVD with std-normalised advantages
-    (DESIGN.md's switch; benchmarks/credit.py shows why it matters)."""
+    (the `advantage_normalization` switch; benchmarks/credit.py shows why it matters)."""
     preset = preset_for(preset_name, task)
     jobs = []
     for p in policies:

@@ -100,9 +100,9 @@ class AdapterError(ValueError):
 class BackboneAdapter(torch.nn.Module, ABC):
     """Base class of every backbone adapter.
 
-    Subclasses set `name`, implement the abstract methods and `_build(features, options)`;
-    `options` is a JSON-able dict (the adapter's own config), saved with the weights so
-    `from_pretrained` can rebuild the same network.
+    Subclasses set `name`, implement the abstract methods and the classmethod
+    `build(features, options)`; `options` is a JSON-able dict (the adapter's own config), saved
+    with the weights so `from_pretrained` can rebuild the same network.
     """
 
     name: ClassVar[str] = ""

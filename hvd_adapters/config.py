@@ -1,4 +1,4 @@
-"""The settings of an HVD run, typed, with the paper's defaults (DESIGN.md, Table 10).
+"""The settings of an HVD run, typed, with the paper's defaults (Table 10).
 
 Two dataclasses, one set of algorithm fields (HVDSettings):
 - HVDConfig: the algorithm block the engine, checkpoints and exports read (cfg.critic_steps,
@@ -33,13 +33,14 @@ WeightFunction = Literal["eq7", "exp", "filter"]
 WEIGHT_FUNCTIONS = get_args(WeightFunction)
 WeightNormalization = Literal["none", "mean"]
 WEIGHT_NORMALIZATION = get_args(WeightNormalization)
-# How advantages become weights (DESIGN items 4-5). Each preset fills the weighting settings a
-# run leaves at None; an explicit setting wins. "paper" is Eq. 6/7 exactly. "normalized" is what
-# offline RL users expect from AWR: centred per-level standardised advantages, an exponential
-# weight whose temperature is set per level to reach a target effective sample size, and weights
-# scaled to mean 1 over the dataset, so beta keeps its meaning at any temperature; Q_i is compared
-# with half V(s), half the dataset's mean value (value_baseline 0.5): with V(s) alone the
-# advantages did not separate expert from rollout chunks on WB-Sim (benchmarks/weighting.py).
+# How advantages become weights (docs/ARCHITECTURE.md "The method, precisely", items 4-5). Each
+# preset fills the weighting settings a run leaves at None; an explicit setting wins. "paper" is
+# Eq. 6/7 exactly. "normalized" is what offline RL users expect from AWR: centred per-level
+# standardised advantages, an exponential weight whose temperature is set per level to reach a
+# target effective sample size, and weights scaled to mean 1 over the dataset, so beta keeps its
+# meaning at any temperature; Q_i is compared with half V(s), half the dataset's mean value
+# (value_baseline 0.5): with V(s) alone the advantages did not separate expert from rollout
+# chunks on WB-Sim (benchmarks/weighting.py).
 # "normalized" is the default: chosen on the weighting sweep's tuning seed (README).
 WEIGHTING_PRESETS: dict[str, dict] = {
     "paper": {"value_baseline": 1.0, "advantage_normalization": "none", "weight_function": "eq7",
@@ -68,7 +69,7 @@ class ConfigError(ValueError):
 class HVDSettings:
     """The algorithm's settings, shared by HVDConfig and HVDTrainConfig."""
 
-    # --- method (DESIGN.md "The method, precisely"; variants of item 7) ---
+    # --- method (docs/ARCHITECTURE.md "The method, precisely"; variants: item 7) ---
     # hvd | il_expert (weights 1, expert data only) | il_all (weights 1, all data) | pct_bc
     # (weights 1 on the top pct_bc_fraction of episodes by return, per task) | filtered_bc
     # (critics, then weight 1 where a level's advantage is > 0, else 0)

@@ -286,7 +286,8 @@ def critic_phase(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Val
             stats = dict(zip(names, means.tolist(), strict=True))
         return total, stats
 
-    # a truncated episode's last frame has no state after it, hence no TD target (DESIGN item 1)
+    # a truncated episode's last frame has no state after it, hence no TD target
+    # (docs/ARCHITECTURE.md "The method, precisely", item 1)
     pool = batches.windows.has_target.nonzero().squeeze(1)
     return Phase("critics", "phase 1: critics", "critic", cfg.critic_steps, cfg.critic_batch_size,
                  pool, list(q.parameters()) + list(v.parameters()), loss,

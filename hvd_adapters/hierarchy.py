@@ -1,9 +1,10 @@
 """ActionHierarchy: the one place that knows which action dim belongs to which body part.
 
-A hierarchy is an ordered list of named, disjoint groups of action indices (levels). HVD's
-critic predicts one Q value per level (Q_i sees levels 1..i, DESIGN.md "The method", item 2) and
-the policy loss weights every action dim by the weight of its level (Eq. 8). The order of the
-levels is the decomposition order (paper Table 15), so a re-ordering is just another hierarchy.
+A hierarchy is an ordered list of named, disjoint groups of action indices (levels). HVD's critic
+predicts one Q value per level (Q_i sees levels 1..i; docs/ARCHITECTURE.md "The method, precisely",
+item 2) and the policy loss weights every action dim by the weight of its level (Eq. 8). The order
+of the levels is the decomposition order (paper Table 15), so a re-ordering is just another
+hierarchy.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
-"""The HVD objectives, one function per equation (DESIGN.md "The method, precisely").
+"""The HVD objectives, one function per equation (docs/ARCHITECTURE.md "The method, precisely").
 
-Equation numbers are the paper's (shared/paper); the formulas are DESIGN.md's, which correct the
-paper's typos. Nothing else lives here: no networks, no data handling.
+Equation numbers are the HVD paper's; the formulas are those of docs/ARCHITECTURE.md, which
+correct the paper's typos. Nothing else lives here: no networks, no data handling.
 
 Shapes: B samples, L hierarchy levels, T the backbone's prediction horizon, D action dims.
 """
@@ -22,7 +22,7 @@ def chunk_td_target(
     done: torch.Tensor,
     discount_to_next: torch.Tensor,
 ) -> torch.Tensor:
-    """Chunk TD target (Eq. 4, DESIGN item 1): y = R + gamma^n * (1 - done) * V(s^{h+n}).
+    """Chunk TD target (Eq. 4, method item 1): y = R + gamma^n * (1 - done) * V(s^{h+n}).
 
     `chunk_return` [B] is R = sum_{j=h}^{h+n-1} gamma^(j-h) r_j, folded in by the data loader;
     `discount_to_next` [B] is gamma^n with n = k, or the shorter length of a chunk cut at the

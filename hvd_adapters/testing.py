@@ -1,5 +1,6 @@
-"""The adapter contract suite (DESIGN.md "The adapter contract"), importable, so that a plug-in
-in its own repository runs it with pytest (no copy of this repository's tests/ needed):
+"""The adapter contract suite (docs/ARCHITECTURE.md "The adapter contract"), importable, so
+that a plug-in in its own repository runs it with pytest (no copy of this repository's tests/
+needed):
 
     # tests/test_contract.py of the plug-in
     from hvd_adapters.testing import AdapterContract
@@ -162,10 +163,10 @@ class AdapterContract:
         adapter.zero_grad(set_to_none=True)
 
     def test_critic_chunk_is_the_window_the_sample_trains(self, built):
-        """DESIGN item 1: a policy sample's weight is the advantage of the actions it learns. With
-        k = the backbone's horizon, the critic chunk read for sample h holds the actions of h's
-        training window; only a truncated episode's last action (no state after it, so no critic
-        chunk can hold it) may be missing."""
+        """Method item 1 (docs/ARCHITECTURE.md): a policy sample's weight is the advantage of
+        the actions it learns. With k = the backbone's horizon, the critic chunk read for sample
+        h holds the actions of h's training window; only a truncated episode's last action (no
+        state after it, so no critic chunk can hold it) may be missing."""
         from hvd_adapters.data.normalize import Normalizer
         from hvd_adapters.data.offline import OfflineData
         from hvd_adapters.data.windows import BatchMaker, build_chunk_windows

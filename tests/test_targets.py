@@ -1,5 +1,6 @@
-"""Chunk TD targets at episode ends (DESIGN item 1), computed by hand on 3-6 frame episodes, and
-the weighting settings that turn advantages into weights (DESIGN items 4-5)."""
+"""Chunk TD targets at episode ends (docs/ARCHITECTURE.md "The method, precisely", item 1),
+computed by hand on 3-6 frame episodes, and the weighting settings that turn advantages into
+weights (items 4-5)."""
 
 from __future__ import annotations
 

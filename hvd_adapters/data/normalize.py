@@ -1,7 +1,7 @@
 """Normalisation statistics: computed once, stored with the checkpoint (JSON).
 
 By default from the expert subset (the authors' workflow computes them on the optimal dataset
-and reuses them for the mixed one, DESIGN.md "Data"); from all data by a switch.
+and reuses them for the mixed one, docs/ARCHITECTURE.md "Data"); from all data by a switch.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """A LeRobotDataset v3, read once from a local root into memory, as HVD trains on it.
 
 LeRobot's per-item loader decodes and collates every sample on each step (measured 0.22 s of a
-0.47 s DP step here, DESIGN.md). HVD reads the numeric columns once into contiguous tensors and
-gathers batches by index, so the data share of a training step is a few index operations.
+0.47 s DP step on this project's machine). HVD reads the numeric columns once into contiguous
+tensors and gathers batches by index, so the data share of a training step is a few index
+operations.
 Camera frames are decoded once into an on-disk uint8 cache (frame_cache.py) and read per batch,
 so memory does not grow with the number of frames.
 """

@@ -1,4 +1,4 @@
-"""Reward labelling from subtask annotations (paper Sec. 4.1, App. B.7; DESIGN.md "Data").
+"""Reward labelling from subtask annotations (paper Sec. 4.1, App. B.7; ARCHITECTURE.md "Data").
 
 Each subtask (stage) ends at an annotated frame with a rubric score of 0, 0.5 or 1; that frame's
 reward is the score and every other step costs -0.001.

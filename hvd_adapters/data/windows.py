@@ -1,12 +1,12 @@
 """Chunk windows: everything a training step needs about sample h, precomputed once.
 
-Q-chunking (DESIGN item 1) needs, for the chunk of k actions starting at step h: the actions,
-the discounted chunk return R, the next state s^{h+n}, gamma^n and whether the chunk ended on a
-terminal step, with n = k, or less where the episode ends first (see build_chunk_windows for
-how terminal and truncated ends differ). A policy sample's weight is read from the critic
-chunk that starts where its action window starts (critic_rows_for_policy). The backbone needs
-its own observation history and action window. All of these are index arrays and a few floats per
-sample, computed here once, so a step only gathers rows.
+Q-chunking (docs/ARCHITECTURE.md "The method, precisely", item 1) needs, for the chunk of k actions
+starting at step h: the actions, the discounted chunk return R, the next state s^{h+n}, gamma^n and
+whether the chunk ended on a terminal step, with n = k, or less where the episode ends first (see
+build_chunk_windows for how terminal and truncated ends differ). A policy sample's weight is read
+from the critic chunk that starts where its action window starts (critic_rows_for_policy). The
+backbone needs its own observation history and action window. All of these are index arrays and a
+few floats per sample, computed here once, so a step only gathers rows.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def critic_rows_for_policy(data: OfflineData, action_offset: int) -> torch.Tenso
     """long [N]: the critic sample whose chunk is the action window policy sample h trains.
 
     A backbone's window starts at h + action_offset (AdapterSpec; DP: h - 1, the oldest
-    observation's step), so its weight is the advantage of the chunk that starts there (DESIGN
+    observation's step), so its weight is the advantage of the chunk that starts there (method
     item 1: same first frame). At an episode's start the window is padded by repeating the
     first action, and so is the critic chunk of the episode's first frame.
     """
@@ -65,7 +65,7 @@ def critic_rows_for_policy(data: OfflineData, action_offset: int) -> torch.Tenso
 
 def build_chunk_windows(data: OfflineData, chunk_size: int, gamma: float,
                         reward_scale: float = 1.0) -> ChunkWindows:
-    """Fold rewards into chunk returns and find each chunk's bootstrap state (DESIGN item 1).
+    """Fold rewards into chunk returns and find each chunk's bootstrap state (method item 1).
 
     With e an episode's last frame, the chunk of k actions from h holds n = min(k, limit - h)
     real actions, where limit depends on how the episode ended:

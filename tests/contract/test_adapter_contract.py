@@ -1,8 +1,8 @@
-"""The adapter contract suite (hvd_adapters.testing.AdapterContract, DESIGN.md "The adapter
-contract") over every registered adapter, built-in or plug-in, and the members families name
+"""The adapter contract suite (hvd_adapters.testing.AdapterContract, docs/ARCHITECTURE.md "The
+adapter contract") over every registered adapter, built-in or plug-in, and the members families name
 with `contract_arguments()` (e.g. `lerobot:diffusion`, `lerobot:pi0`). An adapter opts in by
-registering under the entry-point group `hvd_adapters.backbones` and building a small network
-from the options {"preset": "tiny"}; `-k NAME` selects one.
+registering under the entry-point group `hvd_adapters.backbones` and building a small network from
+the options {"preset": "tiny"}; `-k NAME` selects one.
 
 A plug-in in its own repository runs the same checks without this file (docs/PLUGINS.md):
 `class TestMine(AdapterContract): adapter = "mine"`.
