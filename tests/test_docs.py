@@ -78,7 +78,11 @@ class Block:
 
 
 def doc_blocks(doc: str) -> list[Block]:
-    text = (REPO / doc).read_text()
+    return parse_blocks((REPO / doc).read_text(), doc)
+
+
+def parse_blocks(text: str, doc: str) -> list[Block]:
+    """The fenced blocks of a Markdown text, each with the marker on the line before it."""
     blocks = []
     for match in FENCE.finditer(text):
         before = text[:match.start()].rstrip("\n").rsplit("\n", 1)[-1]
@@ -91,28 +95,42 @@ def doc_blocks(doc: str) -> list[Block]:
 def test_every_block_is_marked():
     """Every shell and Python block says whether it runs; a skip names its reason; a marker
     is one the runner knows."""
-    problems = []
-    for doc in DOCS:
-        for block in doc_blocks(doc):
-            mark = block.mark
-            if mark is None:
-                if block.runnable:
-                    problems.append(f"{block.id}: a {block.lang} block without a "
-                                    "<!-- docs-test: ... --> marker (run, run slow, skip: REASON)")
-            elif mark.startswith("skip"):
-                if not re.fullmatch(r"skip:\s*\S.{3,}", mark):
-                    problems.append(f"{block.id}: 'skip' needs a reason: skip: REASON")
-            elif mark.startswith("file"):
-                if not re.fullmatch(r"file\s+\S+", mark):
-                    problems.append(f"{block.id}: 'file' needs the path: file PATH")
-            elif mark.startswith("install"):
-                folder = mark.split(None, 1)[1] if " " in mark else ""
-                if block.lang not in SHELL or f"pip install -e {folder}" not in block.text:
-                    problems.append(f"{block.id}: 'install DIR' marks a `pip install -e DIR` "
-                                    "shell block")
-            elif mark not in ("run", "run slow") or not block.runnable:
-                problems.append(f"{block.id}: unknown marker {mark!r} for a {block.lang} block")
+    problems = [p for doc in DOCS for p in marking_problems(doc_blocks(doc))]
     assert not problems, "\n".join(problems)
+
+
+def test_an_unmarked_or_unreasoned_block_is_caught():
+    text = ("```bash\nhvd-wrap list\n```\n\n<!-- docs-test: skip: -->\n```python\nx = 1\n```\n"
+            "\n<!-- docs-test: run -->\n```json\n{}\n```\n\n```text\nnot code\n```\n"
+            "\n<!-- docs-test: run -->\n```sh\ntrue\n```\n")
+    problems = marking_problems(parse_blocks(text, "x.md"))
+    assert [p.split(":")[1] for p in problems] == ["1", "6", "11"], problems
+    assert "without a" in problems[0] and "needs a reason" in problems[1]
+
+
+def marking_problems(blocks: list[Block]) -> list[str]:
+    """What is wrong with the blocks' markers, one line per block ("doc:line: why")."""
+    problems = []
+    for block in blocks:
+        mark = block.mark
+        if mark is None:
+            if block.runnable:
+                problems.append(f"{block.id}: a {block.lang} block without a "
+                                "<!-- docs-test: ... --> marker (run, run slow, skip: REASON)")
+        elif mark.startswith("skip"):
+            if not re.fullmatch(r"skip:\s*\S.{3,}", mark):
+                problems.append(f"{block.id}: 'skip' needs a reason: skip: REASON")
+        elif mark.startswith("file"):
+            if not re.fullmatch(r"file\s+\S+", mark):
+                problems.append(f"{block.id}: 'file' needs the path: file PATH")
+        elif mark.startswith("install"):
+            folder = mark.split(None, 1)[1] if " " in mark else ""
+            if block.lang not in SHELL or f"pip install -e {folder}" not in block.text:
+                problems.append(f"{block.id}: 'install DIR' marks a `pip install -e DIR` "
+                                "shell block")
+        elif mark not in ("run", "run slow") or not block.runnable:
+            problems.append(f"{block.id}: unknown marker {mark!r} for a {block.lang} block")
+    return problems
 
 
 def test_the_docs_have_runnable_blocks():
