@@ -192,3 +192,26 @@ def test_pi0_on_a_base_checkpoint_is_lerobots_peft_layout_that_make_policy_loads
     b = post(policy.select_action(pre({STATE: data.state[3], HEAD: image, "task": task})))[0]
     gap = float(np.abs(a - b.numpy()).max())
     assert gap <= 1e-5, gap
+
+
+def test_a_dp_folder_saved_before_it_was_a_lerobot_checkpoint_still_loads(tmp_path):
+    """The earlier layout: hvd's config.json, the adapter's own state dict, and a state-only DP
+    that fed the state twice (an environment state as wide as the state)."""
+    from hvd_adapters.adapter import BackboneAdapter, DatasetFeatures, example_batch
+    from policies.dp.adapter import DiffusionPolicyAdapter
+
+    features = DatasetFeatures(action_dim=21, state_dim=24)
+    torch.manual_seed(0)
+    old = DiffusionPolicyAdapter.build(features, {"preset": "tiny", "env_state": "state"})
+    options = old.options
+    old.options = {k: v for k, v in options.items() if k != "env_state"}  # as then saved
+    BackboneAdapter.save_pretrained(old, tmp_path / "old")
+    old.options = options
+    assert "adapter" in json.loads((tmp_path / "old" / "config.json").read_text())
+    loaded = DiffusionPolicyAdapter.from_pretrained(tmp_path / "old")
+    assert tuple(loaded.policy.config.env_state_feature.shape) == (24,)
+    obs = example_batch(old.spec, features, 2, seed=1, with_actions=False)
+    torch.manual_seed(3)
+    a = old.sample_actions(obs)
+    torch.manual_seed(3)
+    assert torch.equal(a, loaded.sample_actions(obs))
