@@ -275,6 +275,8 @@ def run_training(args) -> int:
                 raise ConfigError(f"{name}={getattr(config, name)} is the global batch; under "
                                   f"{world} processes it must be a multiple of {world}")
     _check_device_available(config.device)
+    if main_rank and not args.resume:
+        _note_the_scale(config)
     safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", policy_name).strip("_")
     out = Path(train_config.output_dir
                or f"runs/{safe_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -436,6 +438,19 @@ def _init_distributed() -> tuple[int, int]:
     from hvd_adapters.distributed import init
 
     return init()
+
+
+def _note_the_scale(config) -> None:
+    """The defaults are the paper's scale (30,000 + 50,000 steps, its critic): hours to days on
+    a CPU (README, "Full scale", measured there). Say so before the run starts, with the line
+    that checks the whole path first (README's quick start)."""
+    if config.device != "cpu" or config.critic_steps + config.policy_steps < 20_000:
+        return
+    print(f"hvd-wrap: note: {config.critic_steps:,} critic + {config.policy_steps:,} policy "
+          f"steps (critic_preset {config.critic_preset}) on the CPU are the paper's scale: hours "
+          "to days here (README, 'Full scale'); a GPU: --set device=cuda. To check the whole "
+          "path on your data first: --set critic_preset=tiny --set \"policy_options={preset: "
+          "tiny}\" --set critic_steps=200 --set policy_steps=200", file=sys.stderr, flush=True)
 
 
 def list_text() -> str:

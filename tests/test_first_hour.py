@@ -163,6 +163,21 @@ def test_the_readme_says_what_the_defaults_cost_and_has_a_quick_start():
     assert "critic_preset=tiny" in argv and "--expert-episodes" in argv
 
 
+def test_training_at_the_paper_scale_on_a_cpu_says_so_first(user_root, tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    # the defaults; --out under a file stops the run right after the note, before any work
+    code = main(["--policy", "dp", "--dataset", str(user_root), "--out", str(blocker / "run"),
+                 "--expert-episodes", EXPERTS])
+    err = capsys.readouterr().err
+    assert code == 2 and "lies under the file" in err
+    assert "30,000 critic + 50,000 policy steps (critic_preset paper) on the CPU" in err
+    assert "--set critic_steps=200 --set policy_steps=200" in err
+    main(["--policy", "dp", "--dataset", str(user_root), "--out", str(blocker / "run"),
+          "--expert-episodes", EXPERTS, *TINY])
+    assert "note:" not in capsys.readouterr().err  # a small run is not told
+
+
 def test_loading_without_source_names_the_python_keyword(user_root):
     from hvd_adapters.data.offline import DatasetError, load_lerobot_dataset
 
