@@ -60,7 +60,8 @@ def worker_load(root: str, cache: str) -> dict:
             "peak_rss_mb": _peak_rss_mb()}
 
 
-def worker_run(root: str, cache: str, critic_steps: int, policy_steps: int) -> dict:
+def worker_run(root: str, cache: str, critic_steps: int, policy_steps: int,
+               method: str) -> dict:
     from hvd_adapters.data import windows
     from hvd_adapters.data.offline import load_lerobot_dataset
     from hvd_adapters.wrap import wrap_policy
@@ -84,7 +85,7 @@ def worker_run(root: str, cache: str, critic_steps: int, policy_steps: int) -> d
     policy = wrap_policy("dp", critic=RUN["critic"], chunk_size=RUN["chunk_size"],
                          critic_steps=critic_steps, policy_steps=policy_steps,
                          critic_batch_size=RUN["batch"], policy_batch_size=RUN["batch"],
-                         policy_options=RUN["dp"], progress=False)
+                         policy_options=RUN["dp"], method=method, progress=False)
     t0 = time.perf_counter()
     policy.fit(data)
     fit_s = time.perf_counter() - t0
@@ -171,8 +172,8 @@ def _subprocess(*args: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def measure(root: Path, critic_steps: int, policy_steps: int, lerobot_steps: int,
-            cache_parent: Path) -> dict:
+def measure(root: Path, method: str, critic_steps: int, policy_steps: int, lerobot_steps: int,
+            lerobot_workers: list[int], cache_parent: Path) -> dict:
     cache = Path(tempfile.mkdtemp(prefix=f"{root.name}-", dir=cache_parent))
     result: dict = {"dataset": str(root)}
     gen = root.parent / f"{root.name}.gen.json"
@@ -186,14 +187,18 @@ def measure(root: Path, critic_steps: int, policy_steps: int, lerobot_steps: int
     result["warm_load"] = _subprocess("load", str(root), str(cache))
     print(f"[scale] {root.name}: DP run", file=sys.stderr, flush=True)
     result["run"] = _subprocess("run", str(root), str(cache), str(critic_steps),
-                                str(policy_steps))
+                                str(policy_steps), method)
     result["lerobot"] = []
-    for workers in (0, 2):
+    for workers in lerobot_workers:
         print(f"[scale] {root.name}: LeRobot DataLoader, {workers} workers", file=sys.stderr,
               flush=True)
         result["lerobot"].append(_subprocess("lerobot", str(root), str(workers),
                                              str(lerobot_steps)))
     return result
+
+
+NOT_MEASURED = {"step_s": float("nan"), "loader_share": float("nan"),
+                "peak_rss_mb": float("nan"), "workers_peak_rss_mb": float("nan")}
 
 
 def markdown(results: dict) -> str:
@@ -202,8 +207,9 @@ def markdown(results: dict) -> str:
         "",
         f"WB-Sim, {results['cameras']} cameras at {results['image_size']}, DP "
         f"`{json.dumps(RUN['dp'])}`, batch {RUN['batch']}, critic "
-        f"`{RUN['critic']}`; run = {results['critic_steps']} critic + {results['policy_steps']} "
-        "policy steps. Command: `" + results["command"] + "`.",
+        f"`{RUN['critic']}`; run: method `{results.get('method', 'hvd')}`, "
+        f"{results['critic_steps']} critic + {results['policy_steps']} policy steps. Command: `"
+        + results["command"] + "`.",
         "",
         "| frames | generation | cache | first load (build) | warm load | run peak RSS "
         "| phase-2 step | loader share | LeRobot step (0 / 2 workers) | LeRobot loader share "
@@ -211,7 +217,8 @@ def markdown(results: dict) -> str:
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results["datasets"]:
-        lr0, lr2 = r["lerobot"]
+        by_workers = {lr["workers"]: lr for lr in r["lerobot"]}
+        lr0, lr2 = by_workers.get(0, NOT_MEASURED), by_workers.get(2, NOT_MEASURED)
         gen = f"{r['generation_s'] / 60:.1f} min" if "generation_s" in r else "-"
         lines.append(
             f"| {r['frames']:,} | {gen} | {r['cache_gb']:.2f} GB "
@@ -235,7 +242,7 @@ def main() -> None:
         if kind == "load":
             out = worker_load(*args)
         elif kind == "run":
-            out = worker_run(args[0], args[1], int(args[2]), int(args[3]))
+            out = worker_run(args[0], args[1], int(args[2]), int(args[3]), args[4])
         else:
             out = worker_lerobot(args[0], int(args[1]), int(args[2]))
         print(json.dumps(out))
@@ -243,9 +250,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dataset", action="append", required=True,
                         help="a WB-Sim camera dataset root (repeat, smallest first)")
+    parser.add_argument("--method", default="hvd",
+                        help="HVDConfig.method of the run; il_all skips phase 1 (its critic "
+                             "steps and the advantage pass over every frame)")
     parser.add_argument("--critic-steps", type=int, default=20)
     parser.add_argument("--policy-steps", type=int, default=200)
     parser.add_argument("--lerobot-steps", type=int, default=20)
+    parser.add_argument("--lerobot-workers", default="0,2",
+                        help="DataLoader num_workers to measure LeRobot's loop with ('' none)")
     parser.add_argument("--cache-parent", default=None,
                         help="where the benchmark's fresh frame caches go (default: a "
                              "temporary folder beside the first dataset)")
@@ -260,18 +272,22 @@ def main() -> None:
     results = {"machine": f"{os.cpu_count()} CPU cores, no GPU" if not torch.cuda.is_available()
                else torch.cuda.get_device_name(), "torch_threads": torch.get_num_threads(),
                "command": "python benchmarks/scale.py " + " ".join(sys.argv[1:]),
-               "critic_steps": args.critic_steps, "policy_steps": args.policy_steps,
+               "method": args.method, "critic_steps": args.critic_steps,
+               "policy_steps": args.policy_steps,
                "run": RUN, "datasets": []}
     out = Path(args.out)
     if args.append and out.with_suffix(".json").is_file():
         earlier = json.loads(out.with_suffix(".json").read_text())
-        if earlier["run"] != RUN or earlier["policy_steps"] != args.policy_steps:
+        if (earlier["run"], earlier["policy_steps"], earlier.get("method")) != (
+                RUN, args.policy_steps, args.method):
             parser.error(f"{out}.json was measured with other settings; drop --append")
         results["datasets"] = earlier["datasets"]
         results["command"] = earlier["command"] + "; then " + results["command"]
     for root in roots:
-        results["datasets"].append(measure(root, args.critic_steps, args.policy_steps,
-                                           args.lerobot_steps, cache_parent))
+        workers = [int(w) for w in args.lerobot_workers.split(",") if w]
+        results["datasets"].append(measure(root, args.method, args.critic_steps,
+                                           args.policy_steps,
+                                           args.lerobot_steps, workers, cache_parent))
         first = results["datasets"][0]["first_load"]
         results["cameras"], results["image_size"] = first["cameras"], "x".join(
             str(d) for d in first["image_shape"][1:])
