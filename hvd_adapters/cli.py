@@ -483,7 +483,9 @@ def list_text() -> str:
                  " (paper: the default, Table 10; tiny: seconds on a CPU)")
     folders: dict[str, list[str]] = {}
     for path in sorted(RECIPES.rglob("*.yaml")):
-        folders.setdefault(str(path.parent.relative_to(RECIPES)), []).append(path.stem)
+        folder = str(path.parent.relative_to(RECIPES))
+        if folder != "base":  # recipes/base/ holds what recipes start from, not runs of their own
+            folders.setdefault(folder, []).append(path.stem)
     if folders:
         lines.append(f"recipes (--recipe {RECIPES}/FOLDER/NAME.yaml):")
         lines.extend(f"  {folder}: {', '.join(names)}" for folder, names in folders.items())
