@@ -230,6 +230,9 @@ def atomic_dir(final: Path, write: Callable[[Path], None]) -> Path:
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp.", dir=final.parent))
     try:
+        # mkdtemp makes the folder 0700; the finished one gets what mkdir would give it under
+        # the user's umask, so a run shared with a group stays readable
+        tmp.chmod(0o777 & ~_umask())
         write(tmp)
         if final.exists():
             shutil.rmtree(final)
@@ -238,6 +241,12 @@ def atomic_dir(final: Path, write: Callable[[Path], None]) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return final
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def point_last(checkpoints: Path, name: str) -> None:

@@ -164,3 +164,18 @@ def test_no_expert_at_all_keeps_its_message(toy_data):
     assert no_expert_frames_message(data, 20).endswith(
         "the dataset has no expert frames (source 0); set stats_from=all or mark the expert "
         "episodes")
+
+
+def test_a_checkpoint_folder_gets_the_umask_permissions_not_mkdtemp_0700(tmp_path):
+    import os
+    import stat
+
+    from hvd_adapters.checkpoint import atomic_dir
+
+    old = os.umask(0o022)
+    try:
+        final = atomic_dir(tmp_path / "ckpt", lambda d: (d / "x.json").write_text("{}"))
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(final.stat().st_mode) == 0o755
+    assert (final / "x.json").read_text() == "{}"
