@@ -23,7 +23,6 @@ are reused by a later call with the same settings.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -37,6 +36,8 @@ from common import (
 )
 from tables import METHODS, PRESETS, RESULTS, _job, _md_table, preset_for
 
+from hvd_adapters.sim.evaluate import wilson_interval as wilson
+
 SEEDS = {"tuning": (0,), "report": (1, 2, 3)}
 REGIMES = {
     "plentiful": None,  # WB-50's composition around 40 expert episodes
@@ -45,16 +46,6 @@ REGIMES = {
 CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
 ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
        "hvd_arms_first", "hvd_residual")
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def jobs_for(tasks, regimes, rows, seeds) -> list:
@@ -127,6 +118,9 @@ def main() -> int:
     p.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--budget-min", type=float, help="skip runs that would end after this")
     p.add_argument("--work", default="runs/bench", help="datasets and run folders")
+    p.add_argument("--order", choices=("row", "seed"), default="row",
+                   help="row: every seed of a row before the next row; seed: every row of a "
+                   "seed before the next seed (a cut-short call then leaves whole comparisons)")
     p.add_argument("--report-only", action="store_true",
                    help="write the report from the finished runs; start none")
     args = p.parse_args()
@@ -138,7 +132,8 @@ def main() -> int:
     if any(r not in REGIMES for r in regimes):
         p.error(f"regimes are {', '.join(REGIMES)}")
     jobs = jobs_for(args.tasks.split(","), regimes, rows, SEEDS[args.seeds])
-    jobs.sort(key=lambda j: (j.labels["priority"], j.seed))
+    jobs.sort(key=(lambda j: (j.labels["priority"], j.seed)) if args.order == "row"
+              else (lambda j: (j.seed, j.labels["priority"])))
     work = (Path(args.work) / "evidence").resolve()
     out = RESULTS / f"evidence_{args.seeds}.json"
 

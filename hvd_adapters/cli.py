@@ -35,7 +35,7 @@ from hvd_adapters.recipes import (
     parse_overrides,
     resolve_train_config,
 )
-from hvd_adapters.report import add_evaluation, summary_text, write_summary
+from hvd_adapters.report import summary_text, write_summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 DATA_HOME = Path(os.environ.get("HVD_DATA_HOME", Path.home() / ".cache" / "hvd_adapters"))
@@ -519,50 +519,17 @@ def run_label(args) -> int:
 
 
 def run_demo(args) -> int:
-    """The README's main job: on the simulated WB-50 (one task, a few minutes of CPU), train
-    Diffusion Policy by imitation on the expert part and with HVD on all of it, roll both out
-    in the simulator and print their success rates side by side."""
-    from hvd_adapters.sim.commands import _CheckpointPolicyFactory
-    from hvd_adapters.sim.dataset import make_dataset
-    from hvd_adapters.sim.evaluate import evaluate, format_report
+    """The README's main job (hvd_adapters/sim/demo.py): one task's scarce data, DP trained by
+    imitation on the expert part, by %BC and with HVD, rolled out side by side."""
+    from hvd_adapters.sim.demo import run_demo as demo
 
-    out = Path(args.out)
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out} is not empty; choose another --out")
-    print(f"[demo] generating wb50-sim ({args.task}, {args.episodes} expert episodes and the "
-          "WB-50 share of imperfect teleop and rollouts) ...", flush=True)
-    data_root = make_dataset(out / "data" / "wb50-sim", size=args.episodes, tasks=[args.task],
-                             seed=args.seed, log=lambda *_: None)
-    common = ["--set", "critic_preset=cpu", "--set", "chunk_size=16", "--set",
-              f"critic_steps={args.critic_steps}", "--set", f"policy_steps={args.policy_steps}",
-              "--set", "policy_lr=0.001", "--set", "critic_lr=0.0003", "--set",
-              "policy_batch_size=32", "--set", "critic_batch_size=64", "--set", "log_every=100",
-              "--set", f"seed={args.seed}"]
-    parser = build_parser()
-    results = {}
-    for method in ("il_expert", "hvd"):
-        print(f"[demo] training DP with {method} ...", flush=True)
-        run_args = parser.parse_args(["train", "--policy", "dp", "--dataset", str(data_root),
-                                      "--out", str(out / method), "--set", f"method={method}",
-                                      *common])
-        code = run_training(run_args)
-        if code != EXIT_OK:
-            return code
-        print(f"[demo] rolling out {method} ({args.eval_episodes} episodes) ...", flush=True)
-        report = evaluate(_CheckpointPolicyFactory(str(out / method)), tasks=[args.task],
-                          episodes_per_task=args.eval_episodes, num_workers=args.workers,
-                          seed=10_000 + args.seed)
-        (out / method / "eval_report.json").write_text(json.dumps(report, indent=2))
-        add_evaluation(out / method, report)
-        print(format_report(report))
-        results[method] = report["tasks"][args.task]
-    lines = [f"{'':12}{'success':>9}{'stage score':>13}",
-             *(f"{m:12}{r['success_rate']:>9.2f}{r['stage_score']:>13.2f}"
-               for m, r in results.items())]
-    table = "\n".join([f"[demo] {args.task}, {args.eval_episodes} rollouts each, perturbed:",
-                       *lines])
-    print(table)
-    (out / "demo.json").write_text(json.dumps(results, indent=2))
+    episodes = {0: args.expert_episodes, 1: args.imperfect_episodes, 2: args.rollout_episodes}
+    try:
+        demo(Path(args.out), args.task, episodes, args.critic_steps, args.policy_steps,
+             args.eval_episodes, args.workers, args.seed, log=lambda line: print(line, flush=True))
+    except RuntimeError as err:  # a run failed: the message names its log
+        print(f"hvd-wrap demo: {err}", file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -600,14 +567,19 @@ def build_parser() -> argparse.ArgumentParser:
     explain_p.add_argument("--episode", type=int, default=0, help="episode index in the run's data")
     explain_p.add_argument("--compare", help="a flat-critic run on the same data, drawn beside")
     explain_p.set_defaults(func=run_explain)
-    demo_p = sub.add_parser("demo", help="the main job: IL vs HVD with DP on the simulated WB-50")
+    demo_p = sub.add_parser("demo", help="the main job: on one simulated task's scarce data, DP by "
+                            "imitation (expert part), by %%BC and with HVD, side by side")
     demo_p.add_argument("--out", default="runs/demo")
-    demo_p.add_argument("--task", default="PenInsert", help="a WB-Sim task")
-    demo_p.add_argument("--episodes", type=int, default=20, help="expert episodes to generate")
-    demo_p.add_argument("--critic-steps", type=int, default=500)
-    demo_p.add_argument("--policy-steps", type=int, default=1000)
-    demo_p.add_argument("--eval-episodes", type=int, default=10)
-    demo_p.add_argument("--workers", type=int, default=2)
+    demo_p.add_argument("--task", default="CupUpright", help="a WB-Sim task")
+    demo_p.add_argument("--expert-episodes", type=int, default=10)
+    demo_p.add_argument("--imperfect-episodes", type=int, default=30,
+                        help="imperfect teleoperation episodes")
+    demo_p.add_argument("--rollout-episodes", type=int, default=40,
+                        help="policy rollout episodes (failures and partial successes)")
+    demo_p.add_argument("--critic-steps", type=int, default=1000)
+    demo_p.add_argument("--policy-steps", type=int, default=4000)
+    demo_p.add_argument("--eval-episodes", type=int, default=30)
+    demo_p.add_argument("--workers", type=int, default=2, help="runs at a time, one thread each")
     demo_p.add_argument("--seed", type=int, default=0)
     demo_p.set_defaults(func=run_demo)
     from hvd_adapters.export import register as register_export

@@ -25,8 +25,19 @@ from hvd_adapters.data.windows import BatchMaker
 
 def make_optimizer(params, lr: float, weight_decay: float, betas=(0.9, 0.95), eps: float = 1e-8,
                    ) -> torch.optim.Optimizer:
-    return torch.optim.AdamW(list(params), lr=lr, betas=tuple(betas), eps=eps,
-                             weight_decay=weight_decay)
+    """AdamW, fused where every parameter allows it (one kernel per step instead of PyTorch's
+    CPU default, a Python loop over tensors: on DP's cpu U-Net the optimizer step is 3x faster
+    and the whole training step 1.18x, benchmarks/results/optimizer_cpu.json)."""
+    params = list(params)
+    return torch.optim.AdamW(params, lr=lr, betas=tuple(betas), eps=eps,
+                             weight_decay=weight_decay, fused=_fusable(params) or None)
+
+
+def _fusable(params: list[torch.Tensor]) -> bool:
+    """PyTorch's fused AdamW takes floating tensors on the CPU or CUDA, all of one device type."""
+    kinds = {p.device.type for p in params}
+    return len(kinds) == 1 and kinds <= {"cpu", "cuda"} and all(
+        p.dtype in (torch.float32, torch.float64, torch.float16, torch.bfloat16) for p in params)
 
 
 def cosine_schedule(optimizer: torch.optim.Optimizer, warmup: int, total: int,

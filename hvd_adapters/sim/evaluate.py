@@ -5,6 +5,7 @@ processes, and report success rate and normalised stage score per task, on avera
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing as mp
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -14,6 +15,17 @@ from typing import Any
 import numpy as np
 
 EVAL_SEED_OFFSET = 7_000_000  # evaluation seeds never coincide with dataset seeds
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % at z = 1.96): unlike the normal
+    approximation it stays inside [0, 1] and is not zero-width at 0 or n successes."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 class ScriptedPolicyFactory:
@@ -120,8 +132,10 @@ def evaluate(
     for task in tasks:
         eps = sorted((r for r in results if r["task"] == task), key=lambda r: r["seed"])
         stage_scores = np.array([r["stage_scores"] for r in eps], float)
+        successes = sum(r["success"] for r in eps)
         report["tasks"][task] = {
             "success_rate": float(np.mean([r["success"] for r in eps])),
+            "success_ci95": list(wilson_interval(successes, len(eps))),
             "stage_score": float(np.mean([r["score"] for r in eps])),
             "stage_means": stage_scores.mean(0).tolist(),
             "stage_names": list(TASKS[task].stage_names),
@@ -137,12 +151,16 @@ def evaluate(
 
 def format_report(report: dict) -> str:
     """A plain-text table: success rate and normalised stage score per task, per-stage means."""
-    lines = [f"{'task':<14}{'SR':>7}{'score':>8}   per-stage mean score", "-" * 60]
+    lines = [f"{'task':<14}{'SR':>7}{'95 % CI':>14}{'score':>8}   per-stage mean score",
+             "-" * 74]
     for task, r in report["tasks"].items():
         stages = "  ".join(f"S{k + 1}={v:.2f}" for k, v in enumerate(r["stage_means"]))
-        lines.append(f"{task:<14}{r['success_rate']:>7.2f}{r['stage_score']:>8.2f}   {stages}")
+        lo, hi = r.get("success_ci95") or (float("nan"), float("nan"))
+        lines.append(f"{task:<14}{r['success_rate']:>7.2f}  [{lo:.2f}, {hi:.2f}]"
+                     f"{r['stage_score']:>8.2f}   {stages}")
     a = report["average"]
-    lines += ["-" * 60, f"{'average':<14}{a['success_rate']:>7.2f}{a['stage_score']:>8.2f}"]
+    lines += ["-" * 74, f"{'average':<14}{a['success_rate']:>7.2f}{'':>14}"
+              f"{a['stage_score']:>8.2f}"]
     return "\n".join(lines)
 
 
