@@ -112,11 +112,20 @@ class HVDPolicy:
         engine.Trainer(self, data, run_dir).fit_policy(resume)
 
     # ---- inference: the backbone's own -------------------------------------------------
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode. With `seed` (the evaluator passes each episode's own), the
+        episode's random draws (the backbone's sampling, guidance's candidates and softmax
+        draw) restart from it and the run's seed: an episode's actions then do not depend on
+        which episodes the same process rolled out before it, so a rollout does not change
+        with the evaluation's worker split."""
         self._obs_history = None
         self._action_queue.clear()
         if self.adapter is not None:
             self.adapter.reset()
+        if seed is not None:
+            episode_seed = (self.config.seed * 1_000_003 + int(seed)) % 2**63
+            self._guidance_generator = torch.Generator().manual_seed(episode_seed)
+            torch.manual_seed(episode_seed)  # the backbones sample from the global RNG
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:

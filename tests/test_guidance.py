@@ -121,6 +121,49 @@ def test_guided_inference_is_deterministic_under_a_fixed_seed(hvd_run, toy_data)
     assert not np.allclose(a, actions(1))
 
 
+def test_an_episode_seed_makes_the_episode_independent_of_the_episodes_before(hvd_run,
+                                                                              toy_data):
+    """The evaluator resets with each episode's seed: a worker that rolled out other episodes
+    first must act in episode s as a worker that starts with s, guided (softmax) or not."""
+    for samples in (1, 6):
+        policy = HVDPolicy.from_pretrained(hvd_run).configure_guidance(
+            samples=samples, rule="softmax", temperature=0.5)
+
+        def episode(seed: int, steps: int = 9, policy=policy) -> np.ndarray:
+            policy.reset(seed=seed)
+            return np.stack([policy.select_action(_obs(toy_data, 3 + t)) for t in range(steps)])
+
+        fresh = episode(7)
+        episode(3, steps=5)  # another episode first, cut short mid-chunk
+        assert np.array_equal(episode(7), fresh), samples
+        assert not np.allclose(episode(8), fresh), samples
+
+
+def test_the_evaluator_resets_each_episode_with_its_seed():
+    import importlib
+
+    ev = importlib.import_module("hvd_adapters.sim.evaluate")  # the package exports a function
+
+    class Recorder:
+        seeds: list = []
+
+        def reset(self, seed=None):
+            self.seeds.append(seed)
+
+        def select_action(self, obs):
+            return np.zeros(21, np.float32)
+
+    class Scripted:  # a policy whose reset takes no seed is reset without one
+        def reset(self):
+            self.called = True
+
+    ev._run_chunk(Recorder, "CupUpright", [11, 12], (), max_steps=2)
+    assert Recorder.seeds == [11, 12]
+    scripted = Scripted()
+    ev._reset_policy(scripted, 5)
+    assert scripted.called
+
+
 def test_hierarchical_rule_picks_each_part_given_the_parts_before(hvd_run, toy_data):
     policy = HVDPolicy.from_pretrained(hvd_run)
     q = policy.q_target

@@ -4,6 +4,7 @@ processes, and report success rate and normalised stage score per task, on avera
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import multiprocessing as mp
@@ -63,7 +64,7 @@ def _run_chunk(
         if hasattr(policy, "bind"):
             policy.bind(env)
         obs, info = env.reset(seed=int(seed))
-        policy.reset()
+        _reset_policy(policy, int(seed))
         for _ in range(env.max_steps + env.task.n_stages + 1):
             obs, _, term, trunc, info = env.step(policy.select_action(obs))
             if term or trunc:
@@ -81,6 +82,15 @@ def _run_chunk(
         )
     env.close()
     return out
+
+
+def _reset_policy(policy, seed: int) -> None:
+    """policy.reset(seed=...) where the policy takes the episode's seed (HVDPolicy: its
+    sampling then depends on the episode alone, not the worker split); reset() otherwise."""
+    if "seed" in inspect.signature(policy.reset).parameters:
+        policy.reset(seed=seed)
+    else:
+        policy.reset()
 
 
 def evaluate(
