@@ -286,13 +286,22 @@ class GuidedPolicy:
         with seeded_rng(self.generator, self.critic.device):
             chunks = self._plan(batch, **kwargs)  # [N, horizon, D]
         n = self.policy.config.n_action_steps
+        reads = [STATE, *self.critic.image_keys,
+                 *((POINT_CLOUD,) if self.critic.reads_point_cloud else ())]
+        missing = [k for k in reads if k not in batch]
+        if missing:
+            raise KeyError(f"the guidance critic reads {missing}, which the batch lacks (it has "
+                           f"{sorted(batch)}); put them in the observation you preprocess: "
+                           "LeRobot's processors pass keys the policy does not read through")
         obs = {STATE: batch[STATE][:1].float(),
                "task_index": torch.tensor([self.critic.task_index(
                    (batch.get("task") or [None])[0])], device=self.critic.device)}
         for key in self.critic.image_keys:
             obs[key] = batch[key][:1].float()
         if self.critic.reads_point_cloud:
-            obs[POINT_CLOUD] = batch[POINT_CLOUD][:1].float()
+            # a key the policy does not read passes LeRobot's processors without a batch axis
+            points = batch[POINT_CLOUD]
+            obs[POINT_CLOUD] = (points if points.ndim == 3 else points.unsqueeze(0))[:1].float()
         self.last_choice = choose_chunk(self.critic.q, obs, chunks[:, :n].float(), self.rule,
                                         self.temperature, self.level, self.generator)
         chosen = chunks.clone()

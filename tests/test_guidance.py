@@ -303,3 +303,55 @@ def test_the_critic_reads_the_cameras_and_point_cloud_a_state_only_policy_does_n
     with torch.no_grad():
         q = policy.q_target(critic_obs, fit_chunk(calls[0][1], policy.config.chunk_size))
     assert torch.allclose(policy.last_guidance.q, q, atol=1e-5)
+
+
+def test_guided_lerobot_pi0_plans_once_and_executes_the_highest_q_chunk(toy_root_rgb_pcd,
+                                                                        tmp_path):
+    """GuidedPolicy on pi0 (tiny), a flow policy with a camera and a language task: the run's
+    own LeRobot checkpoint, loaded by LeRobot; N = 1 is LeRobot's action exactly; N = 4 draws
+    its candidates in one batched call and executes the highest-Q one."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    from hvd_adapters.data.offline import load_lerobot_dataset
+    from policies.pi0.model import char_tokenizer
+
+    head = "observation.images.head"
+    data = load_lerobot_dataset(toy_root_rgb_pcd, load_images=True)
+    run = tmp_path / "pi0"
+    options = {"preset": "tiny", "pi0": {"max_state_dim": data.features().state_dim}}
+    wrap_policy("pi0", **{**FAST, "chunk_size": 4, "policy_options": options}).fit(
+        data, run_dir=run)
+    pretrained = run / "checkpoints" / "last" / "pretrained_model"
+    cfg = PreTrainedConfig.from_pretrained(pretrained)
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(pretrained),
+                                         preprocessor_overrides={"tokenizer_processor": {
+                                             "tokenizer": char_tokenizer()}})
+    image = torch.rand(*data.features().image_shapes[head])
+    obs = {STATE: data.state[3], head: image, "task": data.features().tasks[0],
+           "observation.point_cloud": data.point_cloud[3]}  # pi0 reads none; the critic does
+
+    def act(policy):
+        policy.reset()
+        torch.manual_seed(0)
+        return post(policy.select_action(pre(dict(obs))))[0]
+
+    def load():
+        return get_policy_class(cfg.type).from_pretrained(pretrained)
+
+    assert torch.equal(act(load()), act(GuidedPolicy(load(), run, samples=1)))
+    guided = GuidedPolicy(load(), run, samples=4)
+    planned = []
+    plan = guided._plan
+    guided._plan = lambda batch, **kw: planned.append(plan(batch, **kw)) or planned[-1]
+    first = act(guided)
+    assert len(planned) == 1 and planned[0].shape[0] == 4  # one batched call of 4 candidates
+    choice = guided.last_choice
+    best = int(torch.argmax(choice.q[:, -1]))
+    assert choice.indices == [best] and choice.q.shape[0] == 4
+    assert torch.allclose(choice.chunk, planned[0][best, :choice.chunk.shape[0]].float())
+    assert torch.isfinite(first).all() and first.shape == (data.features().action_dim,)
+    guided.reset()
+    without = {k: v for k, v in obs.items() if k != "observation.point_cloud"}
+    with pytest.raises(KeyError, match="point_cloud.*put them in the observation"):
+        guided.select_action(pre(without))
