@@ -577,7 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo_p.add_argument("--rollout-episodes", type=int, default=40,
                         help="policy rollout episodes (failures and partial successes)")
     demo_p.add_argument("--critic-steps", type=int, default=1000)
-    demo_p.add_argument("--policy-steps", type=int, default=4000)
+    demo_p.add_argument("--policy-steps", type=int, default=3000)
     demo_p.add_argument("--eval-episodes", type=int, default=30)
     demo_p.add_argument("--workers", type=int, default=2, help="runs at a time, one thread each")
     demo_p.add_argument("--seed", type=int, default=0)

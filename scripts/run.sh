@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The main job: set up the environment, then train DP with IL (expert data) and with HVD (all
-# data) on the project's embedded dataset and print both runs' summaries.
+# The main job: set up the environment, then, on the simulated WB-50's scarce data for one task,
+# train DP by imitation (expert part), by %BC and with HVD (all data), roll each out and print
+# their success rates with 95 % intervals (hvd_adapters/sim/demo.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/env.sh

@@ -5,8 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 
+import pytest
+
 from hvd_adapters.sim import commands
-from hvd_adapters.sim.evaluate import ScriptedPolicyFactory, evaluate, format_report
+from hvd_adapters.sim.evaluate import (
+    ScriptedPolicyFactory,
+    evaluate,
+    format_report,
+    wilson_interval,
+)
 
 
 def test_evaluate_expert_in_parallel_processes():
@@ -16,7 +23,16 @@ def test_evaluate_expert_in_parallel_processes():
     t = rep["tasks"]["CupUpright"]
     assert t["success_rate"] == 1.0 and t["stage_score"] == 1.0 and len(t["episodes"]) == 2
     assert rep["average"]["success_rate"] == 1.0
-    assert "CupUpright" in format_report(rep)
+    lo, hi = t["success_ci95"]  # 2 of 2: the interval still admits a lower rate
+    assert lo == pytest.approx(0.342, abs=1e-3) and hi == 1.0
+    assert "CupUpright" in format_report(rep) and "[0.34, 1.00]" in format_report(rep)
+
+
+def test_wilson_interval_stays_in_0_1_and_is_not_zero_width_at_the_ends():
+    assert wilson_interval(0, 30) == (0.0, pytest.approx(0.1135, abs=1e-3))
+    lo, hi = wilson_interval(11, 30)
+    assert lo < 11 / 30 < hi and hi - lo == pytest.approx(0.334, abs=0.01)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
 
 
 def test_evaluate_reports_per_stage_means():
