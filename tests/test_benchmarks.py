@@ -121,3 +121,16 @@ def test_evidence_cells_pool_seeds_with_a_wilson_interval():
     pooled = cells[("scarce", "il_expert")]
     assert pooled["successes"] == 45 and pooled["rollouts"] == 90 and pooled["seeds"] == [1, 2, 3]
     assert cells[("scarce", "hvd")]["success_rate"] is None
+
+
+def test_the_main_job_trains_as_the_evidence_benchmark_does():
+    """`hvd-wrap demo` prints the scarce regime's rows of benchmarks/evidence.py at a smaller
+    step count: same data mix, same dp settings."""
+    import evidence
+    import tables
+
+    from hvd_adapters.sim import demo
+
+    assert demo.SETTINGS == {**tables.COMMON, **tables.BACKBONES["dp"]["settings"]}
+    assert demo.SCARCE == dict(evidence.REGIMES["scarce"])
+    assert set(demo.METHODS) <= set(evidence.CORE) | {"pct_bc"}
