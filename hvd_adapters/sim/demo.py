@@ -47,10 +47,9 @@ def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_s
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} is not empty; choose another --out")
-    counts = ", ".join(f"{n} {name}" for name, n in zip(
-        ("expert", "imperfect-teleop", "rollout"), (episodes_per_source.get(s, 0)
-                                                    for s in range(3)), strict=True))
-    log(f"[demo] generating wb50-sim {task}: {counts} episodes ...")
+    n = [episodes_per_source.get(source, 0) for source in range(3)]
+    log(f"[demo] generating wb50-sim {task}: {n[0]} expert, {n[1]} imperfect-teleop, {n[2]} "
+        "rollout episodes ...")
     t0 = time.monotonic()
     data = make_dataset(out / "data" / "wb50-sim", size=episodes_per_source.get(0, 0),
                         tasks=[task], seed=seed, log=lambda *_: None,
