@@ -26,6 +26,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
 from common import (
     DataSpec,
     command_line,
@@ -66,6 +67,20 @@ def jobs_for(tasks, regimes, rows, seeds) -> list:
     return jobs
 
 
+def bootstrap_interval(per_seed: list[tuple[int, int]], reps: int = 4000, seed: int = 0
+                       ) -> tuple[float, float]:
+    """95 % interval of the pooled success rate from (successes, rollouts) per training seed:
+    resample the seeds, then each drawn seed's rollouts (a binomial draw at its own rate), so
+    the spread between training seeds counts, which the pooled Wilson interval ignores."""
+    rng = np.random.default_rng(seed)
+    successes = np.array([s for s, _ in per_seed])
+    rollouts = np.array([n for _, n in per_seed])
+    pick = rng.integers(0, len(per_seed), (reps, len(per_seed)))
+    drawn = rng.binomial(rollouts[pick], successes[pick] / rollouts[pick])
+    rates = drawn.sum(axis=1) / rollouts[pick].sum(axis=1)
+    return float(np.quantile(rates, 0.025)), float(np.quantile(rates, 0.975))
+
+
 def pooled(jobs, results) -> list[dict]:
     """One cell per (task, regime, row): successes over every seed's rollouts."""
     cells: dict[tuple, dict] = {}
@@ -79,7 +94,9 @@ def pooled(jobs, results) -> list[dict]:
         if not t:
             continue
         cell["seeds"].append(j.seed)
-        cell["successes"] += round(t["success_rate"] * t["episodes"])
+        won = round(t["success_rate"] * t["episodes"])
+        cell.setdefault("by_seed", {})[j.seed] = {"successes": won, "rollouts": t["episodes"]}
+        cell["successes"] += won
         cell["rollouts"] += t["episodes"]
         cell["stage_scores"].append(t["stage_score"])
         if res.get("weights"):
@@ -88,6 +105,8 @@ def pooled(jobs, results) -> list[dict]:
         n = cell["rollouts"]
         cell["success_rate"] = cell["successes"] / n if n else None
         cell["ci95"] = wilson(cell["successes"], n) if n else None
+        cell["ci95_bootstrap"] = bootstrap_interval(
+            [(b["successes"], b["rollouts"]) for b in cell["by_seed"].values()]) if n else None
         scores = cell["stage_scores"]
         cell["stage_score"] = sum(scores) / len(scores) if scores else None
     return list(cells.values())
@@ -97,13 +116,17 @@ def table(cells: list[dict]) -> str:
     rows = []
     for c in cells:
         if c["success_rate"] is None:
-            rows.append([c["task"], c["regime"], c["label"], "-", "-", "-", "0"])
+            rows.append([c["task"], c["regime"], c["label"], "-", "-", "-", "-", "-", "0"])
             continue
-        lo, hi = c["ci95"]
+        (lo, hi), (blo, bhi) = c["ci95"], c["ci95_bootstrap"]
+        per_seed = " / ".join(f"{b['successes'] / b['rollouts']:.2f}"
+                              for _, b in sorted(c["by_seed"].items()))
         rows.append([c["task"], c["regime"], c["label"], f"{c['success_rate']:.2f}",
-                     f"[{lo:.2f}, {hi:.2f}]", f"{c['stage_score']:.2f}",
+                     f"[{lo:.2f}, {hi:.2f}]", f"[{blo:.2f}, {bhi:.2f}]", per_seed,
+                     f"{c['stage_score']:.2f}",
                      f"{len(c['seeds'])} x {c['rollouts'] // max(len(c['seeds']), 1)}"])
-    return _md_table(["task", "regime", "row", "success", "95 % CI (Wilson)", "stage score",
+    return _md_table(["task", "regime", "row", "success", "95 % CI (Wilson)",
+                      "95 % CI (bootstrap: seeds, rollouts)", "by seed", "stage score",
                       "seeds x rollouts"], rows)
 
 

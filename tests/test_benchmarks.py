@@ -120,6 +120,13 @@ def test_evidence_cells_pool_seeds_with_a_wilson_interval():
     cells = {(c["regime"], c["row"]): c for c in evidence.pooled(jobs, results)}
     pooled = cells[("scarce", "il_expert")]
     assert pooled["successes"] == 45 and pooled["rollouts"] == 90 and pooled["seeds"] == [1, 2, 3]
+    assert pooled["by_seed"][2] == {"successes": 15, "rollouts": 30}
+    lo, hi = pooled["ci95_bootstrap"]
+    assert lo < 0.5 < hi
+    # seeds that disagree widen the bootstrap interval past the pooled Wilson one
+    wide = evidence.bootstrap_interval([(0, 30), (30, 30), (15, 30)])
+    assert wide[1] - wide[0] > evidence.wilson(45, 90)[1] - evidence.wilson(45, 90)[0]
+    assert "0.50 / 0.50 / 0.50" in evidence.table(list(cells.values()))
     assert cells[("scarce", "hvd")]["success_rate"] is None
 
 
