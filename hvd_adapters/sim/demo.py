@@ -42,7 +42,6 @@ def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_s
              log=print) -> dict:
     """Generate the data, train and roll out every method, print and return the table's rows."""
     from hvd_adapters.sim.dataset import make_dataset
-    from hvd_adapters.sim.evaluate import wilson_interval
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -74,11 +73,10 @@ def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_s
     rows = {}
     for method, (label, _) in METHODS.items():
         r = reports[method]["tasks"][task]
-        n = len(r["episodes"])
-        successes = sum(e["success"] for e in r["episodes"])
         rows[method] = {"label": label, "success_rate": r["success_rate"],
-                        "ci95": list(wilson_interval(successes, n)), "successes": successes,
-                        "rollouts": n, "stage_score": r["stage_score"],
+                        "ci95": r["success_ci95"],  # the eval report's Wilson interval
+                        "successes": sum(e["success"] for e in r["episodes"]),
+                        "rollouts": len(r["episodes"]), "stage_score": r["stage_score"],
                         "train_s": reports[method]["train_s"]}
     (out / "demo.json").write_text(json.dumps(
         {"task": task, "episodes_per_source": episodes_per_source, "settings": settings,
