@@ -84,7 +84,8 @@ class HVDSettings:
     beta: float = 1.0  # weight of L_BC in Eq. 10 (paper: 1)
     reward_scale: float = 1.0  # rewards are multiplied by this before chunk returns (Eq. 4)
     mc_mix: float = 0.0  # target = (1 - mc_mix) * Eq. 4's TD target + mc_mix * observed return
-    w_max: float = 100.0  # clip of the weights (before weight_normalization)
+    # clip of the weights; with weight_normalization mean, of a weight over its level's mean
+    w_max: float = 100.0
     # --- weighting: a preset (WEIGHTING_PRESETS) and its settings; None takes the preset's ---
     weighting: Weighting = "normalized"  # normalized (the default) | paper (Eq. 7 exactly)
     # share of V(s) in what Q_i is compared with: 1 is Eq. 7's u_i = Q_i - V(s); below 1 the

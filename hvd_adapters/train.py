@@ -202,7 +202,8 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
     2. a weight function of alpha_w * u: Eq. 7 ("eq7"), AWR's exp ("exp") or the filter
        1[u > 0]; alpha_w is weight_alpha, alpha (Eq. 6's temperature, the paper's tie), or per
        level the temperature whose weights have an effective sample size of target_ess * N;
-    3. clipped at w_max; with weight_normalization "mean", each level scaled to mean 1.
+    3. clipped at w_max; with weight_normalization "mean", each level scaled to mean 1 with no
+       weight above w_max times the mean.
     """
     settings = cfg.weighting_settings()
     u = advantages.float()
@@ -227,14 +228,41 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
     else:
         alpha_w = settings["weight_alpha"] if settings["weight_alpha"] is not None else cfg.alpha
         temperature = torch.full((levels,), float(alpha_w))
-    unclipped = _weight_function(u, function, temperature, float("inf"))
-    weights = unclipped.clamp(max=cfg.w_max)
-    clipped = (unclipped >= cfg.w_max).float()
     if settings["weight_normalization"] == "mean":
-        weights = weights / weights.mean(dim=0, keepdim=True).clamp(min=1e-12)
+        # Mean 1 per level, and no weight above w_max times that mean. Scaled in log space (the
+        # weights' constant factor cancels), so neither exp's overflow clip nor w_max acts on
+        # the raw scale, where both depend on the temperature: at a sharp target_ess a whole
+        # high-advantage mode passed a raw w_max, the clip made the weights a filter of that
+        # mode and the ESS stayed above the target (0.36-0.54 for 0.2 on WB-Sim).
+        if function == "filter":
+            log_w = torch.log(_weight_function(u, function, temperature, float("inf")).double())
+        else:
+            log_w = _log_weight(temperature.double() * u.double(), function)
+        unclipped = torch.exp(log_w - torch.logsumexp(log_w, 0, keepdim=True) + math.log(len(u)))
+        cap = _cap_over_mean(unclipped, cfg.w_max)
+        weights = unclipped.clamp(max=cap)
+        weights = (weights / weights.mean(dim=0, keepdim=True)).float()
+        clipped = (unclipped >= cap).float()
+    else:
+        unclipped = _weight_function(u, function, temperature, float("inf"))
+        weights = unclipped.clamp(max=cfg.w_max)
+        clipped = (unclipped >= cfg.w_max).float()
     return weights, {"fraction_clipped": clipped.mean().item(),
                      "fraction_clipped_by_level": clipped.mean(dim=0).tolist(),
                      "weight_alpha_by_level": temperature.tolist(), **settings}
+
+
+def _cap_over_mean(weights: torch.Tensor, ratio: float, iterations: int = 200) -> torch.Tensor:
+    """Per column of weights [N, L], the cap c with c = ratio * mean(min(w, c)): capped there,
+    no weight exceeds `ratio` times the column's mean. The fixed-point iteration from
+    c = ratio * mean(w) falls monotonically to it."""
+    cap = ratio * weights.mean(dim=0, keepdim=True)
+    for _ in range(iterations):
+        new = ratio * weights.clamp(max=cap).mean(dim=0, keepdim=True)
+        if torch.allclose(new, cap, rtol=1e-9, atol=0.0):
+            return new
+        cap = new
+    return cap
 
 
 def _weight_function(u: torch.Tensor, function: str, alpha: torch.Tensor, w_max: float
@@ -257,8 +285,8 @@ def ess_temperature(u: torch.Tensor, function: str, target: float,
     """The temperature alpha_w whose weights of u [N] reach ESS/N = target, by bisection in
     log alpha. ESS is computed from log-weights, unclipped (ESS falls monotonically as alpha
     grows only without the w_max and overflow clips); the run's stats show the ESS the clipped
-    weights reach. Where even `hi` keeps ESS above the target (equal advantages), `hi` is
-    returned."""
+    weights reach (with weight_normalization "mean", the target unless w_max caps many).
+    Where even `hi` keeps ESS above the target (equal advantages), `hi` is returned."""
     z = u.double()
 
     def ess(alpha: float) -> float:

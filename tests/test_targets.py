@@ -131,6 +131,30 @@ def test_normalized_weighting_reaches_the_target_ess_with_mean_one():
         assert stats["advantage_normalization"] == "standardize"
 
 
+def test_a_sharp_target_ess_is_reached_when_one_mode_has_high_advantages():
+    # WB-Sim's advantages are bimodal (expert-like chunks high, the rest low). With the clip on
+    # the raw scale, the whole top mode hit w_max and the ESS stuck at its share (0.30 here).
+    gen = torch.Generator().manual_seed(0)
+    u = torch.cat([3.0 + 0.1 * torch.randn(1200, 1, generator=gen),
+                   0.1 * torch.randn(2800, 1, generator=gen)])
+    for target in (0.2, 0.1):
+        for function in ("exp", "eq7"):
+            w, stats = advantage_weights(u, _cfg(target_ess=target, value_baseline=1.0,
+                                                 weight_function=function))
+            assert effective_sample_size(w).item() == pytest.approx(target, abs=0.01)
+            assert w.mean().item() == pytest.approx(1.0, abs=1e-5)
+            assert stats["fraction_clipped"] == 0.0
+
+
+def test_with_mean_normalization_w_max_bounds_a_weight_over_the_mean_weight():
+    u = torch.tensor([[0.0]] * 9 + [[10.0]])
+    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_alpha=1.0, w_max=5.0,
+                                         value_baseline=1.0, advantage_normalization="none",
+                                         target_ess=None))
+    assert w.max().item() == pytest.approx(5.0) and w.mean().item() == pytest.approx(1.0)
+    assert w[:9, 0].tolist() == pytest.approx([5 / 9] * 9) and stats["fraction_clipped"] == pytest.approx(0.1)
+
+
 def test_weights_rank_by_advantage_under_every_function():
     u = torch.linspace(-1, 1, 11).unsqueeze(1)
     for function in ("eq7", "exp"):
