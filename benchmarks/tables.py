@@ -125,6 +125,7 @@ METHODS = {
     "hvd": ("HVD, default weighting (normalized)", {"method": "hvd"}),
     "hvd_paper": ("HVD, paper weighting (Eq. 7, alpha 1)", {"method": "hvd",
                                                             "weighting": "paper"}),
+    "hvd_sharp": ("HVD, sharper weights (target_ess 0.2)", {"method": "hvd", "target_ess": 0.2}),
     "pct_bc": ("%BC (top 25 % by return)", {"method": "pct_bc"}),
     "filtered_bc": ("advantage-filtered BC", {"method": "filtered_bc"}),
     "hvd_flat": ("HVD, flat critic (all)", {"method": "hvd", "hierarchy": "flat"}),

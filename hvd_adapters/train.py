@@ -178,16 +178,18 @@ def compute_advantages(q_target: HierarchicalQNetwork, v: ValueNetwork, batches:
     advantage is 0, no evidence either way."""
     q_target.eval()
     v.eval()
-    out, values = [], []
     n = batches.data.num_frames
+    advantages = torch.zeros(n, q_target.hierarchy.num_levels)
+    values = torch.zeros(n)
     for start in range(0, n, batch_size):
         idx = torch.arange(start, min(start + batch_size, n))
-        batch = batches.critic_batch(idx)
-        value = v(batch["obs"])
-        out.append(q_target(batch["obs"], batch["chunk_actions"]) - value.unsqueeze(-1))
-        values.append(value)
-    advantages = torch.cat(out).cpu()
-    return advantages * batches.windows.has_target.unsqueeze(1), torch.cat(values).cpu()
+        # the sample's own observation only: a critic batch's next observation would double the
+        # frames read and the pass's peak memory (3 cameras, 256 samples: ~0.35 GB of floats)
+        obs = batches.observation(idx)
+        value = v(obs)
+        advantages[idx] = (q_target(obs, batches.chunk_actions(idx)) - value.unsqueeze(-1)).cpu()
+        values[idx] = value.cpu()
+    return advantages * batches.windows.has_target.unsqueeze(1), values
 
 
 def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,

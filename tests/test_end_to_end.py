@@ -65,6 +65,24 @@ def test_critics_learn_the_chunk_return(toy_data):
     assert after.item() < 0.5 * before.item()
 
 
+def test_advantages_are_q_target_minus_v_of_each_samples_own_chunk(toy_data):
+    from hvd_adapters.train import compute_advantages
+
+    policy = wrap_policy("dp", **{**FAST, "policy_steps": 0})
+    policy.prepare(toy_data)
+    build_critics(policy, toy_data)
+    batches = batch_maker(policy, toy_data)
+    advantages, values = compute_advantages(policy.q_target, policy.v, batches, batch_size=7)
+    with torch.no_grad():
+        batch = batches.critic_batch(torch.arange(toy_data.num_frames))
+        v = policy.v(batch["obs"])
+        expected = policy.q_target(batch["obs"], batch["chunk_actions"]) - v.unsqueeze(-1)
+    has_target = batches.windows.has_target
+    assert not has_target.all()  # the truncated ends are in the toy data
+    assert torch.allclose(advantages, expected * has_target.unsqueeze(1), atol=1e-6)
+    assert torch.allclose(values, v, atol=1e-6)
+
+
 def test_il_expert_baseline_uses_expert_data_only(toy_data):
     policy = wrap_policy("dp", method="il_expert", **FAST)
     policy.fit(toy_data)

@@ -172,6 +172,10 @@ class BatchMaker:
             obs["observation.point_cloud"] = self.point_cloud[rows]
         return obs
 
+    def chunk_actions(self, idx: torch.Tensor) -> torch.Tensor:
+        """The normalised action chunks of samples `idx` [B]: [B, k, D]."""
+        return self.action[self.windows.chunk_rows[idx]]
+
     def critic_batch(self, idx: torch.Tensor, monte_carlo: bool = False) -> dict[str, object]:
         """`monte_carlo`: also the Monte-Carlo return and the episode's last observation (the
         bootstrap state of a truncated end), for HVDConfig.mc_mix."""
@@ -179,7 +183,7 @@ class BatchMaker:
         batch = {
             "obs": self.observation(idx),
             "next_obs": self.observation(w.next_row[idx]),
-            "chunk_actions": self.action[w.chunk_rows[idx]],  # [B, k, D]
+            "chunk_actions": self.chunk_actions(idx),
             "chunk_return": w.chunk_return[idx].to(self.device),
             "discount": w.discount_to_next[idx].to(self.device),
             "terminal": w.terminal[idx].to(self.device),
