@@ -152,7 +152,8 @@ def test_with_mean_normalization_w_max_bounds_a_weight_over_the_mean_weight():
                                          value_baseline=1.0, advantage_normalization="none",
                                          target_ess=None))
     assert w.max().item() == pytest.approx(5.0) and w.mean().item() == pytest.approx(1.0)
-    assert w[:9, 0].tolist() == pytest.approx([5 / 9] * 9) and stats["fraction_clipped"] == pytest.approx(0.1)
+    assert w[:9, 0].tolist() == pytest.approx([5 / 9] * 9)
+    assert stats["fraction_clipped"] == pytest.approx(0.1)
 
 
 def test_weights_rank_by_advantage_under_every_function():
