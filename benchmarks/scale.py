@@ -1,8 +1,13 @@
 """Camera datasets at scale (issue 16): the frame cache's load times, a DP run's peak memory and
 the loader's share of a phase-2 step, beside LeRobot's own DataLoader on the same data.
 
-    MUJOCO_GL=egl hvd-wrap make-dataset wb50-sim --size 5 --cameras --image-size 96x96 --out D
+    MUJOCO_GL=egl python benchmarks/scale.py --generate D --size 5 [--parts 2]
     python benchmarks/scale.py --dataset D [--dataset D2 ...] [--out benchmarks/results/scale_cpu]
+
+`--generate` runs `hvd-wrap make-dataset wb50-sim --cameras --image-size 96x96` (3 cameras),
+`--parts` of them at once with seeds 0, 1, ... (`--size` expert episodes per task each; size 5
+is about 10k frames), merges the parts with LeRobot's aggregate_datasets, and writes the wall
+time to D.gen.json.
 
 For each dataset, every measurement runs in a fresh process (its own peak RSS):
 - first load: load_lerobot_dataset into an empty cache folder (decodes every frame once);
@@ -13,7 +18,7 @@ For each dataset, every measurement runs in a fresh process (its own peak RSS):
 - LeRobot: LeRobotDataset + DataLoader (DP's delta_timestamps, num_workers 0 and 2) feeding the
   same DiffusionPolicy; its construction time, peak RSS (main process + workers) and the share
   of its step spent waiting for a batch.
-Generation times are read from GEN.json beside each dataset where `--gen-times` wrote them.
+Generation times are read from D.gen.json beside each dataset D where `--generate` wrote it.
 Writes OUT.json and OUT.md.
 """
 
@@ -23,6 +28,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -197,6 +203,36 @@ def measure(root: Path, method: str, critic_steps: int, policy_steps: int, lerob
     return result
 
 
+def generate(root: Path, size: int, parts: int, image_size: str = "96x96",
+             tasks: str | None = None) -> dict:
+    """WB-Sim with 3 cameras at `root`: `parts` make-dataset processes at once (seeds 0..), merged
+    with LeRobot's aggregate_datasets; writes and returns ROOT.gen.json."""
+    if root.exists():
+        raise SystemExit(f"{root} exists; pick a new --generate folder")
+    cli = [sys.executable, "-m", "hvd_adapters.cli", "make-dataset", "wb50-sim", "--cameras",
+           "--image-size", image_size, "--size", str(size), *(["--tasks", tasks] if tasks else [])]
+    part_roots = [root] if parts == 1 else [root.parent / f".{root.name}.part{i}"
+                                             for i in range(parts)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen([*cli, "--seed", str(i), "--out", str(r)], env=env)
+             for i, r in enumerate(part_roots)]
+    if any(p.wait() for p in procs):
+        raise SystemExit("make-dataset failed (its output is above)")
+    parts_s = time.perf_counter() - t0
+    if parts > 1:
+        from lerobot.datasets.aggregate import aggregate_datasets
+
+        aggregate_datasets([f"local/{r.name}" for r in part_roots], f"local/{root.name}",
+                           roots=part_roots, aggr_root=root)
+        for r in part_roots:
+            shutil.rmtree(r)
+    record = {"wall_s": time.perf_counter() - t0, "parts": parts, "parts_wall_s": parts_s,
+              "size_per_part": size, "image_size": image_size}
+    root.parent.joinpath(f"{root.name}.gen.json").write_text(json.dumps(record, indent=1))
+    return record
+
+
 NOT_MEASURED = {"step_s": float("nan"), "loader_share": float("nan"),
                 "peak_rss_mb": float("nan"), "workers_peak_rss_mb": float("nan")}
 
@@ -248,7 +284,15 @@ def main() -> None:
         print(json.dumps(out))
         return
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dataset", action="append", required=True,
+    parser.add_argument("--generate", metavar="D",
+                        help="make a WB-Sim camera dataset at D (then measure it with --dataset)")
+    parser.add_argument("--size", type=int, default=5,
+                        help="with --generate: expert episodes per task of each part")
+    parser.add_argument("--parts", type=int, default=1,
+                        help="with --generate: make-dataset processes at once, then merged")
+    parser.add_argument("--image-size", default="96x96", help="with --generate: HxW")
+    parser.add_argument("--tasks", help="with --generate: comma-separated tasks (default: all)")
+    parser.add_argument("--dataset", action="append",
                         help="a WB-Sim camera dataset root (repeat, smallest first)")
     parser.add_argument("--method", default="hvd",
                         help="HVDConfig.method of the run; il_all skips phase 1 (its critic "
@@ -266,6 +310,12 @@ def main() -> None:
     parser.add_argument("--append", action="store_true",
                         help="add these datasets' rows to OUT.json's (same settings)")
     args = parser.parse_args()
+    if args.generate:
+        print(json.dumps(generate(Path(args.generate).resolve(), args.size, args.parts,
+                                  args.image_size, args.tasks)))
+        return
+    if not args.dataset:
+        parser.error("name a --dataset to measure (or --generate one)")
     roots = [Path(d).resolve() for d in args.dataset]
     cache_parent = Path(args.cache_parent or roots[0].parent / "frame_caches")
     cache_parent.mkdir(parents=True, exist_ok=True)

@@ -141,3 +141,19 @@ def test_the_main_job_trains_as_the_evidence_benchmark_does():
     assert demo.SETTINGS == {**tables.COMMON, **tables.BACKBONES["dp"]["settings"]}
     assert demo.SCARCE == dict(evidence.REGIMES["scarce"])
     assert set(demo.METHODS) <= set(evidence.CORE) | {"pct_bc"}
+
+
+def test_the_scale_benchmark_generates_a_dataset_in_parts_and_merges_them(tmp_path, monkeypatch):
+    import scale
+
+    from hvd_adapters.data.offline import load_lerobot_dataset
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    record = scale.generate(tmp_path / "d", size=1, parts=2, image_size="16x16",
+                            tasks="CupUpright")
+    data = load_lerobot_dataset(tmp_path / "d", frame_cache=tmp_path / "cache")
+    assert len(data.images) == 3 and data.images["observation.images.head"].shape[1:] == (3, 16, 16)
+    assert int(data.episode.max()) + 1 == 6  # 1 expert + 1 imperfect + 1 rollout, per part
+    assert data.source.unique().tolist() == [0, 1, 2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "d", "d.gen.json"]
+    assert json.loads((tmp_path / "d.gen.json").read_text())["wall_s"] == record["wall_s"] > 0
