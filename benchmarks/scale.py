@@ -179,7 +179,7 @@ def _subprocess(*args: str) -> dict:
 
 
 def measure(root: Path, method: str, critic_steps: int, policy_steps: int, lerobot_steps: int,
-            lerobot_workers: list[int], cache_parent: Path) -> dict:
+            lerobot_workers: list[int], cache_parent: Path, hvd_steps: int = 0) -> dict:
     cache = Path(tempfile.mkdtemp(prefix=f"{root.name}-", dir=cache_parent))
     result: dict = {"dataset": str(root)}
     gen = root.parent / f"{root.name}.gen.json"
@@ -194,6 +194,10 @@ def measure(root: Path, method: str, critic_steps: int, policy_steps: int, lerob
     print(f"[scale] {root.name}: DP run", file=sys.stderr, flush=True)
     result["run"] = _subprocess("run", str(root), str(cache), str(critic_steps),
                                 str(policy_steps), method)
+    if hvd_steps:
+        print(f"[scale] {root.name}: full HVD run", file=sys.stderr, flush=True)
+        result["hvd_run"] = _subprocess("run", str(root), str(cache), str(hvd_steps),
+                                        str(hvd_steps), "hvd")
     result["lerobot"] = []
     for workers in lerobot_workers:
         print(f"[scale] {root.name}: LeRobot DataLoader, {workers} workers", file=sys.stderr,
@@ -264,11 +268,24 @@ def markdown(results: dict) -> str:
             f"| {lr0['step_s']:.3f} / {lr2['step_s']:.3f} s "
             f"| {100 * lr0['loader_share']:.0f} / {100 * lr2['loader_share']:.0f} % "
             f"| {lr2['peak_rss_mb']:.0f} + {lr2['workers_peak_rss_mb']:.0f} MB |")
+    hvd = [r for r in results["datasets"] if "hvd_run" in r]
+    if hvd:
+        lines += ["", f"Full HVD run (`method: hvd`, {hvd[0]['hvd_run']['policy_steps_timed'] + 1} "
+                  "critic and policy steps each, the tiny critic reading the cameras, the "
+                  "advantage pass over every frame between the phases):", "",
+                  "| frames | fit | peak RSS | phase-2 step | loader share |",
+                  "|---:|---:|---:|---:|---:|"]
+        for r in hvd:
+            h = r["hvd_run"]
+            lines.append(f"| {r['frames']:,} | {h['fit_s']:.1f} s | {h['peak_rss_mb']:.0f} MB "
+                         f"| {h['phase2_step_s']:.3f} s | {100 * h['loader_share']:.2f} % |")
     if len(results["datasets"]) > 1:
         first, last = results["datasets"][0], results["datasets"][-1]
-        lines += ["", f"Peak RSS of the run, largest / smallest: "
-                  f"{last['run']['peak_rss_mb'] / first['run']['peak_rss_mb']:.2f}x "
-                  f"({last['frames']:,} vs {first['frames']:,} frames)."]
+        for name, key in (("the run", "run"), ("the full HVD run", "hvd_run")):
+            if key in first and key in last:
+                lines += ["", f"Peak RSS of {name}, largest / smallest: "
+                          f"{last[key]['peak_rss_mb'] / first[key]['peak_rss_mb']:.2f}x "
+                          f"({last['frames']:,} vs {first['frames']:,} frames)."]
     return "\n".join(lines) + "\n"
 
 
@@ -300,6 +317,9 @@ def main() -> None:
     parser.add_argument("--critic-steps", type=int, default=20)
     parser.add_argument("--policy-steps", type=int, default=200)
     parser.add_argument("--lerobot-steps", type=int, default=20)
+    parser.add_argument("--hvd-steps", type=int, default=0,
+                        help="also a full HVD run per dataset (this many critic and policy "
+                             "steps, the advantage pass over every frame between them)")
     parser.add_argument("--lerobot-workers", default="0,2",
                         help="DataLoader num_workers to measure LeRobot's loop with ('' none)")
     parser.add_argument("--cache-parent", default=None,
@@ -337,7 +357,8 @@ def main() -> None:
         workers = [int(w) for w in args.lerobot_workers.split(",") if w]
         results["datasets"].append(measure(root, args.method, args.critic_steps,
                                            args.policy_steps,
-                                           args.lerobot_steps, workers, cache_parent))
+                                           args.lerobot_steps, workers, cache_parent,
+                                           args.hvd_steps))
         first = results["datasets"][0]["first_load"]
         results["cameras"], results["image_size"] = first["cameras"], "x".join(
             str(d) for d in first["image_shape"][1:])
