@@ -240,11 +240,14 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
             log_w = torch.log(_weight_function(u, function, temperature, float("inf")).double())
         else:
             log_w = _log_weight(temperature.double() * u.double(), function)
-        unclipped = torch.exp(log_w - torch.logsumexp(log_w, 0, keepdim=True) + math.log(len(u)))
+        log_total = torch.logsumexp(log_w, 0, keepdim=True)
+        # a level whose weights are all 0 (the filter with no positive advantage) stays 0
+        unclipped = torch.where(torch.isfinite(log_total),
+                                torch.exp(log_w - log_total + math.log(len(u))), 0.0)
         cap = _cap_over_mean(unclipped, cfg.w_max)
         weights = unclipped.clamp(max=cap)
-        weights = (weights / weights.mean(dim=0, keepdim=True)).float()
-        clipped = (unclipped >= cap).float()
+        weights = (weights / weights.mean(dim=0, keepdim=True).clamp(min=1e-12)).float()
+        clipped = ((unclipped >= cap) & (cap > 0)).float()
     else:
         unclipped = _weight_function(u, function, temperature, float("inf"))
         weights = unclipped.clamp(max=cfg.w_max)

@@ -189,6 +189,11 @@ def test_filtered_bc_keeps_positive_advantages_per_level():
     w, _ = advantage_weights(u, _cfg(method="filtered_bc"))
     kept = (u > 0).float()
     assert torch.allclose(w, kept / kept.mean(0))
+    # a level without a positive advantage keeps no sample (weights 0, not NaN)
+    w, stats = advantage_weights(torch.tensor([[0.5, -0.1], [-0.2, -0.3]]),
+                                 _cfg(method="filtered_bc", advantage_normalization="none"))
+    assert w[:, 1].tolist() == [0.0, 0.0] and w[:, 0].tolist() == [2.0, 0.0]
+    assert stats["fraction_clipped"] == 0.0
 
 
 def test_weighting_settings_are_validated():
