@@ -247,7 +247,7 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
         cap = _cap_over_mean(unclipped, cfg.w_max)
         weights = unclipped.clamp(max=cap)
         weights = (weights / weights.mean(dim=0, keepdim=True).clamp(min=1e-12)).float()
-        clipped = ((unclipped >= cap) & (cap > 0)).float()
+        clipped = (unclipped >= cap).float()
     else:
         unclipped = _weight_function(u, function, temperature, float("inf"))
         weights = unclipped.clamp(max=cfg.w_max)
@@ -260,14 +260,18 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
 def _cap_over_mean(weights: torch.Tensor, ratio: float, iterations: int = 200) -> torch.Tensor:
     """Per column of weights [N, L], the cap c with c = ratio * mean(min(w, c)): capped there,
     no weight exceeds `ratio` times the column's mean. The fixed-point iteration from
-    c = ratio * mean(w) falls monotonically to it."""
+    c = ratio * mean(w) falls monotonically to it. A column with no more than N / ratio
+    positive weights has no such cap (all of its weight sits on fewer samples than that): it
+    is left uncapped (inf)."""
     cap = ratio * weights.mean(dim=0, keepdim=True)
     for _ in range(iterations):
         new = ratio * weights.clamp(max=cap).mean(dim=0, keepdim=True)
         if torch.allclose(new, cap, rtol=1e-9, atol=0.0):
-            return new
+            cap = new
+            break
         cap = new
-    return cap
+    possible = (weights > 0).sum(dim=0, keepdim=True) * ratio > len(weights)
+    return torch.where(possible, cap, torch.full_like(cap, float("inf")))
 
 
 def _weight_function(u: torch.Tensor, function: str, alpha: torch.Tensor, w_max: float

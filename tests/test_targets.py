@@ -194,6 +194,11 @@ def test_filtered_bc_keeps_positive_advantages_per_level():
                                  _cfg(method="filtered_bc", advantage_normalization="none"))
     assert w[:, 1].tolist() == [0.0, 0.0] and w[:, 0].tolist() == [2.0, 0.0]
     assert stats["fraction_clipped"] == 0.0
+    # fewer kept samples than N / w_max: no cap can hold, the kept ones keep 1 / share each
+    u = torch.tensor([[1.0]] + [[-1.0]] * 199)
+    w, stats = advantage_weights(u, _cfg(method="filtered_bc", advantage_normalization="none"))
+    assert w[0, 0].item() == pytest.approx(200.0) and w[1:].abs().max().item() == 0.0
+    assert stats["fraction_clipped"] == 0.0
 
 
 def test_weighting_settings_are_validated():
