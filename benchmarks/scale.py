@@ -219,18 +219,25 @@ def generate(root: Path, size: int, parts: int, image_size: str = "96x96",
                                              for i in range(parts)]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     t0 = time.perf_counter()
-    procs = [subprocess.Popen([*cli, "--seed", str(i), "--out", str(r)], env=env)
-             for i, r in enumerate(part_roots)]
-    if any(p.wait() for p in procs):
-        raise SystemExit("make-dataset failed (its output is above)")
-    parts_s = time.perf_counter() - t0
-    if parts > 1:
-        from lerobot.datasets.aggregate import aggregate_datasets
+    try:
+        procs = [subprocess.Popen([*cli, "--seed", str(i), "--out", str(r)], env=env)
+                 for i, r in enumerate(part_roots)]
+        if any([p.wait() for p in procs]):  # a list: wait for every part before cleaning up
+            raise SystemExit("make-dataset failed (its output is above)")
+        parts_s = time.perf_counter() - t0
+        if parts > 1:
+            from lerobot.datasets.aggregate import aggregate_datasets
 
-        aggregate_datasets([f"local/{r.name}" for r in part_roots], f"local/{root.name}",
-                           roots=part_roots, aggr_root=root)
-        for r in part_roots:
-            shutil.rmtree(r)
+            aggregate_datasets([f"local/{r.name}" for r in part_roots], f"local/{root.name}",
+                               roots=part_roots, aggr_root=root)
+    except BaseException:
+        if parts > 1:  # nothing half-made stays behind (one part alone is written atomically)
+            shutil.rmtree(root, ignore_errors=True)
+        raise
+    finally:
+        if parts > 1:
+            for r in part_roots:
+                shutil.rmtree(r, ignore_errors=True)
     record = {"wall_s": time.perf_counter() - t0, "parts": parts, "parts_wall_s": parts_s,
               "size_per_part": size, "image_size": image_size}
     root.parent.joinpath(f"{root.name}.gen.json").write_text(json.dumps(record, indent=1))
@@ -343,13 +350,14 @@ def main() -> None:
                else torch.cuda.get_device_name(), "torch_threads": torch.get_num_threads(),
                "command": "python benchmarks/scale.py " + " ".join(sys.argv[1:]),
                "method": args.method, "critic_steps": args.critic_steps,
-               "policy_steps": args.policy_steps,
+               "policy_steps": args.policy_steps, "hvd_steps": args.hvd_steps,
                "run": RUN, "datasets": []}
     out = Path(args.out)
     if args.append and out.with_suffix(".json").is_file():
         earlier = json.loads(out.with_suffix(".json").read_text())
-        if (earlier["run"], earlier["policy_steps"], earlier.get("method")) != (
-                RUN, args.policy_steps, args.method):
+        if (earlier["run"], earlier["policy_steps"], earlier.get("method"),
+                earlier.get("hvd_steps", 0)) != (RUN, args.policy_steps, args.method,
+                                                 args.hvd_steps):
             parser.error(f"{out}.json was measured with other settings; drop --append")
         results["datasets"] = earlier["datasets"]
         results["command"] = earlier["command"] + "; then " + results["command"]

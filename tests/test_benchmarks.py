@@ -157,3 +157,11 @@ def test_the_scale_benchmark_generates_a_dataset_in_parts_and_merges_them(tmp_pa
     assert data.source.unique().tolist() == [0, 1, 2]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "d", "d.gen.json"]
     assert json.loads((tmp_path / "d.gen.json").read_text())["wall_s"] == record["wall_s"] > 0
+
+
+def test_a_failed_part_leaves_nothing_behind(tmp_path):
+    import scale
+
+    with pytest.raises(SystemExit, match="make-dataset failed"):
+        scale.generate(tmp_path / "d", size=1, parts=2, image_size="16x16", tasks="NoSuchTask")
+    assert list(tmp_path.iterdir()) == []
