@@ -126,6 +126,8 @@ METHODS = {
     "hvd_paper": ("HVD, paper weighting (Eq. 7, alpha 1)", {"method": "hvd",
                                                             "weighting": "paper"}),
     "hvd_sharp": ("HVD, sharper weights (target_ess 0.2)", {"method": "hvd", "target_ess": 0.2}),
+    "hvd_mc": ("HVD, half Monte-Carlo critic targets (mc_mix 0.5)", {"method": "hvd",
+                                                                     "mc_mix": 0.5}),
     "pct_bc": ("%BC (top 25 % by return)", {"method": "pct_bc"}),
     "filtered_bc": ("advantage-filtered BC", {"method": "filtered_bc"}),
     "hvd_flat": ("HVD, flat critic (all)", {"method": "hvd", "hierarchy": "flat"}),
