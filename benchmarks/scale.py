@@ -277,9 +277,9 @@ def markdown(results: dict) -> str:
             f"| {lr2['peak_rss_mb']:.0f} + {lr2['workers_peak_rss_mb']:.0f} MB |")
     hvd = [r for r in results["datasets"] if "hvd_run" in r]
     if hvd:
-        lines += ["", f"Full HVD run (`method: hvd`, {hvd[0]['hvd_run']['policy_steps_timed'] + 1} "
-                  "critic and policy steps each, the tiny critic reading the cameras, the "
-                  "advantage pass over every frame between the phases):", "",
+        lines += ["", f"Full HVD run (`method: hvd`, {results['hvd_steps']} critic and policy "
+                  "steps each, the tiny critic reading the cameras, the advantage pass over "
+                  "every frame between the phases):", "",
                   "| frames | fit | peak RSS | phase-2 step | loader share |",
                   "|---:|---:|---:|---:|---:|"]
         for r in hvd:
