@@ -13,7 +13,13 @@ reports per level:
   than a chunk where `part` errs (0.5: the level cannot tell; 1.0: it always ranks the mistake
   lower). With Q_i reading a_<=i, a base mistake should lower every level and an arm mistake
   only the arm level: ideal hierarchical credit assignment is high AUC on and below the
-  diagonal, 0.5 above it.
+  diagonal, 0.5 above it;
+- by episode outcome (WB-Sim's `meta/wbsim_episodes.json`), for imperfect teleoperation and
+  rollouts: the mean weight of chunks from episodes that succeeded and from those that failed,
+  and the AUC of a successful episode's chunks over a failed one's, by advantage u_i and by the
+  weight phase 2 uses (which, with value_baseline < 1, also reads V(s)). The rollouts
+  (source 2) have no `error_part`: their episode's outcome is the only ground truth of how
+  good their chunks are.
 """
 
 from __future__ import annotations
@@ -45,6 +51,21 @@ def chunk_errors(error_part: np.ndarray, data, chunk: int) -> np.ndarray:
             stop = np.minimum(idx + chunk, end - start)
             out[start:end, p] = hit[stop] - hit[idx] > 0
     return out
+
+
+def episode_success(data) -> np.ndarray | None:
+    """[N] bool: the frame's episode succeeded (WB-Sim's meta/wbsim_episodes.json), or None
+    where the dataset has no such record (not WB-Sim data, or a merged dataset)."""
+    path = Path(data.root) / "meta" / "wbsim_episodes.json"
+    if not data.root or not path.exists() or data.episode_index is None:
+        return None
+    success = {int(e["episode_index"]): bool(e["success"])
+               for e in json.loads(path.read_text())["episodes"]}
+    try:
+        per_episode = np.array([success[int(i)] for i in data.episode_index])
+    except KeyError:
+        return None
+    return per_episode[data.episode.numpy()]
 
 
 def auc(clean: np.ndarray, flagged: np.ndarray) -> float | None:
@@ -89,7 +110,28 @@ def analyse(run_dir: Path) -> dict:
         out["mean_weight_normalized"][name] = _means(normalized[:, i].numpy(), masks)
         out["auc"][name] = {PARTS[p]: auc(z[clean, i], z[imperfect & errors[:, p], i])
                             for p in PARTS}
+    succeeded = episode_success(data)
+    if succeeded is not None:
+        out["outcome"] = {}
+        for s in (1, 2):
+            won, lost = (source == s) & succeeded, (source == s) & ~succeeded
+            out["outcome"][SOURCES[s]] = {
+                "episodes": {"succeeded": len(set(data.episode[torch.from_numpy(won)].tolist())),
+                             "failed": len(set(data.episode[torch.from_numpy(lost)].tolist()))},
+                "chunks": {"succeeded": int(won.sum()), "failed": int(lost.sum())},
+                "mean_weight": {name: {"succeeded": _mean(own[won, i].numpy()),
+                                       "failed": _mean(own[lost, i].numpy())}
+                                for i, name in enumerate(levels)},
+                "auc_success_over_failure": {name: auc(z[won, i], z[lost, i])
+                                             for i, name in enumerate(levels)},
+                "auc_weight_success_over_failure": {
+                    name: auc(own[won, i].numpy(), own[lost, i].numpy())
+                    for i, name in enumerate(levels)}}
     return out
+
+
+def _mean(values: np.ndarray) -> float | None:
+    return round(float(values.mean()), 3) if len(values) else None
 
 
 def _means(values: np.ndarray, masks: dict) -> dict:
@@ -114,6 +156,15 @@ def table(results: list[dict]) -> str:
             w, ws = r["mean_weight"][name], r["mean_weight_normalized"][name]
             weights = " ".join(f"{_fmt(w[g])}/{_fmt(ws[g])}" for g in groups)
             lines.append(f"  {name:9}{cells}   {weights}")
+        for src, o in r.get("outcome", {}).items():
+            lines.append(f"  {src} by episode outcome ({o['episodes']['succeeded']} succeeded, "
+                         f"{o['episodes']['failed']} failed): mean weight succeeded / failed, "
+                         "AUC(succeeded over failed) by advantage, by weight")
+            for name in r["levels"]:
+                w = o["mean_weight"][name]
+                lines.append(f"    {name:9}{_fmt(w['succeeded'])} / {_fmt(w['failed'])}   "
+                             f"{_fmt(o['auc_success_over_failure'][name])}, "
+                             f"{_fmt(o['auc_weight_success_over_failure'][name])}")
     return "\n".join(lines)
 
 

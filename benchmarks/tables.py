@@ -129,6 +129,10 @@ METHODS = {
     "hvd_mc": ("HVD, half Monte-Carlo critic targets (mc_mix 0.5)", {"method": "hvd",
                                                                      "mc_mix": 0.5}),
     "pct_bc": ("%BC (top 25 % by return)", {"method": "pct_bc"}),
+    # scarce Cup Upright: 52 of its 80 episodes succeed, and only they return more than 0.3, so
+    # the top 65 % are exactly the successes: BC on what HVD's default weights keep (their AUC of
+    # a successful episode's chunks over a failed one's is 0.97-0.99: benchmarks/credit.py)
+    "pct_bc_65": ("%BC (top 65 % by return)", {"method": "pct_bc", "pct_bc_fraction": 0.65}),
     "filtered_bc": ("advantage-filtered BC", {"method": "filtered_bc"}),
     "hvd_flat": ("HVD, flat critic (all)", {"method": "hvd", "hierarchy": "flat"}),
     "hvd_std": (

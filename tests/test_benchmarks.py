@@ -96,6 +96,19 @@ def test_credit_assignment_report_on_a_tiny_run(tmp_path):
     for level in out["levels"]:
         for value in out["auc"][level].values():
             assert value is None or 0.0 <= value <= 1.0
+    # by episode outcome: WB-Sim's per-episode record, matched through the dataset's indices
+    frames = credit.run_frames(run)[1]
+    succeeded = credit.episode_success(frames)
+    assert succeeded is not None and len(succeeded) == frames.num_frames
+    for src in ("imperfect", "rollout"):
+        outcome = out["outcome"][src]
+        source = 1 if src == "imperfect" else 2
+        assert sum(outcome["chunks"].values()) == int((frames.source == source).sum())
+        for level in out["levels"]:
+            assert set(outcome["mean_weight"][level]) == {"succeeded", "failed"}
+    (data / "meta" / "wbsim_episodes.json").unlink()
+    assert credit.episode_success(credit.run_frames(run)[1]) is None
+    assert "outcome" not in credit.analyse(run)
     assert credit.auc(np.array([1.0, 2.0]), np.array([0.0])) == 1.0
     assert credit.auc(np.array([1.0]), np.array([1.0])) == 0.5
     assert "AUC" in credit.table([out])
