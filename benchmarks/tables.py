@@ -133,6 +133,8 @@ METHODS = {
     # the top 65 % are exactly the successes: BC on what HVD's default weights keep (their AUC of
     # a successful episode's chunks over a failed one's is 0.97-0.99: benchmarks/credit.py)
     "pct_bc_65": ("%BC (top 65 % by return)", {"method": "pct_bc", "pct_bc_fraction": 0.65}),
+    # plentiful Cup Upright: 58 of 72 episodes succeed (returns >= 0.80, the rest <= 0.28)
+    "pct_bc_80": ("%BC (top 80 % by return)", {"method": "pct_bc", "pct_bc_fraction": 0.8}),
     "filtered_bc": ("advantage-filtered BC", {"method": "filtered_bc"}),
     "hvd_flat": ("HVD, flat critic (all)", {"method": "hvd", "hierarchy": "flat"}),
     "hvd_std": (
