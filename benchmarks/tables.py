@@ -128,7 +128,8 @@ METHODS = {
     "hvd_sharp": ("HVD, sharper weights (target_ess 0.2)", {"method": "hvd", "target_ess": 0.2}),
     # flatter than the default: on scarce Cup Upright BC on every successful episode (ESS 0.65
     # of the data, uniform within it) beat HVD, whose default ESS 0.5 also varies the weights
-    # within successful episodes, where its advantages rank chunks at AUC ~0.5 (credit.py)
+    # within successful episodes, where its advantages rank chunks at AUC ~0.5 (credit.py).
+    # Tuning seed 0: 0.00 success, stage 0.08 (default 0.07): no gain
     "hvd_ess08": ("HVD, flatter weights (target_ess 0.8)", {"method": "hvd", "target_ess": 0.8}),
     "hvd_mc": ("HVD, half Monte-Carlo critic targets (mc_mix 0.5)", {"method": "hvd",
                                                                      "mc_mix": 0.5}),

@@ -100,6 +100,11 @@ def test_credit_assignment_report_on_a_tiny_run(tmp_path):
     frames = credit.run_frames(run)[1]
     succeeded = credit.episode_success(frames)
     assert succeeded is not None and len(succeeded) == frames.num_frames
+    record = {e["episode_index"]: e["success"] for e in json.loads(
+        (data / "meta" / "wbsim_episodes.json").read_text())["episodes"]}
+    for e in range(frames.num_episodes):
+        rows = slice(int(frames.episode_start[e]), int(frames.episode_end[e]))
+        assert set(succeeded[rows].tolist()) == {record[int(frames.episode_index[e])]}
     for src in ("imperfect", "rollout"):
         outcome = out["outcome"][src]
         source = 1 if src == "imperfect" else 2
