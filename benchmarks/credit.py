@@ -34,6 +34,7 @@ import torch
 
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.explain import run_frames
+from hvd_adapters.sim.dataset import EPISODES_FILE
 from hvd_adapters.train import advantage_weights
 
 PARTS = {0: "base", 1: "torso", 2: "arms"}
@@ -56,7 +57,7 @@ def chunk_errors(error_part: np.ndarray, data, chunk: int) -> np.ndarray:
 def episode_success(data) -> np.ndarray | None:
     """[N] bool: the frame's episode succeeded (WB-Sim's meta/wbsim_episodes.json), or None
     where the dataset has no such record (not WB-Sim data, or a merged dataset)."""
-    path = Path(data.root) / "meta" / "wbsim_episodes.json"
+    path = Path(data.root) / EPISODES_FILE
     if not data.root or not path.exists() or data.episode_index is None:
         return None
     success = {int(e["episode_index"]): bool(e["success"])
@@ -113,14 +114,14 @@ def analyse(run_dir: Path) -> dict:
     succeeded = episode_success(data)
     if succeeded is not None:
         out["outcome"] = {}
+        episode = data.episode.numpy()
         for s in (1, 2):
             won, lost = (source == s) & succeeded, (source == s) & ~succeeded
+            outcome = {"succeeded": won, "failed": lost}
             out["outcome"][SOURCES[s]] = {
-                "episodes": {"succeeded": len(set(data.episode[torch.from_numpy(won)].tolist())),
-                             "failed": len(set(data.episode[torch.from_numpy(lost)].tolist()))},
-                "chunks": {"succeeded": int(won.sum()), "failed": int(lost.sum())},
-                "mean_weight": {name: {"succeeded": _mean(own[won, i].numpy()),
-                                       "failed": _mean(own[lost, i].numpy())}
+                "episodes": {k: len(np.unique(episode[m])) for k, m in outcome.items()},
+                "chunks": {k: int(m.sum()) for k, m in outcome.items()},
+                "mean_weight": {name: _means(own[:, i].numpy(), outcome)
                                 for i, name in enumerate(levels)},
                 "auc_success_over_failure": {name: auc(z[won, i], z[lost, i])
                                              for i, name in enumerate(levels)},
@@ -128,10 +129,6 @@ def analyse(run_dir: Path) -> dict:
                     name: auc(own[won, i].numpy(), own[lost, i].numpy())
                     for i, name in enumerate(levels)}}
     return out
-
-
-def _mean(values: np.ndarray) -> float | None:
-    return round(float(values.mean()), 3) if len(values) else None
 
 
 def _means(values: np.ndarray, masks: dict) -> dict:
