@@ -67,18 +67,59 @@ def jobs_for(tasks, regimes, rows, seeds) -> list:
     return jobs
 
 
-def bootstrap_interval(per_seed: list[tuple[int, int]], reps: int = 4000, seed: int = 0
-                       ) -> tuple[float, float]:
-    """95 % interval of the pooled success rate from (successes, rollouts) per training seed:
-    resample the seeds, then each drawn seed's rollouts (a binomial draw at its own rate), so
-    the spread between training seeds counts, which the pooled Wilson interval ignores."""
-    rng = np.random.default_rng(seed)
+def bootstrap_rates(per_seed: list[tuple[int, int]], rng: np.random.Generator,
+                    reps: int = 4000) -> np.ndarray:
+    """[reps] pooled success rates from (successes, rollouts) per training seed: resample the
+    seeds, then each drawn seed's rollouts (a binomial draw at its own rate), so the spread
+    between training seeds counts, which the pooled Wilson interval ignores."""
     successes = np.array([s for s, _ in per_seed])
     rollouts = np.array([n for _, n in per_seed])
     pick = rng.integers(0, len(per_seed), (reps, len(per_seed)))
     drawn = rng.binomial(rollouts[pick], successes[pick] / rollouts[pick])
-    rates = drawn.sum(axis=1) / rollouts[pick].sum(axis=1)
+    return drawn.sum(axis=1) / rollouts[pick].sum(axis=1)
+
+
+def bootstrap_interval(per_seed: list[tuple[int, int]], reps: int = 4000, seed: int = 0
+                       ) -> tuple[float, float]:
+    """95 % interval of the pooled success rate (bootstrap_rates)."""
+    rates = bootstrap_rates(per_seed, np.random.default_rng(seed), reps)
     return float(np.quantile(rates, 0.025)), float(np.quantile(rates, 0.975))
+
+
+# (row, row it is compared with) for the differences the issue's goals name
+COMPARISONS = (("hvd", "il_expert"), ("hvd", "pct_bc"), ("hvd", "il_all"),
+               ("hvd", "hvd_flat"), ("hvd", "hvd_paper"))
+
+
+def differences(cells: list[dict], reps: int = 4000, seed: int = 0) -> list[dict]:
+    """Success-rate differences of COMPARISONS within each task and regime where both cells
+    have runs, with a 95 % interval: the two cells bootstrapped independently (their training
+    seeds are separate runs), the quantiles of the difference of the draws."""
+    by_key = {(c["task"], c["regime"], c["row"]): c for c in cells if c["rollouts"]}
+    out = []
+    for (task, regime, row), cell in by_key.items():
+        for a, b in COMPARISONS:
+            other = by_key.get((task, regime, b))
+            if row != a or other is None:
+                continue
+            rng = np.random.default_rng(seed)
+            draws = [bootstrap_rates([(x["successes"], x["rollouts"])
+                                      for x in c["by_seed"].values()], rng, reps)
+                     for c in (cell, other)]
+            diff = draws[0] - draws[1]
+            out.append({"task": task, "regime": regime, "row": a, "minus": b,
+                        "difference": cell["success_rate"] - other["success_rate"],
+                        "ci95_bootstrap": (float(np.quantile(diff, 0.025)),
+                                           float(np.quantile(diff, 0.975)))})
+    return out
+
+
+def difference_table(diffs: list[dict]) -> str:
+    return _md_table(["task", "regime", "rows", "success difference", "95 % CI (bootstrap)"],
+                     [[d["task"], d["regime"], f"{METHODS[d['row']][0]} - "
+                       f"{METHODS[d['minus']][0]}", f"{d['difference']:+.2f}",
+                       f"[{d['ci95_bootstrap'][0]:+.2f}, {d['ci95_bootstrap'][1]:+.2f}]"]
+                      for d in diffs])
 
 
 def pooled(jobs, results) -> list[dict]:
@@ -162,11 +203,14 @@ def main() -> int:
 
     def write(results):
         cells = pooled(jobs, results)
+        diffs = differences(cells)
         write_results(out, {"benchmark": "evidence", "seeds": args.seeds,
                             "config": PRESETS["evidence"], "command": command_line(),
-                            "cells": cells,
+                            "cells": cells, "differences": diffs,
                             "runs": [results.get(j.key) for j in jobs if results.get(j.key)]})
         text = table(cells)
+        if diffs:
+            text += "\n\n" + difference_table(diffs)
         out.with_suffix(".md").write_text(
             f"evidence ({args.seeds} seeds {list(SEEDS[args.seeds])}, dp cpu preset, "
             f"{PRESETS['evidence']['policy_steps']} policy steps, "

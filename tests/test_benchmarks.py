@@ -74,11 +74,8 @@ def test_job_script_quotes_paths_and_reuse_needs_the_same_settings(tmp_path):
     assert common.cell({"error": "exit 1"}, "CupUpright") == "failed"
 
 
-def test_credit_assignment_report_on_a_tiny_run(tmp_path):
-    """benchmarks/credit.py reads the sim's error_part column in the run's own frame order."""
-    import credit
-    import numpy as np
-
+def _tiny_wbsim_run(tmp_path) -> tuple[Path, Path]:
+    """(dataset, HVD run folder): a tiny dp run on a 4-episode WB-Sim dataset of every source."""
     from hvd_adapters.cli import main
     from hvd_adapters.sim.dataset import make_dataset
 
@@ -90,6 +87,15 @@ def test_credit_assignment_report_on_a_tiny_run(tmp_path):
                  "--set", "policy_steps=1",
                  "--set", "chunk_size=4", "--set", "policy_options={preset: tiny}",
                  "--set", "progress=false"]) == 0
+    return data, run
+
+
+def test_credit_assignment_report_on_a_tiny_run(tmp_path):
+    """benchmarks/credit.py reads the sim's error_part column in the run's own frame order."""
+    import credit
+    import numpy as np
+
+    data, run = _tiny_wbsim_run(tmp_path)
     out = credit.analyse(run)
     assert out["levels"] == ["base", "torso", "arms"]
     assert sum(out["chunks_with_error"].values()) > 0 and out["chunks_clean_imperfect"] > 0
@@ -119,6 +125,40 @@ def test_credit_assignment_report_on_a_tiny_run(tmp_path):
     assert "AUC" in credit.table([out])
 
 
+def test_critic_probe_scores_alternatives_at_the_same_states(tmp_path):
+    """benchmarks/critic_probe.py: every alternative is scored at its own state; noise on one
+    level's dims leaves every earlier level's Q exactly as it was (Q_j reads a_<=j only)."""
+    import critic_probe
+
+    _, run = _tiny_wbsim_run(tmp_path)
+    out = critic_probe.probe(run, states=8, policy_samples=2)
+    assert out["levels"] == ["base", "torso", "arms"]
+    assert set(out["sources"]) == {"expert", "imperfect", "rollout"}
+    for res in out["sources"].values():
+        assert {"noise 0.3", "offset 1.0", "later chunk", "other episode",
+                "policy sample"} <= set(res["win"])
+        for name in res["win"]:
+            assert all(0.0 <= w <= 1.0 for w in res["win"][name].values())
+        for j, level in enumerate(out["levels"]):
+            for earlier in out["levels"][:j]:
+                assert res["win"][f"{level} only"][earlier] == 0.5
+                assert res["gap"][f"{level} only"][earlier] == 0.0
+    assert "policy sample" in critic_probe.table([out])
+    # "<level> only" changes that level's dims and no others
+    import torch
+
+    policy, data = critic_probe.run_frames(run)
+    batches = critic_probe.batch_maker(policy, data)
+    rows = torch.arange(4)
+    a = batches.chunk_actions(rows)
+    dims = [list(lv.dims) for lv in policy.hierarchy.levels]
+    alts = critic_probe.alternatives(a, rows, batches, dims, out["levels"],
+                                     torch.Generator().manual_seed(0))
+    for level, level_dims in zip(out["levels"], dims, strict=True):
+        changed = (alts[f"{level} only"] != a).any(dim=(0, 1))
+        assert sorted(torch.nonzero(changed).flatten().tolist()) == sorted(level_dims)
+
+
 def test_evidence_cells_pool_seeds_with_a_wilson_interval():
     import evidence
 
@@ -146,6 +186,20 @@ def test_evidence_cells_pool_seeds_with_a_wilson_interval():
     assert wide[1] - wide[0] > evidence.wilson(45, 90)[1] - evidence.wilson(45, 90)[0]
     assert "0.50 / 0.50 / 0.50" in evidence.table(list(cells.values()))
     assert cells[("scarce", "hvd")]["success_rate"] is None
+    assert evidence.differences(list(cells.values())) == []  # no HVD cell to compare yet
+    # HVD's seeds at 0.2, 0.5 and 0.8: HVD - IL 0.0 on the mean, an interval wide with the seeds
+    rates = iter([0.2, 0.5, 0.8] * 2)
+    results.update({j.key: {"tasks": {"CupUpright": {"success_rate": next(rates), "episodes": 30,
+                                                     "stage_score": 0.6}}}
+                    for j in jobs if j.labels["method"] == "hvd"})
+    diffs = evidence.differences(evidence.pooled(jobs, results))
+    assert {(d["regime"], d["row"], d["minus"]) for d in diffs} == {
+        ("scarce", "hvd", "il_expert"), ("plentiful", "hvd", "il_expert")}
+    d = diffs[0]
+    assert d["difference"] == pytest.approx(0.0, abs=1e-9)
+    lo, hi = d["ci95_bootstrap"]
+    assert lo < -0.1 and hi > 0.1
+    assert "+0.00" in evidence.difference_table(diffs)
 
 
 def test_the_main_job_trains_as_the_evidence_benchmark_does():
