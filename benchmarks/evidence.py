@@ -3,7 +3,7 @@ success rates with 95 % intervals over training seeds x rollouts.
 
     python benchmarks/evidence.py [--seeds tuning|report] [--rows core|all|ROW,ROW]
                                   [--tasks CupUpright,PenInsert] [--regimes scarce,plentiful]
-                                  [--jobs 2] [--work runs/bench]
+                                  [--jobs 2] [--work runs/bench] [--out RESULTS.json]
 
 Regimes (same seeds): plentiful = 40 expert episodes per task with WB-50's shares of imperfect
 teleoperation and rollouts (~44 % expert frames); scarce = 10 expert + 30 imperfect + 40
@@ -185,6 +185,8 @@ def main() -> int:
     p.add_argument("--order", choices=("row", "seed"), default="row",
                    help="row: every seed of a row before the next row; seed: every row of a "
                    "seed before the next seed (a cut-short call then leaves whole comparisons)")
+    p.add_argument("--out", help="results JSON (default benchmarks/results/evidence_<seeds>.json;"
+                   " the .md beside it)")
     p.add_argument("--report-only", action="store_true",
                    help="write the report from the finished runs; start none")
     args = p.parse_args()
@@ -199,7 +201,7 @@ def main() -> int:
     jobs.sort(key=(lambda j: (j.labels["priority"], j.seed)) if args.order == "row"
               else (lambda j: (j.seed, j.labels["priority"])))
     work = (Path(args.work) / "evidence").resolve()
-    out = RESULTS / f"evidence_{args.seeds}.json"
+    out = Path(args.out) if args.out else RESULTS / f"evidence_{args.seeds}.json"
 
     def write(results):
         cells = pooled(jobs, results)
