@@ -217,7 +217,7 @@ def main() -> int:
             text += "\n\n" + difference_table(diffs)
         out.with_suffix(".md").write_text(
             f"evidence ({args.seeds} seeds {list(SEEDS[args.seeds])}, dp cpu preset, "
-            f"{PRESETS['evidence']['policy_steps']} policy steps, "
+            f"{PRESETS['evidence']['policy_steps']} policy steps unless the row says otherwise, "
             f"{PRESETS['evidence']['eval_episodes']} perturbed rollouts per run)\n\n{text}\n")
         return text
 

@@ -127,6 +127,8 @@ METHODS = {
                                                                 "policy_steps": 16000}),
     "il_all": ("IL (all, unweighted)", {"method": "il_all"}),
     "hvd": ("HVD, default weighting (normalized)", {"method": "hvd"}),
+    "hvd_16k": ("HVD, default weighting, 16,000 policy steps", {"method": "hvd",
+                                                                "policy_steps": 16000}),
     "hvd_paper": ("HVD, paper weighting (Eq. 7, alpha 1)", {"method": "hvd",
                                                             "weighting": "paper"}),
     "hvd_sharp": ("HVD, sharper weights (target_ess 0.2)", {"method": "hvd", "target_ess": 0.2}),
