@@ -63,7 +63,9 @@ PRESETS = {
         "second_task": "PenInsert",
     },
     # benchmarks/evidence.py: two tasks, 8,000 policy steps (a learning curve measured here: IL on
-    # Cup Upright's expert part 0.05 success at 3,000 steps, 0.50 at 8,000), 30 rollouts a run
+    # Cup Upright's expert part 0.05 success at 3,000 steps, 0.50 at 8,000), 30 rollouts a run.
+    # Later, plentiful Cup Upright: IL 0.20-0.27 at 8,000 steps (seeds 1-2), 0.83 at 16,000
+    # (rows il_expert_16k, hvd_16k; seed 0): the next full run should use 16,000
     "evidence": {
         "tasks": ("CupUpright", "PenInsert"),
         "expert_episodes": 40,
