@@ -408,3 +408,10 @@ def write_results(out: Path, payload: dict) -> None:
 
 def command_line() -> str:
     return " ".join(["python", *[a if " " not in a else repr(a) for a in sys.argv]])
+
+
+def write_run_report(out: str | Path, results: list[dict]) -> None:
+    """The JSON of a per-run analysis (credit.py, critic_probe.py): the command and each run's."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_results(out, {"command": command_line(), "runs": results})

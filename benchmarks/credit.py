@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import write_run_report
 
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.explain import run_frames
@@ -177,9 +178,7 @@ def main() -> int:
     args = p.parse_args()
     torch.set_num_threads(1)
     results = [analyse(Path(r)) for r in args.runs]
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"command": " ".join(["python", *sys.argv]),
-                                          "runs": results}, indent=1))
+    write_run_report(args.out, results)
     print(table(results))
     return 0
 

@@ -28,12 +28,12 @@ worse; on rollout frames it need not be.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import write_run_report
 
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.engine import batch_maker
@@ -183,9 +183,7 @@ def main() -> int:
     args = p.parse_args()
     torch.set_num_threads(1)
     results = [probe(Path(r), args.states, args.policy_samples, args.seed) for r in args.runs]
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"command": " ".join(["python", *sys.argv]),
-                                          "runs": results}, indent=1))
+    write_run_report(args.out, results)
     print(table(results))
     return 0
 
