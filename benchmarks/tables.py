@@ -124,7 +124,8 @@ COMMON = {
 METHODS = {
     "il_expert": ("IL (expert part)", {"method": "il_expert"}),
     # twice the evidence preset's policy steps: does IL on plentiful Cup Upright's expert part
-    # (0.23 at 8,000 steps, seeds 1-2) reach the 0.3 with a longer schedule?
+    # (0.23 at 8,000 steps, seeds 1-2) reach the 0.3 with a longer schedule? Seed 0:
+    # 0.83 (IL), 0.40 (HVD); benchmarks/results/evidence_16k_tuning.json
     "il_expert_16k": ("IL (expert part), 16,000 policy steps", {"method": "il_expert",
                                                                 "policy_steps": 16000}),
     "il_all": ("IL (all, unweighted)", {"method": "il_all"}),
