@@ -79,6 +79,11 @@ def bootstrap_rates(per_seed: list[tuple[int, int]], rng: np.random.Generator,
     return drawn.sum(axis=1) / rollouts[pick].sum(axis=1)
 
 
+def seed_counts(cell: dict) -> list[tuple[int, int]]:
+    """A pooled cell's (successes, rollouts) per training seed."""
+    return [(b["successes"], b["rollouts"]) for b in cell["by_seed"].values()]
+
+
 def bootstrap_interval(per_seed: list[tuple[int, int]], reps: int = 4000, seed: int = 0
                        ) -> tuple[float, float]:
     """95 % interval of the pooled success rate (bootstrap_rates)."""
@@ -105,9 +110,7 @@ def differences(cells: list[dict], reps: int = 4000, seed: int = 0) -> list[dict
             if row != a or other is None:
                 continue
             rng = np.random.default_rng(seed)
-            draws = [bootstrap_rates([(x["successes"], x["rollouts"])
-                                      for x in c["by_seed"].values()], rng, reps)
-                     for c in (cell, other)]
+            draws = [bootstrap_rates(seed_counts(c), rng, reps) for c in (cell, other)]
             diff = draws[0] - draws[1]
             out.append({"task": task, "regime": regime, "row": a, "minus": b,
                         "difference": cell["success_rate"] - other["success_rate"],
@@ -148,8 +151,7 @@ def pooled(jobs, results) -> list[dict]:
         n = cell["rollouts"]
         cell["success_rate"] = cell["successes"] / n if n else None
         cell["ci95"] = wilson(cell["successes"], n) if n else None
-        cell["ci95_bootstrap"] = bootstrap_interval(
-            [(b["successes"], b["rollouts"]) for b in cell["by_seed"].values()]) if n else None
+        cell["ci95_bootstrap"] = bootstrap_interval(seed_counts(cell)) if n else None
         scores = cell["stage_scores"]
         cell["stage_score"] = sum(scores) / len(scores) if scores else None
     return list(cells.values())
