@@ -1,7 +1,7 @@
 """Evidence that can tell methods apart: WB-Sim tasks in two regimes, every row a user would try,
 success rates with 95 % intervals over training seeds x rollouts.
 
-    python benchmarks/evidence.py [--seeds tuning|report] [--rows core|all|ROW,ROW]
+    python benchmarks/evidence.py [--seeds tuning|report|1,2] [--rows core|all|ROW,ROW]
                                   [--tasks CupUpright,PenInsert] [--regimes scarce,plentiful]
                                   [--jobs 2] [--work runs/bench] [--out RESULTS.json]
 
@@ -47,6 +47,29 @@ REGIMES = {
 CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
 ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
        "hvd_arms_first", "hvd_residual")
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """`tuning`, `report`, or a comma-separated subset of one of them (so one seed of the
+    report range can be run alone); tuning and reported seeds never mix in one report."""
+    if text in SEEDS:
+        return SEEDS[text]
+    try:
+        seeds = tuple(int(s) for s in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"seeds {text!r}: use tuning, report, or comma-separated integers such as 1,2"
+        ) from None
+    if any(set(seeds) <= set(allowed) for allowed in SEEDS.values()):
+        return seeds
+    raise argparse.ArgumentTypeError(
+        f"seeds {text!r} mix or leave the ranges " + "; ".join(
+            f"{n} = {','.join(map(str, a))}" for n, a in SEEDS.items())
+        + ": tune on one range and report on the other")
+
+
+def seed_range(seeds: tuple[int, ...]) -> str:
+    return next(name for name, allowed in SEEDS.items() if set(seeds) <= set(allowed))
 
 
 def jobs_for(tasks, regimes, rows, seeds) -> list:
@@ -178,7 +201,9 @@ def table(cells: list[dict]) -> str:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seeds", choices=sorted(SEEDS), default="report")
+    p.add_argument("--seeds", type=parse_seeds, default="report",
+                   help="tuning (seed 0), report (seeds 1-3), or some seeds of one range, "
+                   "e.g. 1,2")
     p.add_argument("--rows", default="core", help="core, all, or comma-separated rows of "
                    + ", ".join(ALL))
     p.add_argument("--tasks", default=",".join(PRESETS["evidence"]["tasks"]))
@@ -201,16 +226,18 @@ def main() -> int:
     regimes = args.regimes.split(",")
     if any(r not in REGIMES for r in regimes):
         p.error(f"regimes are {', '.join(REGIMES)}")
-    jobs = jobs_for(args.tasks.split(","), regimes, rows, SEEDS[args.seeds])
+    jobs = jobs_for(args.tasks.split(","), regimes, rows, args.seeds)
+    seeds_name = seed_range(args.seeds)
     jobs.sort(key=(lambda j: (j.labels["priority"], j.seed)) if args.order == "row"
               else (lambda j: (j.seed, j.labels["priority"])))
     work = (Path(args.work) / "evidence").resolve()
-    out = Path(args.out) if args.out else RESULTS / f"evidence_{args.seeds}.json"
+    out = Path(args.out) if args.out else RESULTS / f"evidence_{seeds_name}.json"
 
     def write(results):
         cells = pooled(jobs, results)
         diffs = differences(cells)
-        write_results(out, {"benchmark": "evidence", "seeds": args.seeds,
+        write_results(out, {"benchmark": "evidence", "seeds": seeds_name,
+                            "seed_list": list(args.seeds),
                             "config": PRESETS["evidence"], "command": command_line(),
                             "cells": cells, "differences": diffs,
                             "runs": [results.get(j.key) for j in jobs if results.get(j.key)]})
@@ -218,7 +245,7 @@ def main() -> int:
         if diffs:
             text += "\n\n" + difference_table(diffs)
         out.with_suffix(".md").write_text(
-            f"evidence ({args.seeds} seeds {list(SEEDS[args.seeds])}, dp cpu preset, "
+            f"evidence ({seeds_name} seeds {list(args.seeds)}, dp cpu preset, "
             f"{PRESETS['evidence']['policy_steps']} policy steps unless the row says otherwise, "
             f"{PRESETS['evidence']['eval_episodes']} perturbed rollouts per run)\n\n{text}\n")
         return text
