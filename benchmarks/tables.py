@@ -132,6 +132,12 @@ METHODS = {
     "hvd": ("HVD, default weighting (normalized)", {"method": "hvd"}),
     "hvd_16k": ("HVD, default weighting, 16,000 policy steps", {"method": "hvd",
                                                                 "policy_steps": 16000}),
+    # phase 2 draws samples by their Eq. 10 weight (config policy_sampling): at 16,000 steps
+    # plentiful HVD (0.40) trails IL (0.83), and HVD's batch holds ~14 expert samples of 32
+    # where IL's holds 32, while its rollout frames (41 % of the batch) weigh 0.41
+    "hvd_16k_weighted": ("HVD, default weighting, drawn by weight, 16,000 policy steps",
+                         {"method": "hvd", "policy_steps": 16000,
+                          "policy_sampling": "weighted"}),
     "hvd_paper": ("HVD, paper weighting (Eq. 7, alpha 1)", {"method": "hvd",
                                                             "weighting": "paper"}),
     "hvd_sharp": ("HVD, sharper weights (target_ess 0.2)", {"method": "hvd", "target_ess": 0.2}),

@@ -59,6 +59,10 @@ GuidanceLevel = Literal["whole", "hierarchical"]
 GUIDANCE_LEVELS = get_args(GuidanceLevel)
 LOGGERS = ("tensorboard", "wandb")
 ShortEpisodes = Literal["skip", "refuse"]
+# How phase 2 draws its samples: "uniform" (shuffled epochs, Eq. 10's weights in the loss) or
+# "weighted" (drawn in proportion to each sample's Eq. 10 weight, the same objective in
+# expectation: objectives.sample_weights)
+PolicySampling = Literal["uniform", "weighted"]
 
 
 class ConfigError(ValueError):
@@ -82,6 +86,9 @@ class HVDSettings:
     gamma: float = 1.0  # discount (paper: 1)
     alpha: float = 1.0  # temperature of Eq. 6 (and of Eq. 7 unless weight_alpha is set; paper: 1)
     beta: float = 1.0  # weight of L_BC in Eq. 10 (paper: 1)
+    # uniform | weighted: phase 2 draws samples in proportion to their Eq. 10 weight, so a batch
+    # holds few samples the weights all but drop (IL baselines: the same as uniform)
+    policy_sampling: PolicySampling = "uniform"
     reward_scale: float = 1.0  # rewards are multiplied by this before chunk returns (Eq. 4)
     mc_mix: float = 0.0  # target = (1 - mc_mix) * Eq. 4's TD target + mc_mix * observed return
     # clip of the weights; with weight_normalization mean, of a weight over its level's mean

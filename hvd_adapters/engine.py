@@ -44,7 +44,7 @@ from hvd_adapters.distributed import (
     shard,
     wrap_module,
 )
-from hvd_adapters.objectives import per_element_weights
+from hvd_adapters.objectives import per_element_weights, sample_weights
 from hvd_adapters.train import (
     PHASE_ORDER,
     Interrupted,
@@ -156,6 +156,7 @@ class Phase:
     clip_norm: float | None = None  # None: the gradient norm is measured, not clipped
     after_step: Callable[[], None] | None = None
     postfix: tuple[str, ...] = ("loss",)
+    pool_probabilities: torch.Tensor | None = None  # None: shuffled epochs; else drawn by these
 
 
 def run_phase(phase: Phase, cfg: HVDConfig, log: RunLog, optimizer: torch.optim.Optimizer,
@@ -163,7 +164,8 @@ def run_phase(phase: Phase, cfg: HVDConfig, log: RunLog, optimizer: torch.optim.
     """Steps start_step .. phase.steps of `phase`. `on_save(phase, step) -> Path` writes a
     checkpoint: every save_every steps, on SIGINT, and of the last good state when a loss or
     gradient is not finite (the bad step is not applied)."""
-    stream = sample_indices(phase.pool, phase.batch_size, cfg.seed, phase.name, start_step)
+    stream = sample_indices(phase.pool, phase.batch_size, cfg.seed, phase.name, start_step,
+                            phase.pool_probabilities)
     stop_after = stop_after_step()
     bar = tqdm(range(start_step, phase.steps), desc=phase.title, unit="step",
                disable=not cfg.progress or not is_main_process(), initial=start_step,
@@ -296,8 +298,10 @@ def critic_phase(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Val
 
 
 def policy_phase(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights_of,
-                 is_expert: torch.Tensor, cfg: HVDConfig, beta: float) -> Phase:
-    """Phase 2: L = L_RL + beta L_BC (Eq. 8-10) over the samples in `pool`.
+                 is_expert: torch.Tensor, cfg: HVDConfig, beta: float,
+                 pool_probabilities: torch.Tensor | None = None) -> Phase:
+    """Phase 2: L = L_RL + beta L_BC (Eq. 8-10) over the samples in `pool`, drawn in shuffled
+    epochs or, with `pool_probabilities`, in proportion to them.
 
     `element_weights_of(idx)` gives W [B, T, D] for samples idx (cached Eq. 7 weights, or ones
     for the IL baselines); `is_expert` [N] bool marks D^E. Under several ranks both means of
@@ -329,7 +333,8 @@ def policy_phase(adapter, batches: BatchMaker, pool: torch.Tensor, element_weigh
                        "loss_bc": logged[2].item()}
 
     return Phase("policy", "phase 2: policy", "policy", cfg.policy_steps, cfg.policy_batch_size,
-                 pool, list(adapter.trainable_parameters()), loss, clip_norm=10.0)
+                 pool, list(adapter.trainable_parameters()), loss, clip_norm=10.0,
+                 pool_probabilities=pool_probabilities)
 
 
 def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog,
@@ -342,9 +347,11 @@ def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog
 
 def fit_policy(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights_of, is_expert,
                cfg: HVDConfig, beta: float, log: RunLog, optimizer, scheduler,
-               start_step: int = 0, on_save=None) -> None:
+               start_step: int = 0, on_save=None,
+               pool_probabilities: torch.Tensor | None = None) -> None:
     """Phase 2 with a given optimiser and schedule (run_phase over policy_phase)."""
-    run_phase(policy_phase(adapter, batches, pool, element_weights_of, is_expert, cfg, beta),
+    run_phase(policy_phase(adapter, batches, pool, element_weights_of, is_expert, cfg, beta,
+                           pool_probabilities),
               cfg, log, optimizer, scheduler, start_step, on_save)
 
 
@@ -460,8 +467,20 @@ class Trainer:
         spec = policy.adapter.spec
         level_of_dim = policy.hierarchy.level_of_dim(spec.action_dim)
 
-        def element_weights_of(idx: torch.Tensor) -> torch.Tensor:
-            return per_element_weights(weights[idx], level_of_dim, spec.horizon)
+        probabilities = None
+        if cfg.policy_sampling == "weighted" and cfg.method in CRITIC_METHODS:
+            # draw by each sample's Eq. 10 weight, its elements weighted by c / s_b: the same
+            # objective in expectation, with the batch spent on the samples that count
+            probabilities, bc_term = sample_weights(weights, level_of_dim, data.is_expert, beta)
+            beta = 0.0  # the BC term is inside the element weights now
+
+            def element_weights_of(idx: torch.Tensor) -> torch.Tensor:
+                w = per_element_weights(weights[idx], level_of_dim, spec.horizon)
+                return ((w + bc_term[idx].view(-1, 1, 1))
+                        / probabilities[idx].clamp(min=1e-12).view(-1, 1, 1))
+        else:
+            def element_weights_of(idx: torch.Tensor) -> torch.Tensor:
+                return per_element_weights(weights[idx], level_of_dim, spec.horizon)
 
         opt = policy.adapter.default_optimizer()
         lr = cfg.policy_lr if cfg.policy_lr is not None else opt["lr"]
@@ -475,7 +494,8 @@ class Trainer:
         start = self._restore(resume, optimizer, scheduler)
         fit_policy(policy.adapter, batches, pool, element_weights_of, data.is_expert, cfg, beta,
                    self.log, optimizer, scheduler, start,
-                   self._saver(TrainingState(optimizer, scheduler)))
+                   self._saver(TrainingState(optimizer, scheduler)),
+                   None if probabilities is None else probabilities[pool])
         if self.run is not None:
             policy.save_checkpoint(self.run, "policy", cfg.policy_steps, complete=True)
 

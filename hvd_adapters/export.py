@@ -67,6 +67,7 @@ from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.data.windows import critic_rows_for_policy
 from hvd_adapters.frames import training_frames
 from hvd_adapters.hierarchy import ActionHierarchy
+from hvd_adapters.objectives import sample_weights
 from hvd_adapters.train import advantage_weights
 
 PRETRAINED = "pretrained_model"
@@ -168,14 +169,8 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
     spec = read_adapter_config(source / PRETRAINED)["spec"]
     # frame h's sample trains the window from h + action_offset: the critic chunk there
     level_weights = level_weights[critic_rows_for_policy(data, spec.get("action_offset", 0))]
-    action_dim = spec["action_dim"]
-    level_of_dim = hierarchy.level_of_dim(action_dim)
-    per_dim = torch.where(level_of_dim < 0, torch.ones(()),
-                          level_weights[:, level_of_dim.clamp(min=0)])  # [N, D]
-    weight = per_dim.mean(1)  # the dim-share-weighted mean of the level weights
-    p_expert = is_expert.float().mean().clamp(min=1e-12)
-    weight = weight + config.beta * is_expert.float() / p_expert
-    weight = weight / weight.mean()
+    weight, _ = sample_weights(level_weights, hierarchy.level_of_dim(spec["action_dim"]),
+                               is_expert, config.beta)
     out = Path(out_file)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_file({"index": index, "weight": weight.float().contiguous(),

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from hvd_adapters import engine
 from hvd_adapters.cli import main
 from hvd_adapters.engine import batch_maker, build_critics
+from hvd_adapters.train import sample_indices
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
 
 FAST = dict(critic="tiny", critic_steps=12, policy_steps=6, chunk_size=4, log_every=3,
@@ -87,6 +89,42 @@ def test_il_expert_baseline_uses_expert_data_only(toy_data):
     policy = wrap_policy("dp", method="il_expert", **FAST)
     policy.fit(toy_data)
     assert policy.q is None and policy.weight_stats == {}
+
+
+def test_weighted_sample_stream_resumes_and_follows_the_probabilities():
+    pool = torch.arange(10, 20)
+    probabilities = torch.tensor([0.0, 1, 1, 2, 0, 0, 4, 0, 1, 1])
+    stream = sample_indices(pool, 4, 0, "policy", 0, probabilities)
+    first = [next(stream) for _ in range(7)]
+    resumed = sample_indices(pool, 4, 0, "policy", 3, probabilities)  # as a resume at step 3
+    assert all(torch.equal(a, next(resumed)) for a in first[3:])
+    drawn = torch.cat([next(stream) for _ in range(5000)]) - 10
+    share = torch.bincount(drawn, minlength=10).float() / len(drawn)
+    assert share[probabilities == 0].sum() == 0
+    assert torch.allclose(share, probabilities / probabilities.sum(), atol=0.01)
+    with pytest.raises(ValueError, match="one per sample"):
+        next(sample_indices(pool, 4, 0, "policy", 0, probabilities[:5]))
+
+
+def test_weighted_policy_sampling_draws_by_the_eq10_weight(toy_data, monkeypatch):
+    drawn = {}
+
+    def spy(pool, batch_size, seed, phase, start_step=0, probabilities=None):
+        drawn[phase] = probabilities
+        return sample_indices(pool, batch_size, seed, phase, start_step, probabilities)
+
+    monkeypatch.setattr(engine, "sample_indices", spy)
+    policy = wrap_policy("dp", policy_sampling="weighted", **FAST)
+    policy.fit(toy_data)
+    assert drawn["critics"] is None  # phase 1 is unchanged
+    p = drawn["policy"]
+    assert len(p) == toy_data.num_frames and torch.isclose(p.mean(), torch.tensor(1.0))
+    # the experts carry Eq. 10's BC term on top of their weights
+    assert p[toy_data.is_expert].mean() > p[~toy_data.is_expert].mean() + 1
+    assert policy.config.policy_sampling == "weighted"
+    il = wrap_policy("dp", method="il_expert", policy_sampling="weighted", **FAST)
+    il.fit(toy_data)
+    assert drawn["policy"] is None  # weights 1: the IL baselines sample as before
 
 
 def test_cli_main_form_writes_run_folder(toy_root, tmp_path, capsys):

@@ -114,6 +114,28 @@ def test_policy_loss_mask_drops_padding():
     assert total.item() == pytest.approx(1.0)
 
 
+def test_sample_weights_reproduce_eq10_in_expectation():
+    """Drawing b in proportion to s_b, its elements weighted by c / s_b, has Eq. 10's value
+    over the whole set (policy_sampling "weighted")."""
+    gen = torch.Generator().manual_seed(0)
+    n, t, d, beta = 12, 3, 5, 1.5
+    level_weights = torch.rand(n, 2, generator=gen) * 2
+    level_weights[5] = 0.0  # a sample the weights drop
+    level_of_dim = torch.tensor([0, 0, 1, 1, -1])
+    is_expert = torch.tensor([True] * 4 + [False] * 8)
+    loss = torch.rand(n, t, d, generator=gen)
+    w = obj.per_element_weights(level_weights, level_of_dim, t)
+    eq10, _, _ = obj.policy_loss(loss, w, is_expert, beta)  # a batch of every sample
+    s, bc_term = obj.sample_weights(level_weights, level_of_dim, is_expert, beta)
+    assert torch.isclose(s.mean(), torch.tensor(1.0))
+    assert torch.equal(bc_term, beta * is_expert.float() / (4 / 12))
+    c = (w + bc_term.view(-1, 1, 1)) / s.view(-1, 1, 1)
+    drawn = (s / s.sum() * (c * loss).mean((1, 2))).sum()
+    assert torch.isclose(drawn, eq10)
+    # the dropped sample keeps only its ignored dim's weight 1: 1/5 of the mean
+    assert torch.isclose(s[5] * (w.mean((1, 2)) + bc_term).mean(), torch.tensor(0.2))
+
+
 def test_ema_update():
     a, b = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
     before = a.weight.detach().clone()
