@@ -118,7 +118,8 @@ def bootstrap_interval(per_seed: list[tuple[int, int]], reps: int = 4000, seed: 
 # (and BC on every successful episode: pct_bc_65 / pct_bc_80; the 16,000-step rows: tables.py)
 COMPARISONS = (("hvd", "il_expert"), ("hvd", "pct_bc"), ("hvd", "il_all"),
                ("hvd", "hvd_flat"), ("hvd", "hvd_paper"), ("hvd", "pct_bc_65"),
-               ("hvd", "pct_bc_80"), ("hvd_16k", "il_expert_16k"))
+               ("hvd", "pct_bc_80"), ("hvd_16k", "il_expert_16k"),
+               ("hvd_16k_weighted", "il_expert_16k"), ("hvd_16k_weighted", "hvd_16k"))
 
 
 def differences(cells: list[dict], reps: int = 4000, seed: int = 0) -> list[dict]:
