@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hvd_adapters.config import HVDConfig
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / ".venv" / "bin"
 PERTURBED = "pose,object,distractor"
@@ -83,8 +85,11 @@ class Job:
     labels: dict = field(default_factory=dict)  # what tables read: method, fraction, ...
 
     def fingerprint(self) -> str:
+        """The job's settings and the package's defaults under them: a run made before a
+        default changed (policy_sampling became weighted) is not reused as the new default."""
         d = asdict(self)
         d.pop("labels")
+        d["defaults"] = asdict(HVDConfig())
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
     def script(self, work: Path) -> str:

@@ -9,13 +9,14 @@ Regimes (same seeds): plentiful = 40 expert episodes per task with WB-50's share
 teleoperation and rollouts (~44 % expert frames); scarce = 10 expert + 30 imperfect + 40
 rollout episodes. Rows: IL on the expert part, IL on all data, %BC (top 25 % of episodes by
 return), advantage-filtered BC, HVD with the paper's weighting (Eq. 7, alpha = 1), HVD with the
-product's default weighting, HVD with a flat critic, and the Table 15 order / Table 16 residual
+product's default weighting, HVD with a flat critic, HVD with the batch drawn uniformly (the
+default before weighted sampling), and the Table 15 order / Table 16 residual
 ablations with the default weighting. Seeds 0 are for tuning (the weighting sweep); the reported
 seeds are 1-3. Every run is rolled out with the paper's perturbations (pose, object,
 distractor); success is pooled over seeds x rollouts with a Wilson 95 % interval.
 
-Budget: the DP cpu U-Net at 8,000 policy steps (a learning curve measured on Cup Upright: 3,000
-steps 0.05 success, 8,000 steps 0.50), 30 rollouts per run. Writes
+Budget: the DP cpu U-Net at 16,000 policy steps (IL on plentiful Cup Upright's expert part:
+0.20-0.27 success at 8,000 steps, 0.43-0.83 at 16,000), 30 rollouts per run. Writes
 benchmarks/results/evidence_<seeds>.{json,md}, rewritten as each run finishes; finished runs
 are reused by a later call with the same settings.
 """
@@ -46,7 +47,7 @@ REGIMES = {
 }
 CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
 ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
-       "hvd_arms_first", "hvd_residual")
+       "hvd_uniform", "hvd_arms_first", "hvd_residual")
 
 
 def parse_seeds(text: str) -> tuple[int, ...]:
@@ -119,7 +120,8 @@ def bootstrap_interval(per_seed: list[tuple[int, int]], reps: int = 4000, seed: 
 COMPARISONS = (("hvd", "il_expert"), ("hvd", "pct_bc"), ("hvd", "il_all"),
                ("hvd", "hvd_flat"), ("hvd", "hvd_paper"), ("hvd", "pct_bc_65"),
                ("hvd", "pct_bc_80"), ("hvd_16k", "il_expert_16k"),
-               ("hvd_16k_weighted", "il_expert_16k"), ("hvd_16k_weighted", "hvd_16k"))
+               ("hvd_16k_weighted", "il_expert_16k"), ("hvd_16k_weighted", "hvd_16k"),
+               ("hvd", "hvd_uniform"))
 
 
 def differences(cells: list[dict], reps: int = 4000, seed: int = 0) -> list[dict]:

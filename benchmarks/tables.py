@@ -62,15 +62,15 @@ PRESETS = {
         "budget_min": 90,
         "second_task": "PenInsert",
     },
-    # benchmarks/evidence.py: two tasks, 8,000 policy steps (a learning curve measured here: IL on
-    # Cup Upright's expert part 0.05 success at 3,000 steps, 0.50 at 8,000), 30 rollouts a run.
-    # Later, plentiful Cup Upright: IL 0.20-0.27 at 8,000 steps (seeds 1-2), 0.83 at 16,000
-    # (rows il_expert_16k, hvd_16k; seed 0): the next full run should use 16,000
+    # benchmarks/evidence.py: two tasks, 16,000 policy steps, 30 rollouts a run. At 8,000 (the
+    # preset until session 9) IL on plentiful Cup Upright's expert part succeeded 0.20-0.27
+    # (seeds 1-2), at 16,000 0.83 / 0.50 / 0.43 (seeds 0 / 1 / 2; rows il_expert_16k), inside
+    # the 0.3-0.9. Results before session 9 are at 8,000 (their JSON's config says so)
     "evidence": {
         "tasks": ("CupUpright", "PenInsert"),
         "expert_episodes": 40,
         "critic_steps": 2000,
-        "policy_steps": 8000,
+        "policy_steps": 16000,
         "eval_episodes": 30,
         "eval_max_steps": None,
         "seeds": (1, 2, 3),
@@ -130,9 +130,15 @@ METHODS = {
                                                                 "policy_steps": 16000}),
     "il_all": ("IL (all, unweighted)", {"method": "il_all"}),
     "hvd": ("HVD, default weighting (normalized)", {"method": "hvd"}),
-    "hvd_16k": ("HVD, default weighting, 16,000 policy steps", {"method": "hvd",
-                                                                "policy_steps": 16000}),
-    # phase 2 draws samples by their Eq. 10 weight (config policy_sampling): at 16,000 steps
+    # the batch drawn uniformly (the default until session 9): before session 9 every HVD row
+    # drew its batch so, and so did this one, which held policy_sampling at the default
+    "hvd_16k": ("HVD, default weighting, uniform draw, 16,000 policy steps",
+                {"method": "hvd", "policy_steps": 16000, "policy_sampling": "uniform"}),
+    "hvd_uniform": ("HVD, default weighting, uniform draw", {"method": "hvd",
+                                                             "policy_sampling": "uniform"}),
+    # il_expert_16k and hvd_16k_weighted are il_expert and hvd at the preset since session 9;
+    # their run folders hold the 16,000-step tuning and reported runs under these names.
+    # Phase 2 draws samples by their Eq. 10 weight (config policy_sampling): at 16,000 steps
     # plentiful HVD (0.40) trails IL (0.83), and HVD's batch holds ~14 expert samples of 32
     # where IL's holds 32, while its rollout frames (41 % of the batch) weigh 0.41
     "hvd_16k_weighted": ("HVD, default weighting, drawn by weight, 16,000 policy steps",

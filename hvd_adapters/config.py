@@ -59,9 +59,9 @@ GuidanceLevel = Literal["whole", "hierarchical"]
 GUIDANCE_LEVELS = get_args(GuidanceLevel)
 LOGGERS = ("tensorboard", "wandb")
 ShortEpisodes = Literal["skip", "refuse"]
-# How phase 2 draws its samples: "uniform" (shuffled epochs, Eq. 10's weights in the loss) or
-# "weighted" (drawn in proportion to each sample's Eq. 10 weight, the same objective in
-# expectation: objectives.sample_weights)
+# How phase 2 draws its samples: "weighted" (in proportion to each sample's Eq. 10 weight, the
+# same objective in expectation: objectives.sample_weights) or "uniform" (shuffled epochs,
+# Eq. 10's weights in the loss)
 PolicySampling = Literal["uniform", "weighted"]
 
 
@@ -86,9 +86,11 @@ class HVDSettings:
     gamma: float = 1.0  # discount (paper: 1)
     alpha: float = 1.0  # temperature of Eq. 6 (and of Eq. 7 unless weight_alpha is set; paper: 1)
     beta: float = 1.0  # weight of L_BC in Eq. 10 (paper: 1)
-    # uniform | weighted: phase 2 draws samples in proportion to their Eq. 10 weight, so a batch
-    # holds few samples the weights all but drop (IL baselines: the same as uniform)
-    policy_sampling: PolicySampling = "uniform"
+    # weighted (the default) | uniform: phase 2 draws samples in proportion to their Eq. 10
+    # weight, so a batch holds few samples the weights all but drop (IL baselines: the same as
+    # uniform). Chosen on the tuning seed: Cup Upright at 16,000 steps, success 0.70 against
+    # 0.40 (plentiful) and 0.27 against 0.00 (scarce); README, "Drawing the batch by weight"
+    policy_sampling: PolicySampling = "weighted"
     reward_scale: float = 1.0  # rewards are multiplied by this before chunk returns (Eq. 4)
     mc_mix: float = 0.0  # target = (1 - mc_mix) * Eq. 4's TD target + mc_mix * observed return
     # clip of the weights; with weight_normalization mean, of a weight over its level's mean
