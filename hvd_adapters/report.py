@@ -26,6 +26,9 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds
         "critic_steps": (policy.config.critic_steps if policy.config.method in CRITIC_METHODS
                          else 0),
         "policy_steps": policy.config.policy_steps,
+        # how phase 2 drew its batch (the IL baselines' weights are 1: always uniform)
+        "policy_sampling": (policy.config.policy_sampling
+                            if policy.config.method in CRITIC_METHODS else "uniform"),
         "last_critic_log": last.get("critics"), "last_policy_log": last.get("policy"),
         "weights": _in_hierarchy_order(policy.weight_stats, policy.hierarchy),
         # which actions a sample's weight scores (the critic chunk) and which it trains
@@ -77,8 +80,12 @@ def summary_text(s: dict) -> str:
                          f"{c['policy_window']} so a weight scores the actions it weighs")
     if s["last_policy_log"]:
         p = s["last_policy_log"]
-        lines.append(f"- policy: loss {p['loss']:.4f} (L_RL {p['loss_rl']:.4f}, L_BC "
-                     f"{p['loss_bc']:.4f}), {p['samples_per_s']:.0f} samples/s")
+        # drawn by weight, Eq. 10's BC term is inside L_RL's weights; L_BC is then the expert
+        # samples' plain mean loss, logged for comparison
+        bc = "expert mean" if s.get("policy_sampling") == "weighted" else "L_BC"
+        lines.append(f"- policy: loss {p['loss']:.4f} (L_RL {p['loss_rl']:.4f}, {bc} "
+                     f"{p['loss_bc']:.4f}), {p['samples_per_s']:.0f} samples/s"
+                     + (", batch drawn by weight" if bc == "expert mean" else ""))
     if s.get("evaluation"):
         lines.append("- evaluation: " + ", ".join(f"{k} {v}" for k, v in s["evaluation"].items()))
     lines.append(f"- time {s['seconds']} s, peak memory {s['peak_rss_mb']} MB")

@@ -136,7 +136,9 @@ def test_cli_main_form_writes_run_folder(toy_root, tmp_path, capsys):
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "hvd" and summary["policy_steps"] == 4
-    assert (out / "summary.md").read_text().startswith("# HVD run: dp / hvd")
+    assert summary["policy_sampling"] == "weighted"  # the default
+    text = (out / "summary.md").read_text()
+    assert text.startswith("# HVD run: dp / hvd") and "batch drawn by weight" in text
     assert json.loads((out / "config.json").read_text())["critic_steps"] == 6
     printed = capsys.readouterr().out
     assert "- weights (value_baseline 0.5" in printed and "ESS" in printed
