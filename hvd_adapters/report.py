@@ -82,10 +82,11 @@ def summary_text(s: dict) -> str:
         p = s["last_policy_log"]
         # drawn by weight, Eq. 10's BC term is inside L_RL's weights; L_BC is then the expert
         # samples' plain mean loss, logged for comparison
-        bc = "expert mean" if s.get("policy_sampling") == "weighted" else "L_BC"
-        lines.append(f"- policy: loss {p['loss']:.4f} (L_RL {p['loss_rl']:.4f}, {bc} "
-                     f"{p['loss_bc']:.4f}), {p['samples_per_s']:.0f} samples/s"
-                     + (", batch drawn by weight" if bc == "expert mean" else ""))
+        weighted = s.get("policy_sampling") == "weighted"
+        lines.append(f"- policy: loss {p['loss']:.4f} (L_RL {p['loss_rl']:.4f}, "
+                     f"{'expert mean' if weighted else 'L_BC'} {p['loss_bc']:.4f}), "
+                     f"{p['samples_per_s']:.0f} samples/s"
+                     + (", batch drawn by weight" if weighted else ""))
     if s.get("evaluation"):
         lines.append("- evaluation: " + ", ".join(f"{k} {v}" for k, v in s["evaluation"].items()))
     lines.append(f"- time {s['seconds']} s, peak memory {s['peak_rss_mb']} MB")

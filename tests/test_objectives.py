@@ -132,8 +132,10 @@ def test_sample_weights_reproduce_eq10_in_expectation():
     c = (w + bc_term.view(-1, 1, 1)) / s.view(-1, 1, 1)
     drawn = (s / s.sum() * (c * loss).mean((1, 2))).sum()
     assert torch.isclose(drawn, eq10)
-    # the dropped sample keeps only its ignored dim's weight 1: 1/5 of the mean
-    assert torch.isclose(s[5] * (w.mean((1, 2)) + bc_term).mean(), torch.tensor(0.2))
+    # the dropped sample keeps only its ignored dim's weight 1 of 5 dims: 0.2 before the
+    # scaling to mean 1
+    raw = w.mean((1, 2)) + bc_term
+    assert torch.isclose(s[5], torch.tensor(0.2) / raw.mean())
 
 
 def test_ema_update():
