@@ -4,6 +4,7 @@ success rates with 95 % intervals over training seeds x rollouts.
     python benchmarks/evidence.py [--seeds tuning|report|1,2] [--rows core|all|ROW,ROW]
                                   [--tasks CupUpright,PenInsert] [--regimes scarce,plentiful]
                                   [--jobs 2] [--work runs/bench] [--out RESULTS.json]
+    python benchmarks/evidence.py --cells PenInsert:plentiful:hvd:1,CupUpright:scarce:hvd:2
 
 Regimes (same seeds): plentiful = 40 expert episodes per task with WB-50's shares of imperfect
 teleoperation and rollouts (~44 % expert frames); scarce = 10 expert + 30 imperfect + 40
@@ -89,6 +90,27 @@ def jobs_for(tasks, regimes, rows, seeds) -> list:
                                      {"table": "evidence", "task": task, "regime": regime,
                                       "priority": i if row in CORE else 10 + i}))
     return jobs
+
+
+def parse_cells(text: str) -> list[tuple[str, str, str, int]]:
+    """`TASK:REGIME:ROW:SEED,...`: exactly these runs, in this order (a product of --tasks x
+    --regimes x --rows x --seeds would also start the cells already measured)."""
+    cells = []
+    for item in text.split(","):
+        parts = item.split(":")
+        if len(parts) != 4 or not parts[3].isdigit():
+            raise argparse.ArgumentTypeError(
+                f"cell {item!r}: write TASK:REGIME:ROW:SEED, e.g. CupUpright:scarce:hvd:2")
+        task, regime, row, seed = parts
+        if regime not in REGIMES:
+            raise argparse.ArgumentTypeError(
+                f"cell {item!r}: regime {regime!r}; the regimes are {', '.join(REGIMES)}")
+        if row not in METHODS:
+            raise argparse.ArgumentTypeError(
+                f"cell {item!r}: row {row!r}; the rows are {', '.join(ALL)} (tables.METHODS)")
+        cells.append((task, regime, row, int(seed)))
+    parse_seeds(",".join(str(c[3]) for c in cells))  # one seed range, as --seeds
+    return cells
 
 
 def bootstrap_rates(per_seed: list[tuple[int, int]], rng: np.random.Generator,
@@ -217,6 +239,9 @@ def main() -> int:
     p.add_argument("--order", choices=("row", "seed"), default="row",
                    help="row: every seed of a row before the next row; seed: every row of a "
                    "seed before the next seed (a cut-short call then leaves whole comparisons)")
+    p.add_argument("--cells", type=parse_cells,
+                   help="TASK:REGIME:ROW:SEED,...: run exactly these cells, in this order, "
+                   "in place of --tasks x --regimes x --rows x --seeds")
     p.add_argument("--out", help="results JSON (default benchmarks/results/evidence_<seeds>.json;"
                    " the .md beside it)")
     p.add_argument("--report-only", action="store_true",
@@ -229,10 +254,15 @@ def main() -> int:
     regimes = args.regimes.split(",")
     if any(r not in REGIMES for r in regimes):
         p.error(f"regimes are {', '.join(REGIMES)}")
-    jobs = jobs_for(args.tasks.split(","), regimes, rows, args.seeds)
+    if args.cells:  # in the given order
+        jobs = [j for task, regime, row, seed in args.cells
+                for j in jobs_for([task], [regime], (row,), (seed,))]
+        args.seeds = tuple(sorted({seed for *_, seed in args.cells}))
+    else:
+        jobs = jobs_for(args.tasks.split(","), regimes, rows, args.seeds)
+        jobs.sort(key=(lambda j: (j.labels["priority"], j.seed)) if args.order == "row"
+                  else (lambda j: (j.seed, j.labels["priority"])))
     seeds_name = seed_range(args.seeds)
-    jobs.sort(key=(lambda j: (j.labels["priority"], j.seed)) if args.order == "row"
-              else (lambda j: (j.seed, j.labels["priority"])))
     work = (Path(args.work) / "evidence").resolve()
     out = Path(args.out) if args.out else RESULTS / f"evidence_{seeds_name}.json"
 

@@ -237,3 +237,21 @@ def test_a_failed_part_leaves_nothing_behind(tmp_path):
     with pytest.raises(SystemExit, match="make-dataset failed"):
         scale.generate(tmp_path / "d", size=1, parts=2, image_size="16x16", tasks="NoSuchTask")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_evidence_cells_name_exactly_the_runs_to_start():
+    import argparse
+
+    import evidence
+
+    cells = evidence.parse_cells("PenInsert:plentiful:hvd:1,CupUpright:scarce:il_expert:2")
+    assert cells == [("PenInsert", "plentiful", "hvd", 1), ("CupUpright", "scarce", "il_expert", 2)]
+    one = evidence.jobs_for(["CupUpright"], ["scarce"], ("il_expert",), (2,))[0]
+    product = evidence.jobs_for(["CupUpright"], ["scarce"], evidence.CORE, (1, 2))
+    assert one.key in {j.key for j in product}  # the same run folder as the product's cell
+    for bad, why in (("CupUpright:scarce:hvd", "TASK:REGIME:ROW:SEED"),
+                     ("CupUpright:rare:hvd:1", "regime 'rare'"),
+                     ("CupUpright:scarce:nope:1", "row 'nope'"),
+                     ("CupUpright:scarce:hvd:0,CupUpright:scarce:hvd:1", "mix")):
+        with pytest.raises(argparse.ArgumentTypeError, match=why):
+            evidence.parse_cells(bad)
