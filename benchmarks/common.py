@@ -92,6 +92,37 @@ class Job:
         d["defaults"] = asdict(HVDConfig())
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
+    def trains_as(self, record: dict) -> bool:
+        """Whether a finished run's record (job_result's, e.g. from a committed results JSON)
+        trained what this job would: same backbone, settings (one left at its default equals
+        one set to it), data, seed and evaluation, whatever its row or folder was named, under
+        the same package defaults (the record's digest of them: records from before session 10
+        lack it and never match, since a default they ran under may have changed since)."""
+        def plain(x):
+            return json.loads(json.dumps(x, sort_keys=True, default=str))
+
+        defaults = asdict(HVDConfig())
+
+        def effective(settings: dict) -> dict:  # a setting at its default is the same run
+            return {k: v for k, v in settings.items() if k not in defaults or defaults[k] != v}
+
+        mine = {"policy": self.policy, "settings": effective(self.settings),
+                "data": asdict(self.data),
+                "seed": self.seed, "eval_tasks": list(self.eval_tasks),
+                "eval_episodes": self.eval_episodes, "eval_max_steps": self.eval_max_steps}
+        theirs = {k: record.get(k) for k in mine}
+        theirs["settings"] = effective(theirs["settings"] or {})
+        theirs["eval_tasks"] = theirs["eval_tasks"] or list(record.get("tasks") or ())
+        theirs["eval_episodes"] = theirs["eval_episodes"] or next(
+            (t["episodes"] for t in (record.get("tasks") or {}).values()), None)
+        return record.get("defaults") == defaults_digest() and plain(mine) == plain(theirs)
+
+
+def defaults_digest() -> str:
+    """The package's config defaults, digested: recorded with each finished run."""
+    return hashlib.sha1(json.dumps(asdict(HVDConfig()), sort_keys=True, default=str).encode()
+                        ).hexdigest()[:12]
+
     def script(self, work: Path) -> str:
         run = work / "runs" / self.key
         train = [
@@ -162,6 +193,10 @@ def job_result(job: Job, work: Path) -> dict | None:
         "settings": job.settings,
         "data": asdict(job.data),
         "seed": job.seed,
+        "eval_tasks": list(job.eval_tasks),
+        "eval_episodes": job.eval_episodes,
+        "eval_max_steps": job.eval_max_steps,
+        "defaults": defaults_digest(),  # the fingerprint matched: these were the run's defaults
         "train_wall_s": round(times[1] - times[0], 1),
         "eval_wall_s": round(times[2] - times[1], 1),
         "peak_rss_mb": summary.get("peak_rss_mb"),

@@ -5,6 +5,8 @@ success rates with 95 % intervals over training seeds x rollouts.
                                   [--tasks CupUpright,PenInsert] [--regimes scarce,plentiful]
                                   [--jobs 2] [--work runs/bench] [--out RESULTS.json]
     python benchmarks/evidence.py --cells PenInsert:plentiful:hvd:1,CupUpright:scarce:hvd:2
+    python benchmarks/evidence.py --seeds report --report-only \
+        --include benchmarks/results/evidence_16k_report.json   # count committed runs too
 
 Regimes (same seeds): plentiful = 40 expert episodes per task with WB-50's shares of imperfect
 teleoperation and rollouts (~44 % expert frames); scarce = 10 expert + 30 imperfect + 40
@@ -25,6 +27,7 @@ are reused by a later call with the same settings.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -111,6 +114,21 @@ def parse_cells(text: str) -> list[tuple[str, str, str, int]]:
         cells.append((task, regime, row, int(seed)))
     parse_seeds(",".join(str(c[3]) for c in cells))  # one seed range, as --seeds
     return cells
+
+
+def included_results(jobs, paths) -> dict[str, dict]:
+    """{job key: an earlier run's record} for the jobs that a run in the results JSONs at `paths`
+    trained (Job.trains_as), the record relabelled as the job's row."""
+    records = [(str(p), r) for p in paths
+               for r in json.loads(Path(p).read_text()).get("runs", []) if r.get("tasks")]
+    out = {}
+    for job in jobs:
+        match = next(((p, r) for p, r in records if job.trains_as(r)), None)
+        if match:
+            path, record = match
+            out[job.key] = {**record, "key": job.key, "labels": job.labels,
+                            "included_from": path, "included_as": record["key"]}
+    return out
 
 
 def bootstrap_rates(per_seed: list[tuple[int, int]], rng: np.random.Generator,
@@ -244,6 +262,10 @@ def main() -> int:
                    "in place of --tasks x --regimes x --rows x --seeds")
     p.add_argument("--out", help="results JSON (default benchmarks/results/evidence_<seeds>.json;"
                    " the .md beside it)")
+    p.add_argument("--include", action="append", default=[], metavar="RESULTS.json",
+                   help="count the runs of an earlier results JSON (e.g. committed ones) for "
+                   "the cells whose settings they trained, under whatever row name, and do "
+                   "not start those cells again")
     p.add_argument("--report-only", action="store_true",
                    help="write the report from the finished runs; start none")
     args = p.parse_args()
@@ -266,13 +288,19 @@ def main() -> int:
     work = (Path(args.work) / "evidence").resolve()
     out = Path(args.out) if args.out else RESULTS / f"evidence_{seeds_name}.json"
 
+    included = included_results(jobs, args.include)
+
     def write(results):
+        results = {**included, **results}
         cells = pooled(jobs, results)
         diffs = differences(cells)
         write_results(out, {"benchmark": "evidence", "seeds": seeds_name,
                             "seed_list": list(args.seeds),
                             "config": PRESETS["evidence"], "command": command_line(),
                             "cells": cells, "differences": diffs,
+                            "included": [{"key": r["key"], "from": r["included_from"],
+                                          "as": r["included_as"]}
+                                         for r in included.values()],
                             "runs": [results.get(j.key) for j in jobs if results.get(j.key)]})
         text = table(cells)
         if diffs:
@@ -286,7 +314,7 @@ def main() -> int:
     if args.report_only:
         results = {j.key: r for j in jobs if (r := job_result(j, work)) is not None}
     else:
-        results = run_jobs(jobs, work, parallel=args.jobs,
+        results = run_jobs([j for j in jobs if j.key not in included], work, parallel=args.jobs,
                            deadline=parse_deadline(args.budget_min), on_result=write)
     print(write(results))
     return 0

@@ -255,3 +255,29 @@ def test_evidence_cells_name_exactly_the_runs_to_start():
                      ("CupUpright:scarce:hvd:0,CupUpright:scarce:hvd:1", "mix")):
         with pytest.raises(argparse.ArgumentTypeError, match=why):
             evidence.parse_cells(bad)
+
+
+def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(tmp_path):
+    import evidence
+    from common import defaults_digest
+
+    jobs = evidence.jobs_for(["CupUpright"], ["scarce"], ("hvd", "hvd_uniform"), (1, 2))
+    hvd_1 = next(j for j in jobs if j.labels["method"] == "hvd" and j.seed == 1)
+    # a committed run under a row that named the default explicitly, as evidence_16k_report has
+    record = {"key": "evidence_CupUpright_scarce_dp_hvd_16k_weighted_s1", "policy": "dp",
+              "settings": {**hvd_1.settings, "policy_sampling": "weighted"},
+              "data": {**vars(hvd_1.data), "tasks": ["CupUpright"]}, "seed": 1,
+              "defaults": defaults_digest(),
+              "tasks": {"CupUpright": {"success_rate": 0.2, "episodes": 30, "stage_score": 0.5}}}
+    undigested = {**record, "key": "old", "seed": 2}
+    undigested.pop("defaults")  # a run from before records held the defaults: never counted
+    path = tmp_path / "earlier.json"
+    path.write_text(json.dumps({"runs": [record, undigested, {"key": "skipped one"}]}))
+    included = evidence.included_results(jobs, [path])
+    assert list(included) == [hvd_1.key]  # not hvd_uniform (another setting), not seed 2
+    assert included[hvd_1.key]["labels"]["method"] == "hvd"
+    assert included[hvd_1.key]["included_as"] == record["key"]
+    assert not hvd_1.trains_as({**record, "settings": {**record["settings"], "policy_steps": 8}})
+    assert not hvd_1.trains_as({**record, "defaults": "0" * 12})
+    cell = next(c for c in evidence.pooled(jobs, included) if c["row"] == "hvd")
+    assert cell["successes"] == 6 and cell["seeds"] == [1]
