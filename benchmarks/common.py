@@ -70,6 +70,12 @@ def expert_fraction_mix(total: int, fraction: float) -> tuple[tuple[int, int], .
     return ((0, n_expert), (1, n_imperfect), (2, rest - n_imperfect))
 
 
+def defaults_digest() -> str:
+    """The package's config defaults, digested: recorded with each finished run."""
+    return hashlib.sha1(json.dumps(asdict(HVDConfig()), sort_keys=True, default=str).encode()
+                        ).hexdigest()[:12]
+
+
 @dataclass
 class Job:
     """Train one policy with one method on one dataset, then roll it out on `eval_tasks`."""
@@ -117,11 +123,6 @@ class Job:
             (t["episodes"] for t in (record.get("tasks") or {}).values()), None)
         return record.get("defaults") == defaults_digest() and plain(mine) == plain(theirs)
 
-
-def defaults_digest() -> str:
-    """The package's config defaults, digested: recorded with each finished run."""
-    return hashlib.sha1(json.dumps(asdict(HVDConfig()), sort_keys=True, default=str).encode()
-                        ).hexdigest()[:12]
 
     def script(self, work: Path) -> str:
         run = work / "runs" / self.key

@@ -281,3 +281,4 @@ def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(t
     assert not hvd_1.trains_as({**record, "defaults": "0" * 12})
     cell = next(c for c in evidence.pooled(jobs, included) if c["row"] == "hvd")
     assert cell["successes"] == 6 and cell["seeds"] == [1]
+    assert "hvd-wrap train" in hvd_1.script(tmp_path)  # still a Job's method beside trains_as
