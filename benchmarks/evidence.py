@@ -224,10 +224,10 @@ def pooled(jobs, results) -> list[dict]:
 
 
 def table(cells: list[dict]) -> str:
-    rows = []
+    rows, missing = [], []
     for c in cells:
         if c["success_rate"] is None:
-            rows.append([c["task"], c["regime"], c["label"], "-", "-", "-", "-", "-", "0"])
+            missing.append(f"{c['task']} {c['regime']} {c['row']}")
             continue
         (lo, hi), (blo, bhi) = c["ci95"], c["ci95_bootstrap"]
         per_seed = " / ".join(f"{b['successes'] / b['rollouts']:.2f}"
@@ -236,9 +236,11 @@ def table(cells: list[dict]) -> str:
                      f"[{lo:.2f}, {hi:.2f}]", f"[{blo:.2f}, {bhi:.2f}]", per_seed,
                      f"{c['stage_score']:.2f}",
                      f"{len(c['seeds'])} x {c['rollouts'] // max(len(c['seeds']), 1)}"])
-    return _md_table(["task", "regime", "row", "success", "95 % CI (Wilson)",
+    text = _md_table(["task", "regime", "row", "success", "95 % CI (Wilson)",
                       "95 % CI (bootstrap: seeds, rollouts)", "by seed", "stage score",
                       "seeds x rollouts"], rows)
+    return text + ("\n\nNot run (no finished run of these seeds): " + "; ".join(missing)
+                   if missing else "")
 
 
 def main() -> int:

@@ -184,7 +184,9 @@ def test_evidence_cells_pool_seeds_with_a_wilson_interval():
     # seeds that disagree widen the bootstrap interval past the pooled Wilson one
     wide = evidence.bootstrap_interval([(0, 30), (30, 30), (15, 30)])
     assert wide[1] - wide[0] > evidence.wilson(45, 90)[1] - evidence.wilson(45, 90)[0]
-    assert "0.50 / 0.50 / 0.50" in evidence.table(list(cells.values()))
+    text = evidence.table(list(cells.values()))
+    assert "0.50 / 0.50 / 0.50" in text and "Not run (no finished run of these seeds): " in text
+    assert "CupUpright scarce hvd;" in text and "| CupUpright | scarce | HVD" not in text
     assert cells[("scarce", "hvd")]["success_rate"] is None
     assert evidence.differences(list(cells.values())) == []  # no HVD cell to compare yet
     # HVD's seeds at 0.2, 0.5 and 0.8: HVD - IL 0.0 on the mean, an interval wide with the seeds
