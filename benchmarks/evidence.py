@@ -2,9 +2,9 @@
 success rates with 95 % intervals over training seeds x rollouts.
 
     python benchmarks/evidence.py [--seeds tuning|report|1,2] [--rows core|all|ROW,ROW]
-                                  [--tasks CupUpright,PenInsert] [--regimes scarce,plentiful]
+                                  [--tasks CupUpright,WipeBoard] [--regimes scarce,plentiful]
                                   [--jobs 2] [--work runs/bench] [--out RESULTS.json]
-    python benchmarks/evidence.py --cells PenInsert:plentiful:hvd:1,CupUpright:scarce:hvd:2
+    python benchmarks/evidence.py --cells WipeBoard:plentiful:hvd:1,CupUpright:scarce:hvd:2
     python benchmarks/evidence.py --seeds report --report-only \
         --include benchmarks/results/evidence_16k_report.json   # count committed runs too
 

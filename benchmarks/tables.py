@@ -65,9 +65,12 @@ PRESETS = {
     # benchmarks/evidence.py: two tasks, 16,000 policy steps, 30 rollouts a run. At 8,000 (the
     # preset until session 9) IL on plentiful Cup Upright's expert part succeeded 0.20-0.27
     # (seeds 1-2), at 16,000 0.83 / 0.50 / 0.43 (seeds 0 / 1 / 2; rows il_expert_16k), inside
-    # the 0.3-0.9. Results before session 9 are at 8,000 (their JSON's config says so)
+    # the 0.3-0.9. Results before session 9 are at 8,000 (their JSON's config says so).
+    # The second task, chosen on IL alone (plentiful, seed 1, session 10): IL on the expert part
+    # succeeded 0.27 on WipeBoard (stage 0.67), 0.00 on PenInsert (0.18: grasped, never inserted)
+    # and 0.00 on BasketCarry (0.33); PenInsert was the second task before
     "evidence": {
-        "tasks": ("CupUpright", "PenInsert"),
+        "tasks": ("CupUpright", "WipeBoard"),
         "expert_episodes": 40,
         "critic_steps": 2000,
         "policy_steps": 16000,
