@@ -113,8 +113,7 @@ class Job:
             return {k: v for k, v in settings.items() if k not in defaults or defaults[k] != v}
 
         mine = {"policy": self.policy, "settings": effective(self.settings),
-                "data": asdict(self.data),
-                "seed": self.seed, "eval_tasks": list(self.eval_tasks),
+                "data": asdict(self.data), "seed": self.seed, "eval_tasks": list(self.eval_tasks),
                 "eval_episodes": self.eval_episodes, "eval_max_steps": self.eval_max_steps}
         theirs = {k: record.get(k) for k in mine}
         theirs["settings"] = effective(theirs["settings"] or {})
@@ -122,7 +121,6 @@ class Job:
         theirs["eval_episodes"] = theirs["eval_episodes"] or next(
             (t["episodes"] for t in (record.get("tasks") or {}).values()), None)
         return record.get("defaults") == defaults_digest() and plain(mine) == plain(theirs)
-
 
     def script(self, work: Path) -> str:
         run = work / "runs" / self.key
