@@ -70,10 +70,13 @@ def expert_fraction_mix(total: int, fraction: float) -> tuple[tuple[int, int], .
     return ((0, n_expert), (1, n_imperfect), (2, rest - n_imperfect))
 
 
+def _digest(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
 def defaults_digest() -> str:
     """The package's config defaults, digested: recorded with each finished run."""
-    return hashlib.sha1(json.dumps(asdict(HVDConfig()), sort_keys=True, default=str).encode()
-                        ).hexdigest()[:12]
+    return _digest(asdict(HVDConfig()))
 
 
 @dataclass
@@ -96,7 +99,7 @@ class Job:
         d = asdict(self)
         d.pop("labels")
         d["defaults"] = asdict(HVDConfig())
-        return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
+        return _digest(d)
 
     def trains_as(self, record: dict) -> bool:
         """Whether a finished run's record (job_result's, e.g. from a committed results JSON)
@@ -117,10 +120,7 @@ class Job:
                 "eval_episodes": self.eval_episodes, "eval_max_steps": self.eval_max_steps}
         theirs = {k: record.get(k) for k in mine}
         theirs["settings"] = effective(theirs["settings"] or {})
-        theirs["eval_tasks"] = theirs["eval_tasks"] or list(record.get("tasks") or ())
-        theirs["eval_episodes"] = theirs["eval_episodes"] or next(
-            (t["episodes"] for t in (record.get("tasks") or {}).values()), None)
-        return record.get("defaults") == defaults_digest() and plain(mine) == plain(theirs)
+        return record.get("defaults") == _digest(defaults) and plain(mine) == plain(theirs)
 
     def script(self, work: Path) -> str:
         run = work / "runs" / self.key

@@ -269,6 +269,7 @@ def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(t
     record = {"key": "evidence_CupUpright_scarce_dp_hvd_16k_weighted_s1", "policy": "dp",
               "settings": {**hvd_1.settings, "policy_sampling": "weighted"},
               "data": {**vars(hvd_1.data), "tasks": ["CupUpright"]}, "seed": 1,
+              "eval_tasks": ["CupUpright"], "eval_episodes": 30, "eval_max_steps": None,
               "defaults": defaults_digest(),
               "tasks": {"CupUpright": {"success_rate": 0.2, "episodes": 30, "stage_score": 0.5}}}
     undigested = {**record, "key": "old", "seed": 2}
