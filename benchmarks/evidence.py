@@ -246,13 +246,13 @@ def table(cells: list[dict]) -> str:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seeds", type=parse_seeds, default="report",
+    p.add_argument("--seeds", type=parse_seeds,
                    help="tuning (seed 0), report (seeds 1-3), or some seeds of one range, "
-                   "e.g. 1,2")
-    p.add_argument("--rows", default="core", help="core, all, or comma-separated rows of "
+                   "e.g. 1,2 (default report)")
+    p.add_argument("--rows", help="core (default), all, or comma-separated rows of "
                    + ", ".join(ALL))
-    p.add_argument("--tasks", default=",".join(PRESETS["evidence"]["tasks"]))
-    p.add_argument("--regimes", default="scarce,plentiful")
+    p.add_argument("--tasks", help="default " + ",".join(PRESETS["evidence"]["tasks"]))
+    p.add_argument("--regimes", help="default scarce,plentiful")
     p.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--budget-min", type=float, help="skip runs that would end after this")
     p.add_argument("--work", default="runs/bench", help="datasets and run folders")
@@ -271,6 +271,16 @@ def main() -> int:
     p.add_argument("--report-only", action="store_true",
                    help="write the report from the finished runs; start none")
     args = p.parse_args()
+    grid = {"--seeds": args.seeds, "--rows": args.rows, "--tasks": args.tasks,
+            "--regimes": args.regimes}
+    if args.cells and any(v is not None for v in grid.values()):
+        # --cells names every cell itself; a grid option beside it would be silently ignored
+        p.error(f"--cells names task, regime, row and seed of each cell; drop "
+                f"{', '.join(k for k, v in grid.items() if v is not None)}")
+    args.seeds = args.seeds or parse_seeds("report")
+    args.rows = args.rows or "core"
+    args.tasks = args.tasks or ",".join(PRESETS["evidence"]["tasks"])
+    args.regimes = args.regimes or "scarce,plentiful"
     rows = {"core": CORE, "all": ALL}.get(args.rows) or tuple(args.rows.split(","))
     unknown = [r for r in rows if r not in METHODS]
     if unknown:

@@ -259,6 +259,16 @@ def test_evidence_cells_name_exactly_the_runs_to_start():
             evidence.parse_cells(bad)
 
 
+def test_evidence_refuses_grid_options_beside_cells(monkeypatch, capsys):
+    import evidence
+
+    monkeypatch.setattr(sys, "argv", ["evidence.py", "--cells", "CupUpright:scarce:hvd:1",
+                                      "--rows", "all", "--tasks", "WipeBoard"])
+    with pytest.raises(SystemExit):
+        evidence.main()  # before any run or dataset starts
+    assert "drop --rows, --tasks" in capsys.readouterr().err
+
+
 def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(tmp_path):
     import evidence
     from common import defaults_digest
