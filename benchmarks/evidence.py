@@ -180,9 +180,29 @@ def differences(cells: list[dict], reps: int = 4000, seed: int = 0) -> list[dict
             diff = draws[0] - draws[1]
             out.append({"task": task, "regime": regime, "row": a, "minus": b,
                         "difference": cell["success_rate"] - other["success_rate"],
-                        "ci95_bootstrap": (float(np.quantile(diff, 0.025)),
-                                           float(np.quantile(diff, 0.975)))})
+                        "ci95_bootstrap": _quantiles(diff)})
+    # The issue's goals are means over the preset's tasks: one row per comparison that every
+    # preset task has. Its draws come from one generator run on across the tasks, so the
+    # tasks' draws are independent (a generator restarted per task would correlate them).
+    preset = PRESETS["evidence"]["tasks"]
+    for regime in REGIMES:
+        for a, b in COMPARISONS:
+            pairs = [(by_key.get((t, regime, a)), by_key.get((t, regime, b))) for t in preset]
+            if not all(x and y for x, y in pairs):
+                continue
+            rng = np.random.default_rng(seed)
+            diff = np.mean([bootstrap_rates(seed_counts(x), rng, reps)
+                            - bootstrap_rates(seed_counts(y), rng, reps) for x, y in pairs],
+                           axis=0)
+            out.append({"task": "mean of " + ", ".join(preset), "regime": regime, "row": a,
+                        "minus": b, "difference": float(np.mean(
+                            [x["success_rate"] - y["success_rate"] for x, y in pairs])),
+                        "ci95_bootstrap": _quantiles(diff)})
     return out
+
+
+def _quantiles(draws: np.ndarray) -> tuple[float, float]:
+    return float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
 
 
 def difference_table(diffs: list[dict]) -> str:

@@ -204,6 +204,28 @@ def test_evidence_cells_pool_seeds_with_a_wilson_interval():
     assert "+0.00" in evidence.difference_table(diffs)
 
 
+def test_evidence_reports_the_mean_difference_over_the_preset_tasks():
+    import evidence
+
+    tasks = evidence.PRESETS["evidence"]["tasks"]
+    jobs = evidence.jobs_for(list(tasks), ["scarce"], ("il_expert", "hvd"), (1, 2))
+    rate = {("il_expert", tasks[0]): 0.1, ("hvd", tasks[0]): 0.3,
+            ("il_expert", tasks[1]): 0.2, ("hvd", tasks[1]): 0.2}
+    results = {j.key: {"tasks": {j.labels["task"]: {
+        "success_rate": rate[j.labels["method"], j.labels["task"]], "episodes": 30,
+        "stage_score": 0.5}}} for j in jobs}
+    diffs = evidence.differences(evidence.pooled(jobs, results))
+    mean = next(d for d in diffs if d["task"].startswith("mean of"))
+    assert mean["task"] == "mean of " + ", ".join(tasks) and mean["regime"] == "scarce"
+    assert mean["difference"] == pytest.approx(0.1)
+    width = [d["ci95_bootstrap"][1] - d["ci95_bootstrap"][0] for d in diffs]
+    # the tasks' draws are independent, so the mean's interval is narrower than either task's
+    assert width[-1] < 0.8 * min(width[:-1])
+    one_task = [j for j in jobs if j.labels["task"] == tasks[0]]
+    assert not any(d["task"].startswith("mean of")
+                   for d in evidence.differences(evidence.pooled(one_task, results)))
+
+
 def test_the_main_job_trains_as_the_evidence_benchmark_does():
     """`hvd-wrap demo` prints the scarce regime's rows of benchmarks/evidence.py at a smaller
     step count: same data mix, same dp settings."""
