@@ -151,8 +151,12 @@ def seed_counts(cell: dict) -> list[tuple[int, int]]:
 def bootstrap_interval(per_seed: list[tuple[int, int]], reps: int = 4000, seed: int = 0
                        ) -> tuple[float, float]:
     """95 % interval of the pooled success rate (bootstrap_rates)."""
-    rates = bootstrap_rates(per_seed, np.random.default_rng(seed), reps)
-    return float(np.quantile(rates, 0.025)), float(np.quantile(rates, 0.975))
+    return _quantiles(bootstrap_rates(per_seed, np.random.default_rng(seed), reps))
+
+
+def _quantiles(draws: np.ndarray) -> tuple[float, float]:
+    """The 95 % interval of bootstrap draws."""
+    return float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
 
 
 # (row, row it is compared with) for the differences the issue's goals name
@@ -199,10 +203,6 @@ def differences(cells: list[dict], reps: int = 4000, seed: int = 0) -> list[dict
                             [x["success_rate"] - y["success_rate"] for x, y in pairs])),
                         "ci95_bootstrap": _quantiles(diff)})
     return out
-
-
-def _quantiles(draws: np.ndarray) -> tuple[float, float]:
-    return float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
 
 
 def difference_table(diffs: list[dict]) -> str:
