@@ -168,47 +168,93 @@ COMPARISONS = (("hvd", "il_expert"), ("hvd", "pct_bc"), ("hvd", "il_all"),
                ("hvd", "hvd_uniform"))
 
 
+def seed_subset(cell: dict, seeds: set[int]) -> dict:
+    """The pooled cell counted over `seeds` only."""
+    by_seed = {s: b for s, b in cell["by_seed"].items() if s in seeds}
+    won, n = (sum(b[k] for b in by_seed.values()) for k in ("successes", "rollouts"))
+    return {**cell, "seeds": sorted(by_seed), "by_seed": by_seed, "successes": won,
+            "rollouts": n, "success_rate": won / n}
+
+
+def matched_pair(cell: dict, other: dict) -> tuple[dict, dict] | None:
+    """Both cells counted over the seeds they share; None where they share none."""
+    common = set(cell["by_seed"]) & set(other["by_seed"])
+    return (seed_subset(cell, common), seed_subset(other, common)) if common else None
+
+
 def differences(cells: list[dict], reps: int = 4000, seed: int = 0) -> list[dict]:
     """Success-rate differences of COMPARISONS within each task and regime where both cells
     have runs, with a 95 % interval: the two cells bootstrapped independently (their training
-    seeds are separate runs), the quantiles of the difference of the draws."""
+    seeds are separate runs), the quantiles of the difference of the draws.
+
+    First each cell over all its seeds; then, where the two rows ran different seeds, the
+    same comparison over the seeds both ran ("matched": True), so that a seed on which every
+    row does well or badly, run by one row only, does not decide the difference."""
     by_key = {(c["task"], c["regime"], c["row"]): c for c in cells if c["rollouts"]}
-    out = []
-    for (task, regime, row), cell in by_key.items():
-        for a, b in COMPARISONS:
-            other = by_key.get((task, regime, b))
-            if row != a or other is None:
-                continue
-            rng = np.random.default_rng(seed)
-            draws = [bootstrap_rates(seed_counts(c), rng, reps) for c in (cell, other)]
-            diff = draws[0] - draws[1]
-            out.append({"task": task, "regime": regime, "row": a, "minus": b,
-                        "difference": cell["success_rate"] - other["success_rate"],
-                        "ci95_bootstrap": _quantiles(diff)})
-    # The issue's goals are means over the preset's tasks: one row per comparison that every
-    # preset task has. Its draws come from one generator run on across the tasks, so the
-    # tasks' draws are independent (a generator restarted per task would correlate them).
     preset = PRESETS["evidence"]["tasks"]
-    for regime in REGIMES:
-        for a, b in COMPARISONS:
-            pairs = [(by_key.get((t, regime, a)), by_key.get((t, regime, b))) for t in preset]
-            if not all(x and y for x, y in pairs):
-                continue
-            rng = np.random.default_rng(seed)
-            diff = np.mean([bootstrap_rates(seed_counts(x), rng, reps)
-                            - bootstrap_rates(seed_counts(y), rng, reps) for x, y in pairs],
-                           axis=0)
-            out.append({"task": "mean of " + ", ".join(preset), "regime": regime, "row": a,
-                        "minus": b, "difference": float(np.mean(
-                            [x["success_rate"] - y["success_rate"] for x, y in pairs])),
-                        "ci95_bootstrap": _quantiles(diff)})
+
+    def record(task, regime, a, b, pairs, matched):  # pairs: (row a's cell, b's) per task
+        # Its draws come from one generator run on across the pairs (the tasks of a mean), so
+        # the tasks' draws are independent (a generator restarted per task would correlate them)
+        rng = np.random.default_rng(seed)
+        diff = np.mean([bootstrap_rates(seed_counts(x), rng, reps)
+                        - bootstrap_rates(seed_counts(y), rng, reps) for x, y in pairs], axis=0)
+        return {"task": task, "regime": regime, "row": a, "minus": b,
+                "difference": float(np.mean([x["success_rate"] - y["success_rate"]
+                                             for x, y in pairs])),
+                "ci95_bootstrap": _quantiles(diff), "matched": matched,
+                "tasks": [x["task"] for x, _ in pairs], "seeds": [x["seeds"] for x, _ in pairs],
+                "minus_seeds": [y["seeds"] for _, y in pairs]}
+
+    out = []
+    for matched in (False, True):
+        for (task, regime, row), cell in by_key.items():
+            for a, b in COMPARISONS:
+                other = by_key.get((task, regime, b))
+                if row != a or other is None:
+                    continue
+                if matched and set(cell["seeds"]) == set(other["seeds"]):
+                    continue
+                pair = matched_pair(cell, other) if matched else (cell, other)
+                if pair:
+                    out.append(record(task, regime, a, b, [pair], matched))
+        # The issue's goals are means over the preset's tasks: one row per comparison that
+        # every preset task has
+        for regime in REGIMES:
+            for a, b in COMPARISONS:
+                pairs = [(by_key.get((t, regime, a)), by_key.get((t, regime, b)))
+                         for t in preset]
+                if not all(x and y for x, y in pairs):
+                    continue
+                if matched:
+                    if all(set(x["seeds"]) == set(y["seeds"]) for x, y in pairs):
+                        continue
+                    pairs = [matched_pair(x, y) for x, y in pairs]
+                    if not all(pairs):
+                        continue
+                out.append(record("mean of " + ", ".join(preset), regime, a, b, pairs,
+                                  matched))
     return out
 
 
+def seeds_label(d: dict) -> str:
+    """Which seeds a difference row counts: "1-3", "1-3 vs 1-2", or "1-2, matched"; a mean
+    over tasks names each task's seeds unless they agree."""
+    def one(a, b):
+        text = (f"{a[0]}-{a[-1]}" if a == list(range(a[0], a[-1] + 1)) and len(a) > 1
+                else ",".join(map(str, a)))
+        return text if a == b else f"{text} vs {one(b, b)}"
+    labels = [one(a, b) for a, b in zip(d["seeds"], d["minus_seeds"], strict=True)]
+    text = (labels[0] if len(set(labels)) == 1
+            else "; ".join(f"{t} {label}" for t, label in zip(d["tasks"], labels, strict=True)))
+    return text + (", matched" if d["matched"] else "")
+
+
 def difference_table(diffs: list[dict]) -> str:
-    return _md_table(["task", "regime", "rows", "success difference", "95 % CI (bootstrap)"],
+    return _md_table(["task", "regime", "rows", "seeds", "success difference",
+                      "95 % CI (bootstrap)"],
                      [[d["task"], d["regime"], f"{METHODS[d['row']][0]} - "
-                       f"{METHODS[d['minus']][0]}", f"{d['difference']:+.2f}",
+                       f"{METHODS[d['minus']][0]}", seeds_label(d), f"{d['difference']:+.2f}",
                        f"[{d['ci95_bootstrap'][0]:+.2f}, {d['ci95_bootstrap'][1]:+.2f}]"]
                       for d in diffs])
 

@@ -226,6 +226,33 @@ def test_evidence_reports_the_mean_difference_over_the_preset_tasks():
                    for d in evidence.differences(evidence.pooled(one_task, results)))
 
 
+def test_evidence_compares_rows_that_ran_different_seeds_on_the_seeds_both_ran():
+    import evidence
+
+    jobs = evidence.jobs_for(["CupUpright"], ["plentiful"], ("il_expert", "hvd", "hvd_flat"),
+                             (1, 2, 3))
+    rate = {("hvd", 1): 0.5, ("hvd", 2): 0.5, ("hvd", 3): 0.9, ("hvd_flat", 1): 0.5,
+            ("hvd_flat", 2): 0.5, ("il_expert", 1): 0.4, ("il_expert", 2): 0.4,
+            ("il_expert", 3): 0.4}
+    results = {j.key: {"tasks": {"CupUpright": {
+        "success_rate": rate[j.labels["method"], j.seed], "episodes": 30, "stage_score": 0.5}}}
+        for j in jobs if (j.labels["method"], j.seed) in rate}  # the flat critic lacks seed 3
+    diffs = evidence.differences(evidence.pooled(jobs, results))
+    flat = [d for d in diffs if d["minus"] == "hvd_flat"]
+    pooled, matched = flat
+    assert not pooled["matched"] and pooled["seeds"] == [[1, 2, 3]]
+    assert pooled["minus_seeds"] == [[1, 2]]
+    assert pooled["difference"] == pytest.approx(0.63 - 0.5, abs=0.01)
+    # over seeds 1-2 only, HVD's good seed 3 no longer counts
+    assert matched["matched"] and matched["seeds"] == matched["minus_seeds"] == [[1, 2]]
+    assert matched["difference"] == pytest.approx(0.0, abs=1e-9)
+    assert [evidence.seeds_label(d) for d in flat] == ["1-3 vs 1-2", "1-2, matched"]
+    # rows with the same seeds get no matched row
+    assert [d["matched"] for d in diffs if d["minus"] == "il_expert"] == [False]
+    text = evidence.difference_table(diffs)
+    assert "| 1-2, matched | +0.00 |" in text and "| 1-3 | +0.23 |" in text
+
+
 def test_the_main_job_trains_as_the_evidence_benchmark_does():
     """`hvd-wrap demo` prints the scarce regime's rows of benchmarks/evidence.py at a smaller
     step count: same data mix, same dp settings."""
