@@ -79,9 +79,14 @@ _BAD_SETTING = st.one_of(
 
 
 def _fields() -> set[str]:
-    from hvd_adapters.config import HVDConfig
+    """Every key `hvd-wrap train` accepts (HVDTrainConfig's, LeRobot's `output_dir`, `save_freq`,
+    ... included), so that the unknown-key strategy never draws a known one."""
+    import dataclasses
 
-    return set(HVDConfig().to_dict()) | {"policy", "dataset"}
+    from hvd_adapters.config import HVDConfig, HVDTrainConfig
+
+    return (set(HVDConfig().to_dict()) | {f.name for f in dataclasses.fields(HVDTrainConfig)}
+            | {"policy", "dataset"})
 
 
 def _critic_fields() -> set[str]:
