@@ -79,14 +79,14 @@ _BAD_SETTING = st.one_of(
 
 
 def _fields() -> set[str]:
-    """Every key `hvd-wrap train` accepts (HVDTrainConfig's, LeRobot's `output_dir`, `save_freq`,
-    ... included), so that the unknown-key strategy never draws a known one."""
+    """Every key `hvd-wrap train` accepts: HVDTrainConfig's (policy, dataset and LeRobot's
+    `output_dir`, `save_freq`, ... included) and HVDConfig's (`save_every`, `device`, ...), so
+    that the unknown-key strategy never draws a known one."""
     import dataclasses
 
     from hvd_adapters.config import HVDConfig, HVDTrainConfig
 
-    return (set(HVDConfig().to_dict()) | {f.name for f in dataclasses.fields(HVDTrainConfig)}
-            | {"policy", "dataset"})
+    return set(HVDConfig().to_dict()) | {f.name for f in dataclasses.fields(HVDTrainConfig)}
 
 
 def _critic_fields() -> set[str]:
