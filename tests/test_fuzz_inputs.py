@@ -79,14 +79,15 @@ _BAD_SETTING = st.one_of(
 
 
 def _fields() -> set[str]:
-    """Every key `hvd-wrap train` accepts: HVDTrainConfig's (policy, dataset and LeRobot's
-    `output_dir`, `save_freq`, ... included) and HVDConfig's (`save_every`, `device`, ...), so
-    that the unknown-key strategy never draws a known one."""
+    """Every top-level key `hvd-wrap train` accepts, as its parser reads them: HVDTrainConfig's
+    fields (policy, dataset and LeRobot's `output_dir`, `save_freq`, ... included) and the ALIASES
+    it moves into place (`save_every`, `device`, ...), so that the unknown-key strategy never
+    draws a known one."""
     import dataclasses
 
-    from hvd_adapters.config import HVDConfig, HVDTrainConfig
+    from hvd_adapters.config import ALIASES, HVDTrainConfig
 
-    return set(HVDConfig().to_dict()) | {f.name for f in dataclasses.fields(HVDTrainConfig)}
+    return {f.name for f in dataclasses.fields(HVDTrainConfig)} | set(ALIASES)
 
 
 def _critic_fields() -> set[str]:
