@@ -160,12 +160,13 @@ def _quantiles(draws: np.ndarray) -> tuple[float, float]:
 
 
 # (row, row it is compared with) for the differences the goals name
-# (and BC on every successful episode: pct_bc_65 / pct_bc_80; the 16,000-step rows: tables.py)
+# (and BC on every successful episode: pct_bc_65 / pct_bc_80; the 16,000-step rows: tables.py;
+# the Table 15 order and Table 16 residual ablations against the default they change)
 COMPARISONS = (("hvd", "il_expert"), ("hvd", "pct_bc"), ("hvd", "il_all"),
                ("hvd", "hvd_flat"), ("hvd", "hvd_paper"), ("hvd", "pct_bc_65"),
                ("hvd", "pct_bc_80"), ("hvd_16k", "il_expert_16k"),
                ("hvd_16k_weighted", "il_expert_16k"), ("hvd_16k_weighted", "hvd_16k"),
-               ("hvd", "hvd_uniform"))
+               ("hvd", "hvd_uniform"), ("hvd", "hvd_arms_first"), ("hvd", "hvd_residual"))
 
 
 def seed_subset(cell: dict, seeds: set[int]) -> dict:
