@@ -111,8 +111,9 @@ def difference_problems(section: str, report: dict) -> list[str]:
             key = difference_key(where, minus, is_matched)
             difference = differences.get(key)
             if figure is None or difference is None:
-                problems.append(f"bullet {where!r}, HVD - {minus}: no report difference "
-                                f"{key}" if difference is None else "no '+d [lo, hi]' figure")
+                why = (f"no report difference {key}" if difference is None
+                       else "no '+d [lo, hi]' figure")
+                problems.append(f"bullet {where!r}, HVD - {minus}: {why}")
                 continue
             seen.add(key)
             values = [difference["difference"], *difference["ci95_bootstrap"]]
