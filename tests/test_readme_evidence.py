@@ -22,8 +22,16 @@ REPORT = REPO / "benchmarks/results/evidence_16k_rows.json"
 HEADING = "### Every row at 16,000 policy steps"
 TOLERANCE = 0.005 + 1e-9  # the README rounds to two decimals
 NUMBER = r"[+-]?\d+\.\d\d"
-FIGURE = re.compile(rf"({NUMBER}) \[({NUMBER}), ({NUMBER})\]")
-SIGNED_FIGURE = re.compile(r"([+-]\d+\.\d\d) \[([+-]\d+\.\d\d), ([+-]\d+\.\d\d)\]")
+SIGNED_NUMBER = r"[+-]\d+\.\d\d"
+
+
+def figure_pattern(number: str) -> re.Pattern:
+    """'d [lo, hi]' with each of d, lo, hi matching `number`."""
+    return re.compile(rf"({number}) \[({number}), ({number})\]")
+
+
+FIGURE = figure_pattern(NUMBER)
+SIGNED_FIGURE = figure_pattern(SIGNED_NUMBER)
 TABLE_ROW = re.compile(r"^\| (\w+), (scarce|plentiful) \| (.+?) \(seeds ([\d,\-]+)\) \| (.*) \|$",
                        re.M)
 # the README's words for the row HVD is compared with -> the report's row
@@ -89,8 +97,9 @@ def table_problems(section: str, report: dict) -> list[str]:
 def difference_key(where: str, minus: str, matched: bool) -> tuple:
     """('CupUpright scarce' or 'Scarce, mean over ...', README words) -> the report's key."""
     first, _, rest = where.partition(" ")
-    if first.rstrip(",").lower() in ("scarce", "plentiful"):
-        return ("mean", first.rstrip(",").lower(), MINUS.get(minus, minus), matched)
+    regime = first.rstrip(",").lower()
+    if regime in ("scarce", "plentiful"):
+        return ("mean", regime, MINUS.get(minus, minus), matched)
     return (first, rest, MINUS.get(minus, minus), matched)
 
 
