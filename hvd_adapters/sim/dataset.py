@@ -121,7 +121,11 @@ def rollout_episode(
         obs, r, term, trunc, info = env.step(a)
         actions.append(a.reshape(R.ACTION_DIM))
         rewards.append(r)
-        dones.append(bool(term))
+        # a time-out is the end of a fixed-horizon task, as a success or a failure is: the
+        # dataset marks it done so the stage score it pays enters the critic's targets
+        # (docs/ARCHITECTURE.md "The method, precisely", item 1); the env keeps gymnasium's
+        # terminated / truncated split for whoever steps it
+        dones.append(bool(term or trunc))
         if term or trunc:
             break
     ep = {k: np.stack(v) for k, v in buf.items()}

@@ -47,7 +47,8 @@ def test_tiny_dataset_content_matches_the_episodes(tiny):
         assert len(g) == e["length"] and (g["source"] == e["source"]).all()
         np.testing.assert_allclose(rew[e["stage_end_steps"]], e["stage_scores"], atol=1e-6)
         assert np.isclose(rew, -0.001).sum() == e["length"] - len(e["stage_end_steps"])
-        assert g["next.done"].to_numpy()[:-1].sum() == 0
+        done = g["next.done"].to_numpy()
+        assert done[:-1].sum() == 0 and done[-1]  # every end, a time-out included, is done
 
 
 def test_existing_root_is_refused(tiny):
