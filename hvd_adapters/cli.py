@@ -513,7 +513,9 @@ def run_explain(args) -> int:
 def run_label(args) -> int:
     from hvd_adapters.data.labeling import label_dataset
 
-    out = label_dataset(args.dataset, args.annotations, args.out)
+    out = label_dataset(args.dataset, args.annotations, args.out,
+                        parse_expert_episodes(args.truncated_episodes)
+                        if args.truncated_episodes else None)
     print(f"wrote {out}")
     return EXIT_OK
 
@@ -555,11 +557,15 @@ def build_parser() -> argparse.ArgumentParser:
     label_p.add_argument("dataset", help="LeRobot v3 folder")
     label_p.add_argument("--annotations", required=True,
                          help="JSON, one entry per episode (every episode): {episode_index: "
-                         "{stage_end_frames: [...], stage_scores: [...], terminal: bool}}; "
+                         "{stage_end_frames: [...], stage_scores: [...], truncated: bool}}; "
                          "frames counted from the episode's first (0), scores 0 / 0.5 / 1; "
                          "reward = the stage's score on its end frame, -0.001 elsewhere "
                          "(docs/BRING_YOUR_OWN_POLICY.md, 'Your dataset')")
     label_p.add_argument("--out", required=True, help="folder for the labelled copy")
+    label_p.add_argument("--truncated-episodes", default=None, metavar="0,3",
+                         help="episodes (episode_index) whose recording stopped while the task "
+                         "went on: their last frame is written not-done. Every other episode "
+                         "ends done, a failure or time-out included (its task is over)")
     label_p.set_defaults(func=run_label)
     explain_p = sub.add_parser("explain",
                                help="per-level weights over an episode (Fig. 5, Table 11)")

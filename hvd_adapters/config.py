@@ -63,6 +63,10 @@ ShortEpisodes = Literal["skip", "refuse"]
 # same objective in expectation: objectives.sample_weights) or "uniform" (shuffled epochs,
 # Eq. 10's weights in the loss)
 PolicySampling = Literal["uniform", "weighted"]
+# Which advantage each level's weight reads (objectives.level_credit): "paper" u_i = Q_i - V(s)
+# (Eq. 7's input) or "increment" delta_i = Q_i - Q_{i-1}, Q_0 = V (the level's own share)
+LevelAdvantage = Literal["paper", "increment"]
+LEVEL_ADVANTAGES = get_args(LevelAdvantage)
 
 
 class ConfigError(ValueError):
@@ -95,6 +99,9 @@ class HVDSettings:
     mc_mix: float = 0.0  # target = (1 - mc_mix) * Eq. 4's TD target + mc_mix * observed return
     # clip of the weights; with weight_normalization mean, of a weight over its level's mean
     w_max: float = 100.0
+    # paper (u_i = Q_i - V, Eq. 7's input: a base mistake lowers every later level) | increment
+    # (delta_i = Q_i - Q_{i-1}, Q_0 = V: each level only its own share; they sum to Q_L - V)
+    level_advantage: LevelAdvantage = "paper"
     # --- weighting: a preset (WEIGHTING_PRESETS) and its settings; None takes the preset's ---
     weighting: Weighting = "normalized"  # normalized (the default) | paper (Eq. 7 exactly)
     # share of V(s) in what Q_i is compared with: 1 is Eq. 7's u_i = Q_i - V(s); below 1 the
@@ -121,6 +128,9 @@ class HVDSettings:
     critic_batch_size: int = 32  # the global batch of phase 1
     critic_lr: float = 1e-4  # AdamW learning rate of the critics
     critic_weight_decay: float = 1e-4  # AdamW weight decay of the critics
+    # share of each task's and source's episodes phase 1 leaves out, to measure the critic on
+    # episodes it never saw (the run summary's critic diagnostics); 0: train on every episode
+    critic_holdout: float = 0.1
     # --- phase 2: policy ---
     policy_options: dict = field(default_factory=dict)  # the adapter's own options (preset ...)
     policy_steps: int = 50_000  # phase 2 steps
@@ -149,7 +159,8 @@ class HVDConfig(HVDSettings):
 
     def validate(self) -> HVDConfig:
         _check_types(self)
-        for name, allowed in (("method", METHODS), ("weighting", tuple(WEIGHTING_PRESETS))):
+        for name, allowed in (("method", METHODS), ("weighting", tuple(WEIGHTING_PRESETS)),
+                              ("level_advantage", LEVEL_ADVANTAGES)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} {getattr(self, name)!r} is not one of {allowed}")
         if self.value_baseline is not None and not 0 <= self.value_baseline <= 1:
@@ -161,6 +172,9 @@ class HVDConfig(HVDSettings):
                               f"{self.target_ess}")
         if not 0 < self.pct_bc_fraction <= 1:
             raise ConfigError(f"pct_bc_fraction must be in (0, 1], got {self.pct_bc_fraction}")
+        if not 0 <= self.critic_holdout <= 0.5:
+            raise ConfigError(f"critic_holdout must be in [0, 0.5] (a share of the episodes "
+                              f"left out of phase 1; 0 keeps them all), got {self.critic_holdout}")
         if not 0 <= self.mc_mix <= 1:
             raise ConfigError(f"mc_mix must be in [0, 1], got {self.mc_mix}")
         if self.reward_scale <= 0:

@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 from hvd_adapters import objectives
 from hvd_adapters.checkpoint import CheckpointError, load_optimizer
 from hvd_adapters.config import CRITIC_METHODS, HVDConfig
+from hvd_adapters.critic_diagnostics import critic_diagnostics, holdout_episodes
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.offline import OfflineData, load_lerobot_dataset
 from hvd_adapters.data.select import top_return_frames
@@ -269,8 +270,10 @@ class PolicyLoss(torch.nn.Module):
 
 
 def critic_phase(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: ValueNetwork,
-                 batches: BatchMaker, cfg: HVDConfig) -> Phase:
-    """Phase 1: Q and V on every sample with a TD target; each rank trains on its shard of the
+                 batches: BatchMaker, cfg: HVDConfig,
+                 held_out: torch.Tensor | None = None) -> Phase:
+    """Phase 1: Q and V on every sample with a TD target outside the `held_out` episodes
+    (bool [E]; critic_diagnostics.holdout_episodes); each rank trains on its shard of the
     global batch, DDP averages the gradients, the statistics (means over equal shards) are
     averaged for the log."""
     q.train()
@@ -290,7 +293,10 @@ def critic_phase(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Val
 
     # a truncated episode's last frame has no state after it, hence no TD target
     # (docs/ARCHITECTURE.md "The method, precisely", item 1)
-    pool = batches.windows.has_target.nonzero().squeeze(1)
+    trains = batches.windows.has_target
+    if held_out is not None:
+        trains = trains & ~held_out[batches.data.episode]
+    pool = trains.nonzero().squeeze(1)
     return Phase("critics", "phase 1: critics", "critic", cfg.critic_steps, cfg.critic_batch_size,
                  pool, list(q.parameters()) + list(v.parameters()), loss,
                  after_step=lambda: objectives.ema_update(q_target, q, cfg.tau),
@@ -339,10 +345,10 @@ def policy_phase(adapter, batches: BatchMaker, pool: torch.Tensor, element_weigh
 
 def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog,
                 optimizer: torch.optim.Optimizer, scheduler, start_step: int = 0,
-                on_save=None) -> None:
+                on_save=None, held_out: torch.Tensor | None = None) -> None:
     """Phase 1 with a given optimiser and schedule (run_phase over critic_phase)."""
-    run_phase(critic_phase(q, q_target, v, batches, cfg), cfg, log, optimizer, scheduler,
-              start_step, on_save)
+    run_phase(critic_phase(q, q_target, v, batches, cfg, held_out), cfg, log, optimizer,
+              scheduler, start_step, on_save)
 
 
 def fit_policy(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights_of, is_expert,
@@ -440,9 +446,13 @@ class Trainer:
         optimizer = make_optimizer(params, cfg.critic_lr, cfg.critic_weight_decay)
         scheduler = cosine_schedule(optimizer, 0, cfg.critic_steps, 0.1)
         start = self._restore(resume, optimizer, scheduler)
+        held_out = holdout_episodes(data, cfg.critic_holdout, cfg.seed)
         fit_critics(policy.q, policy.q_target, policy.v, batches, cfg, self.log, optimizer,
-                    scheduler, start, self._saver(TrainingState(optimizer, scheduler)))
+                    scheduler, start, self._saver(TrainingState(optimizer, scheduler)), held_out)
         policy.advantages, policy.values = compute_advantages(policy.q_target, policy.v, batches)
+        policy.critic_stats = critic_diagnostics(
+            policy.advantages, policy.values, batches.windows, data, held_out,
+            policy.hierarchy.names, cfg.chunk_size)
         weights, clip_stats = advantage_weights(policy.advantages, cfg, policy.values)
         policy.weight_stats = weight_diagnostics(
             policy.advantages, weights, data.source, policy.hierarchy.names, clip_stats)

@@ -3,7 +3,10 @@
 `hvd-wrap explain RUN --episode N [--compare FLAT_RUN]` writes:
 - `explain/episode_<N>.png`: the per-level advantage weights (Eq. 7) over the frames of episode N,
   stage boundaries shaded, the flat critic's single weight beside them when a flat run is given;
-- `explain/episode_<N>.csv`: those weights, one row per frame;
+- `explain/episode_<N>.csv`: those weights, one row per frame, beside both level credits the
+  weights can read (objectives.level_credit): `u_<level>` = Q_i - V (Eq. 7's input) and
+  `delta_<level>` = Q_i - Q_{i-1} (the level's own share; the run's `level_advantage` says which
+  its weights use);
 - `explain/stage_weights.csv` (Table 11): the mean weight per task, stage and level over the
   whole dataset, one row per (task, stage, level).
 """
@@ -36,11 +39,21 @@ def run_frames(run_dir: Path, columns: tuple[str, ...] = ()):
 
 def run_weights(run_dir: Path) -> tuple[OfflineData, torch.Tensor, tuple[str, ...]]:
     """The run's training data and its cached per-sample weights [N, L]."""
+    data, weights, names, _ = run_credit(run_dir)
+    return data, weights, names
+
+
+def run_credit(run_dir: Path
+               ) -> tuple[OfflineData, torch.Tensor, tuple[str, ...], dict[str, torch.Tensor]]:
+    """run_weights, and both level credits [N, L] by name ("paper": u_i = Q_i - V,
+    "increment": Q_i - Q_{i-1})."""
+    from hvd_adapters.objectives import level_credit
     from hvd_adapters.train import advantage_weights
 
     policy, data = run_frames(run_dir)
     weights, _ = advantage_weights(policy.advantages, policy.config, policy.values)
-    return data, weights, policy.hierarchy.names
+    credit = {mode: level_credit(policy.advantages, mode) for mode in ("paper", "increment")}
+    return data, weights, policy.hierarchy.names, credit
 
 
 def stage_table(data: OfflineData, weights: torch.Tensor, names: tuple[str, ...]) -> list[dict]:
@@ -64,7 +77,7 @@ def explain(run_dir: str | Path, episode: int, compare: str | Path | None = None
     import matplotlib.pyplot as plt
 
     run_dir = Path(run_dir)
-    data, weights, names = run_weights(run_dir)
+    data, weights, names, credit = run_credit(run_dir)
     if not 0 <= episode < data.num_episodes:
         raise DatasetError(
             f"episode {episode} does not exist; the run has 0..{data.num_episodes - 1}"
@@ -82,11 +95,15 @@ def explain(run_dir: str | Path, episode: int, compare: str | Path | None = None
     frames = range(end - start)
     with open(out / f"episode_{episode}.csv", "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["frame", "stage", *names, *(["flat"] if flat is not None else [])])
+        writer.writerow(["frame", "stage", *names, *(["flat"] if flat is not None else []),
+                         *(f"u_{n}" for n in names), *(f"delta_{n}" for n in names)])
         for t in frames:
             stage = int(data.stage[start + t]) if data.stage is not None else 0
             row = [t, stage, *(round(weights[start + t, i].item(), 6) for i in range(len(names)))]
-            writer.writerow(row + ([round(flat[t].item(), 6)] if flat is not None else []))
+            row += [round(flat[t].item(), 6)] if flat is not None else []
+            for mode in ("paper", "increment"):
+                row += [round(credit[mode][start + t, i].item(), 6) for i in range(len(names))]
+            writer.writerow(row)
 
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for i, name in enumerate(names):

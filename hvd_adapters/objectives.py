@@ -71,6 +71,23 @@ def value_loss(
     return torch.where(x > U_CLIP, tangent, exact).sum(dim=-1).mean()
 
 
+def level_credit(advantage: torch.Tensor, mode: str = "paper") -> torch.Tensor:
+    """Each level's own advantage (method item 3, "Level credit") from u [B, L], where
+    u_i = Q_i(s, a_<=i) - V(s) is Eq. 7's input.
+
+    - "paper": u_i itself; it carries every earlier level's error (a base mistake lowers the
+      torso's and arms' u too);
+    - "increment": delta_i = Q_i - Q_{i-1} with Q_0 = V, i.e. delta_1 = u_1 and
+      delta_i = u_i - u_{i-1}: the share of the whole-body advantage that level i's own actions
+      add. The increments sum to u_L = Q_L - V exactly.
+    """
+    if mode == "paper":
+        return advantage
+    if mode == "increment":
+        return torch.diff(advantage, dim=-1, prepend=torch.zeros_like(advantage[..., :1]))
+    raise ValueError(f"level_advantage {mode!r} is not one of ('paper', 'increment')")
+
+
 def advantage_weights(
     advantage: torch.Tensor, alpha: float | torch.Tensor = 1.0, w_max: float = 100.0
 ) -> torch.Tensor:

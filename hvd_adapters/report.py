@@ -7,6 +7,7 @@ import resource
 from pathlib import Path
 
 from hvd_adapters.config import CRITIC_METHODS
+from hvd_adapters.critic_diagnostics import diagnostic_lines
 
 
 def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds: float) -> dict:
@@ -31,6 +32,10 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds
                             if policy.config.method in CRITIC_METHODS else "uniform"),
         "last_critic_log": last.get("critics"), "last_policy_log": last.get("policy"),
         "weights": _in_hierarchy_order(policy.weight_stats, policy.hierarchy),
+        "critic_diagnostics": getattr(policy, "critic_stats", {}),
+        # episodes ending without next.done are truncated ends (bootstrapped from V of their
+        # last state); a failure or time-out written so never reaches the critic as a failure
+        "episodes_not_done": data.episodes_not_done(),
         # which actions a sample's weight scores (the critic chunk) and which it trains
         "chunks": {"critic_chunk": policy.config.chunk_size,
                    "policy_window": policy.adapter.spec.horizon,
@@ -63,6 +68,12 @@ def summary_text(s: dict) -> str:
              f"- dataset: {s['dataset']} ({s['frames']} frames, {s['episodes']} episodes)"]
     for source, c in s["composition"].items():
         lines.append(f"  - {source}: {c['episodes']} episodes, {c['frame_share']:.1%} of frames")
+    not_done = s.get("episodes_not_done", 0)
+    if not_done:
+        lines.append(f"- {not_done} of {s['episodes']} episodes end without next.done: they "
+                     "are read as truncated (the recording stopped while the task went on) and "
+                     "bootstrap from V of their last state. If their task was over (a failure, "
+                     "a time-out), mark their last frame done (`hvd-wrap label` does)")
     lines.append("- settings: config.json (every resolved setting of the run)")
     lines.append(f"- steps: critics {s['critic_steps']}, policy {s['policy_steps']} "
                  f"(weights applied per {s['loss_mode']})")
@@ -70,6 +81,7 @@ def summary_text(s: dict) -> str:
         c = s["last_critic_log"]
         lines.append(f"- critics: L_Q {c['loss_q']:.4f}, L_V {c['loss_v']:.4f}, "
                      f"{c['samples_per_s']:.0f} samples/s")
+    lines.extend(diagnostic_lines(s.get("critic_diagnostics") or {}))
     if s["weights"]:
         lines.extend(weight_lines(s["weights"]))
         c = s.get("chunks")

@@ -212,8 +212,10 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
     """Per-level weights [N, L] of every sample, once (critics are frozen in phase 2), by the
     run's weighting settings (HVDConfig.weighting_settings), + their stats.
 
-    0. with value_baseline kappa < 1, u_i + (1 - kappa) (V(s) - mean V) (`values`: V(s), [N]),
-       i.e. Q_i compared with kappa V(s) + (1 - kappa) mean V;
+    0. each level's credit by `level_advantage` (objectives.level_credit): u_i = Q_i - V as
+       cached, or the increments Q_i - Q_{i-1}; then, with value_baseline kappa < 1,
+       + (1 - kappa) (V(s) - mean V) on every level (`values`: V(s), [N]), i.e. Q_i (or the
+       increment) compared with kappa V(s) + (1 - kappa) mean V;
     1. advantages u [N, L]: as they are, divided by each level's std ("std"), or centred and
        divided ("standardize");
     2. a weight function of alpha_w * u: Eq. 7 ("eq7"), AWR's exp ("exp") or the filter
@@ -223,7 +225,7 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
        weight above w_max times the mean.
     """
     settings = cfg.weighting_settings()
-    u = advantages.float()
+    u = objectives.level_credit(advantages.float(), cfg.level_advantage)
     if settings["value_baseline"] < 1:
         if values is None:
             raise ValueError("value_baseline < 1 needs the values V(s) cached with the "
@@ -269,7 +271,8 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
         clipped = (unclipped >= cfg.w_max).float()
     return weights, {"fraction_clipped": clipped.mean().item(),
                      "fraction_clipped_by_level": clipped.mean(dim=0).tolist(),
-                     "weight_alpha_by_level": temperature.tolist(), **settings}
+                     "weight_alpha_by_level": temperature.tolist(),
+                     "level_advantage": cfg.level_advantage, **settings}
 
 
 def _cap_over_mean(weights: torch.Tensor, ratio: float, iterations: int = 200) -> torch.Tensor:

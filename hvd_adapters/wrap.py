@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from hvd_adapters import checkpoint as ckpt
-from hvd_adapters import engine
+from hvd_adapters import engine, objectives
 from hvd_adapters.adapter import AdapterError, BackboneAdapter, build_adapter, get_adapter_class
 from hvd_adapters.config import HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
@@ -51,6 +51,7 @@ class HVDPolicy:
         self.advantages: torch.Tensor | None = None  # [N, L], cached for phase 2
         self.values: torch.Tensor | None = None  # [N]: V(s), cached beside them
         self.weight_stats: dict = {}
+        self.critic_stats: dict = {}  # phase 1's diagnostics (critic_diagnostics.py)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.data_report: dict | None = None  # what loading skipped (short episodes ...)
         self._obs_history: deque | None = None
@@ -316,6 +317,7 @@ class HVDPolicy:
             "hierarchy": self.hierarchy.to_dict(),
             "normalizer": self.normalizer.to_dict(),
             "weight_stats": self.weight_stats,
+            "critic_stats": self.critic_stats,
             "has_critics": self.q is not None,
             "data_report": getattr(self, "data_report", None),
         })
@@ -324,7 +326,10 @@ class HVDPolicy:
             ckpt.save_tensors(algo / "q_target.safetensors", self.q_target.state_dict())
             ckpt.save_tensors(algo / "v.safetensors", self.v.state_dict())
             if self.advantages is not None:
-                cached = {"advantages": self.advantages}
+                # both level credits (objectives.level_credit): u_i = Q_i - V and the increments
+                # Q_i - Q_{i-1}, whichever the run's weights read
+                cached = {"advantages": self.advantages,
+                          "increments": objectives.level_credit(self.advantages, "increment")}
                 if self.values is not None:
                     cached["values"] = self.values
                 ckpt.save_tensors(algo / "advantages.safetensors", cached)
@@ -379,6 +384,7 @@ class HVDPolicy:
         policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
         policy.normalizer = Normalizer.from_dict(meta["normalizer"])
         policy.weight_stats = meta.get("weight_stats", {})
+        policy.critic_stats = meta.get("critic_stats", {})
         if meta.get("data_report") is not None:
             policy.data_report = meta["data_report"]
         if meta["has_critics"]:

@@ -30,8 +30,14 @@ def test_explain_writes_plot_and_tables(runs, toy_data):
     rows = list(csv.DictReader(open(out / "episode_2.csv")))
     length = int(toy_data.episode_end[2] - toy_data.episode_start[2])
     assert len(rows) == length
-    assert set(rows[0]) == {"frame", "stage", "base", "torso", "arms", "flat"}
+    levels = ("base", "torso", "arms")
+    assert set(rows[0]) == {"frame", "stage", *levels, "flat", *(f"u_{n}" for n in levels),
+                            *(f"delta_{n}" for n in levels)}
     assert all(float(r["arms"]) > 0 for r in rows)
+    for r in rows:  # the increments sum to the whole-body advantage, the first is u_1
+        assert sum(float(r[f"delta_{n}"]) for n in levels) == pytest.approx(
+            float(r["u_arms"]), abs=1e-5)
+        assert float(r["delta_base"]) == pytest.approx(float(r["u_base"]), abs=1e-6)
     table = list(csv.DictReader(open(out / "stage_weights.csv")))
     stages = {(r["task"], r["stage"]) for r in table}
     assert len(table) == 3 * len(stages)  # one row per stage and level

@@ -198,8 +198,9 @@ def test_label_rewards_are_the_stage_score_at_its_end_frame(user_root, tmp_path)
 
     notes = {e: {"stage_end_frames": [9, FRAMES - 1], "stage_scores": [0.5, 1.0]}
              for e in range(EPISODES)}
-    notes[0]["stage_scores"] = [1.0, 1.0]  # every stage scored 1: terminal by default
-    notes[5] = {"stage_end_frames": [FRAMES - 1], "stage_scores": [0.0], "terminal": False}
+    notes[0]["stage_scores"] = [1.0, 1.0]
+    notes[5] = {"stage_end_frames": [FRAMES - 1], "stage_scores": [0.0], "truncated": True}
+    notes[4]["terminal"] = False  # the same as "truncated": true
     out = tmp_path / "labelled"
     assert main(["label", str(user_root), "--annotations",
                  str(_annotations(tmp_path / "stages.json", notes)), "--out", str(out)]) == 0
@@ -209,8 +210,25 @@ def test_label_rewards_are_the_stage_score_at_its_end_frame(user_root, tmp_path)
     assert reward[1, 9] == 0.5 and reward[1, -1] == 1.0
     assert np.allclose(np.delete(reward[1], [9, FRAMES - 1]), -0.001)
     assert reward[5, -1] == 0.0 and np.allclose(reward[5, :-1], -0.001)
-    assert done[0, -1] and not done[0, :-1].any()
-    assert not done[1].any() and not done[5].any()  # a stage below 1: truncated, not terminal
+    # every episode ends done, a failed one (a stage below 1) too, unless it is named truncated
+    for e in (0, 1, 2, 3):
+        assert done[e, -1] and not done[e, :-1].any()
+    assert not done[4].any() and not done[5].any()
+
+
+def test_label_truncated_episodes_from_the_flag(user_root, tmp_path):
+    from hvd_adapters.data.offline import load_lerobot_dataset
+
+    notes = {e: {"stage_end_frames": [FRAMES - 1], "stage_scores": [0.5]} for e in range(EPISODES)}
+    out = tmp_path / "labelled"
+    assert main(["label", str(user_root), "--annotations",
+                 str(_annotations(tmp_path / "stages.json", notes)), "--out", str(out),
+                 "--truncated-episodes", "2,3"]) == 0
+    done = load_lerobot_dataset(out, expert_episodes=[0, 1]).done.view(EPISODES, FRAMES)
+    assert done[:, -1].tolist() == [True, True, False, False, True, True]
+    assert main(["label", str(user_root), "--annotations", str(tmp_path / "stages.json"),
+                 "--out", str(tmp_path / "other"), "--truncated-episodes", "99"]) == 2
+    assert not (tmp_path / "other").exists()
 
 
 @pytest.mark.parametrize("bad, named", [

@@ -59,6 +59,23 @@ def test_terminal_end_sums_every_reward_and_does_not_bootstrap():
     assert build_chunk_windows(data, 3, 0.5).has_target.all()
 
 
+def test_a_time_out_ending_on_a_partial_score_is_a_terminal_end():
+    # a fixed-horizon failure: -0.001 a step, the stage's partial score 0.5 paid on the time-out
+    # frame (WB-Sim and `hvd-wrap label` write it done). Every target reaching it holds the 0.5
+    # and nothing after it: the critic learns what the failure scored
+    rewards = [-0.001, -0.001, -0.001, -0.001, 0.5]
+    data = _episodes([rewards], [True])
+    y = _targets(data, k=2, gamma=1.0, value=torch.full((5,), 9.0))
+    assert y[0].item() == pytest.approx(-0.002 + 9.0)  # frames 0-1, then V(s_2)
+    assert y[3].item() == pytest.approx(-0.001 + 0.5)  # frames 3-4: the score, no bootstrap
+    assert y[4].item() == pytest.approx(0.5)  # the last frame has a target: its own score
+    w = build_chunk_windows(data, 2, 1.0)
+    assert w.has_target.all() and w.mc_return[0].item() == pytest.approx(0.496)
+    # the same episode written not-done drops the score from every target
+    cut = _targets(_episodes([rewards], [False]), k=2, gamma=1.0, value=torch.full((5,), 9.0))
+    assert cut[3].item() == pytest.approx(-0.001 + 9.0)
+
+
 def test_truncated_end_cuts_before_the_last_frame_and_bootstraps_from_it():
     data = _episodes([REWARDS], [False])
     w = build_chunk_windows(data, 3, 0.5)
@@ -264,3 +281,34 @@ def test_reweighted_resets_every_weighting_setting_then_applies_the_changes():
     other = cfg.reweighted(weighting="normalized")
     assert other.weighting_settings() == HVDConfig().weighting_settings()
     assert other.alpha == cfg.alpha and cfg.weight_alpha == 3.0
+
+
+# ---- level credit -----------------------------------------------------------------------
+def test_increments_sum_to_the_whole_body_advantage_and_credit_each_level_alone():
+    # u_i = Q_i - V: Q = (V - 0.5, V - 0.5, V - 0.2): the base errs, the torso adds nothing,
+    # the arms win back 0.3
+    u = torch.tensor([[-0.5, -0.5, -0.2], [0.1, 0.3, 0.6]])
+    delta = objectives.level_credit(u, "increment")
+    assert torch.allclose(delta, torch.tensor([[-0.5, 0.0, 0.3], [0.1, 0.2, 0.3]]))
+    assert torch.allclose(delta.sum(1), u[:, -1])
+    assert torch.equal(objectives.level_credit(u, "paper"), u)
+    rand = torch.randn(100, 4)
+    assert torch.allclose(objectives.level_credit(rand, "increment").sum(1), rand[:, -1],
+                          atol=1e-6)
+    assert torch.equal(objectives.level_credit(rand[:, :1], "increment"), rand[:, :1])
+
+
+def test_level_advantage_setting_chooses_what_the_weights_read():
+    u = torch.tensor([[-0.5, -0.5, -0.2], [0.1, 0.3, 0.6]])
+    paper, _ = advantage_weights(u, _cfg(weighting="paper", w_max=1e9))
+    inc, stats = advantage_weights(u, _cfg(weighting="paper", w_max=1e9,
+                                           level_advantage="increment"))
+    assert torch.allclose(paper, objectives.advantage_weights(u, 1.0, 1e9))
+    assert torch.allclose(inc, objectives.advantage_weights(
+        objectives.level_credit(u, "increment"), 1.0, 1e9))
+    assert stats["level_advantage"] == "increment"
+    # the torso's weight under a base mistake: below 1 by the paper's u, exactly alpha^2 = 1
+    # by its own increment (it did nothing wrong)
+    assert paper[0, 1] < 0.9 and inc[0, 1].item() == pytest.approx(1.0)
+    with pytest.raises(ConfigError, match="level_advantage"):
+        _cfg(level_advantage="sum")

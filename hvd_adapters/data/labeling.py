@@ -1,12 +1,18 @@
 """`hvd-wrap label`: a labelled copy of a LeRobot dataset, rewards from subtask annotations.
 
 Annotations are JSON: {"<episode_index>": {"stage_end_frames": [...], "stage_scores": [...],
-"terminal": optional bool}}. `stage_end_frames` are the frames at which each subtask ends,
+"truncated": optional bool}}. `stage_end_frames` are the frames at which each subtask ends,
 counted from the episode's first frame (0, its `frame_index`), increasing; `stage_scores` the
 rubric score of each stage (0, 0.5 or 1). Every episode must be annotated. The rewards
 (data/rewards.py, paper App. B.7) are the stage's score on its end frame and -0.001 on every
-other frame. `next.done` is set on an episode's last frame when it is terminal (default: every
-stage scored 1, i.e. the task succeeded); the other episodes end truncated. The copy is written
+other frame. `next.done` is set on every episode's last frame: an episode ends where its task
+ends, whether it succeeded, failed or timed out (a fixed-horizon task is over at its time limit),
+as LeRobot itself writes it. The exception is an episode whose recording stopped while the task
+went on: the user names it truncated (`truncated_episodes`, `--truncated-episodes`, a
+`truncated` column of the source dataset true on any of its frames, or `"truncated": true` or
+`"terminal": false` in its annotation), and its last frame is written not-done
+(docs/ARCHITECTURE.md "The method, precisely", item 1: a truncated end bootstraps from V of its
+last state). The copy is written
 with LeRobot's own writer into a temporary folder and renamed into place, so a bad annotation
 never leaves half a dataset. (docs/BRING_YOUR_OWN_POLICY.md, "Your dataset", for users.)
 """
@@ -23,7 +29,8 @@ import numpy as np
 from hvd_adapters.data.offline import DONE, REWARD, DatasetError
 from hvd_adapters.data.rewards import label_rewards
 
-SKIP = {"timestamp", "frame_index", "episode_index", "index", "task_index", REWARD, DONE}
+SKIP = {"timestamp", "frame_index", "episode_index", "index", "task_index", REWARD, DONE,
+        "truncated"}
 
 
 def read_annotations(path: str | Path) -> dict[int, dict]:
@@ -44,7 +51,24 @@ def read_annotations(path: str | Path) -> dict[int, dict]:
     return out
 
 
-def label_dataset(root: str | Path, annotations: str | Path, out: str | Path) -> Path:
+def truncated_episodes_of(source, notes: dict[int, dict], named: list[int] | None
+                          ) -> set[int]:
+    """The episodes (episode_index) whose recording stopped while the task went on: named by the
+    caller, by a `truncated` column of the source dataset (true on any frame), or by their
+    annotation's `"truncated": true`."""
+    out = set(int(e) for e in (named or ()))
+    if "truncated" in source.meta.features:
+        hf = source.hf_dataset.with_format("numpy")
+        flags = np.asarray(hf["truncated"]).reshape(-1).astype(bool)
+        out |= set(np.asarray(hf["episode_index"]).reshape(-1)[flags].tolist())
+    # `"terminal": false` says the same as `"truncated": true`
+    out |= {e for e, note in notes.items()
+            if note.get("truncated") is True or note.get("terminal") is False}
+    return out
+
+
+def label_dataset(root: str | Path, annotations: str | Path, out: str | Path,
+                  truncated_episodes: list[int] | None = None) -> Path:
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -59,6 +83,11 @@ def label_dataset(root: str | Path, annotations: str | Path, out: str | Path) ->
     missing = [e for e in episodes if e not in notes]
     if missing:
         raise DatasetError(f"{annotations}: episodes {missing[:10]} have no annotation")
+    truncated = truncated_episodes_of(source, notes, truncated_episodes)
+    unknown = sorted(truncated - set(episodes))
+    if unknown:
+        raise DatasetError(f"truncated episodes {unknown[:10]} are not in {root} (it has "
+                           f"episode_index {episodes[0]}..{episodes[-1]})")
     lengths = {e: int(n) for e, n in zip(*np.unique(
         np.asarray(source.hf_dataset.with_format("numpy")["episode_index"]).reshape(-1),
         return_counts=True), strict=True)}
@@ -96,10 +125,8 @@ def label_dataset(root: str | Path, annotations: str | Path, out: str | Path) ->
                     value = (np.moveaxis(value, 0, -1) * 255).round().astype(np.uint8)
                 frame[key] = value.reshape(spec["shape"]).astype(
                     np.float32 if spec["dtype"] == "float32" else value.dtype)
-            note = notes[ep]
-            terminal = note.get("terminal", all(s == 1.0 for s in note["stage_scores"]))
             frame[REWARD] = rewards[ep][t:t + 1]
-            frame[DONE] = np.array([bool(terminal) and t == lengths[ep] - 1])
+            frame[DONE] = np.array([ep not in truncated and t == lengths[ep] - 1])
             target.add_frame(frame)
         if current is not None:
             target.save_episode()

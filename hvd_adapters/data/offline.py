@@ -105,6 +105,10 @@ class OfflineData:
             }
         return out
 
+    def episodes_not_done(self) -> int:
+        """How many episodes end without next.done (read as truncated ends, method item 1)."""
+        return int((~self.done[self.episode_end - 1].bool()).sum()) if self.num_episodes else 0
+
     def select_episodes(self, keep: torch.Tensor) -> OfflineData:
         """A copy holding only the episodes where `keep` [E] is True (renumbered)."""
         rows = torch.cat([
