@@ -1,30 +1,36 @@
-"""Credit assignment on WB-Sim (the paper's Figure 5): does a level's advantage flag the chunks
-in which *its* body part made the mistake?
+"""Credit assignment on WB-Sim (the paper's Figure 5): does a level's credit flag the chunks in
+which *its* body part made the mistake, and does the advantage alone rank a successful
+episode's chunks over a failed one's?
 
     python benchmarks/credit.py RUN [RUN ...] [--out benchmarks/results/credit.json]
 
-WB-Sim's imperfect teleoperation records, frame by frame, which part is erring (`error_part`:
-0 base, 1 torso, 2 arms, -1 none). For each HVD run (hierarchical or flat), on the run's own
-training frames and its cached advantages u_i = Q_i(s, a_<=i) - V(s) (Eq. 7's input), this
-reports per level:
-- the mean advantage (in units of the level's standard deviation) of chunks by data source and,
-  for imperfect teleoperation, by the part erring anywhere in the chunk;
-- AUC(level, part): the probability that a clean imperfect-teleop chunk has a higher advantage
-  than a chunk where `part` errs (0.5: the level cannot tell; 1.0: it always ranks the mistake
-  lower). With Q_i reading a_<=i, a base mistake should lower every level and an arm mistake
-  only the arm level: ideal hierarchical credit assignment is high AUC on and below the
-  diagonal, 0.5 above it;
-- by episode outcome (WB-Sim's `meta/wbsim_episodes.json`), for imperfect teleoperation and
-  rollouts: the mean weight of chunks from episodes that succeeded and from those that failed,
-  and the AUC of a successful episode's chunks over a failed one's, by advantage u_i and by the
-  weight phase 2 uses (which, with value_baseline < 1, also reads V(s)). The rollouts
-  (source 2) have no `error_part`: their episode's outcome is the only ground truth of how
-  good their chunks are.
+WB-Sim records, frame by frame, which part is erring (`error_part`: 0 base, 1 torso, 2 arms,
+-1 none) and whether that mistake is later corrected (`error_corrected`: 1, 0, -1 none;
+docs/SIM.md). A chunk (the critic's k frames from h) "holds an uncorrected <part> mistake" when
+one of its frames is in such a mistake; it is clean when none of its frames errs. A corrected
+mistake costs a few steps' penalty, so its true advantage is about 0: it counts as neither.
+
+For each HVD run (hierarchical or flat), on the run's own training frames and its cached
+advantages u_i = Q_i(s, a_<=i) - V(s), for both level credits (objectives.level_credit:
+`paper` u_i, `increment` Q_i - Q_{i-1}):
+- the credit matrix: AUC(level, part), the probability that a clean chunk's credit is above that
+  of a chunk holding an uncorrected <part> mistake (0.5: the level cannot tell; 1.0: it always
+  ranks the mistake lower). Ideal per-part credit is a high diagonal and 0.5 elsewhere;
+- err/clean weight per level: the mean phase-2 weight (the run's weighting with that level
+  credit) of chunks holding the level's own part's uncorrected mistake over that of clean
+  chunks (ideal: far below 1);
+- by episode outcome (`meta/wbsim_episodes.json`), for the non-expert sources: the AUC of a
+  successful episode's chunks over a failed one's, by the whole-body advantage u_L = Q_L - V
+  (the increments' sum) and by the weights with value_baseline 1 (the advantage alone) and the
+  run's own;
+- V on failed episodes' last frames against their last reward (the time-out's partial score),
+  and the run's held-out critic diagnostics (critic_diagnostics.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -33,25 +39,30 @@ import numpy as np
 import torch
 from common import write_run_report
 
+from hvd_adapters.critic_diagnostics import auc
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.explain import run_frames
+from hvd_adapters.objectives import level_credit
 from hvd_adapters.sim.dataset import EPISODES_FILE
 from hvd_adapters.train import advantage_weights
 
 PARTS = {0: "base", 1: "torso", 2: "arms"}
 SOURCES = {0: "expert", 1: "imperfect", 2: "rollout"}
+MODES = ("paper", "increment")
+GROUND_TRUTH = ("error_part", "error_corrected")
 
 
-def chunk_errors(error_part: np.ndarray, data, chunk: int) -> np.ndarray:
-    """[N, 3] bool: part p errs in some frame of the chunk that starts at each frame."""
-    out = np.zeros((len(error_part), 3), bool)
+def chunk_holds(frame_flags: np.ndarray, data, chunk: int) -> np.ndarray:
+    """[N, P] bool: column p of `frame_flags` [N, P] is set in some frame of the chunk that
+    starts at each frame (the chunk is cut at its episode's end)."""
+    out = np.zeros(frame_flags.shape, bool)
     for e in range(data.num_episodes):
         start, end = int(data.episode_start[e]), int(data.episode_end[e])
-        for p in PARTS:
-            hit = np.r_[0, np.cumsum(error_part[start:end] == p)]
-            idx = np.arange(end - start)
-            stop = np.minimum(idx + chunk, end - start)
-            out[start:end, p] = hit[stop] - hit[idx] > 0
+        hits = np.vstack([np.zeros((1, frame_flags.shape[1]), int),
+                          np.cumsum(frame_flags[start:end], axis=0)])
+        idx = np.arange(end - start)
+        stop = np.minimum(idx + chunk, end - start)
+        out[start:end] = hits[stop] - hits[idx] > 0
     return out
 
 
@@ -70,99 +81,151 @@ def episode_success(data) -> np.ndarray | None:
     return per_episode[data.episode.numpy()]
 
 
-def auc(clean: np.ndarray, flagged: np.ndarray) -> float | None:
-    """P(a clean chunk's advantage > a flagged chunk's), ties counting half (Mann-Whitney U)."""
-    if len(clean) == 0 or len(flagged) == 0:
-        return None
-    ranked = np.sort(clean)
-    below = np.searchsorted(ranked, flagged, side="left")
-    not_above = np.searchsorted(ranked, flagged, side="right")
-    greater = len(ranked) - not_above
-    return float((greater + 0.5 * (not_above - below)).sum() / (len(clean) * len(flagged)))
+def _read_run(run_dir: Path):
+    """The run and its frames, with whichever ground-truth columns the dataset has."""
+    for columns in (GROUND_TRUTH, GROUND_TRUTH[:1]):
+        try:
+            return run_frames(run_dir, columns=columns)
+        except DatasetError as err:
+            if "has no column" not in str(err) or len(columns) == 1:
+                raise SystemExit(str(err)) from err
+    raise AssertionError("unreachable")
+
+
+def own_parts(level: str, parts_in_level: list[int]) -> list[int]:
+    """The parts a level is credited for: the part it is named after, else every part whose
+    dims it holds (a flat critic: all three)."""
+    named = [p for p, name in PARTS.items() if name == level]
+    return named or parts_in_level
 
 
 def analyse(run_dir: Path) -> dict:
-    try:
-        policy, data = run_frames(run_dir, columns=("error_part",))
-    except DatasetError as err:
-        raise SystemExit(str(err)) from err
-    adv = policy.advantages.numpy()
-    errors = chunk_errors(data.columns["error_part"].numpy(), data, policy.config.chunk_size)
+    policy, data = _read_run(run_dir)
+    cfg, chunk = policy.config, policy.config.chunk_size
+    error_part = data.columns["error_part"].numpy()
+    corrected = data.columns.get("error_corrected")
+    corrected = corrected.numpy() if corrected is not None else None
+    per_part = np.stack([error_part == p for p in PARTS], axis=1)
+    uncorrected = per_part & ((corrected == 0)[:, None] if corrected is not None else True)
+    holds = chunk_holds(uncorrected, data, chunk)
+    clean = ~chunk_holds(per_part, data, chunk).any(1)
     source = data.source.numpy()
-    z = adv / adv.std(0, keepdims=True).clip(min=1e-8)
-    imperfect = source == 1
-    clean = imperfect & ~errors.any(1)
     levels = list(policy.hierarchy.names)
-    out = {"run": str(run_dir), "levels": levels, "hierarchy": policy.config.hierarchy,
-           "residual": bool(policy.config.critic.get("residual")),
-           "frames": int(data.num_frames), "chunks_clean_imperfect": int(clean.sum()),
-           "chunks_with_error": {PARTS[p]: int((imperfect & errors[:, p]).sum()) for p in PARTS},
-           "mean_advantage_z": {}, "auc": {}}
-    # the weights phase 2 uses (the run's own settings), and those of weighting=normalized
-    own, _ = advantage_weights(policy.advantages, policy.config, policy.values)
-    normalized_config = policy.config.reweighted(weighting="normalized")
-    normalized, _ = advantage_weights(policy.advantages, normalized_config, policy.values)
-    out["mean_weight"], out["mean_weight_normalized"] = {}, {}
-    masks = {SOURCES[s]: source == s for s in SOURCES}
-    masks["imperfect, clean chunk"] = clean
-    masks.update({f"imperfect, {PARTS[p]} errs": imperfect & errors[:, p] for p in PARTS})
-    for i, name in enumerate(levels):
-        out["mean_advantage_z"][name] = _means(z[:, i], masks)
-        out["mean_weight"][name] = _means(own[:, i].numpy(), masks)
-        out["mean_weight_normalized"][name] = _means(normalized[:, i].numpy(), masks)
-        out["auc"][name] = {PARTS[p]: auc(z[clean, i], z[imperfect & errors[:, p], i])
-                            for p in PARTS}
-    succeeded = episode_success(data)
-    if succeeded is not None:
-        out["outcome"] = {}
-        episode = data.episode.numpy()
-        for s in (1, 2):
-            won, lost = (source == s) & succeeded, (source == s) & ~succeeded
-            outcome = {"succeeded": won, "failed": lost}
-            out["outcome"][SOURCES[s]] = {
-                "episodes": {k: len(np.unique(episode[m])) for k, m in outcome.items()},
-                "chunks": {k: int(m.sum()) for k, m in outcome.items()},
-                "mean_weight": {name: _means(own[:, i].numpy(), outcome)
-                                for i, name in enumerate(levels)},
-                "auc_success_over_failure": {name: auc(z[won, i], z[lost, i])
-                                             for i, name in enumerate(levels)},
-                "auc_weight_success_over_failure": {
-                    name: auc(own[won, i].numpy(), own[lost, i].numpy())
-                    for i, name in enumerate(levels)}}
+    level_parts = _parts_of_levels(policy.hierarchy)
+    out = {"run": str(run_dir), "levels": levels, "hierarchy": cfg.hierarchy,
+           "level_advantage": cfg.level_advantage,
+           "residual": bool(cfg.critic.get("residual")), "frames": int(data.num_frames),
+           "ground_truth": "error_part + error_corrected" if corrected is not None
+           else "error_part only (every mistake counted as uncorrected)",
+           "chunks_clean": int(clean.sum()),
+           "chunks_with_uncorrected_error": {PARTS[p]: int(holds[:, p].sum()) for p in PARTS},
+           "credit": {}}
+    for mode in MODES:
+        credit = level_credit(policy.advantages, mode).numpy()
+        run_weights, _ = advantage_weights(
+            policy.advantages, dataclasses.replace(cfg, level_advantage=mode), policy.values)
+        run_weights = run_weights.numpy()
+        entry = {"auc": {}, "err_over_clean_weight": {}, "mean_weight": {}}
+        for i, name in enumerate(levels):
+            entry["auc"][name] = {PARTS[p]: _round(auc(credit[clean, i], credit[holds[:, p], i]))
+                                  for p in PARTS}
+            own = holds[:, own_parts(name, level_parts[i])].any(1)
+            clean_w = run_weights[clean, i].mean() if clean.any() else np.nan
+            entry["err_over_clean_weight"][name] = (
+                _round(float(run_weights[own, i].mean() / clean_w)) if own.any() else None)
+            entry["mean_weight"][name] = {
+                "clean": _mean(run_weights[clean, i]),
+                **{f"{PARTS[p]} errs": _mean(run_weights[holds[:, p], i]) for p in PARTS}}
+        out["credit"][mode] = entry
+    out["outcome"] = _outcome(policy, data, source)
+    out["critic_diagnostics"] = policy.critic_stats
     return out
 
 
-def _means(values: np.ndarray, masks: dict) -> dict:
-    return {g: (round(float(values[m].mean()), 3) if m.any() else None) for g, m in masks.items()}
+def _outcome(policy, data, source: np.ndarray) -> dict | None:
+    """By episode outcome over the non-expert sources: success-over-failure AUCs, and V on the
+    failed episodes' last frames against their last reward."""
+    succeeded = episode_success(data)
+    if succeeded is None:
+        return None
+    cfg, levels = policy.config, list(policy.hierarchy.names)
+    whole = policy.advantages[:, -1].numpy()
+    alone, _ = advantage_weights(policy.advantages, dataclasses.replace(cfg, value_baseline=1.0),
+                                 policy.values)
+    own, _ = advantage_weights(policy.advantages, cfg, policy.values)
+    rows = source != 0
+    won, lost = rows & succeeded, rows & ~succeeded
+    episode = data.episode.numpy()
+    last = (data.episode_end - 1).numpy()
+    failed_last = last[~succeeded[last] & (source[last] != 0)]
+    gap = np.abs(policy.values.numpy()[failed_last] - data.reward.numpy()[failed_last])
+    return {
+        "episodes": {"succeeded": len(np.unique(episode[won])),
+                     "failed": len(np.unique(episode[lost]))},
+        "auc_whole_body_advantage": _round(auc(whole[won], whole[lost])),
+        "auc_weight_advantage_alone": {n: _round(auc(alone[won, i].numpy(),
+                                                     alone[lost, i].numpy()))
+                                       for i, n in enumerate(levels)},
+        "auc_weight_run": {n: _round(auc(own[won, i].numpy(), own[lost, i].numpy()))
+                           for i, n in enumerate(levels)},
+        "failed_last_frame": {"episodes": int(len(failed_last)),
+                              "v_minus_reward_abs_mean": _mean(gap),
+                              "share_within_0.1": _mean((gap <= 0.1).astype(float))},
+    }
+
+
+def _parts_of_levels(hierarchy) -> list[list[int]]:
+    """Per level, the parts (R1 base 0:3, torso 3:7, arms 7:21) whose dims it holds."""
+    spans = {0: range(0, 3), 1: range(3, 7), 2: range(7, 21)}
+    return [[p for p, dims in spans.items() if set(dims) & set(level.dims)]
+            for level in hierarchy.levels]
+
+
+def _mean(values: np.ndarray) -> float | None:
+    return round(float(np.mean(values)), 3) if len(values) else None
+
+
+def _round(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else round(float(x), 3)
 
 
 def table(results: list[dict]) -> str:
     lines = []
     for r in results:
-        lines.append(f"{r['run']} (hierarchy {r['hierarchy']}, residual {r['residual']}; clean "
-                     f"imperfect chunks {r['chunks_clean_imperfect']}, with an error "
-                     f"{r['chunks_with_error']})")
-        lines.append("  AUC: does the level rank a chunk where <part> errs below a clean one?")
-        groups = ["expert", "imperfect, clean chunk", *(f"imperfect, {p} errs" for p in
-                                                         PARTS.values()), "rollout"]
-        lines.append("  level    " + "".join(f"{PARTS[p]:>8}" for p in PARTS)
-                     + "   mean weight (run's / weighting=normalized): " + ", ".join(groups))
+        lines.append(f"{r['run']} (hierarchy {r['hierarchy']}; clean chunks {r['chunks_clean']}, "
+                     f"with an uncorrected mistake {r['chunks_with_uncorrected_error']}; "
+                     f"ground truth: {r['ground_truth']})")
+        lines.append("  credit matrix AUC(clean over <part>'s uncorrected mistake), err/clean "
+                     "weight of the level's own part")
+        header = "".join(f"{PARTS[p]:>7}" for p in PARTS)
+        lines.append(f"  {'level':9}" + "".join(f"  {m + ':':<10}{header}  err/clean"
+                                                for m in MODES))
         for name in r["levels"]:
-            a = r["auc"][name]
-            cells = "".join(f"{a[PARTS[p]]:8.2f}" if a[PARTS[p]] is not None else f"{'-':>8}"
-                            for p in PARTS)
-            w, ws = r["mean_weight"][name], r["mean_weight_normalized"][name]
-            weights = " ".join(f"{_fmt(w[g])}/{_fmt(ws[g])}" for g in groups)
-            lines.append(f"  {name:9}{cells}   {weights}")
-        for src, o in r.get("outcome", {}).items():
-            lines.append(f"  {src} by episode outcome ({o['episodes']['succeeded']} succeeded, "
-                         f"{o['episodes']['failed']} failed): mean weight succeeded / failed, "
-                         "AUC(succeeded over failed) by advantage, by weight")
-            for name in r["levels"]:
-                w = o["mean_weight"][name]
-                lines.append(f"    {name:9}{_fmt(w['succeeded'])} / {_fmt(w['failed'])}   "
-                             f"{_fmt(o['auc_success_over_failure'][name])}, "
-                             f"{_fmt(o['auc_weight_success_over_failure'][name])}")
+            cells = ""
+            for mode in MODES:
+                a = r["credit"][mode]["auc"][name]
+                cells += f"  {'':10}" + "".join(f"{_fmt(a[PARTS[p]]):>7}" for p in PARTS)
+                cells += f"  {_fmt(r['credit'][mode]['err_over_clean_weight'][name]):>9}"
+            lines.append(f"  {name:9}{cells}")
+        o = r.get("outcome")
+        if o:
+            lines.append(f"  by outcome ({o['episodes']['succeeded']} succeeded, "
+                         f"{o['episodes']['failed']} failed non-expert episodes): AUC(succeeded "
+                         f"over failed) by Q_L - V {_fmt(o['auc_whole_body_advantage'])}; by "
+                         "weight with the advantage alone " + ", ".join(
+                             f"{n} {_fmt(v)}" for n, v in o["auc_weight_advantage_alone"].items())
+                         + "; by the run's weight " + ", ".join(
+                             f"{n} {_fmt(v)}" for n, v in o["auc_weight_run"].items()))
+            f = o["failed_last_frame"]
+            lines.append(f"  failed episodes' last frame: |V - r| mean "
+                         f"{_fmt(f['v_minus_reward_abs_mean'])} over {f['episodes']} episodes, "
+                         f"{_fmt(f['share_within_0.1'])} within 0.1")
+        d = r.get("critic_diagnostics") or {}
+        if d.get("splits"):
+            td = {k: v["td_loss"] for k, v in d["splits"].items()}
+            auc_first = {k: v["v_success_auc_first_frames"] for k, v in d["splits"].items()}
+            lines.append(f"  held-out critic: TD loss {td}, V's full-score AUC on first frames "
+                         f"{auc_first}, held-out/train {d.get('held_out_over_train_td_loss')}")
     return "\n".join(lines)
 
 

@@ -271,8 +271,8 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
         clipped = (unclipped >= cfg.w_max).float()
     return weights, {"fraction_clipped": clipped.mean().item(),
                      "fraction_clipped_by_level": clipped.mean(dim=0).tolist(),
-                     "weight_alpha_by_level": temperature.tolist(),
-                     "level_advantage": cfg.level_advantage, **settings}
+                     "weight_alpha_by_level": temperature.tolist(), **settings,
+                     "level_advantage": cfg.level_advantage}
 
 
 def _cap_over_mean(weights: torch.Tensor, ratio: float, iterations: int = 200) -> torch.Tensor:

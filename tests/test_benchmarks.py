@@ -91,17 +91,21 @@ def _tiny_wbsim_run(tmp_path) -> tuple[Path, Path]:
 
 
 def test_credit_assignment_report_on_a_tiny_run(tmp_path):
-    """benchmarks/credit.py reads the sim's error_part column in the run's own frame order."""
+    """benchmarks/credit.py reads the sim's ground truth in the run's own frame order, for both
+    level credits."""
     import credit
     import numpy as np
 
     data, run = _tiny_wbsim_run(tmp_path)
     out = credit.analyse(run)
     assert out["levels"] == ["base", "torso", "arms"]
-    assert sum(out["chunks_with_error"].values()) > 0 and out["chunks_clean_imperfect"] > 0
-    for level in out["levels"]:
-        for value in out["auc"][level].values():
-            assert value is None or 0.0 <= value <= 1.0
+    assert out["chunks_clean"] > 0
+    for mode in credit.MODES:
+        for level in out["levels"]:
+            for value in out["credit"][mode]["auc"][level].values():
+                assert value is None or 0.0 <= value <= 1.0
+    # the base level's two credits are one (delta_1 = u_1)
+    assert out["credit"]["paper"]["auc"]["base"] == out["credit"]["increment"]["auc"]["base"]
     # by episode outcome: WB-Sim's per-episode record, matched through the dataset's indices
     frames = credit.run_frames(run)[1]
     succeeded = credit.episode_success(frames)
@@ -111,18 +115,30 @@ def test_credit_assignment_report_on_a_tiny_run(tmp_path):
     for e in range(frames.num_episodes):
         rows = slice(int(frames.episode_start[e]), int(frames.episode_end[e]))
         assert set(succeeded[rows].tolist()) == {record[int(frames.episode_index[e])]}
-    for src in ("imperfect", "rollout"):
-        outcome = out["outcome"][src]
-        source = 1 if src == "imperfect" else 2
-        assert sum(outcome["chunks"].values()) == int((frames.source == source).sum())
-        for level in out["levels"]:
-            assert set(outcome["mean_weight"][level]) == {"succeeded", "failed"}
+    outcome = out["outcome"]
+    assert sum(outcome["episodes"].values()) == 3  # the non-expert episodes
+    assert set(outcome["auc_weight_run"]) == set(out["levels"])
+    assert "AUC" in credit.table([out])
     (data / "meta" / "wbsim_episodes.json").unlink()
     assert credit.episode_success(credit.run_frames(run)[1]) is None
-    assert "outcome" not in credit.analyse(run)
+    assert credit.analyse(run)["outcome"] is None
     assert credit.auc(np.array([1.0, 2.0]), np.array([0.0])) == 1.0
     assert credit.auc(np.array([1.0]), np.array([1.0])) == 0.5
-    assert "AUC" in credit.table([out])
+
+
+def test_chunk_holds_reads_a_chunk_of_frames_within_its_episode():
+    import credit
+    import numpy as np
+
+    class Episodes:  # two episodes of 4 frames
+        num_episodes = 2
+        episode_start = np.array([0, 4])
+        episode_end = np.array([4, 8])
+
+    flags = np.zeros((8, 1), bool)
+    flags[2] = flags[4] = True
+    held = credit.chunk_holds(flags, Episodes, chunk=2)[:, 0]
+    assert held.tolist() == [False, True, True, False, True, False, False, False]
 
 
 def test_critic_probe_scores_alternatives_at_the_same_states(tmp_path):

@@ -130,7 +130,8 @@ def test_label_command_writes_rewards(toy_root, toy_data, tmp_path):
     assert labelled.reward[last].tolist() == [
         1.0 if e % 2 else 0.0 for e in range(toy_data.num_episodes)
     ]
-    assert labelled.done[last].tolist() == [bool(e % 2) for e in range(toy_data.num_episodes)]
+    # every episode ends done, the failed ones (score 0) too: their task is over
+    assert labelled.done[last].tolist() == [True] * toy_data.num_episodes
     assert torch.equal(labelled.action, toy_data.action)
     # a bad annotation writes nothing
     notes["0"]["stage_scores"] = [0.3]
