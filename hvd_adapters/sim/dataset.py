@@ -3,12 +3,15 @@
 ``rollout_episode(env, policy, ...)`` runs any object with ``reset()`` and
 ``select_action(obs) -> action[21]`` (scripted sources are bound to the env first) and returns
 the episode's arrays, labelled with the rubric rewards the env emits (0 / 0.5 / 1 at the step a
-stage ends, -0.001 on every other step).
+stage ends, -0.001 on every other step) and, for a policy that says which mistake each action
+makes (the scripted sources' ``mistake``), the ground truth of every frame.
 
 ``make_dataset(root, size=...)`` generates the WB-50 composition by frames (43.7 % expert,
 14.6 % imperfect teleoperation, 41.7 % rollouts) for each task and writes it with LeRobot's own
 ``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` / ``finalize`` into a temporary
-folder that is renamed onto ``root`` only once complete.
+folder that is renamed onto ``root`` only once complete. Every imperfect-teleop and rollout
+episode branches from an expert episode of its task: same env seed, the expert's states and
+actions frame for frame up to its first mistake.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import numpy as np
 
 from hvd_adapters.sim import robot as R
 from hvd_adapters.sim.env import STATE_DIM, STATE_LAYOUT, TASK_NAMES, WBSimEnv
-from hvd_adapters.sim.expert import SOURCES
+from hvd_adapters.sim.expert import SOURCES, ExpertTrace
 
 FPS = 10
 REPO_ID = "local/wb50-sim"
@@ -33,6 +36,10 @@ SOURCE_NAMES = {0: "expert", 1: "imperfect_teleop", 2: "policy_rollout"}
 # expert episodes per task; imperfect and rollout episodes follow the composition by frames
 SIZES = {"tiny": 1, "small": 30, "full": 100}
 EPISODES_FILE = "meta/wbsim_episodes.json"
+# The dataset's format and content: a copy written by another version is regenerated, not
+# reused (resolve_sim_dataset). 2: sources branch from expert episodes; error_corrected column;
+# per-episode branch_of / branch_frame / mistake ranges.
+GENERATOR_VERSION = 2
 
 
 def _names(prefix: str, n: int) -> list[str]:
@@ -77,6 +84,7 @@ def dataset_features(
         "source": {"dtype": "int64", "shape": (1,), "names": None},
         "stage": {"dtype": "int64", "shape": (1,), "names": None},
         "error_part": {"dtype": "int64", "shape": (1,), "names": None},
+        "error_corrected": {"dtype": "int64", "shape": (1,), "names": None},
     }
     h, w = image_size
     if cameras:
@@ -101,7 +109,10 @@ def rollout_episode(
     """Roll out ``policy`` for one episode and return its arrays and outcome.
 
     ``policy`` is any object with ``reset()`` and ``select_action(obs) -> np.ndarray[21]``;
-    one with ``bind(env)`` (the privileged scripted sources) is bound first.
+    one with ``bind(env)`` (the privileged scripted sources) is bound first. One with a
+    ``mistake`` attribute (read after each action: None, or an object with ``kind``, ``part``
+    and ``corrected``) labels its frames: ``error_part`` / ``error_corrected`` per frame (-1
+    where no mistake is made) and ``mistakes``, one range of frames per mistake.
     """
     if hasattr(policy, "bind"):
         policy.bind(env)
@@ -109,7 +120,7 @@ def rollout_episode(
     policy.reset()
     keys = list(obs)
     buf: dict[str, list] = {k: [] for k in keys}
-    actions, rewards, dones, stages, errs = [], [], [], [], []
+    actions, rewards, dones, stages, frame_mistakes = [], [], [], [], []
     # an episode may outlast the time limit by a step or two to emit pending stage rewards
     limit = (max_steps or env.max_steps) + env.task.n_stages + 1
     for _ in range(limit):
@@ -117,7 +128,7 @@ def rollout_episode(
         for k in keys:
             buf[k].append(obs[k])
         stages.append(info["stage"])
-        errs.append(int(getattr(policy, "error_part", -1)))
+        frame_mistakes.append(getattr(policy, "mistake", None))
         obs, r, term, trunc, info = env.step(a)
         actions.append(a.reshape(R.ACTION_DIM))
         rewards.append(r)
@@ -128,13 +139,15 @@ def rollout_episode(
         dones.append(bool(term or trunc))
         if term or trunc:
             break
+    mistakes, error_part, error_corrected = _mistake_ranges(frame_mistakes)
     ep = {k: np.stack(v) for k, v in buf.items()}
     ep.update(
         action=np.stack(actions),
         reward=np.asarray(rewards, np.float32),
         done=np.asarray(dones, bool),
         stage=np.asarray(stages, np.int64),
-        error_part=np.asarray(errs, np.int64),
+        error_part=error_part,
+        error_corrected=error_corrected,
         source=int(source),
         task=env.task.name,
         prompt=env.task.prompt,
@@ -144,9 +157,33 @@ def rollout_episode(
         stage_scores=list(info["stage_scores"]),
         stage_end_steps=list(info["stage_end_steps"]),
         length=len(actions),
-        mistakes=[m for m, _ in getattr(getattr(policy, "mods", None), "log", [])],
+        mistakes=mistakes,
+        branch_frame=mistakes[0]["start"] if mistakes else None,
     )
     return ep
+
+
+def _mistake_ranges(frame_mistakes: list) -> tuple[list[dict], np.ndarray, np.ndarray]:
+    """Per-frame mistakes -> one range per run of frames making the same mistake, and the
+    per-frame ``error_part`` / ``error_corrected`` columns. A mistake the episode ends inside
+    was not corrected, whatever its source meant to do."""
+    n = len(frame_mistakes)
+    ranges: list[dict] = []
+    for t, m in enumerate(frame_mistakes):
+        if m is None:
+            continue
+        if ranges and ranges[-1]["end"] == t and frame_mistakes[t - 1] is m:
+            ranges[-1]["end"] = t + 1
+        else:
+            ranges.append({"kind": m.kind, "part": int(m.part), "start": t, "end": t + 1,
+                           "corrected": bool(m.corrected)})
+    error_part = np.full(n, -1, np.int64)
+    error_corrected = np.full(n, -1, np.int64)
+    for r in ranges:
+        r["corrected"] = r["corrected"] and r["end"] < n
+        error_part[r["start"]:r["end"]] = r["part"]
+        error_corrected[r["start"]:r["end"]] = int(r["corrected"])
+    return ranges, error_part, error_corrected
 
 
 def _write_episode(ds, ep: dict[str, Any]) -> None:
@@ -161,6 +198,7 @@ def _write_episode(ds, ep: dict[str, Any]) -> None:
             "source": np.array([ep["source"]], np.int64),
             "stage": np.array([ep["stage"][t]], np.int64),
             "error_part": np.array([ep["error_part"][t]], np.int64),
+            "error_corrected": np.array([ep["error_corrected"][t]], np.int64),
             "task": ep["prompt"],
         }
         for k in img_keys:
@@ -178,14 +216,22 @@ def _episode_summary(ep: dict[str, Any], index: int) -> dict[str, Any]:
             "task",
             "source",
             "seed",
+            "policy_seed",
             "success",
             "score",
             "stage_scores",
             "stage_end_steps",
             "length",
+            "branch_of",
+            "branch_frame",
             "mistakes",
         )
     } | {"episode_index": index}
+
+
+def _episode_seed(seed: int, task_index: int, source: int, k: int) -> int:
+    """Distinct for every (dataset seed, task, source, episode k)."""
+    return seed * 1_000_003 + task_index * 100_000 + source * 10_000 + k
 
 
 def collect(
@@ -202,8 +248,12 @@ def collect(
     episodes_per_source: dict[int, int] | None = None,
 ) -> list[dict]:
     """Generate episodes with the WB-50 composition; ``sink(ep)`` receives each episode (the
-    writer), the summaries are returned. Seeds: source s, task t, episode k -> distinct, so a
-    dataset with fewer episodes of a source holds the first ones of a larger one.
+    writer), the summaries are returned. Episode k of the imperfect or rollout source branches
+    from expert episode k mod (the task's expert episodes): it resets the env with that
+    episode's seed and follows it up to its first mistake; without expert episodes of the task
+    it takes the seed expert episode k would have had. Policy seeds (source s, task t, episode
+    k) are distinct, so a dataset with fewer episodes of a source holds the first ones of a
+    larger one (branching from the same experts).
 
     ``episodes_per_source`` {source: count} replaces the composition by fixed episode counts per
     task (the expert-fraction study of Table 14); ``size`` is then ignored."""
@@ -239,6 +289,7 @@ def collect(
         )
         frames = {0: 0, 1: 0, 2: 0}
         targets: dict[int, float] = {}
+        experts: list[tuple[int, int, ExpertTrace]] = []  # (env seed, episode index, trace)
         mean_len = float(env.max_steps)
         for src in (0, 1, 2):
             k = 0
@@ -251,9 +302,18 @@ def collect(
                 # stop when one more episode would overshoot the target by more than it fills
                 elif src > 0 and frames[src] + 0.5 * mean_len > targets[src] and k > 0:
                     break
-                ep_seed = seed * 1_000_003 + ti * 100_000 + src * 10_000 + k
-                policy = SOURCES[src](ep_seed)
-                ep = rollout_episode(env, policy, ep_seed, source=src)
+                policy_seed = _episode_seed(seed, ti, src, k)
+                if src == 0:
+                    env_seed, branch_of, trace = policy_seed, None, None
+                elif experts:
+                    env_seed, branch_of, trace = experts[k % len(experts)]
+                else:
+                    env_seed, branch_of, trace = _episode_seed(seed, ti, 0, k), None, None
+                policy = SOURCES[src](policy_seed, expert=trace)
+                ep = rollout_episode(env, policy, env_seed, source=src)
+                ep.update(policy_seed=policy_seed, branch_of=branch_of)
+                if src == 0:
+                    experts.append((env_seed, len(summaries), policy.trace))
                 frames[src] += ep["length"]
                 k += 1
                 mean_len = frames[src] / k
@@ -327,6 +387,7 @@ def make_dataset(
         ds.finalize()
         meta = {
             "generator": "hvd_adapters.sim.make_dataset",
+            "generator_version": GENERATOR_VERSION,
             "size": size,
             "seed": seed,
             "tasks": list(tasks or TASK_NAMES),
@@ -361,6 +422,15 @@ def make_dataset(
     return root
 
 
+def generator_version(root: str | os.PathLike) -> int | None:
+    """The generator version a wb50-sim copy at ``root`` was written by (None: no complete
+    copy there, or one older than versioning)."""
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file() or not (root / EPISODES_FILE).is_file():
+        return None
+    return json.loads((root / EPISODES_FILE).read_text()).get("generator_version")
+
+
 def resolve_sim_dataset(name: str, data_home: str | os.PathLike, log=print) -> Path:
     """``wb50-sim[-tiny|-small|-full][-rgb][-pcd]`` -> its folder under ``data_home``,
     generated (seed 0) on first use. Bare ``wb50-sim`` is the small size, state only; ``-rgb``
@@ -378,8 +448,12 @@ def resolve_sim_dataset(name: str, data_home: str | os.PathLike, log=print) -> P
         )
     suffix = "".join(f"-{m}" for m in ("rgb", "pcd") if m in modifiers)
     root = Path(data_home) / f"wb50-sim-{size}{suffix}"
-    if not (root / "meta" / "info.json").is_file():
-        log(f"[wb50-sim] generating {root} (size {size}{suffix}) ...")
+    found = generator_version(root)
+    if found != GENERATOR_VERSION:
+        why = "" if not root.exists() else (
+            f", replacing the copy there (generator version {found or 'none'}; this is "
+            f"{GENERATOR_VERSION})")
+        log(f"[wb50-sim] generating {root} (size {size}{suffix}){why} ...")
         make_dataset(root, size=size, cameras="rgb" in modifiers, point_cloud="pcd" in modifiers,
                      overwrite=root.exists(), log=log)
     return root

@@ -2,11 +2,14 @@
 policy rollouts.
 
 All three share one script per task (``SCRIPTS``), written as generators over the
-``WholeBodyController`` primitives. The script asks a ``Mods`` object for every goal it is about
-to pursue; the expert's ``Mods`` returns the goal unchanged, imperfect teleoperation returns a
-wrong goal first (base overshoot / stop short, wrong torso bend, off-target grasp, hesitation) and
-then either the corrected goal (a correction) or nothing more (a failure). While a mistaken goal
-is being pursued ``error_part`` names the body part at fault (0 base, 1 torso, 2 arms, -1 none).
+``WholeBodyController`` primitives. At a few points the script asks its ``Mods`` whether a body
+part makes a mistake there (``Mods.choose(hook)``): before a drive (the base), before a bend (the
+torso), at a grasp and before an arm motion (the arms). The expert never does; imperfect
+teleoperation makes one mistake (sometimes two) at one of those points and then corrects it or
+leaves it. Up to its first mistake a branching source acts exactly as the expert does, so an
+episode that starts from an expert episode's seed repeats that episode frame for frame and then
+departs from it. While a mistake is being made, ``mistake`` names it (its kind, the body part at
+fault and whether it is corrected); the frames labelled with one mistake are its range.
 
 The scripted sources are *privileged*: they read the simulator state (``bind(env)``) instead of
 the observation. ``select_action(obs)`` is still the interface, so they plug into the same
@@ -16,7 +19,8 @@ rollout hook as a trained policy.
 from __future__ import annotations
 
 import math
-from collections.abc import Generator
+from collections.abc import Generator, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,81 +30,148 @@ from hvd_adapters.sim.env import WBSimEnv, quat_to_mat
 
 PART_NONE, PART_BASE, PART_TORSO, PART_ARMS = -1, 0, 1, 2
 PART_NAMES = {PART_NONE: "none", PART_BASE: "base", PART_TORSO: "torso", PART_ARMS: "arms"}
-MISTAKES = ("base_overshoot", "base_short", "torso_wrong", "grasp_miss", "grasp_slip", "hesitation")
+
+
+@dataclass(frozen=True)
+class MistakeKind:
+    part: int  # the body part at fault
+    hook: str  # the script point where it can be made (``Mods.choose``)
+    weight: float  # relative chance of being an episode's first mistake
+
+
+# Imperfect teleoperation's mistakes. Base mistakes are the commonest: a wrong base goal while
+# the torso bends and the arms move as they should is the case a hierarchical critic must
+# credit to the base alone.
+TELEOP_MISTAKES = {
+    "base_overshoot": MistakeKind(PART_BASE, "drive", 0.2),
+    "base_short": MistakeKind(PART_BASE, "drive", 0.2),
+    "base_hesitation": MistakeKind(PART_BASE, "drive", 0.08),
+    "torso_wrong": MistakeKind(PART_TORSO, "bend", 0.2),
+    "grasp_miss": MistakeKind(PART_ARMS, "grasp", 0.14),
+    "grasp_slip": MistakeKind(PART_ARMS, "grasp", 0.1),
+    "arms_hesitation": MistakeKind(PART_ARMS, "pause", 0.08),
+}
+HESITATIONS = ("base_hesitation", "arms_hesitation")  # always resumed, so always corrected
+
+
+@dataclass(eq=False)  # compared by identity: the frames of one mistake form its range
+class Mistake:
+    kind: str
+    part: int
+    corrected: bool  # the source goes on to the right goal afterwards
+
+
+@dataclass(frozen=True)
+class ExpertTrace:
+    """What a branching source needs of the expert episode it follows: the hooks its script
+    consulted, in order (the points where a mistake could depart from it), and its length."""
+
+    hooks: tuple[str, ...]
+    length: int
 
 
 class Mods:
-    """Expert behaviour: every goal is pursued as given."""
+    """Expert behaviour: no mistake anywhere. Records the hooks the script consults."""
 
-    error_part = PART_NONE
+    def __init__(self) -> None:
+        self.hooks: list[str] = []
+        self.active: Mistake | None = None  # the mistake the current frame's action makes
 
-    def base_goals(self, goal: np.ndarray, approach: np.ndarray) -> list[np.ndarray]:
-        return [goal]
-
-    def torso_goals(self, q: np.ndarray) -> list[np.ndarray]:
-        return [q]
-
-    def grasp_goals(self, p: np.ndarray, firm_tol: float) -> list[np.ndarray]:
-        return [p]
-
-    def hesitation(self) -> int:
-        return 0
+    def choose(self, hook: str) -> Mistake | None:
+        """The mistake to make at this point of the script, if any."""
+        self.hooks.append(hook)
+        return None
 
 
 class TeleopMods(Mods):
-    """Imperfect teleoperation: one part-specific mistake per episode (sometimes two), each
-    followed by a correction with probability ``p_correct`` or left uncorrected (a failure)."""
+    """Imperfect teleoperation: one part-specific mistake per episode (sometimes a second one
+    later), each corrected with probability ``p_correct`` or left (a failure, with a bigger
+    error). Hesitations are always resumed.
 
-    def __init__(self, rng: np.random.Generator, p_correct: float = 0.6):
+    ``expert`` (the trace of the expert episode this one follows) places the first mistake at a
+    uniformly drawn one of the expert's own opportunities for it, so the episode is the expert's
+    up to there; without it the first mistake is made at each opportunity with probability 0.6.
+    ``kinds`` restricts the mistakes drawn (default: all of ``TELEOP_MISTAKES``)."""
+
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        expert: ExpertTrace | None = None,
+        p_correct: float = 0.6,
+        kinds: Sequence[str] | None = None,
+    ):
+        super().__init__()
         self.rng = rng
-        k = 1 if rng.random() < 0.7 else 2
-        self.mistakes = set(rng.choice(MISTAKES, size=k, replace=False).tolist())
-        self.correct = {m: bool(rng.random() < p_correct) for m in self.mistakes}
-        self.done: set[str] = set()
-        self.error_part = PART_NONE
-        self.log: list[tuple[str, bool]] = []
+        self.p_correct = p_correct
+        kinds = list(kinds or TELEOP_MISTAKES)
+        unknown = sorted(set(kinds) - set(TELEOP_MISTAKES))
+        if unknown:
+            raise ValueError(
+                f"unknown teleop mistakes {unknown}; choose from {list(TELEOP_MISTAKES)}"
+            )
+        if expert is not None:  # only mistakes the expert's episode gives a chance for
+            kinds = [k for k in kinds if TELEOP_MISTAKES[k].hook in expert.hooks]
+        self.first_kind = self._draw(kinds)
+        self.first_index: int | None = None
+        if expert is not None and self.first_kind is not None:
+            hook = TELEOP_MISTAKES[self.first_kind].hook
+            self.first_index = int(
+                self.rng.choice([i for i, h in enumerate(expert.hooks) if h == hook])
+            )
+        others = [k for k in kinds if k != self.first_kind]
+        self.second_kind = self._draw(others) if others and self.rng.random() < 0.3 else None
+        self.made: list[Mistake] = []
 
-    def _take(self, name: str) -> bool:
-        if name in self.mistakes and name not in self.done and self.rng.random() < 0.7:
-            self.done.add(name)
-            self.log.append((name, self.correct[name]))
-            return True
-        return False
+    def _draw(self, kinds: list[str]) -> str | None:
+        if not kinds:
+            return None
+        w = np.array([TELEOP_MISTAKES[k].weight for k in kinds])
+        return str(kinds[int(self.rng.choice(len(kinds), p=w / w.sum()))])
 
-    def base_goals(self, goal, approach):
-        for name, sign in (("base_overshoot", 1.0), ("base_short", -1.0)):
-            if self._take(name):
-                big = 0.25 if not self.correct[name] else 0.12  # left uncorrected: a big miss
-                off = sign * self.rng.uniform(big, big + 0.18) * approach
-                lateral = np.array([-approach[1], approach[0]]) * self.rng.uniform(-0.08, 0.08)
-                wrong = goal.copy()
-                wrong[:2] += off + lateral
-                wrong[2] += self.rng.uniform(-0.15, 0.15)
-                return [wrong, goal] if self.correct[name] else [wrong]
-        return [goal]
+    def choose(self, hook: str) -> Mistake | None:
+        index = len(self.hooks)
+        super().choose(hook)
+        if not self.made:
+            if self.first_kind is None or TELEOP_MISTAKES[self.first_kind].hook != hook:
+                return None
+            due = index == self.first_index if self.first_index is not None else (
+                self.rng.random() < 0.6)
+            return self._make(self.first_kind) if due else None
+        # the second mistake comes at the first chance for it after the first one
+        if len(self.made) == 1 and self.second_kind is not None and (
+                TELEOP_MISTAKES[self.second_kind].hook == hook):
+            return self._make(self.second_kind)
+        return None
 
-    def torso_goals(self, q):
-        if self._take("torso_wrong"):
-            wrong = q + self.rng.uniform(-1, 1, 4) * np.array([0.35, 0.35, 0.45, 0.5])
-            wrong = np.clip(wrong, R.TORSO_RANGE[:, 0], R.TORSO_RANGE[:, 1])
-            return [wrong, q] if self.correct["torso_wrong"] else [wrong]
-        return [q]
+    def _make(self, kind: str) -> Mistake:
+        corrected = kind in HESITATIONS or bool(self.rng.random() < self.p_correct)
+        mistake = Mistake(kind, TELEOP_MISTAKES[kind].part, corrected)
+        self.made.append(mistake)
+        return mistake
 
-    def grasp_goals(self, p, firm_tol):
-        if self._take("grasp_miss"):
+    def wrong_base_goal(self, goal: np.ndarray, approach: np.ndarray, m: Mistake) -> np.ndarray:
+        sign = 1.0 if m.kind == "base_overshoot" else -1.0
+        big = 0.12 if m.corrected else 0.25  # left uncorrected: a big miss
+        off = sign * self.rng.uniform(big, big + 0.18) * approach
+        lateral = np.array([-approach[1], approach[0]]) * self.rng.uniform(-0.08, 0.08)
+        wrong = goal.copy()
+        wrong[:2] += off + lateral
+        wrong[2] += self.rng.uniform(-0.15, 0.15)
+        return wrong
+
+    def wrong_torso(self, q: np.ndarray) -> np.ndarray:
+        wrong = q + self.rng.uniform(-1, 1, 4) * np.array([0.35, 0.35, 0.45, 0.5])
+        return np.clip(wrong, R.TORSO_RANGE[:, 0], R.TORSO_RANGE[:, 1])
+
+    def wrong_grasp_point(self, p: np.ndarray, firm_tol: float, m: Mistake) -> np.ndarray:
+        if m.kind == "grasp_miss":  # 5-9 cm off: nothing is grasped
             d = self.rng.normal(size=3) * np.array([1, 1, 0.3])
-            d = d / np.linalg.norm(d) * self.rng.uniform(0.05, 0.09)
-            return [p + d, p] if self.correct["grasp_miss"] else [p + d]
-        if self._take("grasp_slip"):
-            d = self.rng.normal(size=3) * np.array([1, 1, 0.2])
-            d = d / np.linalg.norm(d) * (firm_tol + 0.008)
-            return [p + d]
-        return [p]
+            return p + d / np.linalg.norm(d) * self.rng.uniform(0.05, 0.09)
+        d = self.rng.normal(size=3) * np.array([1, 1, 0.2])  # just past firm: an insecure grasp
+        return p + d / np.linalg.norm(d) * (firm_tol + 0.008)
 
-    def hesitation(self) -> int:
-        if "hesitation" in self.mistakes and self.rng.random() < 0.35:
-            return int(self.rng.integers(4, 15))
-        return 0
+    def hesitation_steps(self) -> int:
+        return int(self.rng.integers(4, 15))
 
 
 class Script:
@@ -123,35 +194,48 @@ class Script:
 
     # ---------------------------------------------------------------- shared sub-behaviours
     def pause(self) -> Generator[np.ndarray, None, None]:
-        n = self.mods.hesitation()
-        if n:
-            self.mods.error_part = PART_ARMS if self.env.rng.random() < 0.5 else PART_BASE
-            yield from self.c.wait(n)
-            self.mods.error_part = PART_NONE
+        """A chance for the arms to hesitate before their next motion (nothing else is moving
+        at the script's pause points, so only the arms are at fault)."""
+        mistake = self.mods.choose("pause")
+        if mistake is not None:
+            self.mods.active = mistake
+            yield from self.c.wait(self.mods.hesitation_steps())
+            self.mods.active = None
 
     def drive(self, goal, torso=None, arms_home=True, max_steps=120):
         """Drive the base to ``goal`` (world x, y, yaw), bending the torso on the way."""
-        x, y, _ = self.env.base_pose
-        approach = np.array([goal[0] - x, goal[1] - y])
-        approach = approach / max(np.linalg.norm(approach), 1e-6)
-        goals = self.mods.base_goals(np.asarray(goal, float), approach)
+        goal = np.asarray(goal, float)
         joints = {s: R.ARM_HOME[s] for s in R.SIDES} if arms_home else None
-        for k, g in enumerate(goals):
-            wrong = k < len(goals) - 1 or not np.allclose(g, goal)
-            self.mods.error_part = PART_BASE if wrong else PART_NONE
-            yield from self.c.move(base=g, torso=torso, joints=joints, max_steps=max_steps)
-            if wrong:
-                yield from self.c.wait(3)
-        self.mods.error_part = PART_NONE
-        yield from self.pause()
+        mistake = self.mods.choose("drive")
+        if mistake is not None and mistake.kind == "base_hesitation":
+            # only the base waits: the torso and the arms go on towards their goals
+            n = self.mods.hesitation_steps()
+            self.mods.active = mistake
+            yield from self.c.move(torso=torso, joints=joints, max_steps=n, min_steps=n)
+            self.mods.active = None
+        elif mistake is not None:  # a wrong base goal; the torso and arms act as they should
+            x, y, _ = self.env.base_pose
+            approach = np.array([goal[0] - x, goal[1] - y])
+            approach = approach / max(np.linalg.norm(approach), 1e-6)
+            wrong = self.mods.wrong_base_goal(goal, approach, mistake)
+            self.mods.active = mistake
+            yield from self.c.move(base=wrong, torso=torso, joints=joints, max_steps=max_steps)
+            yield from self.c.wait(3)
+            self.mods.active = None
+            if not mistake.corrected:
+                return
+        yield from self.c.move(base=goal, torso=torso, joints=joints, max_steps=max_steps)
 
     def bend(self, q, max_steps=40):
-        goals = self.mods.torso_goals(np.asarray(q, float))
-        for g in goals:
-            wrong = not np.allclose(g, q)
-            self.mods.error_part = PART_TORSO if wrong else PART_NONE
-            yield from self.c.move(torso=g, max_steps=max_steps)
-        self.mods.error_part = PART_NONE
+        q = np.asarray(q, float)
+        mistake = self.mods.choose("bend")
+        if mistake is not None:
+            self.mods.active = mistake
+            yield from self.c.move(torso=self.mods.wrong_torso(q), max_steps=max_steps)
+            self.mods.active = None
+            if not mistake.corrected:
+                return
+        yield from self.c.move(torso=q, max_steps=max_steps)
 
     def closing_axis(self, side: str, closing) -> np.ndarray:
         """The finger-closing direction (either sign works for a parallel gripper) nearer the
@@ -159,30 +243,47 @@ class Script:
         closing = np.asarray(closing, float)
         return closing if closing @ self.env.site_mat(side)[:, 1] >= 0 else -closing
 
+    def close_at(self, side: str, obj, p: np.ndarray, mat: np.ndarray, above: float,
+                 keep: bool = True):
+        """Pre-grasp above ``p``, descend, close. Returns whether ``obj`` is held; when it is
+        not (or ``keep`` is false) the gripper opens again and backs up."""
+        c = self.c
+        up = p + np.array([0, 0, above])
+        yield from c.move(arms={side: (up, mat)}, grip={side: 0.0}, max_steps=60)
+        yield from c.move(arms={side: (p, mat)}, lin_speed=0.2, max_steps=40)
+        yield from c.wait(3, grip={side: 1.0})
+        if keep and self.env.holding(side) is obj:
+            return True
+        yield from c.wait(2, grip={side: 0.0})
+        yield from c.move(arms={side: (up, mat)}, max_steps=30)
+        return False
+
     def grasp(
         self, side: str, obj: str, mat: np.ndarray, above: float = 0.10, point=None, tries: int = 3
     ):
         """Pre-grasp above, descend, close; retry on a miss. Returns whether it holds ``obj``."""
-        env, c = self.env, self.c
-        o = env.objects[obj]
+        o = self.env.objects[obj]
+
+        def target():
+            if point is None:
+                return o.pos + o.mat @ o.grasp_local[0]
+            return np.asarray(point(), float)
+
         for attempt in range(tries):
-            p = (o.pos + o.mat @ o.grasp_local[0]) if point is None else np.asarray(point(), float)
-            goals = self.mods.grasp_goals(p, o.firm_tol) if attempt == 0 else [p]
-            for g in goals:
-                wrong = float(np.linalg.norm(g - p)) > 1e-6
-                self.mods.error_part = PART_ARMS if wrong else PART_NONE
-                up = g + np.array([0, 0, above])
-                yield from c.move(arms={side: (up, mat)}, grip={side: 0.0}, max_steps=60)
-                yield from c.move(arms={side: (g, mat)}, lin_speed=0.2, max_steps=40)
-                yield from c.wait(3, grip={side: 1.0})
-                if env.holding(side) is o:
-                    self.mods.error_part = PART_NONE
-                    return True
-                yield from c.wait(2, grip={side: 0.0})
-                yield from c.move(arms={side: (up, mat)}, max_steps=30)
-            self.mods.error_part = PART_NONE
-            if isinstance(self.mods, TeleopMods) and not self.mods.correct.get("grasp_miss", True):
-                return False
+            mistake = self.mods.choose("grasp") if attempt == 0 else None
+            if mistake is not None:
+                wrong = self.mods.wrong_grasp_point(target(), o.firm_tol, mistake)
+                self.mods.active = mistake
+                # corrected: an insecure grasp is felt and let go, a miss is seen
+                held = yield from self.close_at(
+                    side, o, wrong, mat, above, keep=not mistake.corrected
+                )
+                self.mods.active = None
+                if not mistake.corrected:
+                    return held  # a slip is carried on (and slips); a miss is given up
+            held = yield from self.close_at(side, o, target(), mat, above)
+            if held:
+                return True
         return False
 
     def site_for(self, side: str, obj: str, obj_pos, site_mat: np.ndarray) -> np.ndarray:
@@ -316,7 +417,6 @@ def wipe_board(s: Script, env: WBSimEnv):
     if not ok:
         return
     yield from s.lift("right", 0.1)
-    yield from s.pause()
     # face the board: eraser face normal +x, long axis along y
     cur_long = er.mat[:, 0]
     long = np.array([0, 1.0 if cur_long[1] >= 0 else -1.0, 0])
@@ -327,6 +427,7 @@ def wipe_board(s: Script, env: WBSimEnv):
     y0, y1 = marks[:, 1].min() - 0.03, marks[:, 1].max() + 0.03
     wipe_base = np.array([task.front - 0.70, 0.5 * (y0 + y1) + 0.22, 0.0])
     yield from s.drive(wipe_base, torso=UP, arms_home=False)
+    yield from s.pause()
     first = [x_center - 0.06, y0, rows[0]]
     p, m = _obj_site_pose(s, "right", "eraser", first, obj_mat)
     yield from s.c.move(arms={"right": (p, m)}, torso=UP, max_steps=60)
@@ -377,7 +478,6 @@ def trash_dispose(s: Script, env: WBSimEnv):
         yield from press()
         if task.state == "open":
             break
-    yield from s.pause()
     # turn right (base in place, torso twist) and bend down to the chair
     turned = base + [0, 0, -math.pi / 2 + 0.3]
     yield from s.drive(turned, torso=np.array([LOW[0], LOW[1], LOW[2], -0.3]))
@@ -447,11 +547,11 @@ def basket_carry(s: Script, env: WBSimEnv):
         max_steps=60,
         pos_tol=0.02,
     )
-    yield from s.pause()
     # turn to the table and drive up to it, carrying the box
     tc = task.table.center
     goal = np.array([task.place_spot[0], tc[1] - task.table.half[1] - 0.36, math.pi / 2])
     yield from s.drive(goal, arms_home=False, max_steps=160)
+    yield from s.pause()
     # set it down on the table, square to the edge
     spot = task.place_spot
     mat_b = np.column_stack([[0, 1.0, 0], [-1.0, 0, 0], [0, 0, 1.0]])
@@ -501,12 +601,14 @@ SCRIPTS = {
 # ====================================================================== policies (rollout hook)
 class ScriptedPolicy:
     """Base of the privileged scripted sources: ``bind(env)`` then ``reset()`` /
-    ``select_action(obs)`` like any policy."""
+    ``select_action(obs)`` like any policy. ``expert`` is the trace of the expert episode a
+    branching source follows (reset the env with that episode's seed)."""
 
     source = 0
 
-    def __init__(self, seed: int = 0):
+    def __init__(self, seed: int = 0, expert: ExpertTrace | None = None):
         self.rng = np.random.default_rng(seed)
+        self.expert = expert
         self.env: WBSimEnv | None = None
         self.script: Script | None = None
 
@@ -526,8 +628,14 @@ class ScriptedPolicy:
         self.script = Script(self.env, self.mods)
 
     @property
-    def error_part(self) -> int:
-        return self.mods.error_part
+    def mistake(self) -> Mistake | None:
+        """The mistake the last action made (None: every part acted as the expert's would)."""
+        return self.mods.active
+
+    @property
+    def trace(self) -> ExpertTrace:
+        """This episode's hooks and length so far, for a source that branches from it."""
+        return ExpertTrace(tuple(self.mods.hooks), self.env.t)
 
     def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return self.script.next().astype(np.float32)
@@ -540,50 +648,87 @@ class ScriptedExpert(ScriptedPolicy):
 
 
 class ImperfectTeleop(ScriptedPolicy):
-    """Imperfect teleoperation (source 1): part-specific mistakes, then correction or failure,
-    plus a little hand jitter."""
+    """Imperfect teleoperation (source 1): the expert up to a part-specific mistake, then a
+    correction or a failure (``TeleopMods``); ``kinds`` restricts the mistakes it makes."""
 
     source = 1
 
-    def make_mods(self) -> Mods:
-        return TeleopMods(self.rng)
+    def __init__(self, seed: int = 0, expert: ExpertTrace | None = None,
+                 kinds: Sequence[str] | None = None):
+        super().__init__(seed, expert)
+        self.kinds = kinds
 
-    def select_action(self, obs):
-        a = self.script.next().astype(np.float32).copy()
-        a[R.TORSO.start :] += self.rng.normal(0, 0.005, R.ACTION_DIM - 3).astype(np.float32)
-        return a
+    def make_mods(self) -> Mods:
+        return TeleopMods(self.rng, self.expert, kinds=self.kinds)
+
+
+# The stand-in's errors on one part: "noise" is temporally-correlated (Ornstein-Uhlenbeck)
+# noise on the part's actions, "drift" a bias on them that grows to a cap. Both change the
+# part's action on every frame they last, so each such frame is a mistake.
+ROLLOUT_ERRORS = ("noise", "drift")
+ROLLOUT_PART_WEIGHTS = {PART_BASE: 0.4, PART_TORSO: 0.25, PART_ARMS: 0.35}
+_ARM_JOINTS = np.r_[R.ARM_SLICE["left"], R.ARM_SLICE["right"]]
+_PART_DIMS = {
+    PART_BASE: np.arange(R.BASE.start, R.BASE.stop),
+    PART_TORSO: np.arange(R.TORSO.start, R.TORSO.stop),
+    PART_ARMS: _ARM_JOINTS,
+}
 
 
 class StandInRolloutPolicy(ScriptedPolicy):
     """STAND-IN for the rollouts of trained IL policies (source 2), used until trained policies
-    exist: the expert with temporally-correlated (Ornstein-Uhlenbeck) action noise whose scale
-    is drawn per episode, delayed reactions (the action of ``delay`` steps ago is executed), and
-    occasional gripper timing errors. It is NOT a learned policy; replace it with real policies
-    through ``rollout_episode(policy, ...)`` as soon as they are trained."""
+    exist: the expert up to a branch frame, from which one body part errs (``ROLLOUT_ERRORS``)
+    while the others keep acting as the script says; the error stops after 10-40 frames
+    (corrected) or lasts to the episode's end. The branch frame is drawn in the first 10-70 %
+    of the followed expert episode (of half the time limit without one). It is NOT a learned
+    policy; replace it with real policies through ``rollout_episode(policy, ...)`` as soon as
+    they are trained."""
 
     source = 2
+    p_correct = 0.5
+    theta = 0.15  # OU mean reversion per step
+    sigma = {PART_BASE: 0.04, PART_TORSO: 0.03, PART_ARMS: 0.03}  # OU noise per step
+    drift_rate = 0.004  # bias growth per step (m/s or rad)
+    drift_cap = {PART_BASE: 0.15, PART_TORSO: 0.2, PART_ARMS: 0.2}
 
     def reset(self) -> None:
         super().reset()
-        self.sigma = float(self.rng.uniform(0.0, 0.02))
-        self.theta = 0.15
-        self.noise = np.zeros(R.ACTION_DIM)
-        self.delay = int(self.rng.integers(0, 3))
-        self.buffer: list[np.ndarray] = []
-        self.grip_late = int(self.rng.integers(1, 3)) if self.rng.random() < 0.25 else 0
+        parts = list(ROLLOUT_PART_WEIGHTS)
+        w = np.array(list(ROLLOUT_PART_WEIGHTS.values()))
+        part = parts[int(self.rng.choice(len(parts), p=w / w.sum()))]
+        kind = ROLLOUT_ERRORS[int(self.rng.integers(len(ROLLOUT_ERRORS)))]
+        self.error = Mistake(kind, part, bool(self.rng.random() < self.p_correct))
+        length = self.expert.length if self.expert is not None else self.env.max_steps // 2
+        self.start = int(self.rng.integers(length // 10, max(7 * length // 10, length // 10 + 1)))
+        self.stop = self.start + int(self.rng.integers(10, 41)) if self.error.corrected else None
+        self.dims = _PART_DIMS[part]
+        direction = self.rng.normal(size=len(self.dims))
+        self.drift_direction = direction / np.linalg.norm(direction)
+        self.noise = np.zeros(len(self.dims))
+        self.frame = 0
+        self.current: Mistake | None = None
+
+    @property
+    def mistake(self) -> Mistake | None:
+        return self.current
 
     def select_action(self, obs):
-        a_now = self.script.next().astype(np.float64)
-        self.buffer.append(a_now)
-        a = self.buffer[max(0, len(self.buffer) - 1 - self.delay)].copy()
-        scale = np.full(R.ACTION_DIM, 1.0)
-        scale[R.BASE] = 0.5
-        scale[[R.LEFT_GRIPPER, R.RIGHT_GRIPPER]] = 0.0
-        self.noise += -self.theta * self.noise + self.sigma * self.rng.normal(size=R.ACTION_DIM)
-        a = a + scale * self.noise
-        for g in (R.LEFT_GRIPPER, R.RIGHT_GRIPPER):
-            # grippers react on time, except in "late gripper" episodes
-            a[g] = self.buffer[max(0, len(self.buffer) - 1 - self.grip_late)][g]
+        a = self.script.next().astype(np.float32)
+        t = self.frame
+        self.frame += 1
+        erring = t >= self.start and (self.stop is None or t < self.stop)
+        self.current = self.error if erring else None
+        if not erring:
+            return a
+        a = a.astype(np.float64)
+        part = self.error.part
+        if self.error.kind == "noise":
+            self.noise += -self.theta * self.noise + self.sigma[part] * self.rng.normal(
+                size=len(self.dims))
+            a[self.dims] += self.noise
+        else:
+            bias = min((t - self.start + 1) * self.drift_rate, self.drift_cap[part])
+            a[self.dims] += bias * self.drift_direction
         return a.astype(np.float32)
 
 
