@@ -121,13 +121,19 @@ def test_stand_in_rollouts_are_worse_than_the_expert():
     assert si < ex
 
 
+def _write_copy(root, meta: dict) -> None:
+    """The files resolve_sim_dataset looks at, as a generated copy leaves them."""
+    (root / "meta").mkdir(parents=True, exist_ok=True)
+    (root / "meta" / "info.json").write_text("{}")
+    (root / D.EPISODES_FILE).write_text(json.dumps(meta))
+
+
 def test_resolve_sim_dataset_generates_once(tmp_path, monkeypatch):
     made = []
 
     def fake_make(root, size, overwrite, log, cameras=False, point_cloud=False):
         made.append((size, cameras, point_cloud))
-        (root / "meta").mkdir(parents=True)
-        (root / "meta" / "info.json").write_text("{}")
+        _write_copy(root, {"generator_version": D.GENERATOR_VERSION})
         return root
 
     monkeypatch.setattr(D, "make_dataset", fake_make)
@@ -143,6 +149,26 @@ def test_resolve_sim_dataset_generates_once(tmp_path, monkeypatch):
         D.resolve_sim_dataset("wb50-sim-tiny-small", tmp_path)
     with pytest.raises(ValueError, match="unknown simulated dataset"):
         D.resolve_sim_dataset("wb50-sim-huge", tmp_path)
+
+
+def test_resolve_sim_dataset_regenerates_a_copy_of_another_generator_version(
+    tmp_path, monkeypatch
+):
+    """A cached copy written in an older format is replaced, never silently reused."""
+    made = []
+
+    def fake_make(root, size, overwrite, log, cameras=False, point_cloud=False):
+        made.append(overwrite)
+        _write_copy(root, {"generator_version": D.GENERATOR_VERSION})
+        return root
+
+    stale = tmp_path / "wb50-sim-tiny"
+    _write_copy(stale, {"generator": "hvd_adapters.sim.make_dataset"})  # before versions
+    assert D.generator_version(stale) is None
+    monkeypatch.setattr(D, "make_dataset", fake_make)
+    D.resolve_sim_dataset("wb50-sim-tiny", tmp_path, log=lambda *_: None)
+    D.resolve_sim_dataset("wb50-sim-tiny", tmp_path, log=lambda *_: None)
+    assert made == [True] and D.generator_version(stale) == D.GENERATOR_VERSION
 
 
 def test_fixed_episode_counts_per_source():
