@@ -97,7 +97,7 @@ class TeleopMods(Mods):
         self,
         rng: np.random.Generator,
         expert: ExpertTrace | None = None,
-        p_correct: float = 0.6,
+        p_correct: float = 0.65,
         kinds: Sequence[str] | None = None,
     ):
         super().__init__()
@@ -363,7 +363,11 @@ def cup_upright(s: Script, env: WBSimEnv):
     yield from s.bend(LOW)
     for _ in range(3):
         o = cup.mat[:, 2]
-        closing = s.closing_axis("right", np.cross([0, 0, 1], o))
+        across = np.cross([0, 0, 1], o)
+        if np.linalg.norm(across) < 1e-3:
+            # a cup set down upright beside the coaster: any horizontal closing axis grips it
+            across = env.site_mat("right")[:, 1] * [1.0, 1.0, 0.0]
+        closing = s.closing_axis("right", across)
         ok = yield from s.grasp("right", "cup", down_grasp(closing))
         if not ok:
             return
@@ -685,11 +689,11 @@ class StandInRolloutPolicy(ScriptedPolicy):
     they are trained."""
 
     source = 2
-    p_correct = 0.5
+    p_correct = 0.3  # the share of rollout errors that stop: sized to the failure rate of WB-Sim rollouts before branching
     theta = 0.15  # OU mean reversion per step
-    sigma = {PART_BASE: 0.04, PART_TORSO: 0.03, PART_ARMS: 0.03}  # OU noise per step
+    sigma = {PART_BASE: 0.06, PART_TORSO: 0.03, PART_ARMS: 0.03}  # OU noise per step
     drift_rate = 0.004  # bias growth per step (m/s or rad)
-    drift_cap = {PART_BASE: 0.15, PART_TORSO: 0.2, PART_ARMS: 0.2}
+    drift_cap = {PART_BASE: 0.25, PART_TORSO: 0.2, PART_ARMS: 0.2}
 
     def reset(self) -> None:
         super().reset()
