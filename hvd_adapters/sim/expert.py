@@ -58,7 +58,7 @@ HESITATIONS = ("base_hesitation", "arms_hesitation")  # always resumed, so alway
 class Mistake:
     kind: str
     part: int
-    corrected: bool  # the source goes on to the right goal afterwards
+    corrected: bool  # the part acts well again afterwards (the right goal, or the error stops)
 
 
 @dataclass(frozen=True)
@@ -689,7 +689,7 @@ class StandInRolloutPolicy(ScriptedPolicy):
     they are trained."""
 
     source = 2
-    p_correct = 0.3  # the share of rollout errors that stop: sized to the failure rate of WB-Sim rollouts before branching
+    p_correct = 0.3  # share of errors that stop; with it 55-75 % of rollouts fail (Cup, Wipe)
     theta = 0.15  # OU mean reversion per step
     sigma = {PART_BASE: 0.06, PART_TORSO: 0.03, PART_ARMS: 0.03}  # OU noise per step
     drift_rate = 0.004  # bias growth per step (m/s or rad)
