@@ -85,8 +85,8 @@ class Mods:
 
 class TeleopMods(Mods):
     """Imperfect teleoperation: one part-specific mistake per episode (sometimes a second one
-    later), each corrected with probability ``p_correct`` or left (a failure, with a bigger
-    error). Hesitations are always resumed.
+    later), each corrected with probability ``p_correct`` or left (with a bigger error, usually
+    a failure). Hesitations are always resumed.
 
     ``expert`` (the trace of the expert episode this one follows) places the first mistake at a
     uniformly drawn one of the expert's own opportunities for it, so the episode is the expert's
