@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hvd_adapters.folders import mark_folder, refuse_overwrite
 from hvd_adapters.data.rewards import STEP_PENALTY
 from hvd_adapters.hierarchy import PRESETS
 
@@ -113,6 +114,8 @@ def make_toy_dataset(
     root = Path(root)
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} exists; pass overwrite=True or choose another folder")
+    if overwrite:
+        refuse_overwrite(root, "dataset")  # only a dataset folder the project made is replaced
     features = {
         "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
         "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
@@ -151,6 +154,7 @@ def make_toy_dataset(
                     ds.add_frame(frame)
                 ds.save_episode()
         ds.finalize()
+        mark_folder(staging, "dataset", "hvd_adapters.data.toy.make_toy_dataset")
         if root.exists():
             shutil.rmtree(root)
         staging.rename(root)

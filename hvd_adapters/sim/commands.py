@@ -97,16 +97,19 @@ def _image_size(value: str) -> tuple[int, int]:
     return height, width
 
 
+def _error(message: str) -> int:
+    """A user error: one `hvd-wrap: error:` line, exit 2 (as hvd_adapters.cli.main reports)."""
+    print(f"hvd-wrap: error: {message}", file=sys.stderr)
+    return 2
+
+
 def cmd_make_dataset(args) -> int:
     from hvd_adapters.sim.dataset import make_dataset
 
     if args.name not in DATASET_NAMES:
-        print(
-            f"error: unknown dataset {args.name!r}; this command generates {DATASET_NAMES}. "
-            "The real WB-50 is not generated: place a local LeRobot v3 copy and pass its path.",
-            file=sys.stderr,
-        )
-        return 2
+        return _error(f"unknown dataset {args.name!r}; this command generates {DATASET_NAMES}. "
+                      "The real WB-50 is not generated: place a local LeRobot v3 copy and pass "
+                      "its path.")
     try:
         make_dataset(
             args.out,
@@ -121,8 +124,7 @@ def cmd_make_dataset(args) -> int:
             episodes_per_source=args.episodes_per_source,
         )
     except (FileExistsError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+        return _error(str(e))
     return 0
 
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from hvd_adapters.folders import mark_folder, refuse_overwrite
 from hvd_adapters.sim import robot as R
 from hvd_adapters.sim.env import STATE_DIM, STATE_LAYOUT, TASK_NAMES, WBSimEnv
 from hvd_adapters.sim.expert import SOURCES
@@ -295,6 +296,8 @@ def make_dataset(
         raise FileExistsError(
             f"{root} already exists; pass overwrite=True (--overwrite) to replace it"
         )
+    if overwrite:
+        refuse_overwrite(root, "dataset")  # only a dataset folder the project made is replaced
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp_parent = root.parent / f".{root.name}.tmp-{os.getpid()}-{int(time.time())}"
     tmp_parent.mkdir()
@@ -341,6 +344,7 @@ def make_dataset(
             "episodes": summaries,
         }
         (tmp / EPISODES_FILE).write_text(json.dumps(meta, indent=1))
+        mark_folder(tmp, "dataset", "hvd_adapters.sim.make_dataset")
         if root.exists():
             old = root.parent / f".{root.name}.old-{os.getpid()}"
             os.replace(root, old)
