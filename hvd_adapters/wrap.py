@@ -34,6 +34,18 @@ CHECKPOINT_FORMAT = 1
 PRETRAINED = "pretrained_model"
 
 
+class ObservationError(ValueError):
+    """An observation select_action cannot act on: a value of another shape, not numeric, NaN
+    or inf; the message names the key."""
+
+
+class MissingObservationError(ObservationError, KeyError):
+    """An observation without a key the policy reads (a KeyError too, as a dict lookup's)."""
+
+    def __str__(self) -> str:  # the message, not KeyError's quoted repr of it
+        return str(self.args[0]) if self.args else ""
+
+
 class HVDPolicy:
     """A backbone adapter with HVD's hierarchical critics, trained in two phases."""
 
@@ -246,7 +258,7 @@ class HVDPolicy:
 
     def _frame(self, obs: dict[str, Any]) -> dict[str, Any]:
         device = self.config.device
-        state = torch.as_tensor(np.asarray(obs["observation.state"]), dtype=torch.float32)
+        state = self._observed(obs, "observation.state", (self.adapter.spec.state_dim,))
         frame: dict[str, Any] = {
             "observation.state": self.normalizer.normalize("observation.state", state).to(device),
             "task": str(obs.get("task", self.adapter.features.tasks[0]
@@ -256,19 +268,54 @@ class HVDPolicy:
         read = (*spec.image_keys, *(("observation.point_cloud",) if spec.use_point_cloud else ()))
         missing = [k for k in read if k not in obs]
         if missing:
-            raise KeyError(
+            raise MissingObservationError(
                 f"the {self.adapter_name!r} policy reads {missing}, which the observation lacks "
                 f"(it has {sorted(obs)}); create the environment with the policy's "
                 f"observation_requirements() {self.observation_requirements()}")
+        features = self.adapter.features
         for key in self.adapter.spec.image_keys:
-            image = torch.as_tensor(np.asarray(obs[key]))
-            if image.shape[-1] == 3:  # HWC uint8 from a camera -> CHW float
+            chw = features.image_shapes.get(key)
+            image = self._observed(obs, key, None)
+            if image.ndim == 3 and image.shape[-1] == 3:  # HWC from a camera -> CHW
                 image = image.permute(2, 0, 1)
-            frame[key] = (image.float() / 255.0 if image.dtype == torch.uint8 else image).to(device)
+            if chw is not None and tuple(image.shape) != tuple(chw):
+                raise ObservationError(
+                    f"observation {key!r} has shape {tuple(np.shape(obs[key]))}, the policy "
+                    f"reads images of {tuple(chw[1:])} (height, width) with {chw[0]} channels "
+                    "(HxWx3 uint8 or 3xHxW)")
+            raw = np.asarray(obs[key])
+            frame[key] = (image / 255.0 if raw.dtype == np.uint8 else image).to(device)
         if self.adapter.spec.use_point_cloud:
-            frame["observation.point_cloud"] = torch.as_tensor(
-                np.asarray(obs["observation.point_cloud"]), dtype=torch.float32).to(device)
+            shape = features.point_cloud_shape
+            frame["observation.point_cloud"] = self._observed(
+                obs, "observation.point_cloud", None if shape is None else tuple(shape)).to(device)
         return frame
+
+    def _observed(self, obs: dict[str, Any], key: str, shape: tuple[int, ...] | None
+                  ) -> torch.Tensor:
+        """obs[key] as float32, refused (ValueError naming the key) when it is missing, not
+        numeric, of another shape than `shape` (None: any) or holds NaN / inf: the policy would
+        turn it into NaN actions or a torch error deep in the network."""
+        if key not in obs:
+            raise MissingObservationError(f"the observation lacks {key!r} (it has "
+                                          f"{sorted(obs)}); the {self.adapter_name!r} policy "
+                                          "reads it")
+        try:
+            value = torch.as_tensor(np.asarray(obs[key], dtype=np.float32))
+        except (TypeError, ValueError) as err:
+            raise ObservationError(f"observation {key!r} is not an array of numbers "
+                                   f"({err})") from err
+        if shape is not None and tuple(value.shape) != shape:
+            raise ObservationError(f"observation {key!r} has shape {tuple(value.shape)}, the "
+                                   f"{self.adapter_name!r} policy reads {shape} (as trained)")
+        bad = ~torch.isfinite(value)
+        if bad.any():
+            where = bad.nonzero()[0].tolist()
+            raise ObservationError(f"observation {key!r} holds {int(bad.sum())} non-finite "
+                                   f"value(s) (NaN or inf; the first at index {where}): the "
+                                   "policy's actions would be NaN; check the sensor or the "
+                                   "environment's state")
+        return value
 
     # ---- persistence -------------------------------------------------------------------
     def save_checkpoint(self, run_dir: Path, phase: str, step: int, complete: bool = False,

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hvd_adapters.folders import mark_folder, refuse_overwrite
 from hvd_adapters.data.rewards import STEP_PENALTY
+from hvd_adapters.folders import mark_folder, refuse_overwrite
 from hvd_adapters.hierarchy import PRESETS
 
 ACTION_DIM = 21

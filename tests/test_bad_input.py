@@ -1,0 +1,114 @@
+"""Bad input and faults (issue 37): nothing a user types deletes their files, one writer per
+run folder, every setting checked before a run folder exists, and the Python API (wrap_policy,
+select_action) as careful as the CLI. Every user error exits 2 with one `hvd-wrap: error:`
+line, no traceback and nothing half-written."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hvd_adapters import folders
+from hvd_adapters.cli import main
+from hvd_adapters.wrap import HVDPolicy, wrap_policy
+
+TINY = ["--set", "critic_preset=tiny", "--set", "chunk_size=4", "--set", "critic_batch_size=8",
+        "--set", "policy_batch_size=4", "--set", "policy_options.preset=tiny",
+        "--set", "progress=false", "--set", "log_every=1"]
+FAST = dict(critic="tiny", critic_steps=2, policy_steps=2, chunk_size=4, log_every=1,
+            critic_batch_size=8, policy_batch_size=4, policy_options={"preset": "tiny"},
+            progress=False)
+
+
+def _refused(capsys, args: list[str], *words: str) -> str:
+    code = main(args)
+    err = capsys.readouterr().err
+    assert code == 2, err[-2000:]
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("hvd-wrap: error: "), err
+    for word in words:
+        assert word in err, (word, err)
+    return err
+
+
+def _snapshot(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*")}
+
+
+@pytest.fixture(scope="module")
+def finished_run(toy_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "run"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=2",
+                 "--set", "policy_steps=2", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(toy_data):
+    policy = wrap_policy("dp", hierarchy={"base": "0:3", "torso": "3:7", "arms": "7:21"}, **FAST)
+    policy.fit(toy_data)
+    return policy
+
+
+# ---- 1. --overwrite removes only a folder the project made ----------------------------------
+def test_make_dataset_overwrite_refuses_a_folder_it_did_not_make(tmp_path, capsys):
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "thesis.txt").write_text("x")
+    _refused(capsys, ["make-dataset", "wb50-sim", "--tasks", "CupUpright",
+                      "--episodes-per-source", "0=1,1=0,2=0", "--out", str(victim),
+                      "--overwrite"], str(victim), folders.MARKER)
+    assert [p.name for p in victim.iterdir()] == ["thesis.txt"]
+
+
+def test_make_dataset_overwrite_replaces_a_dataset_it_made(tmp_path, capsys):
+    from hvd_adapters.data.toy import make_toy_dataset
+
+    made = make_toy_dataset(tmp_path / "ds", episodes=(1, 0, 0))
+    assert folders.made_by_project(made, "dataset")
+    assert main(["make-dataset", "wb50-sim", "--tasks", "CupUpright", "--episodes-per-source",
+                 "0=1,1=0,2=0", "--out", str(made), "--overwrite"]) == 0
+    assert (made / "meta" / "wbsim_episodes.json").is_file()
+    assert folders.made_by_project(made, "dataset")
+
+
+def test_make_toy_dataset_overwrite_refuses_a_folder_it_did_not_make(tmp_path):
+    from hvd_adapters.data.toy import make_toy_dataset
+
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("x")
+    with pytest.raises(FileExistsError, match="mine holds files hvd-adapters did not make"):
+        make_toy_dataset(tmp_path / "mine", episodes=(1, 0, 0), overwrite=True)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "x"
+
+
+def test_make_dataset_without_overwrite_on_an_existing_folder_exits_2(tmp_path, capsys):
+    (tmp_path / "ds").mkdir()
+    _refused(capsys, ["make-dataset", "wb50-sim", "--out", str(tmp_path / "ds")],
+             "already exists")
+
+
+# ---- 2. select_action refuses non-finite or misshaped observations --------------------------
+@pytest.mark.parametrize("obs,message", [
+    ({"observation.state": np.full(42, np.nan)}, "'observation.state' holds 42 non-finite"),
+    ({"observation.state": np.r_[np.zeros(41), np.inf]}, "first at index [41]"),
+    ({"observation.state": np.zeros(7)}, "'observation.state' has shape (7,), the 'dp' policy "
+     "reads (42,)"),
+    ({"observation.state": "abc"}, "'observation.state' is not an array of numbers"),
+    ({"state": np.zeros(42)}, "the observation lacks 'observation.state' (it has ['state'])"),
+])
+def test_select_action_refuses_bad_observations_naming_the_key(trained, obs, message):
+    trained.reset()
+    with pytest.raises(ValueError) as raised:
+        trained.select_action(obs)
+    assert message in str(raised.value)
+    trained.reset()
+    action = trained.select_action({"observation.state": np.zeros(42)})
+    assert action.shape == (21,) and np.isfinite(action).all()
