@@ -23,6 +23,7 @@ keeps the newest `keep_last`.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -82,7 +83,14 @@ def read_json(path: Path) -> dict:
 
 
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
-    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(path))
+    """Write `tensors` as safetensors; a failed write (full disk, quota) is an OSError, as any
+    other file's, not safetensors' own error type."""
+    try:
+        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(path))
+    except SafetensorError as err:
+        text = str(err)
+        code = errno.ENOSPC if "code: 28" in text or "StorageFull" in text else errno.EIO
+        raise OSError(code, f"{os.strerror(code)}: cannot write {path} ({text})") from err
 
 
 def load_tensors(path: Path) -> dict[str, torch.Tensor]:

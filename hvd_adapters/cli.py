@@ -9,15 +9,19 @@
     hvd-wrap label DATASET --annotations FILE --out DIR
     hvd-wrap demo                                  # the README's main job
 
-Exit codes: 0 success, 2 bad input (nothing written), 1 a failure during training.
+Exit codes: 0 success, 2 bad input (nothing written), 1 a failure during training (a
+non-finite loss, a full disk), 130 / 143 stopped by SIGINT / SIGTERM (a checkpoint was saved:
+--resume continues).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
+import signal
 import sys
 import time
 import warnings
@@ -27,6 +31,7 @@ from hvd_adapters.adapter import AdapterError, registered_adapters
 from hvd_adapters.config import ALIASES, ConfigError, HVDTrainConfig, settings_help
 from hvd_adapters.critics.networks import CRITIC_PRESETS
 from hvd_adapters.data.offline import DatasetError
+from hvd_adapters.folders import MARKER, FolderLockedError, holds_files, run_lock
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
 from hvd_adapters.hierarchy import HierarchyError
 from hvd_adapters.recipes import (
@@ -38,6 +43,7 @@ from hvd_adapters.recipes import (
 from hvd_adapters.report import summary_text, write_summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_SIGTERM = 128 + signal.SIGTERM  # the shell's code of a process SIGTERM stopped
 DATA_HOME = Path(os.environ.get("HVD_DATA_HOME", Path.home() / ".cache" / "hvd_adapters"))
 from hvd_adapters.checkpoint import CheckpointError  # noqa: E402
 
@@ -252,6 +258,13 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
 
 
 def run_training(args) -> int:
+    """Train into the run folder, holding its lock (hvd_adapters/folders.py) from the moment
+    the folder is written until the summary is: one writer per run folder."""
+    with contextlib.ExitStack() as writing:
+        return _run_training(args, writing)
+
+
+def _run_training(args, writing: contextlib.ExitStack) -> int:
     import shutil
 
     from hvd_adapters import train
@@ -309,13 +322,24 @@ def run_training(args) -> int:
         policy = HVDPolicy(policy_name, config)
     policy.data_report = data_report
     policy.prepare(data)  # every check (dims, hierarchy) before anything is written
-    if not args.resume and out.exists() and any(out.iterdir()):
+    if not args.resume and holds_files(out):
         raise FileExistsError(f"run folder {out} is not empty; choose another --out "
                               "(or add --resume to continue the run in it)")
     if world > 1:
         import torch.distributed as dist
 
         dist.barrier()  # every rank passed every check before rank 0 writes
+    if main_rank:
+        try:
+            writing.enter_context(run_lock(out))
+        except FolderLockedError:
+            raise
+        except OSError as err:
+            raise ConfigError(f"--out {out}: cannot write the run folder ({err.strerror or err}); "
+                              "choose an --out on a writable filesystem") from err
+        if not args.resume and holds_files(out):  # another start wrote it since the check above
+            raise FileExistsError(f"run folder {out} was written by another hvd-wrap while "
+                                  "this one loaded the dataset; choose another --out")
     if main_rank and restart:
         print(f"hvd-wrap: {out} has no complete checkpoint yet; restarting the run from step 0")
         shutil.rmtree(out / "logs", ignore_errors=True)
@@ -328,14 +352,22 @@ def run_training(args) -> int:
         _start_run_folder(out, {"policy": policy_name, "dataset": str(root), **run_flags,
                                 **config.to_dict()}, resolved.to_dict())
     try:
-        with train.stop_on_sigint():
+        with train.stop_on_sigint(), _sigterm_as_sigint() as stopped_by:
             policy.fit(data, run_dir=out, resume=resume,
                        phases=getattr(args, "phases", ("critics", "policy")))
     except train.Interrupted as err:
+        if stopped_by["signal"] == signal.SIGTERM:
+            print(f"hvd-wrap: stopped by SIGTERM: {err}", file=sys.stderr)
+            return EXIT_SIGTERM
         print(f"hvd-wrap: {err}", file=sys.stderr)
         return 130
     except train.NonFiniteLoss as err:
         print(f"hvd-wrap: training stopped: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    except OSError as err:  # a checkpoint or log that cannot be written: full disk, quota
+        print(f"hvd-wrap: error: cannot write the run folder {out} ({err.strerror or err}); "
+              "it keeps its newest complete checkpoint: free space, then continue with "
+              f"`hvd-wrap --out {out} --resume`", file=sys.stderr)
         return EXIT_FAILED
     finally:
         if world > 1:
@@ -353,6 +385,29 @@ def run_training(args) -> int:
         print(f"- skipped {data_report['episodes_skipped']} episodes shorter than one chunk "
               f"({data_report['frames_skipped']} frames; --short-episodes refuse to stop instead)")
     return EXIT_OK
+
+
+@contextlib.contextmanager
+def _sigterm_as_sigint():
+    """While training, SIGTERM (a scheduler's or `kill`'s stop) does what SIGINT does: save a
+    checkpoint after the current step and stop. Yields {"signal": the last one received}."""
+    import threading
+
+    received = {"signal": None}
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def handler(signum, frame):
+        received["signal"] = signum
+        signal.getsignal(signal.SIGINT)(signal.SIGINT, frame)
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def check_out_folder(out: Path) -> None:
@@ -375,7 +430,7 @@ def _start_run_folder(out: Path, settings: dict, train_settings: dict | None = N
     HVDTrainConfig, nested as parsed), or nothing: a failure (read-only, full disk) removes
     what was made and is reported as bad --out."""
     made = [p for p in [out, *out.parents] if not p.exists()]
-    files = {"config.json": settings}
+    files = {"config.json": settings, MARKER: {"kind": "run", "made_by": "hvd-wrap"}}
     if train_settings is not None:
         files["train_config.json"] = train_settings
     try:
@@ -619,6 +674,10 @@ def main(argv: list[str] | None = None) -> int:
     except BAD_INPUT as err:
         print(f"hvd-wrap: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except KeyboardInterrupt:  # Ctrl-C while loading, or a second one during training
+        print("hvd-wrap: interrupted; a run folder keeps its newest complete checkpoint "
+              "(`--resume` continues it)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

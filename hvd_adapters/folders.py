@@ -104,17 +104,16 @@ def run_lock(run_dir: str | Path) -> Iterator[Path]:
     Re-entrant within one process. A folder the lock had to create is removed again when the
     block leaves nothing in it but the project's bookkeeping files (a run refused at start)."""
     run_dir = Path(run_dir)
-    created = not run_dir.exists()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    made = [p for p in [run_dir, *run_dir.parents] if not p.exists()]  # deepest first
     path = (run_dir / LOCK).absolute()
     if path in _held:
         _held[path] += 1
     else:
         try:
+            run_dir.mkdir(parents=True, exist_ok=True)
             _acquire(run_dir, path)
         except BaseException:
-            if created:
-                shutil.rmtree(run_dir, ignore_errors=True)
+            _remove_made(made)
             raise
         _held[path] = 1
     try:
@@ -125,8 +124,14 @@ def run_lock(run_dir: str | Path) -> Iterator[Path]:
             del _held[path]
             if _lock_owner(path) == os.getpid():
                 path.unlink(missing_ok=True)
-            if created and not holds_files(run_dir):
-                shutil.rmtree(run_dir, ignore_errors=True)
+            if made and not holds_files(run_dir):
+                _remove_made(made)
+
+
+def _remove_made(made: list[Path]) -> None:
+    """Remove the folders run_lock created (the outermost holds the others)."""
+    if made:
+        shutil.rmtree(made[-1], ignore_errors=True)
 
 
 def _acquire(run_dir: Path, path: Path) -> None:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import copy
 from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +30,7 @@ from hvd_adapters.data.offline import (
     no_expert_frames_message,
 )
 from hvd_adapters.distributed import is_main_process
+from hvd_adapters.folders import holds_files, mark_folder, run_lock
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
 
 CHECKPOINT_FORMAT = 1
@@ -70,6 +73,7 @@ class HVDPolicy:
         self._guidance_generator: torch.Generator | None = None  # seeded from config.seed
         self._guidance_scorer = None  # guided.CriticScorer, built on the first guided step
         self.last_guidance = None  # guided.GuidedChoice of the latest guided replan
+        self._runs: set[Path] = set()  # run folders this policy trains into (started, resumed)
 
     # ---- set-up from data --------------------------------------------------------------
     def prepare(self, data: OfflineData) -> None:
@@ -110,18 +114,42 @@ class HVDPolicy:
             resume: dict | None = None, phases: tuple[str, ...] = ("critics", "policy")) -> None:
         """Both phases; `phases=("critics",)` stops after phase 1 (a later `--resume` of the
         run folder continues with phase 2). `resume`: the training state of a checkpoint
-        (`HVDPolicy.resume`)."""
-        engine.Trainer(self, data, run_dir).fit(resume, phases)
+        (`HVDPolicy.resume`). `run_dir` is locked while training (one writer); a run folder
+        holding another run is refused unless `resume` continues it."""
+        with self._writing(run_dir, resume):
+            engine.Trainer(self, data, run_dir).fit(resume, phases)
 
     def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                     resume: dict | None = None) -> None:
         """Phase 1 alone (the critics, then every sample's advantages, cached)."""
-        engine.Trainer(self, data, run_dir).fit_critics(resume)
+        with self._writing(run_dir, resume):
+            engine.Trainer(self, data, run_dir).fit_critics(resume)
 
     def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                    resume: dict | None = None) -> None:
         """Phase 2 alone (after fit_critics for the methods with critics)."""
-        engine.Trainer(self, data, run_dir).fit_policy(resume)
+        with self._writing(run_dir, resume):
+            engine.Trainer(self, data, run_dir).fit_policy(resume)
+
+    @contextmanager
+    def _writing(self, run_dir: str | Path | None, resume: dict | None) -> Iterator[None]:
+        """Hold `run_dir`'s lock, and refuse a folder that holds a run this policy neither
+        started nor resumes: its checkpoints and logs would mix with the new run's and `last`
+        would name a model of other settings."""
+        if run_dir is None or not is_main_process():  # rank 0 writes the run folder
+            yield
+            return
+        run = Path(run_dir)
+        with run_lock(run):
+            if resume is None and run.absolute() not in self._runs and _holds_run(run):
+                raise FileExistsError(
+                    f"run_dir {run} holds a run already (checkpoints/ or logs/); pass a new "
+                    "run_dir, or continue that run: policy, state = HVDPolicy.resume(run_dir); "
+                    "policy.fit(data, run_dir, resume=state)")
+            if not holds_files(run):
+                mark_folder(run, "run", "HVDPolicy.fit")
+            self._runs.add(run.absolute())
+            yield
 
     # ---- inference: the backbone's own -------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
@@ -491,6 +519,12 @@ class HVDPolicy:
             state["optimizer_tensors"] = ckpt.load_tensors(state_dir / "optimizer.safetensors")
         state["checkpoint"] = str(last)
         return policy, state
+
+
+def _holds_run(folder: Path) -> bool:
+    """Whether `folder` holds a run's training output: a checkpoint or a log."""
+    logs = folder / "logs"
+    return bool(ckpt.checkpoints_newest_first(folder)) or (logs.is_dir() and any(logs.iterdir()))
 
 
 def _load_state(module: torch.nn.Module, path: Path) -> None:

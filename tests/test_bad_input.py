@@ -31,7 +31,8 @@ def _refused(capsys, args: list[str], *words: str) -> str:
     err = capsys.readouterr().err
     assert code == 2, err[-2000:]
     assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if line.strip()]
+    lines = [line for line in err.splitlines()
+             if line.strip() and not line.startswith("hvd-wrap: note: ")]
     assert len(lines) == 1 and lines[0].startswith("hvd-wrap: error: "), err
     for word in words:
         assert word in err, (word, err)
@@ -112,3 +113,120 @@ def test_select_action_refuses_bad_observations_naming_the_key(trained, obs, mes
     trained.reset()
     action = trained.select_action({"observation.state": np.zeros(42)})
     assert action.shape == (21,) and np.isfinite(action).all()
+
+
+# ---- 3. wrap_policy(...).fit into a folder holding another run ------------------------------
+def test_fit_into_a_finished_run_is_refused_and_changes_nothing(finished_run, toy_data,
+                                                                tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run, symlinks=True)
+    before = _snapshot(run)
+    policy = wrap_policy("dp", **FAST)
+    with pytest.raises(FileExistsError, match="holds a run already .*HVDPolicy.resume"):
+        policy.fit(toy_data, run_dir=run)
+    assert _snapshot(run) == before
+
+
+def test_fit_critics_then_fit_policy_into_one_run_dir(toy_data, tmp_path):
+    run = tmp_path / "run"
+    policy = wrap_policy("dp", **FAST)
+    policy.fit_critics(toy_data, run_dir=run)
+    policy.fit_policy(toy_data, run_dir=run)  # the run this policy started: continued
+    assert (run / "checkpoints" / "last").resolve().name == "policy-000002"
+    assert folders.made_by_project(run, "run") and not (run / folders.LOCK).exists()
+    resumed, state = HVDPolicy.resume(run)
+    resumed.fit(toy_data, run_dir=run, resume=state)  # resuming a finished run: allowed
+
+
+# ---- 4. one run folder, one writer ----------------------------------------------------------
+@pytest.fixture
+def live_pid():
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    yield proc.pid
+    proc.kill()
+    proc.wait()
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_resume_of_a_run_another_process_writes_is_refused(finished_run, tmp_path, capsys,
+                                                           live_pid):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run, symlinks=True)
+    (run / folders.LOCK).write_text(f"{live_pid}\n")
+    before = _snapshot(run)
+    _refused(capsys, ["--out", str(run), "--resume"], f"is being written by process {live_pid}")
+    assert _snapshot(run) == before
+
+
+def test_a_stale_lock_of_a_dead_process_is_taken_over(finished_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run, symlinks=True)
+    (run / folders.LOCK).write_text(f"{_dead_pid()}\n")
+    assert main(["--out", str(run), "--resume"]) == 0
+    assert not (run / folders.LOCK).exists()
+
+
+def test_fresh_start_into_a_locked_empty_out_is_refused(toy_root, tmp_path, capsys, live_pid):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / folders.LOCK).write_text(f"{live_pid}\n")
+    _refused(capsys, ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set",
+                      "critic_steps=1", "--set", "policy_steps=1", "--out", str(out)],
+             f"is being written by process {live_pid}")
+    assert sorted(p.name for p in out.iterdir()) == [folders.LOCK]
+
+
+def test_python_fit_into_a_locked_run_dir_is_refused(toy_data, tmp_path, live_pid):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / folders.LOCK).write_text(f"{live_pid}\n")
+    with pytest.raises(folders.FolderLockedError, match=f"process {live_pid}"):
+        wrap_policy("dp", **FAST).fit(toy_data, run_dir=run)
+
+
+def test_a_second_writer_is_refused_while_a_run_trains_and_sigterm_saves_it(toy_root,
+                                                                           tmp_path, capsys):
+    """A real training process holds the run folder: a --resume or a fresh start on it exits 2
+    and changes nothing; SIGTERM then stops the run like SIGINT (a checkpoint, a message, exit
+    143) and --resume continues it."""
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=100000",
+            "--set", "policy_steps=2", "--set", "save_every=20", "--out", str(run)]
+    proc = subprocess.Popen([sys.executable, "-m", "hvd_adapters.cli", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 240
+        while not (run / "checkpoints" / "critics-000020").is_dir():
+            assert proc.poll() is None and time.time() < deadline, proc.stderr.read()
+            time.sleep(0.05)
+        assert (run / folders.LOCK).read_text().split()[0] == str(proc.pid)
+        _refused(capsys, ["--out", str(run), "--resume"],
+                 f"is being written by process {proc.pid}")
+        _refused(capsys, args, f"run folder {run} is not empty")
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err[-2000:]
+    assert "hvd-wrap: stopped by SIGTERM: interrupted at critics step" in err, err[-2000:]
+    assert "Traceback" not in err and not (run / folders.LOCK).exists()
+    steps = [(json.loads(line)["phase"], json.loads(line)["step"]) for line in
+             (run / "logs" / "metrics.jsonl").read_text().splitlines()]
+    assert len(steps) == len(set(steps))  # one writer: each row once
+    _, state = HVDPolicy.resume(run)
+    assert (state["phase"], state["complete"]) == ("critics", False) and state["step"] >= 20
