@@ -282,6 +282,7 @@ def _run_training(args, writing: contextlib.ExitStack) -> int:
     # config.json keeps the form explain/export/--resume read: "0,3,7"
     run_flags = {"expert_episodes": ",".join(map(str, experts)) if experts else None,
                  "short_episodes": train_config.dataset.short_episodes}
+    _check_steps(config, getattr(args, "phases", ("critics", "policy")))
     if world > 1:
         for name in ("critic_batch_size", "policy_batch_size"):
             if getattr(config, name) % world:
@@ -408,6 +409,19 @@ def _sigterm_as_sigint():
         yield received
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def _check_steps(config, phases: tuple[str, ...]) -> None:
+    """A phase the command runs with 0 steps would save an untrained model as if trained."""
+    from hvd_adapters.config import CRITIC_METHODS
+
+    if config.method in CRITIC_METHODS and config.critic_steps < 1:
+        raise ConfigError(f"critic_steps must be >= 1 for method {config.method!r} (its "
+                          f"weights come from the critics), got {config.critic_steps}")
+    if "policy" in phases and config.policy_steps < 1:
+        raise ConfigError(f"policy_steps must be >= 1, got {config.policy_steps} (the policy "
+                          "would be saved untrained); to train the critics alone: "
+                          "`hvd-wrap critics ...`")
 
 
 def check_out_folder(out: Path) -> None:

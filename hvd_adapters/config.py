@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import importlib.util
+import math
 import types
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -170,9 +171,10 @@ class HVDConfig(HVDSettings):
         for name in ("chunk_size", "critic_batch_size", "policy_batch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("critic_steps", "policy_steps", "log_every", "save_every"):
+        for name in ("critic_steps", "policy_steps", "save_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        self._validate_optimisation()
         check_critic_settings(self.critic_preset, self.critic)
         check_hierarchy_setting(self.hierarchy, self.level_order)
         _check_device(self.device)
@@ -196,6 +198,24 @@ class HVDConfig(HVDSettings):
         if not 0 < self.gamma <= 1:
             raise ConfigError(f"gamma must be in (0, 1], got {self.gamma}")
         return self
+
+    def _validate_optimisation(self) -> None:
+        """The optimisers' settings, checked here rather than when a phase builds its optimiser
+        (after phase 1 for the policy's: a half-written run)."""
+        for name in ("critic_lr", "policy_lr"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a learning rate > 0 (e.g. 1e-4), got {value}")
+        for name in ("critic_weight_decay", "policy_weight_decay"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be >= 0 (0: no weight decay), got {value}")
+        if self.warmup_steps is not None and self.warmup_steps < 0:
+            raise ConfigError(f"warmup_steps must be >= 0 (0: no warm-up), got "
+                              f"{self.warmup_steps}")
+        if self.log_every < 1:
+            raise ConfigError(f"log_every must be >= 1 (log the losses every N steps), got "
+                              f"{self.log_every}")
 
     def _validate_guidance(self) -> None:
         if self.guidance_samples < 1:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from hvd_adapters.checkpoint import CheckpointError
 from hvd_adapters.data.offline import DatasetError, OfflineData
 from hvd_adapters.data.select import training_data
 
@@ -48,7 +49,18 @@ def run_settings(checkpoint: Path) -> dict:
     for folder in (checkpoint, checkpoint.parent.parent):
         path = folder / "config.json"
         if path.is_file() and (folder / "checkpoints").is_dir():
-            return json.loads(path.read_text())
+            try:
+                settings = json.loads(path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as err:
+                settings = err
+            if not isinstance(settings, dict):
+                why = (f"{type(settings).__name__}: {settings}" if isinstance(settings, Exception)
+                       else f"it holds a {type(settings).__name__}, not the settings mapping")
+                raise CheckpointError(
+                    f"{path} is damaged ({why}); it holds the run's settings (policy, dataset "
+                    "and every HVDConfig field, also in checkpoints/<step>/algorithm/hvd.json "
+                    "under 'config'): restore it from a copy")
+            return settings
     return {}
 
 

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import copy
+import warnings
 from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -21,7 +22,7 @@ import torch
 from hvd_adapters import checkpoint as ckpt
 from hvd_adapters import engine
 from hvd_adapters.adapter import AdapterError, BackboneAdapter, build_adapter, get_adapter_class
-from hvd_adapters.config import HVDConfig
+from hvd_adapters.config import CRITIC_METHODS, HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.data.offline import (
@@ -35,6 +36,10 @@ from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
 
 CHECKPOINT_FORMAT = 1
 PRETRAINED = "pretrained_model"
+
+
+class UntrainedWarning(UserWarning):
+    """A phase asked to run with 0 steps: its model stays as initialised."""
 
 
 class ObservationError(ValueError):
@@ -116,20 +121,35 @@ class HVDPolicy:
         run folder continues with phase 2). `resume`: the training state of a checkpoint
         (`HVDPolicy.resume`). `run_dir` is locked while training (one writer); a run folder
         holding another run is refused unless `resume` continues it."""
+        self._note_untrained(phases)
         with self._writing(run_dir, resume):
             engine.Trainer(self, data, run_dir).fit(resume, phases)
 
     def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                     resume: dict | None = None) -> None:
         """Phase 1 alone (the critics, then every sample's advantages, cached)."""
+        self._note_untrained(("critics",))
         with self._writing(run_dir, resume):
             engine.Trainer(self, data, run_dir).fit_critics(resume)
 
     def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                    resume: dict | None = None) -> None:
         """Phase 2 alone (after fit_critics for the methods with critics)."""
+        self._note_untrained(("policy",))
         with self._writing(run_dir, resume):
             engine.Trainer(self, data, run_dir).fit_policy(resume)
+
+    def _note_untrained(self, phases: tuple[str, ...]) -> None:
+        """Say so when a phase asked for has 0 steps: its model stays as initialised (the CLI
+        refuses this; from Python it measures costs or checks the plumbing)."""
+        cfg = self.config
+        zero = [name for name, phase, needed in (
+            ("critic_steps", "critics", cfg.method in CRITIC_METHODS),
+            ("policy_steps", "policy", True)) if phase in phases and needed
+            and getattr(cfg, name) == 0]
+        if zero:
+            warnings.warn(f"{' and '.join(zero)} = 0: that phase trains nothing and its model is "
+                          "saved as initialised", UntrainedWarning, stacklevel=3)
 
     @contextmanager
     def _writing(self, run_dir: str | Path | None, resume: dict | None) -> Iterator[None]:

@@ -230,3 +230,57 @@ def test_a_second_writer_is_refused_while_a_run_trains_and_sigterm_saves_it(toy_
     assert len(steps) == len(set(steps))  # one writer: each row once
     _, state = HVDPolicy.resume(run)
     assert (state["phase"], state["complete"]) == ("critics", False) and state["step"] >= 20
+
+
+# ---- 5. every setting checked before a run folder exists -----------------------------------
+@pytest.mark.parametrize("setting,message", [
+    ("policy_lr=-1", "policy_lr must be a learning rate > 0 (e.g. 1e-4), got -1"),
+    ("critic_lr=-1", "critic_lr must be a learning rate > 0"),
+    ("critic_lr=.nan", "critic_lr must be a learning rate > 0"),
+    ("policy_weight_decay=-1", "policy_weight_decay must be >= 0 (0: no weight decay), got -1"),
+    ("log_every=0", "log_every must be >= 1"),
+    ("warmup_steps=-3", "warmup_steps must be >= 0 (0: no warm-up), got -3"),
+    ("critic_steps=0", "critic_steps must be >= 1 for method 'hvd'"),
+    ("policy_steps=0", "policy_steps must be >= 1, got 0"),
+])
+def test_bad_setting_exits_2_with_its_range_and_writes_nothing(toy_root, tmp_path, capsys,
+                                                               setting, message):
+    out = tmp_path / "run"
+    _refused(capsys, ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set",
+                      "critic_steps=1", "--set", "policy_steps=1", "--set", setting,
+                      "--out", str(out)], message)
+    assert not out.exists()
+
+
+def test_zero_steps_are_refused_only_for_a_phase_that_runs(toy_root, tmp_path):
+    out = tmp_path / "run"
+    assert main(["critics", "--policy", "dp", "--dataset", str(toy_root), *TINY, "--set",
+                 "critic_steps=1", "--set", "policy_steps=0", "--out", str(out)]) == 0
+
+
+def test_python_api_checks_the_same_settings_and_warns_on_zero_steps(toy_data):
+    from hvd_adapters.config import ConfigError
+    from hvd_adapters.wrap import UntrainedWarning
+
+    for bad in ({"policy_lr": -1}, {"critic_weight_decay": -1e-3}, {"log_every": 0},
+                {"warmup_steps": -3}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            wrap_policy("dp", **{**FAST, **bad})
+    with pytest.warns(UntrainedWarning, match="policy_steps = 0"):
+        wrap_policy("dp", **{**FAST, "policy_steps": 0}).fit(toy_data)
+
+
+# ---- 6. a damaged run config.json is named by export and explain ---------------------------
+@pytest.mark.parametrize("text", ["{not json", "[1, 2]"])
+def test_damaged_run_config_is_named_by_export_and_explain(finished_run, tmp_path, capsys,
+                                                           text):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run, symlinks=True)
+    (run / "config.json").write_text(text)
+    config = run / "config.json"
+    _refused(capsys, ["export", str(run), "--out", str(tmp_path / "exp"), "--weights"],
+             f"{config} is damaged")
+    assert not (tmp_path / "exp").exists()
+    _refused(capsys, ["explain", str(run), "--episode", "0"], f"{config} is damaged")
