@@ -284,3 +284,27 @@ def test_damaged_run_config_is_named_by_export_and_explain(finished_run, tmp_pat
              f"{config} is damaged")
     assert not (tmp_path / "exp").exists()
     _refused(capsys, ["explain", str(run), "--episode", "0"], f"{config} is damaged")
+
+
+# ---- 7. label: bad annotations and a missing dataset ----------------------------------------
+@pytest.mark.parametrize("annotations,message", [
+    ([{"stage_end_frames": [1], "stage_scores": [1]}], "holds a list; write one mapping"),
+    ({"zero": {"stage_end_frames": [1], "stage_scores": [1]}}, "key 'zero' is not an episode"),
+    ({"0": 5}, "episode 0 needs 'stage_end_frames' and 'stage_scores' lists in a mapping, got 5"),
+    ({"0": {"stage_end_frames": "20", "stage_scores": [1]}},
+     "episode 0: stage_end_frames must be a list (e.g. [20, 45]), got '20'"),
+])
+def test_label_refuses_bad_annotations(toy_root, tmp_path, capsys, annotations, message):
+    notes = tmp_path / "notes.json"
+    notes.write_text(json.dumps(annotations))
+    _refused(capsys, ["label", str(toy_root), "--annotations", str(notes), "--out",
+                      str(tmp_path / "out")], message)
+    assert not (tmp_path / "out").exists()
+
+
+def test_label_of_a_missing_dataset_asks_no_hub(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    notes = tmp_path / "notes.json"
+    notes.write_text(json.dumps({"0": {"stage_end_frames": [1], "stage_scores": [1]}}))
+    _refused(capsys, ["label", str(tmp_path / "nowhere"), "--annotations", str(notes), "--out",
+                      str(tmp_path / "out")], "is not a LeRobot v3 folder on this machine")

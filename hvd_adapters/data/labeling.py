@@ -34,12 +34,23 @@ def read_annotations(path: str | Path) -> dict[int, dict]:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise DatasetError(f"annotations file {path} is not valid JSON: {err}") from err
+    if not isinstance(raw, dict):
+        raise DatasetError(f"annotations file {path} holds a {type(raw).__name__}; write one "
+                           'mapping {"<episode_index>": {"stage_end_frames": [...], '
+                           '"stage_scores": [...]}, ...}')
     out = {}
     for key, entry in raw.items():
-        if not {"stage_end_frames", "stage_scores"} <= set(entry):
+        if not str(key).strip().isdigit():
+            raise DatasetError(f"{path}: key {key!r} is not an episode index; the keys are the "
+                               "episodes' episode_index values (\"0\", \"1\", ...)")
+        if not isinstance(entry, dict) or not {"stage_end_frames", "stage_scores"} <= set(entry):
             raise DatasetError(
                 f"{path}: episode {key} needs 'stage_end_frames' and 'stage_scores' lists"
-            )
+                + ("" if isinstance(entry, dict) else f" in a mapping, got {entry!r}"))
+        for name in ("stage_end_frames", "stage_scores"):
+            if not isinstance(entry[name], list):
+                raise DatasetError(f"{path}: episode {key}: {name} must be a list "
+                                   f"(e.g. [20, 45]), got {entry[name]!r}")
         out[int(key)] = entry
     return out
 
@@ -53,6 +64,9 @@ def label_dataset(root: str | Path, annotations: str | Path, out: str | Path) ->
     if out.exists():
         raise FileExistsError(f"{out} exists; choose a new folder for the labelled copy")
     notes = read_annotations(annotations)
+    if not (root / "meta" / "info.json").is_file():  # else LeRobot asks the hub for it
+        raise DatasetError(f"dataset {root} is not a LeRobot v3 folder on this machine (no "
+                           f"{root / 'meta' / 'info.json'}); pass the dataset's root folder")
     source = LeRobotDataset(repo_id=f"local/{root.name}", root=root)
     episodes = sorted(set(np.asarray(source.hf_dataset.with_format("numpy")["episode_index"])
                           .reshape(-1).tolist()))
