@@ -308,3 +308,38 @@ def test_label_of_a_missing_dataset_asks_no_hub(tmp_path, capsys, monkeypatch):
     notes.write_text(json.dumps({"0": {"stage_end_frames": [1], "stage_scores": [1]}}))
     _refused(capsys, ["label", str(tmp_path / "nowhere"), "--annotations", str(notes), "--out",
                       str(tmp_path / "out")], "is not a LeRobot v3 folder on this machine")
+
+
+# ---- 8. a full disk: one error line, the run resumable --------------------------------------
+@pytest.mark.parametrize("writer", ["save_file", "write_json"])
+def test_full_disk_is_one_error_line_and_the_run_resumes(toy_root, tmp_path, capsys,
+                                                         monkeypatch, writer):
+    import errno
+
+    from safetensors import SafetensorError
+
+    from hvd_adapters import checkpoint as ckpt
+
+    real = getattr(ckpt, writer)
+
+    def full_disk(*args, **kwargs):
+        if any("critics-000002" in str(a) for a in args):  # the disk fills after critics-1
+            if writer == "save_file":
+                raise SafetensorError('Error while serializing: IoError(Os { code: 28, kind: '
+                                      'StorageFull, message: "No space left on device" })')
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ckpt, writer, full_disk)
+    run = tmp_path / "run"
+    args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=3",
+            "--set", "policy_steps=1", "--set", "save_every=1", "--out", str(run)]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.count("hvd-wrap: error: ") == 1, err
+    assert "No space left on device" in err and f"hvd-wrap --out {run} --resume" in err
+    assert (run / "checkpoints" / "last").resolve().name == "critics-000001"
+    assert not list((run / "checkpoints").glob(".*tmp*")) and not (run / folders.LOCK).exists()
+    monkeypatch.setattr(ckpt, writer, real)
+    assert main(["--out", str(run), "--resume"]) == 0
+    assert (run / "checkpoints" / "last").resolve().name == "policy-000001"
