@@ -343,3 +343,75 @@ def test_full_disk_is_one_error_line_and_the_run_resumes(toy_root, tmp_path, cap
     monkeypatch.setattr(ckpt, writer, real)
     assert main(["--out", str(run), "--resume"]) == 0
     assert (run / "checkpoints" / "last").resolve().name == "policy-000001"
+
+
+# ---- 9. eval: bad counts and unknown tasks, refused before any rollout ----------------------
+@pytest.mark.parametrize("flags,message", [
+    (["--episodes", "0"], "--episodes must be >= 1, got 0"),
+    (["--workers", "0"], "--workers must be >= 1, got 0"),
+    (["--max-steps", "-1"], "--max-steps must be >= 1, got -1"),
+    (["--tasks", "Bogus,CupUpright"], "--tasks: ['Bogus'] are not WB-Sim tasks; known: PenInsert"),
+])
+def test_eval_refuses_bad_flags_and_writes_no_report(tmp_path, capsys, flags, message):
+    report = tmp_path / "report.json"
+    _refused(capsys, ["eval", "--policy", "expert", *flags, "--out", str(report)], message)
+    assert not report.exists()
+
+
+# ---- 10. an empty or incomplete dataset, named without the hub ------------------------------
+def _empty_dataset(root: Path) -> Path:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {name: {"dtype": "float32", "shape": (n,), "names": None}
+                for name, n in (("observation.state", 3), ("action", 2), ("next.reward", 1))}
+    LeRobotDataset.create(repo_id="local/empty", fps=10, features=features, root=root,
+                          use_videos=False).finalize()
+    return root
+
+
+def test_empty_dataset_is_named_as_empty(tmp_path, capsys):
+    root = _empty_dataset(tmp_path / "empty")
+    out = tmp_path / "run"
+    _refused(capsys, ["--policy", "dp", "--dataset", str(root), "--set", "critic_steps=1",
+                      "--set", "policy_steps=1", "--out", str(out)], "holds no episodes")
+    assert not out.exists()
+    _refused(capsys, ["stats", str(root)], "holds no episodes")
+
+
+def test_dataset_missing_its_data_files_is_refused_before_lerobot_reads_it(toy_root, tmp_path,
+                                                                         monkeypatch):
+    import shutil
+
+    from lerobot.datasets import lerobot_dataset
+
+    from hvd_adapters.data.offline import DatasetError, load_lerobot_dataset
+
+    root = tmp_path / "partial"
+    shutil.copytree(toy_root, root)
+    shutil.rmtree(root / "data")
+
+    def no_network(*args, **kwargs):
+        raise AssertionError("LeRobot was asked to read (and download) the dataset")
+    monkeypatch.setattr(lerobot_dataset.LeRobotDataset, "__init__", no_network)
+    with pytest.raises(DatasetError, match="data/ missing: not a complete LeRobot v3 dataset"):
+        load_lerobot_dataset(root)
+
+
+# ---- 11. stats: one exit code and prefix; NaN data refused as training refuses it ------------
+def test_stats_errors_exit_2_with_one_prefix(toy_root, tmp_path, capsys):
+    import pandas as pd
+
+    _refused(capsys, ["stats", str(tmp_path / "nowhere")], "is not a LeRobotDataset v3 folder")
+    root = tmp_path / "nan"
+    import shutil
+
+    shutil.copytree(toy_root, root)
+    path = next((root / "data").rglob("*.parquet"))
+    frame = pd.read_parquet(path)
+    frame["next.reward"] = [np.array([np.nan], np.float32)] * len(frame)
+    frame.to_parquet(path)
+    _refused(capsys, ["stats", str(root)], "next.reward holds NaN or inf in",
+             "training refuses such data")
+    _refused(capsys, ["make-dataset", "wb50-sim", "--out", str(tmp_path / "x"), "--size", "0",
+                      "--tasks", "Bogus"])
+    assert not (tmp_path / "x").exists()

@@ -82,6 +82,16 @@ def _read_frames(root: Path):
     missing = [c for c in cols if c not in df.columns]
     if missing:
         raise KeyError(f"{root}: dataset lacks columns {missing}")
+    for column in ("observation.state", "action", REWARD):  # what training refuses, refused
+        if column in df.columns:
+            values = np.stack(df[column].to_numpy()).astype(np.float64).reshape(len(df), -1)
+            bad = ~np.isfinite(values).all(axis=1)
+            if bad.any():
+                first = df[bad].iloc[0]
+                raise ValueError(
+                    f"{root}: {column} holds NaN or inf in {int(bad.sum())} frame(s), first in "
+                    f"episode {int(first['episode_index'])} frame {int(first['frame_index'])}; "
+                    "training refuses such data: fix or drop those episodes")
     tasks = pd.read_parquet(root / "meta" / "tasks.parquet")
     names = {int(i): str(t) for t, i in zip(tasks.index, tasks["task_index"], strict=True)}
     return df.sort_values(["episode_index", "frame_index"]), names

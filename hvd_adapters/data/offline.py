@@ -156,6 +156,7 @@ def load_lerobot_dataset(
             f"{root} is not a LeRobotDataset v3 folder (meta/info.json is missing); "
             "pass the dataset's root folder, or make one with `hvd-wrap make-dataset`"
         )
+    check_local_files(root)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     try:
@@ -243,6 +244,30 @@ def load_lerobot_dataset(
     )
     validate(data)
     return data
+
+
+def check_local_files(root: Path) -> None:
+    """Refuse a dataset folder LeRobot would complete from the hub (it downloads what is
+    missing, asking the network for `local/<name>`): one without episodes, or without its
+    tasks, episodes or data files. An info.json that does not parse is left to LeRobot's read,
+    whose error `_unreadable_dataset` names."""
+    import json
+
+    try:
+        info = json.loads((root / "meta" / "info.json").read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(info, dict) and info.get("total_episodes") == 0:
+        raise DatasetError(f"{root}: the dataset holds no episodes (meta/info.json: "
+                           "total_episodes 0); record or convert episodes into it first")
+    missing = [name for name, pattern in (("meta/tasks.parquet", "meta/tasks.parquet"),
+                                          ("meta/episodes/", "meta/episodes/**/*.parquet"),
+                                          ("data/", "data/**/*.parquet"))
+               if not any(root.glob(pattern))]
+    if missing:
+        raise DatasetError(f"{root}: {', '.join(missing)} missing: not a complete LeRobot v3 "
+                           "dataset on this machine (hvd-wrap never fetches one from the hub); "
+                           "copy the whole dataset folder")
 
 
 def _ranges(values: list[int]) -> str:

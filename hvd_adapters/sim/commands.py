@@ -129,8 +129,16 @@ def cmd_make_dataset(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    from hvd_adapters.sim.env import TASK_NAMES
     from hvd_adapters.sim.evaluate import ScriptedPolicyFactory, evaluate, write_report
 
+    for flag, value in (("--episodes", args.episodes), ("--workers", args.workers),
+                        ("--max-steps", args.max_steps)):
+        if value is not None and value < 1:
+            return _error(f"{flag} must be >= 1, got {value}")
+    unknown = [t for t in _tasks(args.tasks) or () if t not in TASK_NAMES]
+    if unknown:
+        return _error(f"--tasks: {unknown} are not WB-Sim tasks; known: {', '.join(TASK_NAMES)}")
     guidance = _guidance_overrides(args)
     if args.policy_checkpoint:
         # before any worker starts a rollout
@@ -138,9 +146,8 @@ def cmd_eval(args) -> int:
         factory = _CheckpointPolicyFactory(args.policy_checkpoint, guidance)
     else:
         if guidance:
-            print("error: --guidance-* flags guide a trained policy (--policy-checkpoint), not "
-                  "a scripted source", file=sys.stderr)
-            return 2
+            return _error("--guidance-* flags guide a trained policy (--policy-checkpoint), not "
+                          "a scripted source")
         factory = ScriptedPolicyFactory(args.policy, seed=args.seed)
     report = evaluate(
         factory,
@@ -170,16 +177,20 @@ def cmd_stats(args) -> int:
     from hvd_adapters.cli import parse_expert_episodes
     from hvd_adapters.config import ConfigError
     from hvd_adapters.data.complexity import dataset_stats, format_stats, plot_stats
+    from hvd_adapters.data.offline import check_local_files
 
+    root = Path(args.dataset)
+    if not (root / "meta" / "info.json").is_file():
+        return _error(f"{root} is not a LeRobotDataset v3 folder (meta/info.json is missing); "
+                      "pass the dataset's root folder")
     try:
+        check_local_files(root)
         experts = parse_expert_episodes(args.expert_episodes)
-        stats = dataset_stats(args.dataset, expert_episodes=experts)
-    except (ConfigError, ValueError) as e:  # a bad --expert-episodes: bad input
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+        stats = dataset_stats(root, expert_episodes=experts)
+    except (ConfigError, ValueError, FileNotFoundError) as e:  # DatasetError too
+        return _error(str(e))
+    except KeyError as e:  # a missing column: KeyError's str() quotes its message
+        return _error(e.args[0] if e.args else repr(e))
     print(format_stats(stats))
     if args.plot:
         print(f"wrote {plot_stats(stats, args.plot)}")
