@@ -71,9 +71,11 @@ def resolve_dataset(name: str) -> Path:
     if name == "toy":
         local = DATA_HOME / "toy"
         if not (local / "meta" / "info.json").is_file():
+            from hvd_adapters.config import HVDConfig
             from hvd_adapters.data.toy import make_toy_dataset
 
-            make_toy_dataset(local, overwrite=True)
+            # episodes of at least one default chunk: the toy trains at default settings
+            make_toy_dataset(local, overwrite=True, min_frames=2 * HVDConfig().chunk_size)
         return local
     if name.startswith("wb50-sim"):
         try:
@@ -221,8 +223,11 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
         raise ConfigError("--resume needs --out RUN, the run folder to continue")
     saved_path = Path(out) / "config.json"
     if not saved_path.is_file():
+        fix = ("`hvd-wrap policy --out RUN` continues a run `hvd-wrap critics` wrote: name "
+               "that run folder" if getattr(args, "command", None) == "policy"
+               else "drop --resume to start a new run")
         raise CheckpointError(f"{saved_path} is missing: {out} is not an hvd-wrap run "
-                              "folder to resume (drop --resume to start a new run)")
+                              f"folder to resume ({fix})")
     try:
         saved = json.loads(saved_path.read_text())
         policy_name, dataset_name = saved.pop("policy"), saved.pop("dataset")

@@ -29,6 +29,25 @@ RECIPE_KEYS = ("policy", "dataset", BASE_KEY)  # a recipe's keys besides HVDConf
 REPLACED_WHOLE = ("hierarchy",)  # a later layer's value replaces, never merges into, these
 
 
+class DuplicateKeyError(ValueError):
+    """A YAML mapping that gives one key twice."""
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping (safe_load keeps the last
+    silently, so one of the two settings would be lost)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise DuplicateKeyError(f"the key {key!r} is given twice (lines {seen[key] + 1} "
+                                        f"and {key_node.start_mark.line + 1}); keep one")
+            seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep)
+
+
 def load_recipe(path: str | Path | None, _inheriting: tuple[Path, ...] = ()) -> dict:
     """The recipe's settings, its `base:` recipes merged under them."""
     if path is None:
@@ -36,9 +55,13 @@ def load_recipe(path: str | Path | None, _inheriting: tuple[Path, ...] = ()) -> 
     file = Path(path)
     if not file.is_file():
         via = f" (the base of {_inheriting[-1]})" if _inheriting else ""
-        raise ConfigError(f"recipe {path}{via} does not exist")
+        what = (f"is a folder, not a recipe file (a YAML file; e.g. {file / 'hvd.yaml'})"
+                if file.is_dir() else "does not exist")
+        raise ConfigError(f"recipe {path}{via} {what}")
     try:
-        data = yaml.safe_load(file.read_text()) or {}
+        data = yaml.load(file.read_text(), Loader=_UniqueKeyLoader) or {}
+    except DuplicateKeyError as err:
+        raise ConfigError(f"recipe {path}: {err}") from err
     except yaml.YAMLError as err:
         raise ConfigError(f"recipe {path} is not valid YAML: {err}") from err
     if not isinstance(data, dict):

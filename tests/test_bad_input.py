@@ -415,3 +415,46 @@ def test_stats_errors_exit_2_with_one_prefix(toy_root, tmp_path, capsys):
     _refused(capsys, ["make-dataset", "wb50-sim", "--out", str(tmp_path / "x"), "--size", "0",
                       "--tasks", "Bogus"])
     assert not (tmp_path / "x").exists()
+
+
+# ---- 12. --dataset toy trains at the default chunk size -------------------------------------
+def test_toy_dataset_name_fits_the_default_chunk_size(tmp_path, monkeypatch):
+    from hvd_adapters import cli
+    from hvd_adapters.config import HVDConfig
+    from hvd_adapters.data.select import training_data
+
+    monkeypatch.setattr(cli, "DATA_HOME", tmp_path)
+    root = cli.resolve_dataset("toy")
+    data, report = training_data(root, None, HVDConfig().chunk_size, "refuse", None)
+    assert report["episodes_skipped"] == 0 and data.is_expert.any()
+
+
+# ---- 13. smaller things -----------------------------------------------------------------------
+def test_recipe_that_is_a_folder_or_gives_a_key_twice_is_named(toy_root, tmp_path, capsys):
+    base = ["--policy", "dp", "--dataset", str(toy_root), "--out", str(tmp_path / "run")]
+    _refused(capsys, ["--recipe", str(tmp_path), *base], "is a folder, not a recipe file")
+    recipe = tmp_path / "twice.yaml"
+    recipe.write_text("critic_steps: 5\npolicy_steps: 2\ncritic_steps: 7\n")
+    _refused(capsys, ["--recipe", str(recipe), *base],
+             "the key 'critic_steps' is given twice (lines 1 and 3)")
+    assert not (tmp_path / "run").exists()
+
+
+def test_policy_command_on_a_folder_without_a_run_names_critics(tmp_path, capsys):
+    err = _refused(capsys, ["policy", "--out", str(tmp_path / "nothing")],
+                   "continues a run `hvd-wrap critics` wrote")
+    assert "--resume" not in err
+
+
+def test_ctrl_c_during_start_up_is_one_line(toy_root, tmp_path, capsys, monkeypatch):
+    from hvd_adapters.data import select
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(select, "training_data", interrupted)
+    out = tmp_path / "run"
+    assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=1",
+                 "--set", "policy_steps=1", "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.startswith("hvd-wrap: interrupted; "), err
+    assert not out.exists()

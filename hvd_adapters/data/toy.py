@@ -46,7 +46,10 @@ def _move(q: np.ndarray, action: np.ndarray) -> np.ndarray:
     return (q + np.clip(action - q, -MAX_DELTA, MAX_DELTA)).astype(np.float32)
 
 
-def _rollout(rng: np.random.Generator, source: int) -> dict[str, np.ndarray]:
+def _rollout(rng: np.random.Generator, source: int, min_frames: int = 0
+             ) -> dict[str, np.ndarray]:
+    """One episode; at least `min_frames` long: the robot first holds still at its start pose
+    for as many frames as it lacks (no random draw, so the rest is the same episode)."""
     q, goal = _start(rng)
     bad_part = PARTS[rng.integers(len(PARTS))] if source == 1 else ()
     bias = rng.normal(0, 0.5, ACTION_DIM).astype(np.float32)
@@ -71,8 +74,12 @@ def _rollout(rng: np.random.Generator, source: int) -> dict[str, np.ndarray]:
         dones.append(success)
         if success:
             break
-    return {"state": np.stack(states), "action": np.stack(actions),
-            "reward": np.asarray(rewards, np.float32), "done": np.asarray(dones)}
+    hold = max(0, min_frames - len(actions))
+    start = states[0]
+    return {"state": np.stack([start] * hold + states),
+            "action": np.stack([start[:ACTION_DIM]] * hold + actions),
+            "reward": np.asarray([STEP_PENALTY] * hold + rewards, np.float32),
+            "done": np.asarray([False] * hold + dones)}
 
 
 IMAGE_SIZE = 32
@@ -102,11 +109,13 @@ def render_observations(state: np.ndarray) -> dict[str, np.ndarray]:
 def make_toy_dataset(
     root: str | Path, episodes: tuple[int, int, int] = (12, 6, 12), seed: int = 0,
     overwrite: bool = False, images: bool = False, point_cloud: bool = False,
-    tasks: tuple[str, ...] = (TASK,),
+    tasks: tuple[str, ...] = (TASK,), min_frames: int = 0,
 ) -> Path:
     """Write (expert, imperfect, rollout) episodes as a LeRobotDataset v3 at `root`, with a
     head-camera image and/or a point cloud per frame when asked. With several `tasks`, the
-    episodes of each source take them in turn (a multi-task dataset; the dynamics are one)."""
+    episodes of each source take them in turn (a multi-task dataset; the dynamics are one).
+    `min_frames`: every episode at least this long (see _rollout), e.g. one chunk of the
+    default chunk_size, so that no episode is skipped as shorter than a chunk."""
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -140,7 +149,7 @@ def make_toy_dataset(
                                    root=staging, use_videos=False)
         for source, count in enumerate(episodes):
             for i in range(count):
-                ep = _rollout(rng, source)
+                ep = _rollout(rng, source, min_frames)
                 for t in range(len(ep["action"])):
                     frame = {
                         "observation.state": ep["state"][t], "action": ep["action"][t],
