@@ -273,7 +273,7 @@ def _run_training(args, writing: contextlib.ExitStack) -> int:
     import shutil
 
     from hvd_adapters import train
-    from hvd_adapters.data.select import training_data
+    from hvd_adapters.data.select import frames_fingerprint, training_data
     from hvd_adapters.wrap import HVDPolicy
 
     started = time.perf_counter()
@@ -306,6 +306,7 @@ def _run_training(args, writing: contextlib.ExitStack) -> int:
                            "pass a LeRobot v3 dataset root folder")
     data, data_report = training_data(root, config.tasks, config.chunk_size,
                                       run_flags["short_episodes"], experts)
+    data_report["fingerprint"] = frames_fingerprint(data)
     resume = None
     from hvd_adapters.checkpoint import checkpoints_newest_first
 
@@ -317,6 +318,12 @@ def _run_training(args, writing: contextlib.ExitStack) -> int:
         if policy.config.to_dict() != {**config.to_dict(), **may_change}:
             raise ConfigError(f"--resume: {resume['checkpoint']} was written with other settings "
                               f"than {out / 'config.json'}; the run folder is inconsistent")
+        trained_on = (policy.data_report or {}).get("fingerprint")
+        if trained_on is not None and trained_on != data_report["fingerprint"]:
+            raise DatasetError(f"--resume: {root} is not the dataset {out} trained on: its "
+                               f"{data.num_frames} frames hold other values (states, actions, "
+                               "rewards, ends or sources) than when the run started; resume "
+                               "on the run's own dataset, or start a new run")
         for key in RESUME_MAY_CHANGE:
             setattr(policy.config, key, getattr(config, key))
         if resume["damaged"] and main_rank:

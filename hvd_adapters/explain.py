@@ -30,7 +30,8 @@ def run_frames(run_dir: Path, columns: tuple[str, ...] = ()):
     if policy.advantages is None:
         raise DatasetError(f"{run_dir} has no critics (an IL run?); explain needs an HVD run")
     frames = training_frames(run_dir, policy.config.tasks, policy.config.chunk_size,
-                             num_frames=policy.advantages.shape[0], columns=columns)
+                             num_frames=policy.advantages.shape[0], columns=columns,
+                             fingerprint=(policy.data_report or {}).get("fingerprint"))
     return policy, frames.data
 
 

@@ -19,7 +19,7 @@ import torch
 
 from hvd_adapters.checkpoint import CheckpointError
 from hvd_adapters.data.offline import DatasetError, OfflineData
-from hvd_adapters.data.select import training_data
+from hvd_adapters.data.select import frames_fingerprint, training_data
 
 INDEX = "index"  # LeRobot's global frame index column
 
@@ -76,11 +76,14 @@ def episode_list(value) -> list[int] | None:
 def training_frames(checkpoint: str | Path, tasks: list | None, chunk_size: int,
                     num_frames: int | None = None, dataset_root: str | Path | None = None,
                     expert_episodes: list[int] | None = None, short_episodes: str | None = None,
-                    columns: tuple[str, ...] = (), load_images: bool = False) -> TrainingFrames:
+                    columns: tuple[str, ...] = (), load_images: bool = False,
+                    fingerprint: str | None = None) -> TrainingFrames:
     """The frames the run of `checkpoint` trained on. `tasks`, `chunk_size`: the run's
     (HVDConfig). The dataset, expert episodes and short-episode rule default to what the run
     folder's config.json saved; pass them for a run trained from Python. `num_frames`: the rows
-    of the run's cached advantages; a dataset giving another count is refused, naming both."""
+    of the run's cached advantages; a dataset giving another count is refused, naming both.
+    `fingerprint`: the run's data_report one (data.select.frames_fingerprint); a dataset whose
+    frames differ from it is refused too."""
     settings = run_settings(Path(checkpoint))
     root = dataset_root if dataset_root is not None else settings.get("dataset")
     if root is None:
@@ -98,5 +101,10 @@ def training_frames(checkpoint: str | Path, tasks: list | None, chunk_size: int,
             f"(tasks {tasks if tasks is not None else 'all'}, chunk_size {chunk_size}, short "
             f"episodes {short}, expert episodes {experts or 'from the source column'}): not its "
             "dataset, or the dataset was changed since")
+    if fingerprint is not None and frames_fingerprint(data) != fingerprint:
+        raise DatasetError(
+            f"{root} is not the dataset {checkpoint} was trained on: its {data.num_frames} "
+            "frames hold other values (states, actions, rewards, ends or sources) than when "
+            "the run trained; pass the run's own dataset (or retrain on this one)")
     return TrainingFrames(data, {"dataset": str(root), "tasks": tasks, "chunk_size": chunk_size,
                                  "short_episodes": short, "expert_episodes": experts})

@@ -458,3 +458,27 @@ def test_ctrl_c_during_start_up_is_one_line(toy_root, tmp_path, capsys, monkeypa
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.startswith("hvd-wrap: interrupted; "), err
     assert not out.exists()
+
+
+def test_a_dataset_changed_in_place_is_told_apart_from_the_run_s(finished_run, toy_root,
+                                                                  tmp_path, capsys):
+    import shutil
+
+    import pandas as pd
+
+    root = tmp_path / "changed"
+    shutil.copytree(toy_root, root)
+    path = next((root / "data").rglob("*.parquet"))
+    frame = pd.read_parquet(path)
+    frame.at[3, "next.reward"] = np.array([0.5], np.float32)  # same frames, one value changed
+    frame.to_parquet(path)
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run, symlinks=True)
+    settings = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**settings, "dataset": str(root)}))
+    _refused(capsys, ["export", str(run), "--out", str(tmp_path / "exp"), "--weights"],
+             "frames hold other values")
+    _refused(capsys, ["explain", str(run)], "frames hold other values")
+    before = _snapshot(run)
+    _refused(capsys, ["--out", str(run), "--resume"], f"--resume: {root} is not the dataset")
+    assert _snapshot(run) == before

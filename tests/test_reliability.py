@@ -284,10 +284,12 @@ def test_short_episodes_refused_or_skipped_and_reported(toy_root, toy_data, tmp_
     assert (f"skipped {len(short)} episodes shorter than one chunk ({frames} frames"
             in capsys.readouterr().out)
     report = json.loads((out / "summary.json").read_text())["data_report"]
+    assert len(report.pop("fingerprint")) == 64  # sha256 of the frames trained on
     assert report == {"short_episodes": "skip", "min_length": chunk,
                       "episodes_skipped": len(short), "frames_skipped": frames,
                       "skipped": [int(toy_data.episode_index[i]) for i in short]}
-    assert HVDPolicy.from_pretrained(out).data_report == report
+    saved = HVDPolicy.from_pretrained(out).data_report
+    assert {k: v for k, v in saved.items() if k != "fingerprint"} == report
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == toy_data.num_episodes - len(short)
 

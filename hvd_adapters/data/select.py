@@ -56,6 +56,19 @@ def training_data(root, tasks: list | None, chunk_size: int, short_episodes: str
     return drop_short_episodes(data, chunk_size, short_episodes)
 
 
+def frames_fingerprint(data: OfflineData) -> str:
+    """sha256 of what a run learns from (states, actions, rewards, ends, sources, episode
+    bounds and indices): a run's data_report keeps it, so a dataset changed in place (same
+    frame count, other values) is told apart from the one the run trained on."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for tensor in (data.state, data.action, data.reward, data.done, data.source,
+                   data.episode_start, data.episode_end, data.episode_index):
+        digest.update(tensor.contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
 def top_return_frames(data: OfflineData, fraction: float) -> torch.Tensor:
     """bool [N]: the frames of each task's best `fraction` of episodes by return (%BC, Chen et
     al. 2021), at least one episode per task. Per task, because returns of different tasks do
