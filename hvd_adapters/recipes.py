@@ -48,6 +48,15 @@ class _UniqueKeyLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep)
 
 
+def _read_yaml(text: str):
+    """One YAML document, read by the safe loader that refuses a key given twice."""
+    loader = _UniqueKeyLoader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
 def load_recipe(path: str | Path | None, _inheriting: tuple[Path, ...] = ()) -> dict:
     """The recipe's settings, its `base:` recipes merged under them."""
     if path is None:
@@ -59,7 +68,7 @@ def load_recipe(path: str | Path | None, _inheriting: tuple[Path, ...] = ()) -> 
                 if file.is_dir() else "does not exist")
         raise ConfigError(f"recipe {path}{via} {what}")
     try:
-        data = yaml.load(file.read_text(), Loader=_UniqueKeyLoader) or {}
+        data = _read_yaml(file.read_text()) or {}
     except DuplicateKeyError as err:
         raise ConfigError(f"recipe {path}: {err}") from err
     except yaml.YAMLError as err:
