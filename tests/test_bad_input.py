@@ -11,12 +11,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import lerobot.datasets.lerobot_dataset  # noqa: F401 - see below
 import numpy as np
 import pytest
 
 from hvd_adapters import folders
 from hvd_adapters.cli import main
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
+
+# LeRobot's import gives the root logger a handler on the sys.stderr of that moment: imported
+# here, outside any test's capsys, that stream outlives the tests (a first import inside a
+# capsys test would leave later tests logging into its closed stream)
 
 TINY = ["--set", "critic_preset=tiny", "--set", "chunk_size=4", "--set", "critic_batch_size=8",
         "--set", "policy_batch_size=4", "--set", "policy_options.preset=tiny",
