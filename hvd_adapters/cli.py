@@ -377,6 +377,8 @@ def _run_training(args, writing: contextlib.ExitStack) -> int:
     except train.NonFiniteLoss as err:
         print(f"hvd-wrap: training stopped: {err}", file=sys.stderr)
         return EXIT_FAILED
+    except (FileExistsError, FileNotFoundError):
+        raise  # bad input (main reports it), not a failed write
     except OSError as err:  # a checkpoint or log that cannot be written: full disk, quota
         print(f"hvd-wrap: error: cannot write the run folder {out} ({err.strerror or err}); "
               "it keeps its newest complete checkpoint: free space, then continue with "

@@ -61,7 +61,7 @@ def test_cli_make_dataset_stats_and_eval(tmp_path, capsys):
     )
     assert args.func(args) == 0 and (out / "meta" / "info.json").exists()
     args = p.parse_args(["make-dataset", "wb50-sim", "--size", "tiny", "--out", str(out)])
-    assert args.func(args) == 1  # exists
+    assert args.func(args) == 2  # exists: bad input, as every hvd-wrap command reports it
     args = p.parse_args(
         ["stats", str(out), "--plot", str(tmp_path / "s.png"), "--json", str(tmp_path / "s.json")]
     )
