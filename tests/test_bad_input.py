@@ -85,6 +85,18 @@ def test_make_dataset_overwrite_replaces_a_dataset_it_made(tmp_path, capsys):
     assert folders.made_by_project(made, "dataset")
 
 
+def test_make_dataset_from_python_refuses_a_folder_it_did_not_make(tmp_path):
+    from hvd_adapters.sim.dataset import make_dataset
+
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("x")
+    with pytest.raises(FileExistsError, match="mine holds files hvd-adapters did not make"):
+        make_dataset(tmp_path / "mine", size=1, tasks=["CupUpright"], overwrite=True,
+                     log=lambda *_: None)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "x"
+
+
 def test_make_toy_dataset_overwrite_refuses_a_folder_it_did_not_make(tmp_path):
     from hvd_adapters.data.toy import make_toy_dataset
 
@@ -361,6 +373,16 @@ def test_eval_refuses_bad_flags_and_writes_no_report(tmp_path, capsys, flags, me
     report = tmp_path / "report.json"
     _refused(capsys, ["eval", "--policy", "expert", *flags, "--out", str(report)], message)
     assert not report.exists()
+
+
+def test_evaluate_refuses_the_same_from_python():
+    from hvd_adapters.sim.evaluate import ScriptedPolicyFactory, evaluate
+
+    factory = ScriptedPolicyFactory("expert", seed=0)
+    with pytest.raises(ValueError, match="episodes_per_task must be >= 1, got 0"):
+        evaluate(factory, tasks=["CupUpright"], episodes_per_task=0, num_workers=1)
+    with pytest.raises(ValueError, match=r"tasks \['Bogus'\] are not WB-Sim tasks"):
+        evaluate(factory, tasks=["Bogus"], episodes_per_task=1, num_workers=1)
 
 
 # ---- 10. an empty or incomplete dataset, named without the hub ------------------------------

@@ -111,6 +111,15 @@ def evaluate(
     from hvd_adapters.sim.tasks import TASKS
 
     tasks = list(tasks or TASKS)
+    # refused here, before a worker starts: a count of 0 reports NaN, an unknown task fails
+    # inside a worker process
+    for name, value in (("episodes_per_task", episodes_per_task), ("num_workers", num_workers),
+                        ("max_steps", max_steps)):
+        if value is not None and value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"tasks {unknown} are not WB-Sim tasks; known: {', '.join(TASKS)}")
     jobs = []
     for ti, task in enumerate(tasks):
         seeds = [EVAL_SEED_OFFSET + seed * 10_000 + ti * 1000 + k for k in range(episodes_per_task)]
