@@ -9,15 +9,19 @@
     hvd-wrap label DATASET --annotations FILE --out DIR
     hvd-wrap demo                                  # the README's main job
 
-Exit codes: 0 success, 2 bad input (nothing written), 1 a failure during training.
+Exit codes: 0 success, 2 bad input (nothing written), 1 a failure during training (a
+non-finite loss, a full disk), 130 / 143 stopped by SIGINT / SIGTERM (a checkpoint was saved:
+--resume continues).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
+import signal
 import sys
 import time
 import warnings
@@ -27,6 +31,7 @@ from hvd_adapters.adapter import AdapterError, registered_adapters
 from hvd_adapters.config import ALIASES, ConfigError, HVDTrainConfig, settings_help
 from hvd_adapters.critics.networks import CRITIC_PRESETS
 from hvd_adapters.data.offline import DatasetError
+from hvd_adapters.folders import MARKER, FolderLockedError, holds_files, run_lock
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
 from hvd_adapters.hierarchy import HierarchyError
 from hvd_adapters.recipes import (
@@ -38,6 +43,7 @@ from hvd_adapters.recipes import (
 from hvd_adapters.report import summary_text, write_summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_SIGTERM = 128 + signal.SIGTERM  # the shell's code of a process SIGTERM stopped
 DATA_HOME = Path(os.environ.get("HVD_DATA_HOME", Path.home() / ".cache" / "hvd_adapters"))
 from hvd_adapters.checkpoint import CheckpointError  # noqa: E402
 
@@ -65,9 +71,11 @@ def resolve_dataset(name: str) -> Path:
     if name == "toy":
         local = DATA_HOME / "toy"
         if not (local / "meta" / "info.json").is_file():
+            from hvd_adapters.config import HVDConfig
             from hvd_adapters.data.toy import make_toy_dataset
 
-            make_toy_dataset(local, overwrite=True)
+            # episodes of at least one default chunk: the toy trains at default settings
+            make_toy_dataset(local, overwrite=True, min_frames=2 * HVDConfig().chunk_size)
         return local
     if name.startswith("wb50-sim"):
         try:
@@ -215,8 +223,11 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
         raise ConfigError("--resume needs --out RUN, the run folder to continue")
     saved_path = Path(out) / "config.json"
     if not saved_path.is_file():
+        fix = ("`hvd-wrap policy --out RUN` continues a run `hvd-wrap critics` wrote: name "
+               "that run folder" if getattr(args, "command", None) == "policy"
+               else "drop --resume to start a new run")
         raise CheckpointError(f"{saved_path} is missing: {out} is not an hvd-wrap run "
-                              "folder to resume (drop --resume to start a new run)")
+                              f"folder to resume ({fix})")
     try:
         saved = json.loads(saved_path.read_text())
         policy_name, dataset_name = saved.pop("policy"), saved.pop("dataset")
@@ -252,10 +263,17 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
 
 
 def run_training(args) -> int:
+    """Train into the run folder, holding its lock (hvd_adapters/folders.py) from the moment
+    the folder is written until the summary is: one writer per run folder."""
+    with contextlib.ExitStack() as writing:
+        return _run_training(args, writing)
+
+
+def _run_training(args, writing: contextlib.ExitStack) -> int:
     import shutil
 
     from hvd_adapters import train
-    from hvd_adapters.data.select import training_data
+    from hvd_adapters.data.select import frames_fingerprint, training_data
     from hvd_adapters.wrap import HVDPolicy
 
     started = time.perf_counter()
@@ -269,6 +287,7 @@ def run_training(args) -> int:
     # config.json keeps the form explain/export/--resume read: "0,3,7"
     run_flags = {"expert_episodes": ",".join(map(str, experts)) if experts else None,
                  "short_episodes": train_config.dataset.short_episodes}
+    _check_steps(config, getattr(args, "phases", ("critics", "policy")))
     if world > 1:
         for name in ("critic_batch_size", "policy_batch_size"):
             if getattr(config, name) % world:
@@ -287,6 +306,7 @@ def run_training(args) -> int:
                            "pass a LeRobot v3 dataset root folder")
     data, data_report = training_data(root, config.tasks, config.chunk_size,
                                       run_flags["short_episodes"], experts)
+    data_report["fingerprint"] = frames_fingerprint(data)
     resume = None
     from hvd_adapters.checkpoint import checkpoints_newest_first
 
@@ -298,6 +318,12 @@ def run_training(args) -> int:
         if policy.config.to_dict() != {**config.to_dict(), **may_change}:
             raise ConfigError(f"--resume: {resume['checkpoint']} was written with other settings "
                               f"than {out / 'config.json'}; the run folder is inconsistent")
+        trained_on = (policy.data_report or {}).get("fingerprint")
+        if trained_on is not None and trained_on != data_report["fingerprint"]:
+            raise DatasetError(f"--resume: {root} is not the dataset {out} trained on: its "
+                               f"{data.num_frames} frames hold other values (states, actions, "
+                               "rewards, ends or sources) than when the run started; resume "
+                               "on the run's own dataset, or start a new run")
         for key in RESUME_MAY_CHANGE:
             setattr(policy.config, key, getattr(config, key))
         if resume["damaged"] and main_rank:
@@ -309,13 +335,24 @@ def run_training(args) -> int:
         policy = HVDPolicy(policy_name, config)
     policy.data_report = data_report
     policy.prepare(data)  # every check (dims, hierarchy) before anything is written
-    if not args.resume and out.exists() and any(out.iterdir()):
+    if not args.resume and holds_files(out):
         raise FileExistsError(f"run folder {out} is not empty; choose another --out "
                               "(or add --resume to continue the run in it)")
     if world > 1:
         import torch.distributed as dist
 
         dist.barrier()  # every rank passed every check before rank 0 writes
+    if main_rank:
+        try:
+            writing.enter_context(run_lock(out))
+        except FolderLockedError:
+            raise
+        except OSError as err:
+            raise ConfigError(f"--out {out}: cannot write the run folder ({err.strerror or err}); "
+                              "choose an --out on a writable filesystem") from err
+        if not args.resume and holds_files(out):  # another start wrote it since the check above
+            raise FileExistsError(f"run folder {out} was written by another hvd-wrap while "
+                                  "this one loaded the dataset; choose another --out")
     if main_rank and restart:
         print(f"hvd-wrap: {out} has no complete checkpoint yet; restarting the run from step 0")
         shutil.rmtree(out / "logs", ignore_errors=True)
@@ -328,14 +365,24 @@ def run_training(args) -> int:
         _start_run_folder(out, {"policy": policy_name, "dataset": str(root), **run_flags,
                                 **config.to_dict()}, resolved.to_dict())
     try:
-        with train.stop_on_sigint():
+        with train.stop_on_sigint(), _sigterm_as_sigint() as stopped_by:
             policy.fit(data, run_dir=out, resume=resume,
                        phases=getattr(args, "phases", ("critics", "policy")))
     except train.Interrupted as err:
+        if stopped_by["signal"] == signal.SIGTERM:
+            print(f"hvd-wrap: stopped by SIGTERM: {err}", file=sys.stderr)
+            return EXIT_SIGTERM
         print(f"hvd-wrap: {err}", file=sys.stderr)
         return 130
     except train.NonFiniteLoss as err:
         print(f"hvd-wrap: training stopped: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    except (FileExistsError, FileNotFoundError):
+        raise  # bad input (main reports it), not a failed write
+    except OSError as err:  # a checkpoint or log that cannot be written: full disk, quota
+        print(f"hvd-wrap: error: cannot write the run folder {out} ({err.strerror or err}); "
+              "it keeps its newest complete checkpoint: free space, then continue with "
+              f"`hvd-wrap --out {out} --resume`", file=sys.stderr)
         return EXIT_FAILED
     finally:
         if world > 1:
@@ -353,6 +400,42 @@ def run_training(args) -> int:
         print(f"- skipped {data_report['episodes_skipped']} episodes shorter than one chunk "
               f"({data_report['frames_skipped']} frames; --short-episodes refuse to stop instead)")
     return EXIT_OK
+
+
+@contextlib.contextmanager
+def _sigterm_as_sigint():
+    """While training, SIGTERM (a scheduler's or `kill`'s stop) does what SIGINT does: save a
+    checkpoint after the current step and stop. Yields {"signal": the last one received}."""
+    import threading
+
+    received = {"signal": None}
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def handler(signum, frame):
+        received["signal"] = signum
+        signal.getsignal(signal.SIGINT)(signal.SIGINT, frame)
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _check_steps(config, phases: tuple[str, ...]) -> None:
+    """A phase the command runs with 0 steps would save an untrained model as if trained."""
+    from hvd_adapters.config import CRITIC_METHODS
+
+    if config.method in CRITIC_METHODS and config.critic_steps < 1:
+        raise ConfigError(f"critic_steps must be >= 1 for method {config.method!r} (its "
+                          f"weights come from the critics), got {config.critic_steps}")
+    if "policy" in phases and config.policy_steps < 1:
+        raise ConfigError(f"policy_steps must be >= 1, got {config.policy_steps} (the policy "
+                          "would be saved untrained); to train the critics alone: "
+                          "`hvd-wrap critics ...`")
 
 
 def check_out_folder(out: Path) -> None:
@@ -375,7 +458,7 @@ def _start_run_folder(out: Path, settings: dict, train_settings: dict | None = N
     HVDTrainConfig, nested as parsed), or nothing: a failure (read-only, full disk) removes
     what was made and is reported as bad --out."""
     made = [p for p in [out, *out.parents] if not p.exists()]
-    files = {"config.json": settings}
+    files = {"config.json": settings, MARKER: {"kind": "run", "made_by": "hvd-wrap"}}
     if train_settings is not None:
         files["train_config.json"] = train_settings
     try:
@@ -625,6 +708,10 @@ def main(argv: list[str] | None = None) -> int:
     except BAD_INPUT as err:
         print(f"hvd-wrap: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except KeyboardInterrupt:  # Ctrl-C while loading, or a second one during training
+        print("hvd-wrap: interrupted; a run folder keeps its newest complete checkpoint "
+              "(`--resume` continues it)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

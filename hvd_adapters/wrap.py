@@ -9,7 +9,10 @@
 from __future__ import annotations
 
 import copy
+import warnings
 from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +22,7 @@ import torch
 from hvd_adapters import checkpoint as ckpt
 from hvd_adapters import engine, objectives
 from hvd_adapters.adapter import AdapterError, BackboneAdapter, build_adapter, get_adapter_class
-from hvd_adapters.config import HVDConfig
+from hvd_adapters.config import CRITIC_METHODS, HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.data.offline import (
@@ -28,10 +31,27 @@ from hvd_adapters.data.offline import (
     no_expert_frames_message,
 )
 from hvd_adapters.distributed import is_main_process
+from hvd_adapters.folders import holds_files, mark_folder, run_lock
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
 
 CHECKPOINT_FORMAT = 1
 PRETRAINED = "pretrained_model"
+
+
+class UntrainedWarning(UserWarning):
+    """A phase asked to run with 0 steps: its model stays as initialised."""
+
+
+class ObservationError(ValueError):
+    """An observation select_action cannot act on: a value of another shape, not numeric, NaN
+    or inf; the message names the key."""
+
+
+class MissingObservationError(ObservationError, KeyError):
+    """An observation without a key the policy reads (a KeyError too, as a dict lookup's)."""
+
+    def __str__(self) -> str:  # the message, not KeyError's quoted repr of it
+        return str(self.args[0]) if self.args else ""
 
 
 class HVDPolicy:
@@ -59,6 +79,7 @@ class HVDPolicy:
         self._guidance_generator: torch.Generator | None = None  # seeded from config.seed
         self._guidance_scorer = None  # guided.CriticScorer, built on the first guided step
         self.last_guidance = None  # guided.GuidedChoice of the latest guided replan
+        self._runs: set[Path] = set()  # run folders this policy trains into (started, resumed)
 
     # ---- set-up from data --------------------------------------------------------------
     def prepare(self, data: OfflineData) -> None:
@@ -99,18 +120,57 @@ class HVDPolicy:
             resume: dict | None = None, phases: tuple[str, ...] = ("critics", "policy")) -> None:
         """Both phases; `phases=("critics",)` stops after phase 1 (a later `--resume` of the
         run folder continues with phase 2). `resume`: the training state of a checkpoint
-        (`HVDPolicy.resume`)."""
-        engine.Trainer(self, data, run_dir).fit(resume, phases)
+        (`HVDPolicy.resume`). `run_dir` is locked while training (one writer); a run folder
+        holding another run is refused unless `resume` continues it."""
+        self._note_untrained(phases)
+        with self._writing(run_dir, resume):
+            engine.Trainer(self, data, run_dir).fit(resume, phases)
 
     def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                     resume: dict | None = None) -> None:
         """Phase 1 alone (the critics, then every sample's advantages, cached)."""
-        engine.Trainer(self, data, run_dir).fit_critics(resume)
+        self._note_untrained(("critics",))
+        with self._writing(run_dir, resume):
+            engine.Trainer(self, data, run_dir).fit_critics(resume)
 
     def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                    resume: dict | None = None) -> None:
         """Phase 2 alone (after fit_critics for the methods with critics)."""
-        engine.Trainer(self, data, run_dir).fit_policy(resume)
+        self._note_untrained(("policy",))
+        with self._writing(run_dir, resume):
+            engine.Trainer(self, data, run_dir).fit_policy(resume)
+
+    def _note_untrained(self, phases: tuple[str, ...]) -> None:
+        """Say so when a phase asked for has 0 steps: its model stays as initialised (the CLI
+        refuses this; from Python it measures costs or checks the plumbing)."""
+        cfg = self.config
+        zero = [name for name, phase, needed in (
+            ("critic_steps", "critics", cfg.method in CRITIC_METHODS),
+            ("policy_steps", "policy", True)) if phase in phases and needed
+            and getattr(cfg, name) == 0]
+        if zero:
+            warnings.warn(f"{' and '.join(zero)} = 0: that phase trains nothing and its model is "
+                          "saved as initialised", UntrainedWarning, stacklevel=3)
+
+    @contextmanager
+    def _writing(self, run_dir: str | Path | None, resume: dict | None) -> Iterator[None]:
+        """Hold `run_dir`'s lock, and refuse a folder that holds a run this policy neither
+        started nor resumes: its checkpoints and logs would mix with the new run's and `last`
+        would name a model of other settings."""
+        if run_dir is None or not is_main_process():  # rank 0 writes the run folder
+            yield
+            return
+        run = Path(run_dir)
+        with run_lock(run):
+            if resume is None and run.absolute() not in self._runs and _holds_run(run):
+                raise FileExistsError(
+                    f"run_dir {run} holds a run already (checkpoints/ or logs/); pass a new "
+                    "run_dir, or continue that run: policy, state = HVDPolicy.resume(run_dir); "
+                    "policy.fit(data, run_dir, resume=state)")
+            if not holds_files(run):
+                mark_folder(run, "run", "HVDPolicy.fit")
+            self._runs.add(run.absolute())
+            yield
 
     # ---- inference: the backbone's own -------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
@@ -247,7 +307,7 @@ class HVDPolicy:
 
     def _frame(self, obs: dict[str, Any]) -> dict[str, Any]:
         device = self.config.device
-        state = torch.as_tensor(np.asarray(obs["observation.state"]), dtype=torch.float32)
+        state = self._observed(obs, "observation.state", (self.adapter.spec.state_dim,))
         frame: dict[str, Any] = {
             "observation.state": self.normalizer.normalize("observation.state", state).to(device),
             "task": str(obs.get("task", self.adapter.features.tasks[0]
@@ -257,19 +317,54 @@ class HVDPolicy:
         read = (*spec.image_keys, *(("observation.point_cloud",) if spec.use_point_cloud else ()))
         missing = [k for k in read if k not in obs]
         if missing:
-            raise KeyError(
+            raise MissingObservationError(
                 f"the {self.adapter_name!r} policy reads {missing}, which the observation lacks "
                 f"(it has {sorted(obs)}); create the environment with the policy's "
                 f"observation_requirements() {self.observation_requirements()}")
+        features = self.adapter.features
         for key in self.adapter.spec.image_keys:
-            image = torch.as_tensor(np.asarray(obs[key]))
-            if image.shape[-1] == 3:  # HWC uint8 from a camera -> CHW float
+            chw = features.image_shapes.get(key)
+            image = self._observed(obs, key, None)
+            if image.ndim == 3 and image.shape[-1] == 3:  # HWC from a camera -> CHW
                 image = image.permute(2, 0, 1)
-            frame[key] = (image.float() / 255.0 if image.dtype == torch.uint8 else image).to(device)
+            if chw is not None and tuple(image.shape) != tuple(chw):
+                raise ObservationError(
+                    f"observation {key!r} has shape {tuple(np.shape(obs[key]))}, the policy "
+                    f"reads images of {tuple(chw[1:])} (height, width) with {chw[0]} channels "
+                    "(HxWx3 uint8 or 3xHxW)")
+            raw = np.asarray(obs[key])
+            frame[key] = (image / 255.0 if raw.dtype == np.uint8 else image).to(device)
         if self.adapter.spec.use_point_cloud:
-            frame["observation.point_cloud"] = torch.as_tensor(
-                np.asarray(obs["observation.point_cloud"]), dtype=torch.float32).to(device)
+            shape = features.point_cloud_shape
+            frame["observation.point_cloud"] = self._observed(
+                obs, "observation.point_cloud", None if shape is None else tuple(shape)).to(device)
         return frame
+
+    def _observed(self, obs: dict[str, Any], key: str, shape: tuple[int, ...] | None
+                  ) -> torch.Tensor:
+        """obs[key] as float32, refused (ValueError naming the key) when it is missing, not
+        numeric, of another shape than `shape` (None: any) or holds NaN / inf: the policy would
+        turn it into NaN actions or a torch error deep in the network."""
+        if key not in obs:
+            raise MissingObservationError(f"the observation lacks {key!r} (it has "
+                                          f"{sorted(obs)}); the {self.adapter_name!r} policy "
+                                          "reads it")
+        try:
+            value = torch.as_tensor(np.asarray(obs[key], dtype=np.float32))
+        except (TypeError, ValueError) as err:
+            raise ObservationError(f"observation {key!r} is not an array of numbers "
+                                   f"({err})") from err
+        if shape is not None and tuple(value.shape) != shape:
+            raise ObservationError(f"observation {key!r} has shape {tuple(value.shape)}, the "
+                                   f"{self.adapter_name!r} policy reads {shape} (as trained)")
+        bad = ~torch.isfinite(value)
+        if bad.any():
+            where = bad.nonzero()[0].tolist()
+            raise ObservationError(f"observation {key!r} holds {int(bad.sum())} non-finite "
+                                   f"value(s) (NaN or inf; the first at index {where}): the "
+                                   "policy's actions would be NaN; check the sensor or the "
+                                   "environment's state")
+        return value
 
     # ---- persistence -------------------------------------------------------------------
     def save_checkpoint(self, run_dir: Path, phase: str, step: int, complete: bool = False,
@@ -450,6 +545,12 @@ class HVDPolicy:
             state["optimizer_tensors"] = ckpt.load_tensors(state_dir / "optimizer.safetensors")
         state["checkpoint"] = str(last)
         return policy, state
+
+
+def _holds_run(folder: Path) -> bool:
+    """Whether `folder` holds a run's training output: a checkpoint or a log."""
+    logs = folder / "logs"
+    return bool(ckpt.checkpoints_newest_first(folder)) or (logs.is_dir() and any(logs.iterdir()))
 
 
 def _load_state(module: torch.nn.Module, path: Path) -> None:
