@@ -78,7 +78,7 @@ def main() -> int:
            "HF_HUB_OFFLINE": "1"}
     for task, regime in dict.fromkeys((t, r) for t, r, _ in cells):
         spec = dataset(task, regime)
-        if not (spec.root(work) / "meta" / "info.json").exists():
+        if not spec.ready(work):
             log(f"generating {spec.name}")
             subprocess.run(spec.command(work), check=True, env=env, stdout=subprocess.DEVNULL)
     runs, pending = [], []
