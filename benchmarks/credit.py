@@ -9,13 +9,26 @@ WB-Sim records, frame by frame, which part is erring (`error_part`: 0 base, 1 to
 docs/SIM.md). A chunk (the critic's k frames from h) "holds an uncorrected <part> mistake" when
 one of its frames is in such a mistake; it is clean when none of its frames errs. A corrected
 mistake costs a few steps' penalty, so its true advantage is about 0: it counts as neither.
+A chunk holds a mistake's *onset* when the mistake's first frame is among its k frames (its
+first state is still the expert episode's, so the data holds the expert's chunk at the same
+state: the one place where an advantage is identified from the data itself, not from how the
+critic generalises across states). Later chunks of an uncorrected mistake start from states
+the mistake made, where the data has only that one behaviour.
 
 For each HVD run (hierarchical or flat), on the run's own training frames and its cached
 advantages u_i = Q_i(s, a_<=i) - V(s), for both level credits (objectives.level_credit:
 `paper` u_i, `increment` Q_i - Q_{i-1}):
 - the credit matrix: AUC(level, part), the probability that a clean chunk's credit is above that
   of a chunk holding an uncorrected <part> mistake (0.5: the level cannot tell; 1.0: it always
-  ranks the mistake lower). Ideal per-part credit is a high diagonal and 0.5 elsewhere;
+  ranks the mistake lower), over every such chunk ("any") and over the onset chunks ("onset").
+  Ideal per-part credit is a high diagonal and 0.5 elsewhere;
+- paired at the branch state: WB-Sim's imperfect and rollout episodes repeat an expert episode
+  frame for frame up to their first mistake (`branch_of`, `branch_frame`), so each chunk that
+  starts at or before the branch frame and reaches into the mistake has a twin, the expert
+  episode's chunk from the same frame, at the same state. Per level and erring part: the share
+  of pairs in which the expert's chunk gets the higher credit (ties half). A level that does
+  not see the erring part's actions gets identical inputs from both twins under `increment`
+  only where its own and earlier levels' actions agree: 0.5 is no credit, 1.0 full credit;
 - err/clean weight per level: the mean phase-2 weight (the run's weighting with that level
   credit) of chunks holding the level's own part's uncorrected mistake over that of clean
   chunks (ideal: far below 1);
@@ -92,6 +105,15 @@ def _read_run(run_dir: Path):
     raise AssertionError("unreachable")
 
 
+def _previous_frame(flags: np.ndarray, data) -> np.ndarray:
+    """flags [N, P] shifted one frame later within each episode (False at an episode's
+    start): where the frame before was flagged."""
+    out = np.zeros_like(flags)
+    out[1:] = flags[:-1]
+    out[np.asarray(data.episode_start)] = False
+    return out
+
+
 def own_parts(level: str, parts_in_level: list[int]) -> list[int]:
     """The parts a level is credited for: the part it is named after, else every part whose
     dims it holds (a flat critic: all three)."""
@@ -108,6 +130,7 @@ def analyse(run_dir: Path) -> dict:
     per_part = np.stack([error_part == p for p in PARTS], axis=1)
     uncorrected = per_part & ((corrected == 0)[:, None] if corrected is not None else True)
     holds = chunk_holds(uncorrected, data, chunk)
+    onset = chunk_holds(uncorrected & ~_previous_frame(uncorrected, data), data, chunk)
     clean = ~chunk_holds(per_part, data, chunk).any(1)
     source = data.source.numpy()
     levels = list(policy.hierarchy.names)
@@ -119,26 +142,84 @@ def analyse(run_dir: Path) -> dict:
            else "error_part only (every mistake counted as uncorrected)",
            "chunks_clean": int(clean.sum()),
            "chunks_with_uncorrected_error": {PARTS[p]: int(holds[:, p].sum()) for p in PARTS},
+           "onset_chunks": {PARTS[p]: int(onset[:, p].sum()) for p in PARTS},
            "credit": {}}
     for mode in MODES:
         credit = level_credit(policy.advantages, mode).numpy()
         run_weights, _ = advantage_weights(
             policy.advantages, dataclasses.replace(cfg, level_advantage=mode), policy.values)
         run_weights = run_weights.numpy()
-        entry = {"auc": {}, "err_over_clean_weight": {}, "mean_weight": {}}
+        entry = {"auc": {}, "auc_onset": {}, "err_over_clean_weight": {},
+                 "err_over_clean_weight_onset": {}, "mean_weight": {}}
         for i, name in enumerate(levels):
             entry["auc"][name] = {PARTS[p]: _round(auc(credit[clean, i], credit[holds[:, p], i]))
                                   for p in PARTS}
+            entry["auc_onset"][name] = {
+                PARTS[p]: _round(auc(credit[clean, i], credit[onset[:, p], i])) for p in PARTS}
+            own_onset = onset[:, own_parts(name, level_parts[i])].any(1)
             own = holds[:, own_parts(name, level_parts[i])].any(1)
             clean_w = run_weights[clean, i].mean() if clean.any() else np.nan
             entry["err_over_clean_weight"][name] = (
                 _round(float(run_weights[own, i].mean() / clean_w)) if own.any() else None)
+            entry["err_over_clean_weight_onset"][name] = (
+                _round(float(run_weights[own_onset, i].mean() / clean_w))
+                if own_onset.any() else None)
             entry["mean_weight"][name] = {
                 "clean": _mean(run_weights[clean, i]),
                 **{f"{PARTS[p]} errs": _mean(run_weights[holds[:, p], i]) for p in PARTS}}
         out["credit"][mode] = entry
+    out["paired"] = _paired(policy, data, chunk, levels)
     out["outcome"] = _outcome(policy, data, source)
     out["critic_diagnostics"] = policy.critic_stats
+    return out
+
+
+def branch_pairs(data, chunk: int) -> dict[int, tuple[np.ndarray, np.ndarray]] | None:
+    """Per erring part, the rows (mistake chunk, expert twin) of every chunk of an episode whose
+    first mistake is uncorrected that starts at frame h <= branch frame b with h + chunk > b,
+    twinned with the chunk from frame h of the expert episode it branches from (same state).
+    None where the dataset has no branching record."""
+    path = Path(data.root) / EPISODES_FILE
+    if not data.root or not path.exists() or data.episode_index is None:
+        return None
+    ours = {int(e): i for i, e in enumerate(data.episode_index.tolist())}
+    start = data.episode_start.numpy()
+    length = (data.episode_end - data.episode_start).numpy()
+    pairs: dict[int, tuple[list, list]] = {p: ([], []) for p in PARTS}
+    for record in json.loads(path.read_text())["episodes"]:
+        mistakes = record.get("mistakes") or []
+        twin = record.get("branch_of")
+        if not mistakes or twin is None or mistakes[0]["corrected"]:
+            continue
+        if int(record["episode_index"]) not in ours or int(twin) not in ours:
+            continue
+        e, x = ours[int(record["episode_index"])], ours[int(twin)]
+        b = int(record["branch_frame"])
+        part = int(mistakes[0]["part"])
+        for h in range(max(0, b - chunk + 1), b + 1):
+            if h < length[e] and h < length[x]:
+                pairs[part][0].append(start[e] + h)
+                pairs[part][1].append(start[x] + h)
+    return {p: (np.array(m, int), np.array(t, int)) for p, (m, t) in pairs.items()}
+
+
+def _paired(policy, data, chunk: int, levels: list[str]) -> dict | None:
+    pairs = branch_pairs(data, chunk)
+    if pairs is None:
+        return None
+    out = {"pairs": {PARTS[p]: int(len(m)) for p, (m, _) in pairs.items()}}
+    for mode in MODES:
+        credit = level_credit(policy.advantages, mode).numpy()
+        out[mode] = {}
+        for i, name in enumerate(levels):
+            row = {}
+            for p, (mistake, twin) in pairs.items():
+                if len(mistake) == 0:
+                    row[PARTS[p]] = None
+                    continue
+                a, b = credit[twin, i], credit[mistake, i]
+                row[PARTS[p]] = _round(float(np.mean((a > b) + 0.5 * (a == b))))
+            out[mode][name] = row
     return out
 
 
@@ -195,18 +276,33 @@ def table(results: list[dict]) -> str:
         lines.append(f"{r['run']} (hierarchy {r['hierarchy']}; clean chunks {r['chunks_clean']}, "
                      f"with an uncorrected mistake {r['chunks_with_uncorrected_error']}; "
                      f"ground truth: {r['ground_truth']})")
-        lines.append("  credit matrix AUC(clean over <part>'s uncorrected mistake), err/clean "
-                     "weight of the level's own part")
         header = "".join(f"{PARTS[p]:>7}" for p in PARTS)
-        lines.append(f"  {'level':9}" + "".join(f"  {m + ':':<10}{header}  err/clean"
-                                                for m in MODES))
-        for name in r["levels"]:
-            cells = ""
-            for mode in MODES:
-                a = r["credit"][mode]["auc"][name]
-                cells += f"  {'':10}" + "".join(f"{_fmt(a[PARTS[p]]):>7}" for p in PARTS)
-                cells += f"  {_fmt(r['credit'][mode]['err_over_clean_weight'][name]):>9}"
-            lines.append(f"  {name:9}{cells}")
+        for which, suffix in (("every chunk holding it", ""), ("its onset chunks", "_onset")):
+            lines.append(f"  credit matrix AUC(clean over <part>'s uncorrected mistake), "
+                         f"{which}; err/clean weight of the level's own part")
+            lines.append(f"  {'level':9}" + "".join(f"  {m + ':':<10}{header}  err/clean"
+                                                    for m in MODES))
+            for name in r["levels"]:
+                cells = ""
+                for mode in MODES:
+                    a = r["credit"][mode]["auc" + suffix][name]
+                    ratio = r["credit"][mode]["err_over_clean_weight" + suffix][name]
+                    cells += f"  {'':10}" + "".join(f"{_fmt(a[PARTS[p]]):>7}" for p in PARTS)
+                    cells += f"  {_fmt(ratio):>9}"
+                lines.append(f"  {name:9}{cells}")
+        pr = r.get("paired")
+        if pr:
+            lines.append(f"  paired at the branch state: P(expert twin's credit > the mistake "
+                         f"chunk's), pairs {pr['pairs']}")
+            lines.append(f"  {'level':9}" + "".join(f"  {m + ':':<10}{header}           "
+                                                    for m in MODES))
+            for name in r["levels"]:
+                cells = ""
+                for mode in MODES:
+                    a = pr[mode][name]
+                    cells += f"  {'':10}" + "".join(f"{_fmt(a[PARTS[p]]):>7}" for p in PARTS)
+                    cells += " " * 11
+                lines.append(f"  {name:9}{cells}")
         o = r.get("outcome")
         if o:
             lines.append(f"  by outcome ({o['episodes']['succeeded']} succeeded, "

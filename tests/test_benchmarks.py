@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
@@ -106,6 +107,12 @@ def test_credit_assignment_report_on_a_tiny_run(tmp_path):
                 assert value is None or 0.0 <= value <= 1.0
     # the base level's two credits are one (delta_1 = u_1)
     assert out["credit"]["paper"]["auc"]["base"] == out["credit"]["increment"]["auc"]["base"]
+    # every branching episode's twin chunks pair rows of the same frame at the same state
+    pairs = credit.branch_pairs(credit.run_frames(run)[1], chunk=4)
+    frames = credit.run_frames(run)[1]
+    for mistake, twin in pairs.values():
+        assert torch.equal(frames.state[mistake], frames.state[twin])
+    assert set(out["paired"]["increment"]) == set(out["levels"])
     # by episode outcome: WB-Sim's per-episode record, matched through the dataset's indices
     frames = credit.run_frames(run)[1]
     succeeded = credit.episode_success(frames)
