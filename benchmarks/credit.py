@@ -136,7 +136,7 @@ def analyse(run_dir: Path) -> dict:
     levels = list(policy.hierarchy.names)
     level_parts = _parts_of_levels(policy.hierarchy)
     out = {"run": str(run_dir), "levels": levels, "hierarchy": cfg.hierarchy,
-           "level_advantage": cfg.level_advantage,
+           "level_advantage": cfg.weighting_settings()["level_advantage"],
            "residual": bool(cfg.critic.get("residual")), "frames": int(data.num_frames),
            "ground_truth": "error_part + error_corrected" if corrected is not None
            else "error_part only (every mistake counted as uncorrected)",

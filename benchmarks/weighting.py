@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from credit import chunk_errors
+from credit import PARTS, chunk_holds
 
 from hvd_adapters.explain import run_frames
 from hvd_adapters.train import advantage_weights, effective_sample_size
@@ -43,6 +43,12 @@ SETTINGS: dict[str, dict] = {
                                           "value_baseline": 0.5},
     "normalized, baseline 0, ESS 0.5": {"weighting": "normalized", "target_ess": 0.5,
                                         "value_baseline": 0.0},
+    "normalized, baseline 0.5, ESS 0.5, increment": {
+        "weighting": "normalized", "target_ess": 0.5, "value_baseline": 0.5,
+        "level_advantage": "increment"},
+    "normalized, ESS 0.5, increment": {"weighting": "normalized", "target_ess": 0.5,
+                                       "value_baseline": 1.0, "level_advantage": "increment"},
+    "paper, increment": {"weighting": "paper", "level_advantage": "increment"},
     "filtered BC (u > 0)": {"method": "filtered_bc"},
     "filtered BC, baseline 0.5": {"method": "filtered_bc", "value_baseline": 0.5},
 }
@@ -52,14 +58,17 @@ LEVEL_PART = {"base": 0, "torso": 1, "arms": 2}
 
 def sweep(run_dir: Path) -> dict:
     policy, data = run_frames(run_dir, columns=("error_part",))
-    errors = chunk_errors(data.columns["error_part"].numpy(), data, policy.config.chunk_size)
+    error_part = data.columns["error_part"].numpy()
+    errors = chunk_holds(np.stack([error_part == p for p in PARTS], axis=1), data,
+                         policy.config.chunk_size)
     source = data.source.numpy()
     imperfect = source == 1
     clean = imperfect & ~errors.any(1)
     levels = list(policy.hierarchy.names)
     rows = []
     for label, overrides in SETTINGS.items():
-        config = policy.config.reweighted(**overrides)
+        # a row without level_advantage reads the paper's u_i, whatever the run used
+        config = policy.config.reweighted(**{"level_advantage": "paper", **overrides})
         weights, stats = advantage_weights(policy.advantages, config, policy.values)
         w = weights.numpy()
         ess = effective_sample_size(weights).tolist()

@@ -41,14 +41,18 @@ WEIGHT_NORMALIZATION = get_args(WeightNormalization)
 # target effective sample size, and weights scaled to mean 1 over the dataset, so beta keeps its
 # meaning at any temperature; Q_i is compared with half V(s), half the dataset's mean value
 # (value_baseline 0.5): with V(s) alone the advantages did not separate expert from rollout
-# chunks on WB-Sim (benchmarks/weighting.py).
+# chunks on WB-Sim (benchmarks/weighting.py); and each level reads its own increment
+# Q_i - Q_{i-1} (level_advantage "increment"): at WB-Sim's branch states it keeps a base
+# mistake out of the torso's and arms' credit, which Eq. 7's u_i gives to every level
+# (docs/EVIDENCE_CREDIT.md, benchmarks/credit.py).
 # "normalized" is the default: chosen on the weighting sweep's tuning seed (README).
 WEIGHTING_PRESETS: dict[str, dict] = {
     "paper": {"value_baseline": 1.0, "advantage_normalization": "none", "weight_function": "eq7",
-              "weight_alpha": None, "target_ess": None, "weight_normalization": "none"},
+              "weight_alpha": None, "target_ess": None, "weight_normalization": "none",
+              "level_advantage": "paper"},
     "normalized": {"value_baseline": 0.5, "advantage_normalization": "standardize",
                    "weight_function": "exp", "weight_alpha": None, "target_ess": 0.5,
-                   "weight_normalization": "mean"},
+                   "weight_normalization": "mean", "level_advantage": "increment"},
 }
 Weighting = Literal["normalized", "paper"]  # the keys of WEIGHTING_PRESETS (a test holds them)
 WEIGHTING_SETTINGS = tuple(WEIGHTING_PRESETS["paper"])
@@ -67,7 +71,6 @@ PolicySampling = Literal["uniform", "weighted"]
 # Which advantage each level's weight reads (objectives.level_credit): "paper" u_i = Q_i - V(s)
 # (Eq. 7's input) or "increment" delta_i = Q_i - Q_{i-1}, Q_0 = V (the level's own share)
 LevelAdvantage = Literal["paper", "increment"]
-LEVEL_ADVANTAGES = get_args(LevelAdvantage)
 
 
 class ConfigError(ValueError):
@@ -100,11 +103,12 @@ class HVDSettings:
     mc_mix: float = 0.0  # target = (1 - mc_mix) * Eq. 4's TD target + mc_mix * observed return
     # clip of the weights; with weight_normalization mean, of a weight over its level's mean
     w_max: float = 100.0
-    # paper (u_i = Q_i - V, Eq. 7's input: a base mistake lowers every later level) | increment
-    # (delta_i = Q_i - Q_{i-1}, Q_0 = V: each level only its own share; they sum to Q_L - V)
-    level_advantage: LevelAdvantage = "paper"
     # --- weighting: a preset (WEIGHTING_PRESETS) and its settings; None takes the preset's ---
     weighting: Weighting = "normalized"  # normalized (the default) | paper (Eq. 7 exactly)
+    # paper (u_i = Q_i - V, Eq. 7's input: a base mistake lowers every later level) | increment
+    # (delta_i = Q_i - Q_{i-1}, Q_0 = V: each level only its own share; they sum to Q_L - V);
+    # None: the preset's
+    level_advantage: LevelAdvantage | None = None
     # share of V(s) in what Q_i is compared with: 1 is Eq. 7's u_i = Q_i - V(s); below 1 the
     # rest is the dataset's mean value, so chunks from states that go well weigh more (as in
     # reward-weighted regression); 0: u_i = Q_i - mean V
@@ -160,8 +164,7 @@ class HVDConfig(HVDSettings):
 
     def validate(self) -> HVDConfig:
         _check_types(self)
-        for name, allowed in (("method", METHODS), ("weighting", tuple(WEIGHTING_PRESETS)),
-                              ("level_advantage", LEVEL_ADVANTAGES)):
+        for name, allowed in (("method", METHODS), ("weighting", tuple(WEIGHTING_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} {getattr(self, name)!r} is not one of {allowed}")
         if self.value_baseline is not None and not 0 <= self.value_baseline <= 1:
@@ -261,7 +264,8 @@ class HVDConfig(HVDSettings):
             baseline = self.value_baseline if self.value_baseline is not None else 1.0
             return {"value_baseline": baseline, "advantage_normalization": "none",
                     "weight_function": "filter",
-                    "weight_alpha": None, "target_ess": None, "weight_normalization": "mean"}
+                    "weight_alpha": None, "target_ess": None, "weight_normalization": "mean",
+                    "level_advantage": self.level_advantage or "paper"}
         preset = WEIGHTING_PRESETS[self.weighting]
         out = {k: (getattr(self, k) if getattr(self, k) is not None else v)
                for k, v in preset.items()}

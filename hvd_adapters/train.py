@@ -225,7 +225,7 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
        weight above w_max times the mean.
     """
     settings = cfg.weighting_settings()
-    u = objectives.level_credit(advantages.float(), cfg.level_advantage)
+    u = objectives.level_credit(advantages.float(), settings["level_advantage"])
     if settings["value_baseline"] < 1:
         if values is None:
             raise ValueError("value_baseline < 1 needs the values V(s) cached with the "
@@ -271,8 +271,7 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
         clipped = (unclipped >= cfg.w_max).float()
     return weights, {"fraction_clipped": clipped.mean().item(),
                      "fraction_clipped_by_level": clipped.mean(dim=0).tolist(),
-                     "weight_alpha_by_level": temperature.tolist(), **settings,
-                     "level_advantage": cfg.level_advantage}
+                     "weight_alpha_by_level": temperature.tolist(), **settings}
 
 
 def _cap_over_mean(weights: torch.Tensor, ratio: float, iterations: int = 200) -> torch.Tensor:

@@ -123,7 +123,8 @@ def test_the_default_weighting_is_normalized_and_paper_is_eq7_exactly():
     assert HVDConfig().weighting_settings() == {
         "value_baseline": 0.5, "advantage_normalization": "standardize",
         "weight_function": "exp", "weight_alpha": None, "target_ess": 0.5,
-        "weight_normalization": "mean"}
+        "weight_normalization": "mean", "level_advantage": "increment"}
+    assert HVDConfig(weighting="paper").weighting_settings()["level_advantage"] == "paper"
     u = torch.randn(50, 3) * 0.3
     w, stats = advantage_weights(u, _cfg(weighting="paper", alpha=2.0, w_max=1e9))
     assert torch.allclose(w, objectives.advantage_weights(u, 2.0, 1e9))
