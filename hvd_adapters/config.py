@@ -287,6 +287,15 @@ class HVDConfig(HVDSettings):
         return cls(**typed_fields(cls, data, where, also_allowed)).validate()
 
     @classmethod
+    def from_checkpoint(cls, data: Mapping, where: str) -> HVDConfig:
+        """A checkpoint's saved settings (hvd.json's "config", every field written). One saved
+        before `level_advantage` existed weighted each level by u_i = Q_i - V: it is read
+        back as level_advantage "paper", so its phase 2 goes on with the weights it began."""
+        if "level_advantage" not in data:
+            data = {**data, "level_advantage": "paper"}
+        return cls.from_dict(data, where)
+
+    @classmethod
     def for_wrap_policy(cls, hierarchy: Any, critic: str | Mapping | None,
                         settings: Mapping) -> HVDConfig:
         """wrap_policy's arguments: `critic` a critic preset name, or a mapping of CriticConfig

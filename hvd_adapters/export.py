@@ -155,7 +155,7 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
     if not meta.get("has_critics"):
         raise ExportError(f"{source} was trained without critics (method "
                           f"{meta['config'].get('method')!r}): it has no HVD weights")
-    config = HVDConfig.from_dict(meta["config"], where=str(source))
+    config = HVDConfig.from_checkpoint(meta["config"], where=str(source))
     hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
     cached = ckpt.load_tensors(source / ALGORITHM / "advantages.safetensors")
     advantages, values = cached["advantages"], cached.get("values")

@@ -223,7 +223,7 @@ class CriticScorer:
                 f"{path} has no critics to guide with (method "
                 f"{meta.get('config', {}).get('method')!r} trains none); name an HVD run "
                 "trained on the same data")
-        config = HVDConfig.from_dict(meta["config"], where=str(algo / "hvd.json"))
+        config = HVDConfig.from_checkpoint(meta["config"], where=str(algo / "hvd.json"))
         q = HierarchicalQNetwork(features, ActionHierarchy.from_dict(meta["hierarchy"]),
                                  config.chunk_size,
                                  critic_config(config.critic_preset, **config.critic))

@@ -475,7 +475,7 @@ class HVDPolicy:
                 f"{directory / 'algorithm' / 'hvd.json'}: adapter {name!r} is not installed "
                 f"({err})") from err
         adapter = ckpt.load_adapter(adapter_cls, directory / PRETRAINED)
-        policy = cls(adapter, HVDConfig.from_dict(meta["config"], where=str(directory)))
+        policy = cls(adapter, HVDConfig.from_checkpoint(meta["config"], where=str(directory)))
         policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
         policy.normalizer = Normalizer.from_dict(meta["normalizer"])
         policy.weight_stats = meta.get("weight_stats", {})

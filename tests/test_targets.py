@@ -313,3 +313,12 @@ def test_level_advantage_setting_chooses_what_the_weights_read():
     assert paper[0, 1] < 0.9 and inc[0, 1].item() == pytest.approx(1.0)
     with pytest.raises(ConfigError, match="level_advantage"):
         _cfg(level_advantage="sum")
+
+
+def test_a_checkpoint_from_before_level_advantage_keeps_the_papers_credit():
+    saved = HVDConfig().to_dict()
+    del saved["level_advantage"]
+    old = HVDConfig.from_checkpoint(saved, "hvd.json")
+    assert old.weighting_settings()["level_advantage"] == "paper"
+    assert HVDConfig.from_checkpoint(HVDConfig().to_dict(), "hvd.json").weighting_settings()[
+        "level_advantage"] == "increment"
