@@ -51,7 +51,7 @@ REGIMES = {
 }
 CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
 ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
-       "hvd_uniform", "hvd_arms_first", "hvd_residual")
+       "hvd_uniform", "hvd_arms_first", "hvd_residual", "hvd_u_credit")
 
 
 def parse_seeds(text: str) -> tuple[int, ...]:
@@ -166,7 +166,8 @@ COMPARISONS = (("hvd", "il_expert"), ("hvd", "pct_bc"), ("hvd", "il_all"),
                ("hvd", "hvd_flat"), ("hvd", "hvd_paper"), ("hvd", "pct_bc_65"),
                ("hvd", "pct_bc_80"), ("hvd_16k", "il_expert_16k"),
                ("hvd_16k_weighted", "il_expert_16k"), ("hvd_16k_weighted", "hvd_16k"),
-               ("hvd", "hvd_uniform"), ("hvd", "hvd_arms_first"), ("hvd", "hvd_residual"))
+               ("hvd", "hvd_uniform"), ("hvd", "hvd_arms_first"), ("hvd", "hvd_residual"),
+               ("hvd", "hvd_u_credit"))
 
 
 def seed_subset(cell: dict, seeds: set[int]) -> dict:

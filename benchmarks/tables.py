@@ -149,6 +149,9 @@ METHODS = {
                           "policy_sampling": "weighted"}),
     "hvd_paper": ("HVD, paper weighting (Eq. 7, alpha 1)", {"method": "hvd",
                                                             "weighting": "paper"}),
+    # the default weighting with Eq. 7's level credit u_i = Q_i - V in place of its increments
+    "hvd_u_credit": ("HVD, default weighting, level credit u_i = Q_i - V",
+                     {"method": "hvd", "level_advantage": "paper"}),
     "hvd_sharp": ("HVD, sharper weights (target_ess 0.2)", {"method": "hvd", "target_ess": 0.2}),
     # flatter than the default: on scarce Cup Upright BC on every successful episode (ESS 0.65
     # of the data, uniform within it) beat HVD, whose default ESS 0.5 also varies the weights
