@@ -71,7 +71,25 @@ def section(path: Path) -> str:
             gap = _f((o.get("failed_last_frame") or {}).get("v_minus_reward_abs_mean"))
             lines.append(f"| {cell} | {mode} | {own} | {other} | {onset_own} | {ratio_own} | "
                          f"{success} | {gap} | {_f(diag.get('held_out_over_train_td_loss'))} |")
+    lines += ["", "Over the section's cells (mean, and the range over cells):", "",
+              "| credit | paired own base | paired own torso | paired own arms | "
+              "paired other max | held-out / train |", "|---|---|---|---|---|---|"]
+    for mode in ("paper", "increment"):
+        own = {n: [r["paired"][mode][n][n] for r in d["runs"] if r.get("paired")
+                   and r["paired"][mode].get(n, {}).get(n) is not None] for n in PARTS}
+        other = [max(v for n, row in r["paired"][mode].items() for p, v in row.items()
+                     if p != n and v is not None) for r in d["runs"] if r.get("paired")]
+        ratio = [r["critic_diagnostics"]["held_out_over_train_td_loss"] for r in d["runs"]
+                 if (r.get("critic_diagnostics") or {}).get("held_out_over_train_td_loss")]
+        lines.append(f"| {mode} | " + " | ".join(_spread(own[n]) for n in PARTS)
+                     + f" | {_spread(other)} | {_spread(ratio)} |")
     return "\n".join(lines)
+
+
+def _spread(values: list[float]) -> str:
+    if not values:
+        return "-"
+    return f"{sum(values) / len(values):.2f} ({min(values):.2f}-{max(values):.2f})"
 
 
 def main() -> int:

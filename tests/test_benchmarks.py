@@ -367,3 +367,20 @@ def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(t
     cell = next(c for c in evidence.pooled(jobs, included) if c["row"] == "hvd")
     assert cell["successes"] == 6 and cell["seeds"] == [1]
     assert "hvd-wrap train" in hvd_1.script(tmp_path)  # still a Job's method beside trains_as
+
+
+def test_evidence_credit_doc_is_generated_from_the_committed_results(tmp_path, monkeypatch):
+    """docs/EVIDENCE_CREDIT.md is credit_report.py's output over the JSON files its header
+    names: regenerated, it is the committed page."""
+    import re
+
+    import credit_report
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(root)
+    page = (root / "docs" / "EVIDENCE_CREDIT.md").read_text()
+    files = re.search(r"python benchmarks/credit_report\.py ([^`]+)`", page).group(1).split()
+    out = tmp_path / "page.md"
+    monkeypatch.setattr(sys, "argv", ["credit_report.py", *files, "--out", str(out)])
+    assert credit_report.main() == 0
+    assert out.read_text() == page
