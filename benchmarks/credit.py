@@ -276,33 +276,18 @@ def table(results: list[dict]) -> str:
         lines.append(f"{r['run']} (hierarchy {r['hierarchy']}; clean chunks {r['chunks_clean']}, "
                      f"with an uncorrected mistake {r['chunks_with_uncorrected_error']}; "
                      f"ground truth: {r['ground_truth']})")
-        header = "".join(f"{PARTS[p]:>7}" for p in PARTS)
         for which, suffix in (("every chunk holding it", ""), ("its onset chunks", "_onset")):
             lines.append(f"  credit matrix AUC(clean over <part>'s uncorrected mistake), "
                          f"{which}; err/clean weight of the level's own part")
-            lines.append(f"  {'level':9}" + "".join(f"  {m + ':':<10}{header}  err/clean"
-                                                    for m in MODES))
-            for name in r["levels"]:
-                cells = ""
-                for mode in MODES:
-                    a = r["credit"][mode]["auc" + suffix][name]
-                    ratio = r["credit"][mode]["err_over_clean_weight" + suffix][name]
-                    cells += f"  {'':10}" + "".join(f"{_fmt(a[PARTS[p]]):>7}" for p in PARTS)
-                    cells += f"  {_fmt(ratio):>9}"
-                lines.append(f"  {name:9}{cells}")
+            lines += _matrix_lines(r["levels"], {m: r["credit"][m]["auc" + suffix]
+                                                 for m in MODES},
+                                   {m: r["credit"][m]["err_over_clean_weight" + suffix]
+                                    for m in MODES})
         pr = r.get("paired")
         if pr:
             lines.append(f"  paired at the branch state: P(expert twin's credit > the mistake "
                          f"chunk's), pairs {pr['pairs']}")
-            lines.append(f"  {'level':9}" + "".join(f"  {m + ':':<10}{header}           "
-                                                    for m in MODES))
-            for name in r["levels"]:
-                cells = ""
-                for mode in MODES:
-                    a = pr[mode][name]
-                    cells += f"  {'':10}" + "".join(f"{_fmt(a[PARTS[p]]):>7}" for p in PARTS)
-                    cells += " " * 11
-                lines.append(f"  {name:9}{cells}")
+            lines += _matrix_lines(r["levels"], {m: pr[m] for m in MODES})
         o = r.get("outcome")
         if o:
             lines.append(f"  by outcome ({o['episodes']['succeeded']} succeeded, "
@@ -323,6 +308,21 @@ def table(results: list[dict]) -> str:
             lines.append(f"  held-out critic: TD loss {td}, V's full-score AUC on first frames "
                          f"{auc_first}, held-out/train {d.get('held_out_over_train_td_loss')}")
     return "\n".join(lines)
+
+
+def _matrix_lines(levels: list[str], matrices: dict[str, dict],
+                  ratios: dict[str, dict] | None = None) -> list[str]:
+    """One row per level: each mode's matrix row over the parts, and its err/clean ratio."""
+    header = "".join(f"{PARTS[p]:>7}" for p in PARTS)
+    tail = "  err/clean" if ratios else ""
+    lines = [f"  {'level':9}" + "".join(f"  {m + ':':<10}{header}{tail}" for m in matrices)]
+    for name in levels:
+        cells = ""
+        for mode, matrix in matrices.items():
+            cells += f"  {'':10}" + "".join(f"{_fmt(matrix[name][PARTS[p]]):>7}" for p in PARTS)
+            cells += f"  {_fmt(ratios[mode][name]):>9}" if ratios else ""
+        lines.append(f"  {name:9}{cells}")
+    return lines
 
 
 def _fmt(x) -> str:
