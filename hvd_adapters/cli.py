@@ -481,16 +481,18 @@ def _start_run_folder(out: Path, settings: dict, train_settings: dict | None = N
                           "choose an --out on a writable filesystem") from err
 
 
-def parse_expert_episodes(text: str | None) -> list[int] | None:
-    """--expert-episodes 0,3,7 -> [0, 3, 7]; anything else is refused, naming the items."""
+def parse_expert_episodes(text: str | None, flag: str = "--expert-episodes",
+                          which: str = "expert") -> list[int] | None:
+    """--expert-episodes 0,3,7 -> [0, 3, 7] (or another episode-list `flag`, naming `which`
+    episodes); anything else is refused, naming the items."""
     if not text:
         return None
     items = [x.strip() for x in str(text).split(",")]
     bad = [x for x in items if not re.fullmatch(r"\d+", x)]
     if bad:
-        raise ConfigError(f"--expert-episodes {text!r}: {bad} are not episode indices; write "
-                          "the expert episodes' episode_index values separated by commas, "
-                          "e.g. --expert-episodes 0,1,5")
+        raise ConfigError(f"{flag} {text!r}: {bad} are not episode indices; write the {which} "
+                          "episodes' episode_index values separated by commas, "
+                          f"e.g. {flag} 0,1,5")
     return [int(x) for x in items]
 
 
@@ -597,7 +599,8 @@ def run_label(args) -> int:
     from hvd_adapters.data.labeling import label_dataset
 
     out = label_dataset(args.dataset, args.annotations, args.out,
-                        parse_expert_episodes(args.truncated_episodes)
+                        parse_expert_episodes(args.truncated_episodes, "--truncated-episodes",
+                                              "truncated")
                         if args.truncated_episodes else None)
     print(f"wrote {out}")
     return EXIT_OK

@@ -216,7 +216,7 @@ def test_label_rewards_are_the_stage_score_at_its_end_frame(user_root, tmp_path)
     assert not done[4].any() and not done[5].any()
 
 
-def test_label_truncated_episodes_from_the_flag(user_root, tmp_path):
+def test_label_truncated_episodes_from_the_flag(user_root, tmp_path, capsys):
     from hvd_adapters.data.offline import load_lerobot_dataset
 
     notes = {e: {"stage_end_frames": [FRAMES - 1], "stage_scores": [0.5]} for e in range(EPISODES)}
@@ -229,6 +229,9 @@ def test_label_truncated_episodes_from_the_flag(user_root, tmp_path):
     assert main(["label", str(user_root), "--annotations", str(tmp_path / "stages.json"),
                  "--out", str(tmp_path / "other"), "--truncated-episodes", "99"]) == 2
     assert not (tmp_path / "other").exists()
+    assert main(["label", str(user_root), "--annotations", str(tmp_path / "stages.json"),
+                 "--out", str(tmp_path / "other"), "--truncated-episodes", "x"]) == 2
+    assert "--truncated-episodes 'x'" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("bad, named", [
