@@ -95,14 +95,17 @@ def episode_success(data) -> np.ndarray | None:
 
 
 def _read_run(run_dir: Path):
-    """The run and its frames, with whichever ground-truth columns the dataset has."""
-    for columns in (GROUND_TRUTH, GROUND_TRUTH[:1]):
-        try:
-            return run_frames(run_dir, columns=columns)
-        except DatasetError as err:
-            if "has no column" not in str(err) or len(columns) == 1:
-                raise SystemExit(str(err)) from err
-    raise AssertionError("unreachable")
+    """The run and its frames, with whichever ground-truth columns the dataset has (data
+    without `error_corrected` has `error_part` alone)."""
+    try:
+        return run_frames(run_dir, columns=GROUND_TRUTH)
+    except DatasetError as err:
+        if "has no column" not in str(err):
+            raise SystemExit(str(err)) from err
+    try:
+        return run_frames(run_dir, columns=GROUND_TRUTH[:1])
+    except DatasetError as err:
+        raise SystemExit(str(err)) from err
 
 
 def _previous_frame(flags: np.ndarray, data) -> np.ndarray:
