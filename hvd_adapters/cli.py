@@ -30,6 +30,7 @@ from pathlib import Path
 from hvd_adapters.adapter import AdapterError, registered_adapters
 from hvd_adapters.config import ALIASES, ConfigError, HVDTrainConfig, settings_help
 from hvd_adapters.critics.networks import CRITIC_PRESETS
+from hvd_adapters.data.episodes import parse_expert_episodes
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.folders import MARKER, FolderLockedError, holds_files, run_lock
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
@@ -479,21 +480,6 @@ def _start_run_folder(out: Path, settings: dict, train_settings: dict | None = N
                     (out / name).unlink(missing_ok=True)
         raise ConfigError(f"--out {out}: cannot write the run folder ({err.strerror or err}); "
                           "choose an --out on a writable filesystem") from err
-
-
-def parse_expert_episodes(text: str | None, flag: str = "--expert-episodes",
-                          which: str = "expert") -> list[int] | None:
-    """--expert-episodes 0,3,7 -> [0, 3, 7] (or another episode-list `flag`, naming `which`
-    episodes); anything else is refused, naming the items."""
-    if not text:
-        return None
-    items = [x.strip() for x in str(text).split(",")]
-    bad = [x for x in items if not re.fullmatch(r"\d+", x)]
-    if bad:
-        raise ConfigError(f"{flag} {text!r}: {bad} are not episode indices; write the {which} "
-                          "episodes' episode_index values separated by commas, "
-                          f"e.g. {flag} 0,1,5")
-    return [int(x) for x in items]
 
 
 def _check_device_available(device: str) -> None:

@@ -281,7 +281,7 @@ def run_export(args) -> int:
         with tempfile.TemporaryDirectory(prefix="hvd-export-") as staging:
             weights = None
             if args.weights:  # first: weights that cannot be made leave no export folder
-                from hvd_adapters.cli import parse_expert_episodes
+                from hvd_adapters.data.episodes import parse_expert_episodes
 
                 weights = export_sample_weights(
                     args.run, Path(staging) / WEIGHTS_FILE, args.dataset,

@@ -174,9 +174,9 @@ def cmd_eval(args) -> int:
 
 
 def cmd_stats(args) -> int:
-    from hvd_adapters.cli import parse_expert_episodes
     from hvd_adapters.config import ConfigError
     from hvd_adapters.data.complexity import dataset_stats, format_stats, plot_stats
+    from hvd_adapters.data.episodes import parse_expert_episodes
     from hvd_adapters.data.offline import check_local_files
 
     root = Path(args.dataset)
