@@ -16,7 +16,8 @@ import mujoco
 import numpy as np
 
 from hvd_adapters.sim import robot as R
-from hvd_adapters.sim.env import WBSimEnv, mat_to_quat, quat_to_mat, rot_z
+from hvd_adapters.sim.env import WBSimEnv
+from hvd_adapters.sim.scene import mat_to_quat, quat_to_mat, rot_z
 
 Action = np.ndarray
 

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -25,6 +23,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 
 from hvd_adapters.sim import robot as R  # noqa: E402
+from hvd_adapters.sim.scene import KObj, Support, mat_to_quat, quat_mul, rot_z  # noqa: E402
+from hvd_adapters.sim.tasks import Task, make_task  # noqa: E402
 
 STEP_PENALTY = -0.001
 POLICY_DT = 0.1  # 10 Hz
@@ -47,126 +47,6 @@ STATE_LAYOUT = {
     "task_onehot": slice(45, 50),
 }
 STATE_DIM = 50
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.empty(4)
-    mujoco.mju_mulQuat(out, a, b)
-    return out
-
-
-def mat_to_quat(mat: np.ndarray) -> np.ndarray:
-    q = np.empty(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(mat, dtype=np.float64).reshape(9))
-    return q
-
-
-def quat_to_mat(q: np.ndarray) -> np.ndarray:
-    m = np.empty(9)
-    mujoco.mju_quat2Mat(m, np.asarray(q, dtype=np.float64))
-    return m.reshape(3, 3)
-
-
-def rot_z(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
-
-
-@dataclass
-class KObj:
-    """A kinematic task object (a mocap body)."""
-
-    name: str
-    mocap_id: int
-    pos: np.ndarray
-    quat: np.ndarray
-    grasp_local: list[np.ndarray] = field(default_factory=lambda: [np.zeros(3)])
-    firm_tol: float = 0.02
-    loose_tol: float = 0.04
-    graspable: bool = True
-    held: str | None = None
-    rel_pos: np.ndarray | None = None
-    rel_quat: np.ndarray | None = None
-    insecure: bool = False
-    carried: float = 0.0
-    ever_lifted: bool = False
-    grasp_z: float = 0.0
-
-    @property
-    def mat(self) -> np.ndarray:
-        return quat_to_mat(self.quat)
-
-
-@dataclass
-class Support:
-    """An axis-aligned horizontal surface objects can rest on."""
-
-    name: str
-    center: np.ndarray  # xy
-    half: np.ndarray  # xy half extents
-    top: float
-
-    def contains(self, xy: np.ndarray, margin: float = 0.0) -> bool:
-        return bool(np.all(np.abs(xy - self.center) <= self.half - margin))
-
-
-class Task(ABC):
-    """Base class of a WB-Sim task: layout, stage logic and rubric. Subclasses fill in."""
-
-    name = "Task"
-    prompt = ""
-    n_stages = 1
-    stage_names: tuple[str, ...] = ()
-    max_steps = 300
-
-    @abstractmethod
-    def world_xml(self) -> str:
-        """The task's bodies (MJCF), added to the robot's world."""
-
-    @abstractmethod
-    def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
-        """Place the objects (and apply the object-region perturbation) for a new episode."""
-
-    def on_close(self, env: WBSimEnv, side: str) -> None:
-        env.try_grasp(side, [o for o in env.objects.values() if o.graspable])
-
-    def on_open(self, env: WBSimEnv, side: str) -> None:
-        for obj in list(env.objects.values()):
-            if obj.held == side:
-                env.detach(obj)
-                self.on_release(env, obj, side)
-
-    def on_release(self, env: WBSimEnv, obj: KObj, side: str) -> None:
-        env.drop_to_support(obj)
-
-    def on_slip(self, env: WBSimEnv, obj: KObj, side: str) -> None:
-        self.on_release(env, obj, side)
-
-    def update(self, env: WBSimEnv) -> None:
-        """Per-step stage logic; call env.end_stage(score) / env.fail(reason)."""
-        # Default: nothing to do; tasks without per-step state need not override it.
-        return None
-
-    def partial_score(self, env: WBSimEnv) -> float:
-        """Score of the current (unfinished) stage when the episode ends during it."""
-        return 0.0
-
-    def task_points(self, env: WBSimEnv) -> list[np.ndarray]:
-        return []
-
-    def object_axis(self, env: WBSimEnv) -> np.ndarray:
-        return np.zeros(3)
-
-    def task_scalars(self, env: WBSimEnv) -> list[float]:
-        return []
-
-    def is_success(self, scores: list[float]) -> bool:
-        """Task success once every stage has ended: by default every stage scored 1."""
-        return all(s == 1.0 for s in scores)
 
 
 class WBSimEnv(gym.Env):
@@ -198,8 +78,6 @@ class WBSimEnv(gym.Env):
         substeps: int = 5,
         render_mode: str | None = None,
     ):
-        from hvd_adapters.sim.tasks import make_task
-
         self.task: Task = make_task(task) if isinstance(task, str) else task
         bad = set(perturbations) - {"pose", "object", "distractor"}
         if bad:

@@ -26,7 +26,8 @@ import numpy as np
 
 from hvd_adapters.sim import robot as R
 from hvd_adapters.sim.control import WholeBodyController, down_grasp
-from hvd_adapters.sim.env import WBSimEnv, quat_to_mat
+from hvd_adapters.sim.env import WBSimEnv
+from hvd_adapters.sim.scene import quat_to_mat
 
 PART_NONE, PART_BASE, PART_TORSO, PART_ARMS = -1, 0, 1, 2
 PART_NAMES = {PART_NONE: "none", PART_BASE: "base", PART_TORSO: "torso", PART_ARMS: "arms"}

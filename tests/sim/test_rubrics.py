@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from hvd_adapters.sim import robot as R
-from hvd_adapters.sim.env import WBSimEnv, yaw_quat
+from hvd_adapters.sim.env import WBSimEnv
+from hvd_adapters.sim.scene import yaw_quat
 
 
 def _hold(env: WBSimEnv) -> np.ndarray:
