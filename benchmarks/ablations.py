@@ -1,4 +1,4 @@
-"""Tables 3, 15 and 16 on WB-Sim, and the advantage-normalisation switch (issue 7, 4).
+"""Tables 3, 15 and 16 on WB-Sim, and the advantage-normalisation switch.
 
     python benchmarks/ablations.py --preset cpu [--jobs 2] [--budget-min 90]
 

@@ -119,8 +119,8 @@ class Job:
         """Whether a finished run's record (job_result's, e.g. from a committed results JSON)
         trained what this job would: same backbone, settings (one left at its default equals
         one set to it), data, seed and evaluation, whatever its row or folder was named, under
-        the same package defaults (the record's digest of them: records from before session 10
-        lack it and never match, since a default they ran under may have changed since)."""
+        the same package defaults (the record's digest of them: a record without one never
+        matches, since the defaults it ran under are unknown)."""
         def plain(x):
             return json.loads(json.dumps(x, sort_keys=True, default=str))
 

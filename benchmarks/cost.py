@@ -1,4 +1,4 @@
-"""The cost of HVD, as ratios measured in one process (issue 7, item 5).
+"""The cost of HVD, as ratios measured in one process.
 
     python benchmarks/cost.py --preset cpu [--backbone dp] [--out benchmarks/results/cost_dp.json]
     python benchmarks/cost.py --preset cpu --only critic   # the critic ratio alone, in minutes

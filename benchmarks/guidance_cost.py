@@ -1,4 +1,4 @@
-"""The latency of critic-guided inference (issue 18): one guided `select_action` (a replan: N
+"""The latency of critic-guided inference: one guided `select_action` (a replan: N
 candidate chunks in one batched backbone call, one critic call) for N = 1, 4, 16 beside the
 unguided one, as ratios measured in one process.
 
@@ -10,7 +10,7 @@ pi0: the tiny pi0 on the toy dataset with a head camera. Both with the cpu criti
 (chunk_size 16), untrained: latency does not depend on the weights. One thread
 (torch.set_num_threads(1)); every round times each variant in turn, so machine noise hits all;
 medians over rounds. Writes benchmarks/results/guidance_cost.json and .md.
-Target (issue 18): dp, N = 16 under 4x the unguided latency.
+Target: dp, N = 16 under 4x the unguided latency.
 """
 
 from __future__ import annotations

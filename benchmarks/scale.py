@@ -1,4 +1,4 @@
-"""Camera datasets at scale (issue 16): the frame cache's load times, a DP run's peak memory and
+"""Camera datasets at scale: the frame cache's load times, a DP run's peak memory and
 the loader's share of a phase-2 step, beside LeRobot's own DataLoader on the same data.
 
     MUJOCO_GL=egl python benchmarks/scale.py --generate D --size 5 [--parts 2]

@@ -1,4 +1,4 @@
-"""Tables 1 and 2 on WB-Sim: IL vs HVD per backbone, and HVD without hierarchy (issue 7, 1-2).
+"""Tables 1 and 2 on WB-Sim: IL vs HVD per backbone, and HVD without hierarchy.
 
     python benchmarks/table1.py --preset cpu [--only table1|table2] [--jobs 2] [--budget-min 90]
 

@@ -1,4 +1,4 @@
-"""Table 14 on WB-Sim: a fixed 100 episodes of one task at 20 / 50 / 80 % expert (issue 7, 3).
+"""Table 14 on WB-Sim: a fixed 100 episodes of one task at 20 / 50 / 80 % expert.
 
     python benchmarks/table14.py --preset cpu [--jobs 2] [--budget-min 90]
 

@@ -1,4 +1,4 @@
-"""The paper's comparisons on WB-Sim (issue 7): which runs each table needs, and its report.
+"""The paper's comparisons on WB-Sim: which runs each table needs, and its report.
 
     table1     IL on the expert part vs HVD on all data, per backbone (dp, wbvima, pi0 tiny),
                plus the row the paper lacks: IL on all data, unweighted (paper Table 1)
@@ -62,13 +62,13 @@ PRESETS = {
         "budget_min": 90,
         "second_task": "PenInsert",
     },
-    # benchmarks/evidence.py: two tasks, 16,000 policy steps, 30 rollouts a run. At 8,000 (the
-    # preset until session 9) IL on plentiful Cup Upright's expert part succeeded 0.20-0.27
-    # (seeds 1-2), at 16,000 0.83 / 0.50 / 0.43 (seeds 0 / 1 / 2; rows il_expert_16k), inside
-    # the issue's 0.3-0.9. Results before session 9 are at 8,000 (their JSON's config says so).
-    # The second task, chosen on IL alone (plentiful, seed 1, session 10): IL on the expert part
-    # succeeded 0.27 on WipeBoard (stage 0.67), 0.00 on PenInsert (0.18: grasped, never inserted)
-    # and 0.00 on BasketCarry (0.33); PenInsert was the second task before
+    # benchmarks/evidence.py: two tasks, 16,000 policy steps, 30 rollouts a run. At 8,000 policy
+    # steps IL on plentiful Cup Upright's expert part succeeded 0.20-0.27 (seeds 1-2), at 16,000
+    # 0.83 / 0.50 / 0.43 (seeds 0 / 1 / 2; rows il_expert_16k), inside the 0.3-0.9 where methods
+    # can differ. A results JSON's `config` holds the steps its runs trained.
+    # The second task, chosen on IL alone (plentiful, seed 1): IL on the expert part succeeded
+    # 0.27 on WipeBoard (stage 0.67), 0.00 on PenInsert (0.18: grasped, never inserted) and 0.00
+    # on BasketCarry (0.33)
     "evidence": {
         "tasks": ("CupUpright", "WipeBoard"),
         "expert_episodes": 40,
@@ -127,19 +127,18 @@ COMMON = {
 METHODS = {
     "il_expert": ("IL (expert part)", {"method": "il_expert"}),
     # twice the evidence preset's policy steps: does IL on plentiful Cup Upright's expert part
-    # (0.23 at 8,000 steps, seeds 1-2) reach the issue's 0.3 with a longer schedule? Seed 0:
+    # (0.23 at 8,000 steps, seeds 1-2) reach 0.3 with a longer schedule? Seed 0:
     # 0.83 (IL), 0.40 (HVD); benchmarks/results/evidence_16k_tuning.json
     "il_expert_16k": ("IL (expert part), 16,000 policy steps", {"method": "il_expert",
                                                                 "policy_steps": 16000}),
     "il_all": ("IL (all, unweighted)", {"method": "il_all"}),
     "hvd": ("HVD, default weighting (normalized)", {"method": "hvd"}),
-    # the batch drawn uniformly (the default until session 9): before session 9 every HVD row
-    # drew its batch so, and so did this one, which held policy_sampling at the default
+    # the batch drawn uniformly (policy_sampling uniform), at 16,000 policy steps
     "hvd_16k": ("HVD, default weighting, uniform draw, 16,000 policy steps",
                 {"method": "hvd", "policy_steps": 16000, "policy_sampling": "uniform"}),
     "hvd_uniform": ("HVD, default weighting, uniform draw", {"method": "hvd",
                                                              "policy_sampling": "uniform"}),
-    # il_expert_16k and hvd_16k_weighted are il_expert and hvd at the preset since session 9;
+    # il_expert_16k and hvd_16k_weighted train what il_expert and hvd train at this preset;
     # their run folders hold the 16,000-step tuning and reported runs under these names.
     # Phase 2 draws samples by their Eq. 10 weight (config policy_sampling): at 16,000 steps
     # plentiful HVD (0.40) trails IL (0.83), and HVD's batch holds ~14 expert samples of 32

@@ -12,7 +12,7 @@ torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 
 @pytest.fixture(scope="session", autouse=True)
 def frame_cache_dir(tmp_path_factory):
-    """Camera frame caches (hvd_adapters/data/frame_cache.py) in the session's temporary folder,
+    """Camera frame caches (hvd_adapters/data/frame_cache.py) in this pytest run's temporary folder,
     not the user's ~/.cache (subprocesses inherit it)."""
     os.environ.setdefault("HVD_FRAME_CACHE", str(tmp_path_factory.mktemp("frame_cache")))
     return os.environ["HVD_FRAME_CACHE"]

@@ -1,4 +1,4 @@
-"""Bad input and faults (issue 37): nothing a user types deletes their files, one writer per
+"""Bad input and faults: nothing a user types deletes their files, one writer per
 run folder, every setting checked before a run folder exists, and the Python API (wrap_policy,
 select_action) as careful as the CLI. Every user error exits 2 with one `hvd-wrap: error:`
 line, no traceback and nothing half-written."""

@@ -1,4 +1,4 @@
-"""The typed, nested config (issue 15): LeRobot's names parsed by draccus beside the short
+"""The typed, nested config: LeRobot's names parsed by draccus beside the short
 forms, every setting and preset checked with real types before a run folder exists,
 `hvd-wrap train --help` listing every setting, train_config.json, old run folders, and
 wrap_policy's `critic`."""

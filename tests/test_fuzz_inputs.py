@@ -1,4 +1,4 @@
-"""Property-based fuzzing of bad inputs (issue 17): a small valid dataset, recipe and
+"""Property-based fuzzing of bad inputs: a small valid dataset, recipe and
 checkpoint, damaged at random (truncation, byte flips, dropped files, NaN/inf in any column,
 bad source values, unknown or mistyped settings); every case must exit 2 with a one-line
 `hvd-wrap: error: ...`, no traceback, and nothing written under --out.

@@ -1,4 +1,4 @@
-"""Critic-guided action selection at inference (hvd_adapters/guided.py, issue 18): the guided
+"""Critic-guided action selection at inference (hvd_adapters/guided.py): the guided
 choice is the highest-Q candidate under argmax, N = 1 is the backbone's own inference, guided
 inference is deterministic under a fixed seed, the hierarchical rule picks per part, and a run
 without critics is refused."""

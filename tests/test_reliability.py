@@ -1,4 +1,4 @@
-"""Reliability (issue 8): bad input is refused before any work, a killed run resumes
+"""Reliability: bad input is refused before any work, a killed run resumes
 bit-identically, SIGINT saves and exits 130, a NaN loss stops with the last good state, and
 checkpoints / recipes can never run code."""
 

@@ -1,4 +1,4 @@
-"""Reliability (issue 17): damaged checkpoints, checksums and keep_last; every bad input and
+"""Reliability: damaged checkpoints, checksums and keep_last; every bad input and
 fault exits 2 with a message naming the file, key, dim or episode, and writes nothing."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Reliability (issue 17, the minor cases): a misspelt recipe key is named with its close match,
+"""Reliability, the minor cases: a misspelt recipe key is named with its close match,
 mistyped values are reported together with unknown keys, bad dataset values name the column,
 dim, episode and frame, a resumed run's summary keeps the hierarchy order, and expert episodes
 all skipped as short are said to be so."""

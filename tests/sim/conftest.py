@@ -10,7 +10,7 @@ TINY_TASKS = ["PenInsert", "CupUpright"]
 
 @pytest.fixture(scope="session")
 def tiny(tmp_path_factory):
-    """A tiny wb50-sim dataset (two tasks), generated once per test session."""
+    """A tiny wb50-sim dataset (two tasks), generated once per pytest run."""
     from hvd_adapters.sim import dataset as D
 
     root = tmp_path_factory.mktemp("wb") / "wb50-sim-tiny"

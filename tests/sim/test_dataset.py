@@ -11,7 +11,7 @@ from hvd_adapters.sim import dataset as D
 from hvd_adapters.sim.env import STATE_DIM, WBSimEnv
 from hvd_adapters.sim.expert import ImperfectTeleop, ScriptedExpert, StandInRolloutPolicy
 
-TASKS = ["PenInsert", "CupUpright"]  # the session fixture ``tiny`` (conftest.py) holds these
+TASKS = ["PenInsert", "CupUpright"]  # the once-per-run fixture ``tiny`` (conftest.py) holds these
 
 
 def test_tiny_dataset_round_trips_through_lerobot_loader(tiny):
