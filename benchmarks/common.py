@@ -453,10 +453,35 @@ def bar_plot(groups: dict[str, dict[str, dict | None]], task: str, title: str, p
     plt.close(fig)
 
 
-def write_results(out: Path, payload: dict) -> None:
+def write_results(out: str | Path, payload: dict) -> None:
+    """Write a results JSON atomically, with what produced it first (provenance(); the
+    payload's own `command` or `commit`, where it has one, wins)."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(payload, indent=1, default=str))
+    tmp.write_text(json.dumps({**provenance(), **payload}, indent=1, default=str))
     os.replace(tmp, out)
+
+
+def provenance() -> dict:
+    """The code, command and package defaults a result was measured with: `commit` (HEAD, with
+    "+dirty" where the working tree differs from it), `command` (this process's command
+    line) and `settings_digest` (defaults_digest(), the digest Job.trains_as compares)."""
+    return {"commit": git_commit(), "command": command_line(),
+            "settings_digest": defaults_digest()}
+
+
+def git_commit() -> str:
+    """HEAD's commit, "+dirty" appended where tracked files differ from it; "unknown" outside
+    a git checkout."""
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True)
+
+    head = git("rev-parse", "HEAD")
+    if head.returncode != 0:
+        return "unknown"
+    dirty = git("status", "--porcelain", "--untracked-files=no").stdout.strip()
+    return head.stdout.strip() + ("+dirty" if dirty else "")
 
 
 def command_line() -> str:
@@ -465,6 +490,4 @@ def command_line() -> str:
 
 def write_run_report(out: str | Path, results: list[dict]) -> None:
     """The JSON of a per-run analysis (credit.py, critic_probe.py): the command and each run's."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     write_results(out, {"command": command_line(), "runs": results})

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import torch
+from common import write_results
 
 from hvd_adapters import objectives
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
@@ -197,9 +198,7 @@ def main() -> None:
         results["lerobot_native"] = native(root, adapter, b, p)
         results["ratio_ours_over_lerobot_step"] = t_hvd / results["lerobot_native"]["step_s"]
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out = Path(args.out or f"benchmarks/results/cost_{args.backbone}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2))
+    write_results(args.out or f"benchmarks/results/cost_{args.backbone}.json", results)
     print(json.dumps(results, indent=2))
 
 

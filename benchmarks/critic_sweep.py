@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 import credit
-from common import BIN, ROOT, DataSpec, command_line, log, write_results
+from common import BIN, DataSpec, log, write_results
 from evidence import REGIMES
 from tables import COMMON, PRESETS
 
@@ -111,12 +111,8 @@ def main() -> int:
             (run.parent / f"{run.name}.command.json").write_text(json.dumps(cmd))
             log(f"{run.name} done in {time.time() - started:.0f} s")
     results = [credit.analyse(run) for run in runs]
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
     out = Path(args.out or f"benchmarks/results/critic_sweep_{args.name}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_results(out, {"command": command_line(), "commit": commit, "settings": settings,
-                        "runs": results})
+    write_results(out, {"settings": settings, "runs": results})
     print(credit.table(results))
     print(f"wrote {out}")
     return 0

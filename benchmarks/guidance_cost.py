@@ -16,7 +16,6 @@ Target: dp, N = 16 under 4x the unguided latency.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import tempfile
@@ -25,6 +24,7 @@ from collections import deque
 from pathlib import Path
 
 import torch
+from common import write_results
 
 from hvd_adapters.data.offline import load_lerobot_dataset
 from hvd_adapters.data.toy import make_toy_dataset
@@ -141,7 +141,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"threads": torch.get_num_threads(), "torch": torch.__version__,
             "machine": platform.processor() or platform.machine()}
-    out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
+    write_results(out, {"meta": meta, "results": results})
     text = table(results)
     out.with_suffix(".md").write_text(
         "# Critic-guided inference: latency of one replanning select_action\n\n"

@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 import torch
+from common import write_results
 
 # DP at its CPU preset; the images resized to 48x48 and cropped to 42x42 (LeRobot's resize_shape
 # and crop_ratio, the default crop's 84/96) so that 200 steps fit on two shared cores. The loader
@@ -371,7 +372,7 @@ def main() -> None:
         results["cameras"], results["image_size"] = first["cameras"], "x".join(
             str(d) for d in first["image_shape"][1:])
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.with_suffix(".json").write_text(json.dumps(results, indent=2))
+        write_results(out.with_suffix(".json"), results)
         out.with_suffix(".md").write_text(markdown(results))
         print(markdown(results))
 

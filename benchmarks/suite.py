@@ -1,5 +1,5 @@
-"""All of the paper's simulated tables in one pool, sharing runs (Table 1's HVD run is also Table 2's
-and the ablations' default row).
+"""All of the paper's simulated tables in one pool, sharing runs (Table 1's HVD run is also
+Table 2's and the ablations' default row).
 
     python benchmarks/suite.py --preset cpu [--jobs 2] [--budget-min 90] [--only table1,table14]
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import write_results
 from credit import PARTS, chunk_holds
 
 from hvd_adapters.explain import run_frames
@@ -118,9 +119,7 @@ def main() -> int:
     args = p.parse_args()
     torch.set_num_threads(1)
     results = [sweep(Path(r)) for r in args.runs]
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"command": " ".join(["python", *sys.argv]),
-                                          "runs": results}, indent=1))
+    write_results(args.out, {"runs": results})
     text = "\n\n".join(table(r) for r in results)
     Path(args.out).with_suffix(".md").write_text(text + "\n")
     print(text)
