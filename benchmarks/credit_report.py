@@ -92,15 +92,19 @@ def _spread(values: list[float]) -> str:
     return f"{sum(values) / len(values):.2f} ({min(values):.2f}-{max(values):.2f})"
 
 
+def page(results: list[Path]) -> str:
+    """The page over the sweeps' JSON files, in this order (benchmarks/report.py writes it too)."""
+    files = " ".join(str(r) for r in results)
+    return HEADER.format(files=files) + "\n" + "\n\n".join(section(r) for r in results) + "\n"
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("results", nargs="+", type=Path)
     p.add_argument("--out", default="docs/EVIDENCE_CREDIT.md")
     args = p.parse_args()
-    files = " ".join(str(r) for r in args.results)
-    text = HEADER.format(files=files) + "\n" + "\n\n".join(section(r) for r in args.results)
-    Path(args.out).write_text(text + "\n")
+    Path(args.out).write_text(page(args.results))
     print(f"wrote {args.out}")
     return 0
 

@@ -1,0 +1,429 @@
+"""Every figure the docs quote, from benchmarks/results/*.json, in one command:
+
+    python benchmarks/report.py [--root DIR]
+
+writes docs/EVIDENCE.md (the measurements: tables, differences and intervals),
+docs/EVIDENCE_CREDIT.md (credit_report.py's page over the phase-1 sweeps),
+benchmarks/results/INDEX.md (which results file backs which section, with its command and
+commit) and README.md's generated blocks (between `<!-- report.py: NAME -->` and
+`<!-- report.py: end NAME -->`). `--root DIR` writes the same files under DIR instead of the
+repository (README.md is read from the repository); tests/test_generated_docs.py does so and
+compares. Every results JSON must back a section: one that none reads is refused by name.
+
+The tables are the benchmarks' own table writers (evidence.table, credit_report.section,
+weighting.table, scale.markdown, guidance_cost.table, ...) run on the committed JSON; the
+sentences around them are format strings over the same JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import credit_report
+import evidence
+from tables import METHODS, _md_table
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+EVIDENCE = "docs/EVIDENCE.md"
+CREDIT = "docs/EVIDENCE_CREDIT.md"
+INDEX = "benchmarks/results/INDEX.md"
+README = "README.md"
+COMMAND = "python benchmarks/report.py"
+CRITIC_SWEEPS = ("critic_sweep_default.json", "critic_sweep_steps1000.json",
+                 "critic_sweep_gamma099.json", "critic_sweep_reg.json")
+
+
+def load(name: str) -> dict:
+    data = json.loads((RESULTS / name).read_text())
+    for cell in data.get("cells", []):  # JSON keys are strings; evidence.py's seeds are ints
+        if cell.get("by_seed"):
+            cell["by_seed"] = {int(s): b for s, b in cell["by_seed"].items()}
+    return data
+
+
+def provenance(name: str, data: dict) -> str:
+    return (f"`{name}`: `{data['command']}` at commit `{data['commit'][:12]}` "
+            f"(package defaults digest `{data['settings_digest']}`)")
+
+
+def fig(value: float, interval) -> str:
+    return f"{value:.2f} [{interval[0]:.2f}, {interval[1]:.2f}]"
+
+
+def signed(value: float, interval) -> str:
+    return f"{value:+.2f} [{interval[0]:+.2f}, {interval[1]:+.2f}]"
+
+
+# ---- the evidence runs (evidence.py) ---------------------------------------------------------
+def evidence_differences(data: dict) -> list[dict]:
+    """The file's differences; a file whose differences lack their seeds (written before
+    evidence.py recorded them) has them recomputed from its cells by evidence.differences,
+    which gives the stored values (the bootstrap is seeded)."""
+    if all("seeds" in d for d in data["differences"]):
+        return data["differences"]
+    return evidence.differences(data["cells"])
+
+
+def evidence_tables(data: dict) -> str:
+    diffs = evidence_differences(data)
+    text = evidence.table(data["cells"])
+    return text + ("\n\n" + evidence.difference_table(diffs) if diffs else "")
+
+
+def cell_of(data: dict, task: str, regime: str, row: str) -> dict | None:
+    return next((c for c in data["cells"] if (c["task"], c["regime"], c["row"])
+                 == (task, regime, row) and c["rollouts"]), None)
+
+
+def difference_of(data: dict, task: str, regime: str, minus: str, row: str = "hvd") -> dict:
+    """One unmatched difference of `row` minus `minus`; task "mean" for the mean over tasks."""
+    return next(d for d in evidence_differences(data)
+                if d["row"] == row and d["minus"] == minus and d["regime"] == regime
+                and not d["matched"] and (len(d["tasks"]) > 1) == (task == "mean")
+                and (task == "mean" or d["task"] == task))
+
+
+def seeds_text(seeds: list[int]) -> str:
+    return f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else str(seeds[0])
+
+
+def preset_text(data: dict) -> str:
+    c = data["config"]
+    return (f"Diffusion Policy (cpu preset), {c['critic_steps']:,} critic + "
+            f"{c['policy_steps']:,} policy steps, {c['eval_episodes']} perturbed rollouts per run")
+
+
+def headline(rows: dict) -> str:
+    """README's sentence of the current figures (evidence_16k_rows.json)."""
+    hvd, il = (cell_of(rows, "CupUpright", "scarce", r) for r in ("hvd", "il_expert"))
+    scarce = difference_of(rows, "CupUpright", "scarce", "il_expert")
+    plentiful = difference_of(rows, "mean", "plentiful", "il_expert")
+    il_all = difference_of(rows, "mean", "plentiful", "il_all")
+    return (
+        f"In simulation (WB-Sim, {preset_text(rows)}, seeds {seeds_text(hvd['seeds'])}), with "
+        f"{evidence.REGIMES['scarce'][0][1]} expert episodes of Cup Upright HVD succeeds "
+        f"{fig(hvd['success_rate'], hvd['ci95'])} "
+        f"against {fig(il['success_rate'], il['ci95'])} for imitation of the expert part "
+        f"(difference {signed(scarce['difference'], scarce['ci95_bootstrap'])}); with experts "
+        f"plentiful it is level with that imitation (mean over "
+        f"{' and '.join(plentiful['tasks'])}: "
+        f"{signed(plentiful['difference'], plentiful['ci95_bootstrap'])}) and ahead of "
+        f"imitation of all the data ({signed(il_all['difference'], il_all['ci95_bootstrap'])}).")
+
+
+README_ROWS = ("il_expert", "il_all", "pct_bc", "hvd_paper", "hvd_flat", "hvd")
+
+
+def readme_table(rows: dict) -> str:
+    """README's table: success [Wilson 95 %] per task and regime for the main rows, and HVD's
+    difference from IL on the expert part."""
+    regimes = [(t, r) for r in ("scarce", "plentiful") for t in rows["config"]["tasks"]]
+    seeds = sorted({s for c in rows["cells"] for s in c["seeds"]})
+
+    def text(c: dict | None) -> str:  # a cell of fewer seeds names them
+        if c is None:
+            return "-"
+        fewer = "" if c["seeds"] == seeds else f" (seed {seeds_text(c['seeds'])})"
+        return fig(c["success_rate"], c["ci95"]) + fewer
+
+    body = []
+    for row in README_ROWS:
+        cells = [cell_of(rows, t, r, row) for t, r in regimes]
+        if any(cells):
+            body.append([METHODS[row][0]] + [text(c) for c in cells])
+    diffs = [difference_of(rows, t, r, "il_expert") for t, r in regimes]
+    body.append(["**HVD - IL (expert part)**, bootstrap 95 %"]
+                + [signed(d["difference"], d["ci95_bootstrap"]) for d in diffs])
+    return (f"Success [Wilson 95 %], WB-Sim, {preset_text(rows)}, seeds {seeds_text(seeds)} "
+            f"pooled unless a cell names its seed; -: not run "
+            f"(`benchmarks/results/evidence_16k_rows.json`):\n\n"
+            + _md_table(["row"] + [f"{t}, {r}" for t, r in regimes], body))
+
+
+def section_evidence_rows() -> str:
+    rows = load("evidence_16k_rows.json")
+    return (f"### Every row, reported seeds\n\n{preset_text(rows)}; reported seeds; success is "
+            "pooled over seeds x rollouts (Wilson 95 %), the bootstrap interval resamples "
+            "seeds, then rollouts. Differences: the two cells bootstrapped independently; "
+            "`matched` counts only the seeds both rows ran. Runs of `evidence_16k_report.json` "
+            f"are counted where they trained the same settings (`--include`).\n\n"
+            f"{provenance('evidence_16k_rows.json', rows)}\n\n{evidence_tables(rows)}")
+
+
+def section_evidence_others() -> str:
+    parts = []
+    for name, title in (
+            ("evidence_16k_tuning.json", "Tuning seed: the batch drawn by weight against "
+             "uniformly (`policy_sampling`)"),
+            ("evidence_16k_report.json", "Reported seeds of the weighted draw's first runs"),
+            ("evidence_credit_tuning.json", "Tuning seed: each level's credit, increment "
+             "(the default) against Eq. 7's u_i (`level_advantage`)")):
+        data = load(name)
+        parts.append(f"### {title}\n\n{preset_text(data)}, unless the row says otherwise.\n\n"
+                     f"{provenance(name, data)}\n\n{evidence_tables(data)}")
+    return "\n\n".join(parts)
+
+
+# ---- what the critics and weights do ---------------------------------------------------------
+def section_weighting() -> str:
+    import weighting
+
+    data = load("weighting_cup.json")
+    tables = "\n\n".join(weighting.table(run) for run in data["runs"])
+    return ("### Weighting sweep: each preset's weights by source and by erring part\n\n"
+            "Per level: mean weight of expert over rollout chunks, of imperfect chunks where "
+            "that level's part errs over clean ones, and the weights' effective sample size, on "
+            "the cached advantages of two phase-1 runs (Cup Upright, plentiful and scarce).\n\n"
+            f"{provenance('weighting_cup.json', data)}\n\n{tables}")
+
+
+RUNS_AT_COMMIT = ("The runs named are the evidence preset's runs as trained at the commit given "
+                  "(`git show COMMIT:benchmarks/tables.py` holds that preset's budget).")
+
+
+PARTS = ("base", "torso", "arms")
+SOURCES = ("expert", "imperfect", "rollout")
+
+
+def credit_matrix(run: dict) -> str:
+    """AUC of each level's advantage ranking a clean imperfect chunk over one where a part
+    errs, and the mean weight by source (credit.py's analyse)."""
+    weights = run.get("mean_weight_normalized") or run["mean_weight"]
+    body = [[level] + [f"{run['auc'][level].get(p, float('nan')):.2f}" for p in PARTS]
+            + [" / ".join(f"{weights[level][s]:.2f}" for s in SOURCES)]
+            for level in run["levels"]]
+    return (f"`{Path(run['run']).name}` ({run['frames']:,} frames; clean imperfect chunks "
+            f"{run['chunks_clean_imperfect']:,}, erring "
+            + ", ".join(f"{p} {n}" for p, n in run["chunks_with_error"].items()) + ")\n\n"
+            + _md_table(["level", "AUC: base errs", "torso errs", "arms errs",
+                         "mean weight expert / imperfect / rollout"], body))
+
+
+def outcome_table(run: dict) -> str:
+    rows = []
+    for source in ("imperfect", "rollout"):
+        o = run["outcome"].get(source)
+        if not o:
+            continue
+        episodes = o["episodes"]
+        rows.append([source, f"{episodes['succeeded']} / {episodes['failed']}"]
+                    + [f"{o['mean_weight'][lv]['succeeded']:.2f} / "
+                       f"{o['mean_weight'][lv]['failed']:.2f}" for lv in run["levels"]])
+    return (f"`{Path(run['run']).name}`\n\n"
+            + _md_table(["source", "episodes succeeded / failed"]
+                        + [f"{lv}: mean weight succeeded / failed" for lv in run["levels"]],
+                        rows))
+
+
+def section_credit() -> str:
+    parts = ["### Credit by part: does a level's advantage flag its own part's mistakes?\n\n"
+             "AUC 0.5: the level cannot tell a chunk where the part errs from a clean one; 1: it "
+             "always ranks the clean one higher."]
+    for name in ("credit_cup.json", "credit_cpu.json"):
+        data = load(name)
+        parts.append(provenance(name, data) + "\n\n"
+                     + "\n\n".join(credit_matrix(run) for run in data["runs"]))
+    parts.append("### Weights by episode outcome\n\nMean phase-2 weight of the chunks of "
+                 "succeeded and failed non-expert episodes (WB-Sim records each episode's "
+                 f"outcome). {RUNS_AT_COMMIT}")
+    for name in ("credit_outcome_scarce.json", "credit_outcome_plentiful.json"):
+        data = load(name)
+        parts.append(provenance(name, data) + "\n\n"
+                     + "\n\n".join(outcome_table(run) for run in data["runs"]))
+    return "\n\n".join(parts)
+
+
+def section_probe() -> str:
+    import critic_probe
+
+    data = load("critic_probe_cup.json")
+    return ("### Does the critic rank chunks at one state?\n\nP(Q(s, a) > Q(s, a')) of the "
+            "dataset's chunk a over alternatives a' at the same state (0.5: no preference), per "
+            f"source of the states and kind of alternative. {RUNS_AT_COMMIT}\n\n"
+            f"{provenance('critic_probe_cup.json', data)}\n\n{critic_probe.table(data['runs'])}")
+
+
+# ---- inference and cost ----------------------------------------------------------------------
+def section_guidance() -> str:
+    import guidance_cost
+
+    cost = load("guidance_cost.json")
+    parts = ["### Critic-guided inference: latency", provenance("guidance_cost.json", cost),
+             guidance_cost.table(cost["results"]),
+             "### Critic-guided inference: success, guided against unguided", RUNS_AT_COMMIT]
+    for name in ("guidance_success_scarce.json", "guidance_success_plentiful.json"):
+        data = load(name)
+        g = data["guidance"]
+        body = [[r["run"], r["critics"], r["regime"], str(r["episodes"]),
+                 f"{fig(r['unguided']['success_rate'], r['unguided']['success_ci95'])} / "
+                 f"{r['unguided']['stage_score']:.2f}",
+                 f"{fig(r['guided']['success_rate'], r['guided']['success_ci95'])} / "
+                 f"{r['guided']['stage_score']:.2f}"] for r in data["rows"]]
+        parts.append(f"{provenance(name, data)}; guidance {g['samples']} samples, rule "
+                     f"{g['rule']}, level {g['level']}\n\n"
+                     + _md_table(["run", "critics", "regime", "rollouts",
+                                  "unguided success [Wilson 95 %] / stage",
+                                  "guided success [Wilson 95 %] / stage"], body))
+    return "\n\n".join(parts)
+
+
+COST_ROWS = (  # (what, key in cost_<backbone>.json, format)
+    ("phase-2 step with cached weights / plain IL step", "ratio_phase2_over_il", "{:.2f}"),
+    ("the same, on the same batch", "ratio_phase2_over_il_same_batch", "{:.2f}"),
+    ("hierarchical critic step (3 levels) / flat", "ratio_hierarchical_over_flat", "{:.2f}"),
+    ("wrapped select_action / the adapter's sample_actions", "ratio_wrapped_over_unwrapped",
+     "{:.2f}"),
+    ("data loading share of a phase-2 step", "data_loading_share", "{:.2%}"),
+    ("our phase-2 step / LeRobot's own step", "ratio_ours_over_lerobot_step", "{:.2f}"),
+    ("policy samples/s", "policy_samples_per_s", "{:.0f}"),
+    ("critic samples/s", "critic_samples_per_s", "{:.0f}"),
+    ("peak RSS of the process, MB", "peak_rss_mb", "{:.0f}"),
+)
+
+
+def section_cost() -> str:
+    import scale
+
+    names = ("cost_dp.json", "cost_pi0.json", "cost_wbvima.json")
+    runs = [load(n) for n in names]
+
+    def value(run: dict, key: str, form: str) -> str:
+        return "-" if run.get(key) is None else form.format(run[key])
+
+    body = [[what] + [value(r, key, form) for r in runs] for what, key, form in COST_ROWS]
+    data = load("scale_cpu.json")
+    optimizer = load("optimizer_cpu.json")
+    return "\n\n".join([
+        "### The cost of HVD against plain imitation\n\nRatios of medians over alternating "
+        "rounds in one process, one thread, each backbone at its CPU size on toy data "
+        "(batch " + ", ".join(str(r["batch"]) for r in runs) + ").",
+        "\n".join(f"- {provenance(n, r)}" for n, r in zip(names, runs, strict=True)),
+        _md_table(["ratio"] + [r["backbone"] for r in runs], body),
+        "### Camera datasets at scale", provenance("scale_cpu.json", data),
+        scale.markdown(data).strip(),
+        "### Fused AdamW", provenance("optimizer_cpu.json", optimizer),
+        _md_table(["DP cpu U-Net, median ms", "AdamW default", "fused", "default / fused"],
+                  [[step.replace("_ms", "").replace("_", " "),
+                    f"{optimizer['median']['default'][step]:.1f}",
+                    f"{optimizer['median']['fused'][step]:.1f}",
+                    f"{ratio:.2f}"]
+                   for step, ratio in optimizer["ratio_default_over_fused"].items()])])
+
+
+# ---- the pages -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Section:
+    title: str
+    files: tuple[str, ...]  # the results JSONs it reads (the .md beside each: same command)
+    write: Callable[[], str] | None  # its text in docs/EVIDENCE.md; None: on `page` alone
+    page: str = EVIDENCE
+
+
+SECTIONS = (
+    Section("HVD against imitation: success in simulation",
+            ("evidence_16k_rows.json",), section_evidence_rows),
+    Section("The settings behind the defaults",
+            ("evidence_16k_tuning.json", "evidence_16k_report.json",
+             "evidence_credit_tuning.json"), section_evidence_others),
+    Section("What the weights do", ("weighting_cup.json",), section_weighting),
+    Section("What the critics credit",
+            ("credit_cup.json", "credit_cpu.json", "credit_outcome_scarce.json",
+             "credit_outcome_plentiful.json", "critic_probe_cup.json"),
+            lambda: section_credit() + "\n\n" + section_probe()
+            + "\n\nThe phase-1 sweeps on WB-Sim's branching data (paired twin chunks, onset AUC, "
+            "held-out TD loss): [EVIDENCE_CREDIT.md](EVIDENCE_CREDIT.md)."),
+    Section("Phase-1 credit sweeps", CRITIC_SWEEPS, None, page=CREDIT),
+    Section("Critic-guided inference",
+            ("guidance_cost.json", "guidance_success_scarce.json",
+             "guidance_success_plentiful.json"), section_guidance),
+    Section("Cost and scale",
+            ("cost_dp.json", "cost_pi0.json", "cost_wbvima.json", "scale_cpu.json",
+             "optimizer_cpu.json"), section_cost),
+)
+
+
+def evidence_page() -> str:
+    rows = load("evidence_16k_rows.json")
+    parts = [f"# Evidence\n\nGenerated by `{COMMAND}` from `benchmarks/results/*.json`; do not "
+             "edit by hand. Each table names the results file, command and commit it comes "
+             "from ([benchmarks/results/INDEX.md](../benchmarks/results/INDEX.md) lists them). "
+             "Speed profile: [PERFORMANCE.md](PERFORMANCE.md).\n\n"
+             f"{headline(rows)}\n\n{readme_table(rows)}"]
+    parts += [f"## {s.title}\n\n{s.write()}" for s in SECTIONS if s.write is not None]
+    return "\n\n".join(parts) + "\n"
+
+
+def index_page() -> str:
+    body = []
+    for s in SECTIONS:
+        for name in s.files:
+            data = load(name)
+            beside = " (+ .md)" if (RESULTS / name).with_suffix(".md").is_file() else ""
+            body.append([f"`{name}`{beside}", f"{s.page}: {s.title}",
+                         f"`{data['command']}`", f"`{data['commit'][:12]}`"])
+    return (f"# Results index\n\nGenerated by `{COMMAND}`; do not edit by hand. Each results "
+            "file, the section that reads it, the command that wrote it and the commit it "
+            "ran on (a `.md` beside a JSON is the same command's table).\n\n"
+            + _md_table(["file", "read by", "command", "commit"], body) + "\n")
+
+
+def credit_page() -> str:
+    return credit_report.page([Path("benchmarks/results") / n for n in CRITIC_SWEEPS])
+
+
+def readme_blocks() -> dict[str, str]:
+    rows = load("evidence_16k_rows.json")
+    return {"headline": headline(rows), "evidence": readme_table(rows)}
+
+
+def with_blocks(text: str, blocks: dict[str, str]) -> str:
+    """`text` with each `<!-- report.py: NAME -->` ... `<!-- report.py: end NAME -->` block's
+    body replaced by blocks[NAME]."""
+    for name, body in blocks.items():
+        start, end = f"<!-- report.py: {name} -->", f"<!-- report.py: end {name} -->"
+        if text.count(start) != 1 or text.count(end) != 1:
+            raise SystemExit(f"README.md needs one '{start}' line and one '{end}' line "
+                             f"around the generated {name} block")
+        head, rest = text.split(start)
+        _, tail = rest.split(end)
+        text = f"{head}{start}\n{body}\n{end}{tail}"
+    return text
+
+
+def unread_results() -> list[str]:
+    read = {n for s in SECTIONS for n in s.files}
+    return sorted(p.name for p in RESULTS.glob("*.json") if p.name not in read)
+
+
+def pages() -> dict[str, str]:
+    """{path relative to the repository: its generated text}."""
+    unread = unread_results()
+    if unread:
+        raise SystemExit(f"benchmarks/results holds {', '.join(unread)}, which no section of "
+                         "benchmarks/report.py reads: add it to a Section's files, or delete it")
+    return {EVIDENCE: evidence_page(), CREDIT: credit_page(), INDEX: index_page(),
+            README: with_blocks((ROOT / README).read_text(), readme_blocks())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", type=Path, default=ROOT,
+                   help="write the pages under this folder (default: the repository)")
+    args = p.parse_args(argv)
+    for path, text in pages().items():
+        out = args.root / path
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
