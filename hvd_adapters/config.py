@@ -45,7 +45,7 @@ WEIGHT_NORMALIZATION = get_args(WeightNormalization)
 # Q_i - Q_{i-1} (level_advantage "increment"): at WB-Sim's branch states it keeps a base
 # mistake out of the torso's and arms' credit, which Eq. 7's u_i gives to every level
 # (docs/EVIDENCE_CREDIT.md, benchmarks/credit.py).
-# "normalized" is the default: chosen on the weighting sweep's tuning seed (README).
+# "normalized" is the default: chosen on the weighting sweep's tuning seed (docs/EVIDENCE.md).
 WEIGHTING_PRESETS: dict[str, dict] = {
     "paper": {"value_baseline": 1.0, "advantage_normalization": "none", "weight_function": "eq7",
               "weight_alpha": None, "target_ess": None, "weight_normalization": "none",
@@ -97,7 +97,7 @@ class HVDSettings:
     # weighted (the default) | uniform: phase 2 draws samples in proportion to their Eq. 10
     # weight, so a batch holds few samples the weights all but drop (IL baselines: the same as
     # uniform). Chosen on the tuning seed: Cup Upright at 16,000 steps, success 0.70 against
-    # 0.40 (plentiful) and 0.27 against 0.00 (scarce); README, "Drawing the batch by weight"
+    # 0.40 (plentiful) and 0.27 against 0.00 (scarce); docs/EVIDENCE.md
     policy_sampling: PolicySampling = "weighted"
     reward_scale: float = 1.0  # rewards are multiplied by this before chunk returns (Eq. 4)
     mc_mix: float = 0.0  # target = (1 - mc_mix) * Eq. 4's TD target + mc_mix * observed return
@@ -669,16 +669,16 @@ def _check_device(device: object) -> None:
                           "mps") from err
 
 
-# ---- --help: every setting with its type and default ---------------------------------------
-def settings_help() -> str:
-    """One line per setting of HVDTrainConfig (nested ones as block.name), then the critic's
-    fields (critic.*): `--name TYPE (default: X)  what it is`."""
+# ---- --help and docs/SETTINGS.md: every setting with its type and default -----------------
+def setting_rows() -> list[tuple[str, str, str, str]]:
+    """(name, type, default, what it is) for each setting of HVDTrainConfig (nested ones as
+    block.name), then the critic's fields (critic.*, at the paper preset's defaults); the
+    text is the field's comment in this file."""
     from draccus.wrappers.docstring import get_attribute_docstring
 
-    from hvd_adapters.critics.networks import CRITIC_PRESETS, CriticConfig
+    from hvd_adapters.critics.networks import CriticConfig
 
-    lines = ["settings (--name=VALUE, --set name=VALUE, or a recipe's name: VALUE; "
-             "nested ones as block.name):"]
+    rows = []
 
     def describe(cls: type, prefix: str, defaults: Any) -> None:
         hints = get_type_hints(cls)
@@ -691,18 +691,25 @@ def settings_help() -> str:
             text = doc.comment_inline or " ".join(
                 line.strip() for line in doc.comment_above.splitlines()
                 if line.strip() and not line.strip().startswith("---"))
-            default = getattr(defaults, f.name)
-            lines.append(f"  --{prefix}{f.name} {type_text(hints[f.name])} "
-                         f"(default: {default!r})  {text.strip()}")
+            rows.append((f"{prefix}{f.name}", type_text(hints[f.name]),
+                         repr(getattr(defaults, f.name)), text.strip()))
 
     describe(HVDTrainConfig, "", HVDTrainConfig())
-    lines.append(f"critic.* (overrides of critic_preset's values; presets "
-                 f"{sorted(CRITIC_PRESETS)}; defaults are the paper preset's):")
-    hints, paper = get_type_hints(CriticConfig), CriticConfig()
-    for f in dataclasses.fields(CriticConfig):
-        doc = get_attribute_docstring(CriticConfig, f.name)
-        lines.append(f"  --critic.{f.name} {type_text(hints[f.name])} "
-                     f"(default: {getattr(paper, f.name)!r})  {doc.comment_inline.strip()}")
+    describe(CriticConfig, "critic.", CriticConfig())
+    return rows
+
+
+def settings_help() -> str:
+    """One line per setting (setting_rows): `--name TYPE (default: X)  what it is`."""
+    from hvd_adapters.critics.networks import CRITIC_PRESETS
+
+    lines = ["settings (--name=VALUE, --set name=VALUE, or a recipe's name: VALUE; "
+             "nested ones as block.name):"]
+    for name, type_name, default, text in setting_rows():
+        if name.startswith("critic.") and not lines[-1].startswith("  --critic."):
+            lines.append(f"critic.* (overrides of critic_preset's values; presets "
+                         f"{sorted(CRITIC_PRESETS)}; defaults are the paper preset's):")
+        lines.append(f"  --{name} {type_name} (default: {default})  {text}")
     lines.append("policy_options.*: the adapter's own options (see `hvd-wrap list` and the "
                  "adapter's docs)")
     lines.append("aliases: " + ", ".join(f"{old} = {new}" for old, new in ALIASES.items()))
