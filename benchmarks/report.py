@@ -62,9 +62,9 @@ def signed(value: float, interval) -> str:
 
 # ---- the evidence runs (evidence.py) ---------------------------------------------------------
 def evidence_differences(data: dict) -> list[dict]:
-    """The file's differences; a file whose differences lack their seeds (written before
-    evidence.py recorded them) has them recomputed from its cells by evidence.differences,
-    which gives the stored values (the bootstrap is seeded)."""
+    """The file's differences; where they lack the `seeds` field that difference_table reads,
+    evidence.differences recomputes them from the file's cells (its bootstrap is seeded, so the
+    values are the stored ones)."""
     if all("seeds" in d for d in data["differences"]):
         return data["differences"]
     return evidence.differences(data["cells"])
