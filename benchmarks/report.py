@@ -95,7 +95,7 @@ def seeds_text(seeds: list[int]) -> str:
 
 def preset_text(data: dict) -> str:
     c = data["config"]
-    return (f"Diffusion Policy (cpu preset), {c['critic_steps']:,} critic + "
+    return (f"Diffusion Policy at its cpu preset, {c['critic_steps']:,} critic + "
             f"{c['policy_steps']:,} policy steps, {c['eval_episodes']} perturbed rollouts per run")
 
 
