@@ -1,4 +1,4 @@
-"""The latency of critic-guided inference (issue 18): one guided `select_action` (a replan: N
+"""The latency of critic-guided inference: one guided `select_action` (a replan: N
 candidate chunks in one batched backbone call, one critic call) for N = 1, 4, 16 beside the
 unguided one, as ratios measured in one process.
 
@@ -10,13 +10,12 @@ pi0: the tiny pi0 on the toy dataset with a head camera. Both with the cpu criti
 (chunk_size 16), untrained: latency does not depend on the weights. One thread
 (torch.set_num_threads(1)); every round times each variant in turn, so machine noise hits all;
 medians over rounds. Writes benchmarks/results/guidance_cost.json and .md.
-Target (issue 18): dp, N = 16 under 4x the unguided latency.
+Target: dp, N = 16 under 4x the unguided latency.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import tempfile
@@ -25,6 +24,7 @@ from collections import deque
 from pathlib import Path
 
 import torch
+from common import write_results
 
 from hvd_adapters.data.offline import load_lerobot_dataset
 from hvd_adapters.data.toy import make_toy_dataset
@@ -141,7 +141,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"threads": torch.get_num_threads(), "torch": torch.__version__,
             "machine": platform.processor() or platform.machine()}
-    out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
+    write_results(out, {"meta": meta, "results": results})
     text = table(results)
     out.with_suffix(".md").write_text(
         "# Critic-guided inference: latency of one replanning select_action\n\n"
