@@ -32,7 +32,8 @@ from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, cr
 from hvd_adapters.data.offline import load_lerobot_dataset
 from hvd_adapters.engine import batch_maker, build_critics
 from hvd_adapters.hierarchy import ActionHierarchy
-from hvd_adapters.train import critic_losses, make_optimizer
+from hvd_adapters.optim import make_optimizer
+from hvd_adapters.weights import critic_losses
 from hvd_adapters.wrap import wrap_policy
 
 # Each backbone at its CPU size, on toy data with what it reads (the critic reads it too).

@@ -57,7 +57,7 @@ from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.explain import run_frames
 from hvd_adapters.objectives import level_credit
 from hvd_adapters.sim.dataset import EPISODES_FILE
-from hvd_adapters.train import advantage_weights
+from hvd_adapters.weights import advantage_weights
 
 PARTS = {0: "base", 1: "torso", 2: "arms"}
 SOURCES = {0: "expert", 1: "imperfect", 2: "rollout"}

@@ -1,5 +1,5 @@
 """The policy optimizer's step on this CPU: PyTorch's default AdamW (a Python loop over tensors
-on the CPU) against the fused kernel that hvd_adapters.train.make_optimizer picks, on the DP cpu
+on the CPU) against the fused kernel that hvd_adapters.optim.make_optimizer picks, on the DP cpu
 preset's U-Net (LeRobot's DiffusionConditionalUnet1d, WB-Sim's 21-dim action), one thread.
 
     python benchmarks/optimizer.py [--rounds 7] [--steps 20]

@@ -118,7 +118,7 @@ def worker_lerobot(root: str, workers: int, steps: int) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from hvd_adapters.adapter import DatasetFeatures
-    from hvd_adapters.train import make_optimizer
+    from hvd_adapters.optim import make_optimizer
     from policies.dp.adapter import DiffusionPolicyAdapter
 
     torch.manual_seed(0)

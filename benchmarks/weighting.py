@@ -24,7 +24,7 @@ import torch
 from credit import PARTS, chunk_holds
 
 from hvd_adapters.explain import run_frames
-from hvd_adapters.train import advantage_weights, effective_sample_size
+from hvd_adapters.weights import advantage_weights, effective_sample_size
 
 SETTINGS: dict[str, dict] = {
     "paper (Eq. 7, alpha 1)": {"weighting": "paper"},

@@ -46,21 +46,18 @@ from hvd_adapters.distributed import (
     wrap_module,
 )
 from hvd_adapters.objectives import per_element_weights, sample_weights
-from hvd_adapters.train import (
-    PHASE_ORDER,
-    Interrupted,
-    NonFiniteLoss,
+from hvd_adapters.optim import cosine_schedule, make_optimizer
+from hvd_adapters.sampling import sample_indices, stream_seed
+from hvd_adapters.stopping import Interrupted, NonFiniteLoss, stop_after_step, stop_requested
+from hvd_adapters.weights import (
     advantage_weights,
     compute_advantages,
-    cosine_schedule,
     critic_losses,
-    make_optimizer,
-    sample_indices,
-    stop_after_step,
-    stop_requested,
-    stream_seed,
     weight_diagnostics,
 )
+
+# the phases a run's log holds, in order ("weights": the weight diagnostics after phase 1)
+PHASE_ORDER = ("critics", "weights", "policy")
 
 
 # ---- the log ------------------------------------------------------------------------------

@@ -49,7 +49,7 @@ def run_credit(run_dir: Path
     """run_weights, and both level credits [N, L] by name ("paper": u_i = Q_i - V,
     "increment": Q_i - Q_{i-1})."""
     from hvd_adapters.objectives import level_credit
-    from hvd_adapters.train import advantage_weights
+    from hvd_adapters.weights import advantage_weights
 
     policy, data = run_frames(run_dir)
     weights, _ = advantage_weights(policy.advantages, policy.config, policy.values)

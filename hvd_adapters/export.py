@@ -68,7 +68,7 @@ from hvd_adapters.data.windows import critic_rows_for_policy
 from hvd_adapters.frames import training_frames
 from hvd_adapters.hierarchy import ActionHierarchy
 from hvd_adapters.objectives import sample_weights
-from hvd_adapters.train import advantage_weights
+from hvd_adapters.weights import advantage_weights
 
 PRETRAINED = "pretrained_model"
 ALGORITHM = "algorithm"

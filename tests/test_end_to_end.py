@@ -9,7 +9,7 @@ import torch
 from hvd_adapters import engine
 from hvd_adapters.cli import main
 from hvd_adapters.engine import batch_maker, build_critics
-from hvd_adapters.train import sample_indices
+from hvd_adapters.sampling import sample_indices
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
 
 FAST = dict(critic="tiny", critic_steps=12, policy_steps=6, chunk_size=4, log_every=3,
@@ -57,7 +57,7 @@ def test_critics_learn_the_chunk_return(toy_data):
     policy = wrap_policy("dp", **{**FAST, "critic_steps": 150, "policy_steps": 0})
     policy.prepare(toy_data)
     build_critics(policy, toy_data)
-    from hvd_adapters.train import critic_losses
+    from hvd_adapters.weights import critic_losses
 
     batches = batch_maker(policy, toy_data)
     batch = batches.critic_batch(torch.arange(toy_data.num_frames))
@@ -68,7 +68,7 @@ def test_critics_learn_the_chunk_return(toy_data):
 
 
 def test_advantages_are_q_target_minus_v_of_each_samples_own_chunk(toy_data):
-    from hvd_adapters.train import compute_advantages
+    from hvd_adapters.weights import compute_advantages
 
     policy = wrap_policy("dp", **{**FAST, "policy_steps": 0})
     policy.prepare(toy_data)

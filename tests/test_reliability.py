@@ -198,7 +198,7 @@ def test_value_loss_clipping_is_logged(toy_data, tmp_path):
                          log_every=1, critic_batch_size=8, policy_options={"preset": "tiny"},
                          progress=False)
     policy.fit_critics(toy_data, run_dir=tmp_path / "run")
-    from hvd_adapters.train import critic_losses
+    from hvd_adapters.weights import critic_losses
 
     batch = batch_maker(policy, toy_data).critic_batch(torch.arange(16))
     _, stats = critic_losses(policy.q, policy.q_target, policy.v, batch, policy.config)

@@ -14,7 +14,7 @@ from hvd_adapters.config import ConfigError, HVDConfig
 from hvd_adapters.data.offline import OfflineData
 from hvd_adapters.data.select import top_return_frames
 from hvd_adapters.data.windows import build_chunk_windows
-from hvd_adapters.train import advantage_weights, effective_sample_size, weight_diagnostics
+from hvd_adapters.weights import advantage_weights, effective_sample_size, weight_diagnostics
 
 
 def _episodes(rewards: list[list[float]], terminal: list[bool], tasks=None) -> OfflineData:

@@ -1,18 +1,11 @@
-"""HVD's training math (Algorithm 1), apart from the loop that runs it (engine.py): the critic
-losses of phase 1 (Eq. 4-6), every sample's advantages and per-level weights for phase 2 (Eq. 7,
-with the run's weighting settings), the sample stream, the optimiser and schedule, and how
-training stops (SIGINT, a non-finite loss, the test-only kill switch).
+"""From the critics to phase 2's weights: the critic losses of phase 1 (Eq. 4-6), every sample's
+advantages once the critics are trained, and the per-level weights (Eq. 7, by the run's
+weighting settings), with their diagnostics (effective sample size, clipped share, by source).
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import signal
-from collections.abc import Iterator
-from contextlib import contextmanager
-from pathlib import Path
 
 import torch
 
@@ -21,137 +14,6 @@ from hvd_adapters.config import HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork
 from hvd_adapters.data.offline import SOURCE_NAMES
 from hvd_adapters.data.windows import BatchMaker
-
-
-def make_optimizer(params, lr: float, weight_decay: float, betas=(0.9, 0.95), eps: float = 1e-8,
-                   ) -> torch.optim.Optimizer:
-    """AdamW, fused where every parameter allows it (one kernel per step instead of PyTorch's
-    CPU default, a Python loop over tensors: on DP's cpu U-Net the optimizer step is 3x faster
-    and the whole training step 1.18x, benchmarks/results/optimizer_cpu.json)."""
-    params = list(params)
-    return torch.optim.AdamW(params, lr=lr, betas=tuple(betas), eps=eps,
-                             weight_decay=weight_decay, fused=_fusable(params) or None)
-
-
-def _fusable(params: list[torch.Tensor]) -> bool:
-    """PyTorch's fused AdamW takes floating tensors on the CPU or CUDA, all of one device type."""
-    kinds = {p.device.type for p in params}
-    return len(kinds) == 1 and kinds <= {"cpu", "cuda"} and all(
-        p.dtype in (torch.float32, torch.float64, torch.float16, torch.bfloat16) for p in params)
-
-
-def cosine_schedule(optimizer: torch.optim.Optimizer, warmup: int, total: int,
-                    min_lr_ratio: float = 0.0) -> torch.optim.lr_scheduler.LambdaLR:
-    """Linear warm-up, then cosine decay to min_lr_ratio * lr (the paper's 'cosine' schedule)."""
-    def factor(step: int) -> float:
-        if step < warmup:
-            return (step + 1) / max(warmup, 1)
-        progress = min(1.0, (step - warmup) / max(total - warmup, 1))
-        return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
-
-
-PHASE_ORDER = ("critics", "weights", "policy")
-
-
-# ---- stopping: SIGINT, a non-finite loss, and the test-only kill switch --------------------
-class TrainingStopped(RuntimeError):
-    """Training stopped before the end of a phase; a checkpoint of `step` was written."""
-
-    def __init__(self, message: str, phase: str, step: int, checkpoint: Path | None = None):
-        super().__init__(message)
-        self.phase, self.step, self.checkpoint = phase, step, checkpoint
-
-
-class Interrupted(TrainingStopped):
-    """SIGINT: the state after the last completed step was saved; `--resume` continues."""
-
-
-class NonFiniteLoss(TrainingStopped):
-    """A NaN/inf loss or gradient: the last good state was saved, the bad step not applied."""
-
-
-_STOP = {"requested": False}
-
-
-@contextmanager
-def stop_on_sigint():
-    """While active, SIGINT asks the training loop to save a checkpoint and stop (a second
-    SIGINT interrupts at once)."""
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.getsignal(signal.SIGINT)
-
-    def handler(signum, frame):
-        if _STOP["requested"]:
-            raise KeyboardInterrupt
-        _STOP["requested"] = True
-
-    signal.signal(signal.SIGINT, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        _STOP["requested"] = False
-
-
-def stop_requested() -> bool:
-    """Whether SIGINT asked the loop to stop (under stop_on_sigint)."""
-    return _STOP["requested"]
-
-
-def stop_after_step() -> tuple[str, int] | None:
-    """HVD_STOP_AFTER_STEP=phase:step (tests only): die like SIGKILL after that step."""
-    value = os.environ.get("HVD_STOP_AFTER_STEP")
-    if not value:
-        return None
-    phase, step = value.split(":")
-    return phase, int(step)
-
-
-# ---- the sample stream: a pure function of (seed, phase, step) ----------------------------
-def stream_seed(seed: int, phase: str, epoch: int) -> int:
-    digest = hashlib.sha256(f"hvd:{seed}:{phase}:{epoch}".encode()).digest()
-    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
-
-
-def sample_indices(pool: torch.Tensor, batch_size: int, seed: int, phase: str,
-                   start_step: int = 0,
-                   probabilities: torch.Tensor | None = None) -> Iterator[torch.Tensor]:
-    """Endless shuffled epochs over `pool` (indices of the samples a phase trains on).
-
-    With `probabilities` [len(pool)] (policy_sampling "weighted"), an epoch is len(pool) draws
-    with replacement in proportion to them (inverse CDF of one seeded uniform draw each),
-    instead of a permutation; the rest is the same.
-
-    Epoch e's order is a permutation drawn from a generator seeded by (seed, phase, e), so the
-    batch of step s depends on (seed, phase, s) only: a resumed run at step s re-creates
-    exactly the batches an uninterrupted run would have drawn. An epoch is
-    max(len(pool) // batch_size, 1) batches (the remainder is dropped; a pool smaller than
-    one batch is yielded whole).
-    """
-    n = len(pool)
-    per_epoch = max(n // batch_size, 1)
-    epoch, position = divmod(start_step, per_epoch)
-    if probabilities is not None:
-        cdf = torch.cumsum(probabilities.double(), 0)
-        if len(cdf) != n or not cdf[-1] > 0:
-            raise ValueError(f"sampling probabilities: {len(cdf)} for a pool of {n} samples "
-                             "(need one per sample, not all 0)")
-        cdf = cdf / cdf[-1]
-    while True:
-        gen = torch.Generator().manual_seed(stream_seed(seed, phase, epoch))
-        if probabilities is None:
-            order = pool[torch.randperm(n, generator=gen)]
-        else:
-            drawn = torch.searchsorted(cdf, torch.rand(n, generator=gen, dtype=torch.float64))
-            order = pool[drawn.clamp(max=n - 1)]
-        for b in range(position, per_epoch):
-            yield order if n < batch_size else order[b * batch_size:(b + 1) * batch_size]
-        position, epoch = 0, epoch + 1
 
 
 def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: ValueNetwork,
