@@ -30,7 +30,7 @@ import torch
 from hvd_adapters import objectives
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.offline import load_lerobot_dataset
-from hvd_adapters.engine import batch_maker, build_critics
+from hvd_adapters.engine import batch_maker, fresh_critics
 from hvd_adapters.hierarchy import ActionHierarchy
 from hvd_adapters.optim import make_optimizer
 from hvd_adapters.weights import critic_losses
@@ -100,7 +100,7 @@ def main() -> None:
                          policy_steps=0, policy_options=BACKBONES[args.backbone]["options"],
                          progress=False)
     policy.prepare(data)
-    build_critics(policy, data)
+    fresh_critics(policy, data)
     batches = batch_maker(policy, data)
     adapter = policy.adapter
     b = p["batch"]

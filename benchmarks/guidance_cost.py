@@ -28,7 +28,7 @@ import torch
 
 from hvd_adapters.data.offline import load_lerobot_dataset
 from hvd_adapters.data.toy import make_toy_dataset
-from hvd_adapters.engine import build_critics
+from hvd_adapters.engine import fresh_critics
 from hvd_adapters.guided import repeat_batch
 from hvd_adapters.wrap import wrap_policy
 
@@ -48,7 +48,7 @@ def build(backbone: str, critic: str, chunk: int):
                          policy_steps=0, policy_options=BACKBONES[backbone]["options"],
                          progress=False)
     policy.prepare(data)
-    build_critics(policy, data)
+    fresh_critics(policy, data)
     obs = {"observation.state": data.state[0].numpy(), "task": data.tasks[0]}
     obs.update({k: v[0].permute(1, 2, 0).numpy() for k, v in data.images.items()})
     return policy, obs

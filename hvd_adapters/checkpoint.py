@@ -1,14 +1,23 @@
-"""Checkpoint files: safetensors for tensors, JSON for everything else; never pickle.
+"""The run folder on disk: its layout (every file name, `RunFolder` / `CheckpointFolder`), a
+policy's checkpoint written and read (`save_checkpoint`, `save_policy`, `load_policy`,
+`resume_run`), and the files under it: safetensors for tensors, JSON for everything else; never
+pickle.
 
 Layout of a run folder (LeRobot's, `lerobot/common/train_utils.py`'s `save_checkpoint`):
+    config.json                    the run's settings, flat (HVDConfig's fields, policy, dataset)
+    train_config.json              the same, nested as `hvd-wrap train` parses them
+    logs/metrics.jsonl, logs/<phase>.csv   the training log (engine.RunLog)
+    summary.json, summary.md, curves.png   the run summary (report.py)
     checkpoints/<phase>-<step>/    one checkpoint (`<step>` below):
     <step>/pretrained_model/       the policy: for a LeRobot-based backbone a LeRobot checkpoint
                                    (config.json with its `type`, model.safetensors,
                                    policy_pre/postprocessor.json carrying HVD's normalisation
                                    statistics) with HVD's adapter metadata beside it
                                    (hvd_adapter.json); other backbones: their own save_pretrained
-    <step>/algorithm/              critics, normaliser, hierarchy, HVD config, weights
-    <step>/training_state/         optimiser, scheduler, RNG, phase and step
+    <step>/algorithm/              hvd.json (normaliser, hierarchy, HVD config, diagnostics),
+                                   q, q_target, v and the cached advantages (safetensors)
+    <step>/training_state/         rng.safetensors; state.json (phase, step, the optimiser's
+                                   groups and scalars, the schedule) + optimizer.safetensors
     <step>/checksums.json          sha256 and size of every file above, written last
     checkpoints/last               a relative symlink to the newest complete checkpoint, as
                                    LeRobot's `update_last_checkpoint` makes it (runs written before
@@ -32,14 +41,84 @@ import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from hvd_adapters import objectives
+from hvd_adapters.adapter import AdapterError, get_adapter_class
+from hvd_adapters.config import HVDConfig
+from hvd_adapters.critics.build import build_critics
+from hvd_adapters.data.normalize import EPS, Normalizer
+from hvd_adapters.distributed import is_main_process
+from hvd_adapters.hierarchy import ActionHierarchy
+
+if TYPE_CHECKING:  # annotations only: wrap.py builds on this module
+    from hvd_adapters.wrap import HVDPolicy
+
+CHECKPOINT_FORMAT = 1  # algorithm/hvd.json's and training_state/state.json's format_version
+
+# ---- the layout: every name in a run folder, its checkpoints and an export's HVD files ------
+CONFIG_JSON = "config.json"
+TRAIN_CONFIG_JSON = "train_config.json"
+SUMMARY_JSON = "summary.json"
+SUMMARY_MD = "summary.md"
+CURVES_PNG = "curves.png"
+LOGS = "logs"
+METRICS_JSONL = "metrics.jsonl"
+CHECKPOINTS = "checkpoints"
+LAST = "last"
+PRETRAINED = "pretrained_model"
+ALGORITHM = "algorithm"
+HVD_JSON = "hvd.json"
+TRAINING_STATE = "training_state"
+STATE_JSON = "state.json"
 CHECKSUMS = "checksums.json"
+EXPORT_INFO = "hvd_export.json"  # an `hvd-wrap export` folder's record (beside its algorithm/)
 _NAME = re.compile(r"^(critics|policy)-(\d+)$")
 _PHASE_ORDER = {"critics": 0, "policy": 1}
+
+
+class RunFolder:
+    """The paths of a run folder (the module docstring's layout)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    config_json = property(lambda self: self.root / CONFIG_JSON)
+    train_config_json = property(lambda self: self.root / TRAIN_CONFIG_JSON)
+    summary_json = property(lambda self: self.root / SUMMARY_JSON)
+    summary_md = property(lambda self: self.root / SUMMARY_MD)
+    curves_png = property(lambda self: self.root / CURVES_PNG)
+    logs = property(lambda self: self.root / LOGS)
+    metrics = property(lambda self: self.root / LOGS / METRICS_JSONL)
+    checkpoints = property(lambda self: self.root / CHECKPOINTS)
+    last = property(lambda self: self.root / CHECKPOINTS / LAST)
+
+    def checkpoint(self, name: str) -> Path:
+        return self.root / CHECKPOINTS / name
+
+
+class CheckpointFolder:
+    """The paths of one checkpoint (or a save_policy folder; an export's algorithm/ too)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    pretrained = property(lambda self: self.root / PRETRAINED)
+    algorithm = property(lambda self: self.root / ALGORITHM)
+    hvd_json = property(lambda self: self.root / ALGORITHM / HVD_JSON)
+    q = property(lambda self: self.root / ALGORITHM / "q.safetensors")
+    q_target = property(lambda self: self.root / ALGORITHM / "q_target.safetensors")
+    v = property(lambda self: self.root / ALGORITHM / "v.safetensors")
+    advantages = property(lambda self: self.root / ALGORITHM / "advantages.safetensors")
+    training_state = property(lambda self: self.root / TRAINING_STATE)
+    rng = property(lambda self: self.root / TRAINING_STATE / "rng.safetensors")
+    optimizer = property(lambda self: self.root / TRAINING_STATE / "optimizer.safetensors")
+    state_json = property(lambda self: self.root / TRAINING_STATE / STATE_JSON)
+    checksums = property(lambda self: self.root / CHECKSUMS)
 
 
 class CheckpointError(ValueError):
@@ -124,9 +203,7 @@ def save_lerobot_processors(adapter, normalizer, directory: Path) -> bool:
     """LeRobot's pre/post-processor pipelines of an adapter whose folder is a LeRobot checkpoint
     (`BackboneAdapter.lerobot_processors`), with HVD's statistics and its epsilon, saved into
     `directory` beside the policy; False (nothing written) for any other adapter."""
-    from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep
-
-    from hvd_adapters.data.normalize import EPS
+    from lerobot.processor import NormalizerProcessorStep, UnnormalizerProcessorStep  # heavy
 
     made = adapter.lerobot_processors(lerobot_stats(normalizer))
     if made is None:
@@ -260,7 +337,7 @@ def _umask() -> int:
 def point_last(checkpoints: Path, name: str) -> None:
     """Make `checkpoints/last` a relative symlink to `name`, atomically (a new link renamed over
     the old link, or over the text file of a run written before `last` was a link)."""
-    tmp, last = checkpoints / ".last.tmp", checkpoints / "last"
+    tmp, last = checkpoints / f".{LAST}.tmp", checkpoints / LAST
     if tmp.is_symlink() or tmp.exists():
         tmp.unlink()
     tmp.symlink_to(name, target_is_directory=True)
@@ -272,7 +349,7 @@ def point_last(checkpoints: Path, name: str) -> None:
 def last_checkpoint(run_dir: Path) -> Path | None:
     """The checkpoint folder `checkpoints/last` names: a symlink's target, or (a run written
     before `last` was a symlink) the name in the text file; None when it names none."""
-    pointer = Path(run_dir) / "checkpoints" / "last"
+    pointer = RunFolder(run_dir).last
     try:  # (a real folder `last`: a copy that followed the link; it names no checkpoint)
         if pointer.is_symlink():
             name = Path(os.readlink(pointer)).name
@@ -282,7 +359,7 @@ def last_checkpoint(run_dir: Path) -> Path | None:
             return None
     except (OSError, UnicodeDecodeError):
         return None
-    path = Path(run_dir) / "checkpoints" / name
+    path = RunFolder(run_dir).checkpoint(name)
     return path if name and _NAME.match(name) and path.is_dir() else None
 
 
@@ -293,7 +370,7 @@ def _order(path: Path) -> tuple[int, int]:
 
 def checkpoints_newest_first(run_dir: Path) -> list[Path]:
     """Every checkpoint folder of a run, newest first (`last` first where it names one)."""
-    folder = Path(run_dir) / "checkpoints"
+    folder = RunFolder(run_dir).checkpoints
     found = sorted((p for p in folder.iterdir() if p.is_dir() and _NAME.match(p.name)),
                    key=_order, reverse=True) if folder.is_dir() else []
     last = last_checkpoint(run_dir)
@@ -315,8 +392,8 @@ def intact_checkpoints(run_dir: Path) -> tuple[Path | None, list[tuple[Path, lis
 def damage_fix(checkpoint: Path) -> str:
     """What a user does about a damaged checkpoint: the run's newest intact one, if any."""
     checkpoint = Path(checkpoint)
-    run = checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else None
-    if run is None or not (run / "checkpoints").is_dir():
+    run = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINTS else None
+    if run is None or not RunFolder(run).checkpoints.is_dir():
         return "restore it from a copy, or train again"
     intact, _ = intact_checkpoints(run)
     if intact is None or intact == checkpoint:
@@ -330,8 +407,8 @@ def resolve(run_or_checkpoint: Path) -> Path:
     """A run folder's newest checkpoint (named by `last`), or the checkpoint folder given;
     verified against its checksums, with the run's newest intact checkpoint as the fix."""
     path = Path(run_or_checkpoint)
-    pointer = path / "checkpoints" / "last"
-    if pointer.is_symlink() or pointer.exists() or (path / "checkpoints").is_dir():
+    pointer = RunFolder(path).last
+    if pointer.is_symlink() or pointer.exists() or RunFolder(path).checkpoints.is_dir():
         last = last_checkpoint(path)
         if last is None:
             intact, _ = intact_checkpoints(path)
@@ -361,3 +438,195 @@ def prune(run_dir: Path, keep_last: int) -> list[Path]:
     for path in deleted:
         shutil.rmtree(path, ignore_errors=True)
     return deleted
+
+
+# ---- a policy's checkpoint: written, read, resumed -----------------------------------------
+def holds_run(folder: Path) -> bool:
+    """Whether `folder` holds a run's training output: a checkpoint or a log."""
+    logs = RunFolder(folder).logs
+    return bool(checkpoints_newest_first(folder)) or (logs.is_dir() and any(logs.iterdir()))
+
+
+def save_checkpoint(policy: HVDPolicy, run_dir: Path, phase: str, step: int,
+                    complete: bool = False, training=None) -> Path | None:
+    """Write checkpoints/<phase>-<step>/ (atomically), then point `checkpoints/last` at it (a
+    relative symlink) and prune to `keep_last`; only rank 0 writes (others return None).
+    Returns the folder.
+
+    `complete`: the phase has finished (for phase 1: the advantages are cached). `training`:
+    the phase's optimiser and LR schedule (engine.TrainingState), written to training_state/ so
+    that the run resumes mid-phase (ignored once the phase is complete); None writes none."""
+    if not is_main_process():
+        return None
+    run = RunFolder(run_dir)
+    name = f"{phase}-{step:06d}"
+    where = {"phase": phase, "step": step, "complete": complete}
+    path = atomic_dir(run.checkpoint(name),
+                      lambda directory: _write_policy(policy, directory, where, training))
+    point_last(run.checkpoints, name)
+    prune(run.root, policy.config.keep_last)
+    return path
+
+
+def save_policy(policy: HVDPolicy, directory: str | Path) -> Path:
+    """A checkpoint folder of `policy` without training state (HVDPolicy.save_pretrained)."""
+    return atomic_dir(Path(directory), lambda folder: _write_policy(policy, folder))
+
+
+def _write_policy(policy: HVDPolicy, directory: Path, where: dict | None = None,
+                  training=None) -> None:
+    """pretrained_model/ (the adapter's folder: for a LeRobot-based backbone a LeRobot
+    checkpoint, with LeRobot's processors carrying this run's statistics), algorithm/,
+    training_state/ (the RNG; with `where`, the checkpoint's phase, step and completeness,
+    state.json and `training`'s optimiser and schedule; None: a save_policy folder), then
+    checksums.json over all of them."""
+    folder = CheckpointFolder(directory)
+    policy.adapter.save_pretrained(folder.pretrained)
+    save_lerobot_processors(policy.adapter, policy.normalizer, folder.pretrained)
+    folder.algorithm.mkdir()
+    write_json(folder.hvd_json, {
+        "format_version": CHECKPOINT_FORMAT,
+        "adapter": policy.adapter_name,
+        "config": policy.config.to_dict(),
+        "hierarchy": policy.hierarchy.to_dict(),
+        "normalizer": policy.normalizer.to_dict(),
+        "weight_stats": policy.weight_stats,
+        "critic_stats": policy.critic_stats,
+        "has_critics": policy.q is not None,
+        "data_report": policy.data_report,
+    })
+    if policy.q is not None:
+        save_tensors(folder.q, policy.q.state_dict())
+        save_tensors(folder.q_target, policy.q_target.state_dict())
+        save_tensors(folder.v, policy.v.state_dict())
+        if policy.advantages is not None:
+            # both level credits (objectives.level_credit): u_i = Q_i - V and the increments
+            # Q_i - Q_{i-1}, whichever the run's weights read
+            cached = {"advantages": policy.advantages,
+                      "increments": objectives.level_credit(policy.advantages, "increment")}
+            if policy.values is not None:
+                cached["values"] = policy.values
+            save_tensors(folder.advantages, cached)
+    folder.training_state.mkdir()
+    save_tensors(folder.rng, {"torch": torch.get_rng_state(),
+                              "generator": policy.generator.get_state()})
+    if where is not None:
+        state = {"format_version": CHECKPOINT_FORMAT, **where, "optimizer": None,
+                 "scheduler": None}
+        if not where["complete"] and training is not None:
+            meta, tensors = optimizer_to_files(training.optimizer)
+            save_tensors(folder.optimizer, tensors)
+            state["optimizer"], state["scheduler"] = meta, training.scheduler.state_dict()
+        write_json(folder.state_json, state)
+    write_checksums(directory)  # last: it covers every file written above
+
+
+def load_policy(directory: str | Path, policy_class: type[HVDPolicy],
+                expect_adapter: str | None = None, verify: bool = True) -> HVDPolicy:
+    """A `policy_class` (HVDPolicy or a subclass) from a run folder (its `last` checkpoint) or a
+    checkpoint folder. Only JSON and safetensors are read, after checking every file against
+    the checkpoint's checksums (`verify`). `expect_adapter`: refuse a checkpoint of another
+    backbone."""
+    directory = resolve(Path(directory)) if verify else Path(directory)
+    try:
+        return _read_policy(CheckpointFolder(directory), policy_class, expect_adapter)
+    except DamagedFileError as err:  # a checkpoint without checksums, damaged
+        raise DamagedFileError(f"{err}; {damage_fix(directory)}") from err
+
+
+def _read_policy(folder: CheckpointFolder, policy_class: type[HVDPolicy],
+                 expect_adapter: str | None) -> HVDPolicy:
+    meta = read_json(folder.hvd_json)
+    if meta.get("format_version") != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"{folder.hvd_json}: format_version {meta.get('format_version')!r}, but this "
+            f"version of hvd-adapters reads format {CHECKPOINT_FORMAT}; load it with the "
+            "hvd-adapters version that wrote it")
+    name = meta.get("adapter")
+    if expect_adapter is not None and name != expect_adapter:
+        raise CheckpointError(
+            f"{folder.hvd_json}: adapter is {name!r}, not {expect_adapter!r}; this checkpoint "
+            f"is from another backbone (use --policy {name}, or another run folder)")
+    try:
+        adapter_cls = get_adapter_class(name)
+    except AdapterError as err:
+        raise CheckpointError(f"{folder.hvd_json}: adapter {name!r} is not installed "
+                              f"({err})") from err
+    adapter = load_adapter(adapter_cls, folder.pretrained)
+    policy = policy_class(adapter, HVDConfig.from_checkpoint(meta["config"],
+                                                             where=str(folder.root)))
+    policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
+    policy.normalizer = Normalizer.from_dict(meta["normalizer"])
+    policy.weight_stats = meta.get("weight_stats", {})
+    policy.critic_stats = meta.get("critic_stats", {})
+    if meta.get("data_report") is not None:
+        policy.data_report = meta["data_report"]
+    if meta["has_critics"]:
+        critics = build_critics(policy.config, adapter.features, policy.hierarchy)
+        policy.q, policy.q_target, policy.v = critics.q, critics.q_target, critics.v
+        load_state(policy.q, folder.q)
+        load_state(policy.q_target, folder.q_target)
+        load_state(policy.v, folder.v)
+        if folder.advantages.is_file():
+            cached = load_tensors(folder.advantages)
+            policy.advantages, policy.values = cached["advantages"], cached.get("values")
+    return policy
+
+
+def load_state(module: torch.nn.Module, path: Path) -> None:
+    """A network's weights from `path`, refused (naming it) when they do not fit its shape."""
+    try:
+        module.load_state_dict(load_tensors(path))
+    except RuntimeError as err:
+        raise CheckpointError(
+            f"{path} does not fit the network its config describes ({str(err)[:300]}); was "
+            "it written by another version?") from err
+
+
+def resume_run(run_dir: str | Path, policy_class: type[HVDPolicy],
+               expect_adapter: str | None = None) -> tuple[HVDPolicy, dict]:
+    """The policy (a `policy_class`) and training state of a run folder's `checkpoints/last`,
+    for `training.train(..., resume=state)`: the run continues bit-identically.
+
+    A damaged checkpoint (files that differ from its checksums.json, or cannot be read) is
+    passed over for the newest intact one; `state["damaged"]` lists what was passed over,
+    as (checkpoint, first problem), newest first."""
+    run_dir = Path(run_dir)
+    candidates = checkpoints_newest_first(run_dir)
+    if not candidates:
+        raise CheckpointError(
+            f"{RunFolder(run_dir).last} is missing or names no checkpoint: nothing to "
+            "resume (start the run without --resume, or pass the right --out)")
+    damaged: list[tuple[str, str]] = []
+    for checkpoint in candidates:
+        try:
+            policy, state = _resume_from(checkpoint, policy_class, expect_adapter)
+        except DamagedCheckpointError as err:
+            damaged.append((str(checkpoint), err.problems[0]))
+            continue
+        except DamagedFileError as err:
+            damaged.append((str(checkpoint), str(err)))
+            continue
+        state["damaged"] = damaged
+        return policy, state
+    raise CheckpointError(
+        f"{run_dir}: every checkpoint is damaged (newest: {damaged[0][0]}: {damaged[0][1]}); "
+        "nothing intact to resume: restore the run folder from a copy, or start the run "
+        "again in a new --out")
+
+
+def _resume_from(last: Path, policy_class: type[HVDPolicy], expect_adapter: str | None
+                 ) -> tuple[HVDPolicy, dict]:
+    verify_checksums(last)
+    policy = load_policy(last, policy_class, expect_adapter=expect_adapter, verify=False)
+    folder = CheckpointFolder(last)
+    state = read_json(folder.state_json)
+    if state.get("format_version") != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"{folder.state_json}: format_version {state.get('format_version')!r}; this "
+            f"version resumes format {CHECKPOINT_FORMAT}")
+    state["rng"] = load_tensors(folder.rng)
+    if state["optimizer"] is not None:
+        state["optimizer_tensors"] = load_tensors(folder.optimizer)
+    state["checkpoint"] = str(last)
+    return policy, state

@@ -17,7 +17,7 @@ non-finite loss, a full disk), 130 / 143 stopped by SIGINT / SIGTERM (a checkpoi
 from __future__ import annotations
 
 import argparse
-import contextlib
+import dataclasses
 import json
 import os
 import re
@@ -27,32 +27,49 @@ import time
 import warnings
 from pathlib import Path
 
+import torch
+
 from hvd_adapters.adapter import AdapterError, registered_adapters
-from hvd_adapters.config import ALIASES, ConfigError, HVDTrainConfig, settings_help
+from hvd_adapters.checkpoint import CheckpointError, RunFolder
+from hvd_adapters.config import (
+    ALIASES,
+    CRITIC_METHODS,
+    ConfigError,
+    HVDConfig,
+    HVDTrainConfig,
+    settings_help,
+)
 from hvd_adapters.critics.networks import CRITIC_PRESETS
 from hvd_adapters.data.offline import DatasetError
-from hvd_adapters.folders import MARKER, FolderLockedError, holds_files, run_lock
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
 from hvd_adapters.hierarchy import HierarchyError
 from hvd_adapters.recipes import (
     layer_settings,
     load_recipe,
+    merge_settings,
     parse_overrides,
     resolve_train_config,
 )
-from hvd_adapters.report import summary_text, write_summary
+from hvd_adapters.report import summary_text
+from hvd_adapters.stopping import Interrupted, NonFiniteLoss
+from hvd_adapters.training import (
+    PHASES,
+    RESUME_MAY_CHANGE,
+    RunFolderWriteError,
+    check_out_folder,
+    train,
+)
+from hvd_adapters.wrap import HVDPolicy
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_SIGTERM = 128 + signal.SIGTERM  # the shell's code of a process SIGTERM stopped
 DATA_HOME = Path(os.environ.get("HVD_DATA_HOME", Path.home() / ".cache" / "hvd_adapters"))
-from hvd_adapters.checkpoint import CheckpointError  # noqa: E402
 
 BAD_INPUT = (ConfigError, DatasetError, HierarchyError, AdapterError, FileExistsError,
              FileNotFoundError, CheckpointError)
 SUBCOMMANDS = ("train", "critics", "policy", "list", "label", "demo", "explain", "export",
                "make-dataset", "eval", "stats")
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
-RESUME_MAY_CHANGE = ("progress", "keep_last")  # settings a --resume may set anew
 
 
 def resolve_dataset(name: str) -> Path:
@@ -71,7 +88,6 @@ def resolve_dataset(name: str) -> Path:
     if name == "toy":
         local = DATA_HOME / "toy"
         if not (local / "meta" / "info.json").is_file():
-            from hvd_adapters.config import HVDConfig
             from hvd_adapters.data.toy import make_toy_dataset
 
             # episodes of at least one default chunk: the toy trains at default settings
@@ -184,8 +200,6 @@ def parse_long_forms(items: list[str]) -> tuple[dict, dict]:
         tree = parser.parse_args(parsed)
     except (argparse.ArgumentError, draccus.utils.DraccusException) as err:
         raise ConfigError(f"command line: {err}") from err
-    from hvd_adapters.recipes import merge_settings
-
     return merge_settings(tree, parse_overrides(loose)), words
 
 
@@ -212,16 +226,13 @@ def train_config_from_args(args) -> HVDTrainConfig:
 def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
     """The train config of `--out RUN --resume`: the run folder's settings, with what may
     change (RESUME_MAY_CHANGE) taken from the command line; anything else given must agree."""
-    from hvd_adapters.checkpoint import CheckpointError
-    from hvd_adapters.config import HVDConfig
-
     where = args.recipe or "settings"
     given, shown = layer_settings([(load_recipe(args.recipe), where),
                                    (parse_overrides(args.overrides), "--set"), *extra])
     out = given.pop("output_dir", None)
     if not out:
         raise ConfigError("--resume needs --out RUN, the run folder to continue")
-    saved_path = Path(out) / "config.json"
+    saved_path = RunFolder(out).config_json
     if not saved_path.is_file():
         fix = ("`hvd-wrap policy --out RUN` continues a run `hvd-wrap critics` wrote: name "
                "that run folder" if getattr(args, "command", None) == "policy"
@@ -251,184 +262,67 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
                   "output_dir": str(out)}
     tree, _ = layer_settings([(saved_tree, str(saved_path)),
                               ({**given, "policy": given_policy}, where)])
-    train = HVDTrainConfig.from_dict(tree, where=where, shown=shown)
-    new, defaults = train.algorithm().to_dict(), HVDConfig().to_dict()
+    resumed = HVDTrainConfig.from_dict(tree, where=where, shown=shown)
+    new, defaults = resumed.algorithm().to_dict(), HVDConfig().to_dict()
     # settings a run folder predates take their defaults; progress and keep_last may change
     changed = sorted(k for k in new if k not in RESUME_MAY_CHANGE
                      and new[k] != saved.get(k, defaults.get(k)))
     if changed:
         raise ConfigError(f"--resume: settings {changed} differ from the run's "
                           f"({saved_path}); a resumed run keeps its settings")
-    return train
+    return resumed
 
 
 def run_training(args) -> int:
-    """Train into the run folder, holding its lock (hvd_adapters/folders.py) from the moment
-    the folder is written until the summary is: one writer per run folder."""
-    with contextlib.ExitStack() as writing:
-        return _run_training(args, writing)
-
-
-def _run_training(args, writing: contextlib.ExitStack) -> int:
-    import shutil
-
-    from hvd_adapters import train
-    from hvd_adapters.data.select import frames_fingerprint, training_data
-    from hvd_adapters.wrap import HVDPolicy
-
-    started = time.perf_counter()
+    """`hvd-wrap train` / `critics` / `policy`: the settings from the command line, then
+    training.train (the run folder, its lock, both phases, the summary); its stops and
+    failures as exit codes."""
     rank, world = _init_distributed()
-    main_rank = rank == 0
     args.resume = getattr(args, "resume", False)
+    phases = getattr(args, "phases", PHASES)
     train_config = train_config_from_args(args)  # every setting checked: nothing written yet
     config = train_config.algorithm()
-    policy_name, dataset_name = train_config.policy.type, train_config.dataset.root
-    experts = train_config.dataset.expert_episodes
-    # config.json keeps the form explain/export/--resume read: "0,3,7"
-    run_flags = {"expert_episodes": ",".join(map(str, experts)) if experts else None,
-                 "short_episodes": train_config.dataset.short_episodes}
-    _check_steps(config, getattr(args, "phases", ("critics", "policy")))
-    if world > 1:
-        for name in ("critic_batch_size", "policy_batch_size"):
-            if getattr(config, name) % world:
-                raise ConfigError(f"{name}={getattr(config, name)} is the global batch; under "
-                                  f"{world} processes it must be a multiple of {world}")
-    _check_device_available(config.device)
-    if main_rank and not args.resume:
+    _check_steps(config, phases)
+    if rank == 0 and not args.resume:
         _note_the_scale(config)
-    safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", policy_name).strip("_")
+    safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", train_config.policy.type).strip("_")
     out = Path(train_config.output_dir
                or f"runs/{safe_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
-    check_out_folder(out)  # before the dataset is read: a bad --out fails in a second
-    root = resolve_dataset(dataset_name).resolve()
-    if not root.is_dir():
-        raise DatasetError(f"dataset {dataset_name!r} resolves to {root}, which is not a folder; "
-                           "pass a LeRobot v3 dataset root folder")
-    data, data_report = training_data(root, config.tasks, config.chunk_size,
-                                      run_flags["short_episodes"], experts)
-    data_report["fingerprint"] = frames_fingerprint(data)
-    resume = None
-    from hvd_adapters.checkpoint import checkpoints_newest_first
-
-    # killed before its first checkpoint: no checkpoint folder at all
-    restart = args.resume and not checkpoints_newest_first(out)
-    if args.resume and not restart:
-        policy, resume = HVDPolicy.resume(out, expect_adapter=policy_name)
-        may_change = {k: getattr(policy.config, k) for k in RESUME_MAY_CHANGE}
-        if policy.config.to_dict() != {**config.to_dict(), **may_change}:
-            raise ConfigError(f"--resume: {resume['checkpoint']} was written with other settings "
-                              f"than {out / 'config.json'}; the run folder is inconsistent")
-        trained_on = (policy.data_report or {}).get("fingerprint")
-        if trained_on is not None and trained_on != data_report["fingerprint"]:
-            raise DatasetError(f"--resume: {root} is not the dataset {out} trained on: its "
-                               f"{data.num_frames} frames hold other values (states, actions, "
-                               "rewards, ends or sources) than when the run started; resume "
-                               "on the run's own dataset, or start a new run")
-        for key in RESUME_MAY_CHANGE:
-            setattr(policy.config, key, getattr(config, key))
-        if resume["damaged"] and main_rank:
-            passed = "; ".join(f"{Path(p).name}: {why}" for p, why in resume["damaged"])
-            print(f"hvd-wrap: passed over {len(resume['damaged'])} damaged checkpoint(s) "
-                  f"({passed}); resuming from {resume['checkpoint']}, the newest intact one",
-                  file=sys.stderr)
-    else:
-        policy = HVDPolicy(policy_name, config)
-    policy.data_report = data_report
-    policy.prepare(data)  # every check (dims, hierarchy) before anything is written
-    if not args.resume and holds_files(out):
-        raise FileExistsError(f"run folder {out} is not empty; choose another --out "
-                              "(or add --resume to continue the run in it)")
-    if world > 1:
-        import torch.distributed as dist
-
-        dist.barrier()  # every rank passed every check before rank 0 writes
-    if main_rank:
-        try:
-            writing.enter_context(run_lock(out))
-        except FolderLockedError:
-            raise
-        except OSError as err:
-            raise ConfigError(f"--out {out}: cannot write the run folder ({err.strerror or err}); "
-                              "choose an --out on a writable filesystem") from err
-        if not args.resume and holds_files(out):  # another start wrote it since the check above
-            raise FileExistsError(f"run folder {out} was written by another hvd-wrap while "
-                                  "this one loaded the dataset; choose another --out")
-    if main_rank and restart:
-        print(f"hvd-wrap: {out} has no complete checkpoint yet; restarting the run from step 0")
-        shutil.rmtree(out / "logs", ignore_errors=True)
-    if main_rank and not args.resume:
-        import dataclasses
-
-        resolved = dataclasses.replace(
-            train_config, output_dir=str(out),
-            dataset=dataclasses.replace(train_config.dataset, root=str(root)))
-        _start_run_folder(out, {"policy": policy_name, "dataset": str(root), **run_flags,
-                                **config.to_dict()}, resolved.to_dict())
+    check_out_folder(out)  # before a dataset name is resolved: that may build the dataset
+    root = resolve_dataset(train_config.dataset.root)
+    train_config = dataclasses.replace(
+        train_config, output_dir=str(out),
+        dataset=dataclasses.replace(train_config.dataset, root=str(root)))
     try:
-        with train.stop_on_sigint(), _sigterm_as_sigint() as stopped_by:
-            policy.fit(data, run_dir=out, resume=resume,
-                       phases=getattr(args, "phases", ("critics", "policy")))
-    except train.Interrupted as err:
-        if stopped_by["signal"] == signal.SIGTERM:
+        run = train(HVDPolicy(train_config.policy.type, config), settings=train_config,
+                    resume=args.resume or None, phases=phases, started_by="hvd-wrap")
+    except Interrupted as err:
+        if err.signal == signal.SIGTERM:
             print(f"hvd-wrap: stopped by SIGTERM: {err}", file=sys.stderr)
             return EXIT_SIGTERM
         print(f"hvd-wrap: {err}", file=sys.stderr)
         return 130
-    except train.NonFiniteLoss as err:
+    except NonFiniteLoss as err:
         print(f"hvd-wrap: training stopped: {err}", file=sys.stderr)
         return EXIT_FAILED
-    except (FileExistsError, FileNotFoundError):
-        raise  # bad input (main reports it), not a failed write
-    except OSError as err:  # a checkpoint or log that cannot be written: full disk, quota
-        print(f"hvd-wrap: error: cannot write the run folder {out} ({err.strerror or err}); "
-              "it keeps its newest complete checkpoint: free space, then continue with "
-              f"`hvd-wrap --out {out} --resume`", file=sys.stderr)
+    except RunFolderWriteError as err:
+        print(f"hvd-wrap: error: {err.strerror}", file=sys.stderr)
         return EXIT_FAILED
     finally:
         if world > 1:
-            import torch.distributed as dist
-
-            dist.destroy_process_group()
-    if not main_rank:
+            torch.distributed.destroy_process_group()
+    if run.summary is None:  # not rank 0: rank 0 wrote the run folder
         return EXIT_OK
-    summary = write_summary(out, policy, data, policy_name, root, time.perf_counter() - started)
-    if "data_report" not in summary:
-        summary["data_report"] = data_report
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(summary_text(summary))
-    if data_report["episodes_skipped"]:
-        print(f"- skipped {data_report['episodes_skipped']} episodes shorter than one chunk "
-              f"({data_report['frames_skipped']} frames; --short-episodes refuse to stop instead)")
+    print(summary_text(run.summary))
+    if run.data_report.get("episodes_skipped"):
+        print(f"- skipped {run.data_report['episodes_skipped']} episodes shorter than one chunk "
+              f"({run.data_report['frames_skipped']} frames; --short-episodes refuse to stop "
+              "instead)")
     return EXIT_OK
-
-
-@contextlib.contextmanager
-def _sigterm_as_sigint():
-    """While training, SIGTERM (a scheduler's or `kill`'s stop) does what SIGINT does: save a
-    checkpoint after the current step and stop. Yields {"signal": the last one received}."""
-    import threading
-
-    received = {"signal": None}
-    if threading.current_thread() is not threading.main_thread():
-        yield received
-        return
-    previous = signal.getsignal(signal.SIGTERM)
-
-    def handler(signum, frame):
-        received["signal"] = signum
-        signal.getsignal(signal.SIGINT)(signal.SIGINT, frame)
-
-    signal.signal(signal.SIGTERM, handler)
-    try:
-        yield received
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _check_steps(config, phases: tuple[str, ...]) -> None:
     """A phase the command runs with 0 steps would save an untrained model as if trained."""
-    from hvd_adapters.config import CRITIC_METHODS
-
     if config.method in CRITIC_METHODS and config.critic_steps < 1:
         raise ConfigError(f"critic_steps must be >= 1 for method {config.method!r} (its "
                           f"weights come from the critics), got {config.critic_steps}")
@@ -436,49 +330,6 @@ def _check_steps(config, phases: tuple[str, ...]) -> None:
         raise ConfigError(f"policy_steps must be >= 1, got {config.policy_steps} (the policy "
                           "would be saved untrained); to train the critics alone: "
                           "`hvd-wrap critics ...`")
-
-
-def check_out_folder(out: Path) -> None:
-    """Refuse an --out that cannot become a folder: it or a parent is a file, or the nearest
-    existing parent is not writable (a read-only filesystem, no permission)."""
-    existing = out.absolute()
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        where = "is a file" if existing == out.absolute() else f"lies under the file {existing}"
-        raise ConfigError(f"--out {out} {where}, not a folder; choose another --out")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise ConfigError(f"--out {out}: {existing} is not writable (a read-only filesystem or "
-                          "no permission); choose an --out where you can write")
-
-
-def _start_run_folder(out: Path, settings: dict, train_settings: dict | None = None) -> None:
-    """Create the run folder with its config.json (the flat HVDConfig fields, policy and
-    dataset: what --resume, explain and export read) and train_config.json (the resolved
-    HVDTrainConfig, nested as parsed), or nothing: a failure (read-only, full disk) removes
-    what was made and is reported as bad --out."""
-    made = [p for p in [out, *out.parents] if not p.exists()]
-    files = {"config.json": settings, MARKER: {"kind": "run", "made_by": "hvd-wrap"}}
-    if train_settings is not None:
-        files["train_config.json"] = train_settings
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        for name, content in files.items():
-            tmp = out / f".{name}.tmp"
-            tmp.write_text(json.dumps(content, indent=2))
-            os.replace(tmp, out / name)
-    except OSError as err:
-        import shutil
-
-        for path in made:  # deepest first: only folders this call created
-            shutil.rmtree(path, ignore_errors=True)
-        if out.is_dir():
-            for name in files:
-                (out / f".{name}.tmp").unlink(missing_ok=True)
-                if not made:
-                    (out / name).unlink(missing_ok=True)
-        raise ConfigError(f"--out {out}: cannot write the run folder ({err.strerror or err}); "
-                          "choose an --out on a writable filesystem") from err
 
 
 def parse_expert_episodes(text: str | None, flag: str = "--expert-episodes",
@@ -494,25 +345,6 @@ def parse_expert_episodes(text: str | None, flag: str = "--expert-episodes",
                           "episodes' episode_index values separated by commas, "
                           f"e.g. {flag} 0,1,5")
     return [int(x) for x in items]
-
-
-def _check_device_available(device: str) -> None:
-    """Refuse a device this machine lacks before anything is loaded or written."""
-    import torch
-
-    kind = torch.device(device).type
-    if kind == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {device!r}: this machine has no CUDA GPU (torch "
-                          f"{torch.__version__}, CUDA build {torch.version.cuda}); use "
-                          "--set device=cpu, or run where a GPU is")
-    if kind == "cuda" and torch.device(device).index is not None \
-            and torch.device(device).index >= torch.cuda.device_count():
-        raise ConfigError(f"device {device!r}: this machine has {torch.cuda.device_count()} "
-                          "CUDA device(s)")
-    if kind == "mps" and not torch.backends.mps.is_available():
-        raise ConfigError(f"device {device!r}: MPS is not available here; use --set device=cpu")
-    if kind not in ("cpu", "cuda", "mps"):
-        raise ConfigError(f"device {device!r}: hvd-wrap trains on cpu, cuda or mps")
 
 
 def _init_distributed() -> tuple[int, int]:

@@ -4,20 +4,19 @@ HVDPolicy (wrap.py) is what a trained policy is: its adapter, hierarchy, normali
 cached advantages, and its inference. The Trainer here is how one is trained on a dataset: it
 builds the critics, the optimisers and schedules of both phases, restores them on resume and
 decides when a checkpoint is written, handing the phase's training state (optimiser, schedule)
-to `HVDPolicy.save_checkpoint` explicitly.
+to `checkpoint.save_checkpoint` explicitly. training.train runs it inside a run folder.
 
 Both phases run through one loop, `run_phase`, over a `Phase`: what differs between them (the
 samples, the loss of a shard, clipping, the EMA of the target Q) is the Phase's; what they share
 (progress bar, per-step RNG, the non-finite guard, checkpoints, SIGINT, the log) is the loop's.
 
     phase 1 (critic_phase): L_Q (Eq. 5) + L_V (Eq. 6), then the target Q's EMA; afterwards every
-        sample's advantages are computed once and cached (train.compute_advantages)
+        sample's advantages are computed once and cached (weights.compute_advantages)
     phase 2 (policy_phase): L = L_RL + beta L_BC (Eq. 8-10) with the cached weights (Eq. 7)
 """
 
 from __future__ import annotations
 
-import copy
 import csv
 import json
 import math
@@ -30,11 +29,12 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from hvd_adapters import checkpoint as ckpt
 from hvd_adapters import objectives
-from hvd_adapters.checkpoint import CheckpointError, load_optimizer
 from hvd_adapters.config import CRITIC_METHODS, HVDConfig
 from hvd_adapters.critic_diagnostics import critic_diagnostics, holdout_episodes
-from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
+from hvd_adapters.critics.build import build_critics
+from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork
 from hvd_adapters.data.offline import OfflineData, load_lerobot_dataset
 from hvd_adapters.data.select import top_return_frames
 from hvd_adapters.data.windows import BatchMaker, build_chunk_windows
@@ -65,7 +65,8 @@ class RunLog:
     """Metrics to `logs/metrics.jsonl` and `logs/<phase>.csv` (one CSV per phase)."""
 
     def __init__(self, run_dir: Path | None, loggers: list[str] | tuple[str, ...] = ()):
-        self.dir = run_dir / "logs" if run_dir is not None and is_main_process() else None
+        self.dir = (ckpt.RunFolder(run_dir).logs if run_dir is not None and is_main_process()
+                    else None)
         if self.dir is not None:
             self.dir.mkdir(parents=True, exist_ok=True)
         self.history: list[dict] = []
@@ -73,14 +74,15 @@ class RunLog:
 
     def truncate_after(self, phase: str, step: int) -> None:
         """On resume: drop the records a killed run wrote after its last checkpoint."""
-        if self.dir is None or not (self.dir / "metrics.jsonl").is_file():
+        metrics = self.dir / ckpt.METRICS_JSONL if self.dir is not None else None
+        if metrics is None or not metrics.is_file():
             return
         order = {name: i for i, name in enumerate(PHASE_ORDER)}
         limit = (order[phase], step)
-        lines = (self.dir / "metrics.jsonl").read_text().splitlines()
+        lines = metrics.read_text().splitlines()
         records = [json.loads(x) for x in lines if x]
         keep = [r for r in records if (order.get(r["phase"], 0), r["step"]) <= limit]
-        (self.dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in keep))
+        metrics.write_text("".join(json.dumps(r) + "\n" for r in keep))
         for name in PHASE_ORDER:
             path = self.dir / f"{name}.csv"
             path.unlink(missing_ok=True)
@@ -96,7 +98,7 @@ class RunLog:
         self.history.append(record)
         if self.dir is None:
             return
-        with open(self.dir / "metrics.jsonl", "a") as f:
+        with open(self.dir / ckpt.METRICS_JSONL, "a") as f:
             f.write(json.dumps(record) + "\n")
         path = self.dir / f"{record['phase']}.csv"
         header = None
@@ -379,22 +381,19 @@ def batch_maker(policy, data: OfflineData) -> BatchMaker:
     return BatchMaker(data, policy.normalizer, windows, policy.adapter.spec, cfg.device)
 
 
-def build_critics(policy, data: OfflineData) -> None:
-    """Fresh Q, its target copy and V for the policy's hierarchy (seeded from seed + 1)."""
+def fresh_critics(policy, data: OfflineData) -> None:
+    """Fresh Q, its target copy and V for the policy's hierarchy on the policy's device
+    (seeded from seed + 1), set on the policy."""
     cfg = policy.config
-    ccfg = critic_config(cfg.critic_preset, **cfg.critic)
-    torch.manual_seed(cfg.seed + 1)
-    features = data.features()
-    policy.q = HierarchicalQNetwork(features, policy.hierarchy, cfg.chunk_size,
-                                    ccfg).to(cfg.device)
-    policy.q_target = copy.deepcopy(policy.q).requires_grad_(False)
-    policy.v = ValueNetwork(features, ccfg).to(cfg.device)
+    critics = build_critics(cfg, data.features(), policy.hierarchy, seed=cfg.seed + 1,
+                            device=cfg.device)
+    policy.q, policy.q_target, policy.v = critics.q, critics.q_target, critics.v
 
 
 class Trainer:
     """Trains an HVDPolicy on one dataset, into `run_dir` (None: nothing is written).
 
-    `resume`: the training state of a checkpoint (`HVDPolicy.resume`); the run then continues
+    `resume`: the training state of a checkpoint (`checkpoint.resume_run`); the run then continues
     bit-identically: the phase's optimiser, schedule and RNG are restored, the log is cut back to
     the checkpoint, the sample stream restarts at its step."""
 
@@ -421,11 +420,12 @@ class Trainer:
 
     def fit(self, resume: dict | None = None,
             phases: tuple[str, ...] = ("critics", "policy")) -> None:
-        """Both phases; `phases=("critics",)` stops after phase 1 (a later `--resume` of the
-        run folder continues with phase 2)."""
-        self.fit_critics(resume)
-        if resume is not None and resume["phase"] == "critics" and not resume["complete"]:
-            resume = None  # phase 1 was resumed and finished here: phase 2 starts afresh
+        """The phases named: both; `("critics",)` stops after phase 1 (a later `--resume` of the
+        run folder continues with phase 2); `("policy",)` runs phase 2 alone."""
+        if "critics" in phases:
+            self.fit_critics(resume)
+            if resume is not None and resume["phase"] == "critics" and not resume["complete"]:
+                resume = None  # phase 1 was resumed and finished here: phase 2 starts afresh
         if "policy" in phases:
             self.fit_policy(resume)
 
@@ -437,7 +437,7 @@ class Trainer:
         if resume is not None and (resume["phase"] != "critics" or resume["complete"]):
             return  # phase 1 finished before the checkpoint
         if policy.q is None:
-            build_critics(policy, data)
+            fresh_critics(policy, data)
         batches = self.batches
         params = list(policy.q.parameters()) + list(policy.v.parameters())
         optimizer = make_optimizer(params, cfg.critic_lr, cfg.critic_weight_decay)
@@ -456,7 +456,7 @@ class Trainer:
         self.log.log({"phase": "weights", "step": cfg.critic_steps,
                       **_flatten("w", policy.weight_stats)})
         if self.run is not None:
-            policy.save_checkpoint(self.run, "critics", cfg.critic_steps, complete=True)
+            ckpt.save_checkpoint(policy, self.run, "critics", cfg.critic_steps, complete=True)
 
     # ---- phase 2 -------------------------------------------------------------------------
     def fit_policy(self, resume: dict | None = None) -> None:
@@ -467,8 +467,9 @@ class Trainer:
             raise RuntimeError("fit_critics must finish the checkpoint's phase 1 first")
         if resume is not None and cfg.method in CRITIC_METHODS and resume["phase"] == "policy" \
                 and policy.advantages is None:
-            raise CheckpointError(f"{resume['checkpoint']}: phase-2 checkpoint without "
-                                  "algorithm/advantages.safetensors; it is damaged")
+            missing = ckpt.CheckpointFolder(resume["checkpoint"]).advantages
+            raise ckpt.CheckpointError(f"{resume['checkpoint']}: phase-2 checkpoint without "
+                                       f"{missing}; it is damaged")
         batches = self.batches
         pool, weights, beta = self._policy_samples(batches)
         spec = policy.adapter.spec
@@ -504,7 +505,7 @@ class Trainer:
                    self._saver(TrainingState(optimizer, scheduler)),
                    None if probabilities is None else probabilities[pool])
         if self.run is not None:
-            policy.save_checkpoint(self.run, "policy", cfg.policy_steps, complete=True)
+            ckpt.save_checkpoint(policy, self.run, "policy", cfg.policy_steps, complete=True)
 
     def _policy_samples(self, batches: BatchMaker) -> tuple[torch.Tensor, torch.Tensor, float]:
         """Phase 2's pool of samples, their per-level weights [N, L] and beta, by method."""
@@ -539,7 +540,7 @@ class Trainer:
         run = self.run
 
         def on_save(phase: str, step: int) -> Path | None:
-            return self.policy.save_checkpoint(run, phase, step, training=training)
+            return ckpt.save_checkpoint(self.policy, run, phase, step, training=training)
         return on_save
 
     def _restore(self, resume: dict | None, optimizer, scheduler) -> int:
@@ -547,8 +548,8 @@ class Trainer:
         if resume is None:
             return 0
         if not resume["complete"]:  # before the log is touched: a misfit then changes nothing
-            load_optimizer(optimizer, resume["optimizer"], resume["optimizer_tensors"],
-                           Path(resume["checkpoint"]) / "training_state")
+            ckpt.load_optimizer(optimizer, resume["optimizer"], resume["optimizer_tensors"],
+                                ckpt.CheckpointFolder(resume["checkpoint"]).training_state)
         done_phase = "weights" if resume["phase"] == "critics" and resume["complete"] else None
         self.log.truncate_after(done_phase or resume["phase"], resume["step"])
         if not resume["complete"]:  # mid-phase; else the phase after it starts from step 0

@@ -70,9 +70,7 @@ from hvd_adapters.hierarchy import ActionHierarchy
 from hvd_adapters.objectives import sample_weights
 from hvd_adapters.weights import advantage_weights
 
-PRETRAINED = "pretrained_model"
-ALGORITHM = "algorithm"
-EXPORT_INFO = "hvd_export.json"
+PRETRAINED, ALGORITHM, EXPORT_INFO = ckpt.PRETRAINED, ckpt.ALGORITHM, ckpt.EXPORT_INFO
 WEIGHTS_FILE = "hvd_weights.safetensors"
 
 
@@ -84,12 +82,12 @@ class ExportError(ValueError):
 def resolve_checkpoint(run_or_checkpoint_dir: str | Path) -> Path:
     """A run folder (its newest checkpoint) or one checkpoint folder."""
     path = Path(run_or_checkpoint_dir)
-    if (path / "checkpoints").is_dir() or (path / ckpt.CHECKSUMS).is_file():
+    if ckpt.RunFolder(path).checkpoints.is_dir() or (path / ckpt.CHECKSUMS).is_file():
         path = ckpt.resolve(path)  # the newest checkpoint, its files checked against checksums
-    if not (path / ALGORITHM / "hvd.json").is_file() or not (path / PRETRAINED).is_dir():
+    if not ckpt.CheckpointFolder(path).hvd_json.is_file() or not (path / PRETRAINED).is_dir():
         raise ExportError(
             f"{run_or_checkpoint_dir} is neither an hvd-adapters run folder nor a checkpoint "
-            f"(no {PRETRAINED}/ and {ALGORITHM}/hvd.json); pass runs/<name> or "
+            f"(no {PRETRAINED}/ and {ALGORITHM}/{ckpt.HVD_JSON}); pass runs/<name> or "
             "runs/<name>/checkpoints/<step>"
         )
     return path
@@ -117,7 +115,7 @@ def export_lerobot(run_or_checkpoint_dir: str | Path, out_dir: str | Path) -> Pa
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"export folder {out} is not empty; choose another --out")
-    meta = ckpt.read_json(source / ALGORITHM / "hvd.json")
+    meta = ckpt.read_json(ckpt.CheckpointFolder(source).hvd_json)
     adapter = ckpt.load_adapter(get_adapter_class(meta["adapter"]), source / PRETRAINED)
     merges = hasattr(adapter, "merge_lora")
     policy = lerobot_policy_of(adapter)
@@ -151,13 +149,13 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
     dataset without a `source` column; default: the ones the run was trained with (its
     config.json, from `--expert-episodes`)."""
     source = resolve_checkpoint(run_or_checkpoint_dir)
-    meta = ckpt.read_json(source / ALGORITHM / "hvd.json")
+    meta = ckpt.read_json(ckpt.CheckpointFolder(source).hvd_json)
     if not meta.get("has_critics"):
         raise ExportError(f"{source} was trained without critics (method "
                           f"{meta['config'].get('method')!r}): it has no HVD weights")
     config = HVDConfig.from_checkpoint(meta["config"], where=str(source))
     hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
-    cached = ckpt.load_tensors(source / ALGORITHM / "advantages.safetensors")
+    cached = ckpt.load_tensors(ckpt.CheckpointFolder(source).advantages)
     advantages, values = cached["advantages"], cached.get("values")
     try:  # the frames (and expert flags) the run trained on, in its advantages' rows
         frames = training_frames(source, config.tasks, config.chunk_size, advantages.shape[0],

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from hvd_adapters.checkpoint import CheckpointError
+from hvd_adapters.checkpoint import CheckpointError, RunFolder
 from hvd_adapters.data.offline import DatasetError, OfflineData
 from hvd_adapters.data.select import frames_fingerprint, training_data
 
@@ -47,8 +47,9 @@ def run_settings(checkpoint: Path) -> dict:
     checkpoints): its config.json, {} for a run trained from Python (no config.json)."""
     checkpoint = Path(checkpoint)
     for folder in (checkpoint, checkpoint.parent.parent):
-        path = folder / "config.json"
-        if path.is_file() and (folder / "checkpoints").is_dir():
+        run = RunFolder(folder)
+        path = run.config_json
+        if path.is_file() and run.checkpoints.is_dir():
             try:
                 settings = json.loads(path.read_text())
             except (json.JSONDecodeError, UnicodeDecodeError) as err:

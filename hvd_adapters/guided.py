@@ -41,7 +41,8 @@ import torch
 from hvd_adapters import checkpoint as ckpt
 from hvd_adapters.adapter import DatasetFeatures, read_adapter_config
 from hvd_adapters.config import HVDConfig
-from hvd_adapters.critics.networks import HierarchicalQNetwork, critic_config
+from hvd_adapters.critics.build import build_critics
+from hvd_adapters.critics.networks import HierarchicalQNetwork
 from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.hierarchy import ActionHierarchy
 
@@ -203,35 +204,32 @@ class CriticScorer:
         """The target critic of a run folder, a checkpoint folder or an `hvd-wrap export`
         folder (its algorithm/ and the features hvd_export.json records)."""
         path = Path(path)
-        if (path / "hvd_export.json").is_file():
-            algo = path / "algorithm"
-            info = ckpt.read_json(path / "hvd_export.json")
+        if (path / ckpt.EXPORT_INFO).is_file():
+            folder = ckpt.CheckpointFolder(path)
+            info = ckpt.read_json(path / ckpt.EXPORT_INFO)
             if "features" not in info:
                 raise ckpt.CheckpointError(
-                    f"{path / 'hvd_export.json'} does not record the dataset features the "
+                    f"{path / ckpt.EXPORT_INFO} does not record the dataset features the "
                     "critic was built for (an export of an earlier version); pass the run "
                     f"folder {info.get('source_checkpoint', '')} as the critic folder instead")
             features = DatasetFeatures.from_dict(info["features"])
         else:
-            checkpoint = ckpt.resolve(path)
-            algo = checkpoint / "algorithm"
-            features = DatasetFeatures.from_dict(
-                read_adapter_config(checkpoint / "pretrained_model")["features"])
-        meta = ckpt.read_json(algo / "hvd.json")
+            folder = ckpt.CheckpointFolder(ckpt.resolve(path))
+            features = DatasetFeatures.from_dict(read_adapter_config(folder.pretrained)["features"])
+        meta = ckpt.read_json(folder.hvd_json)
         if not meta.get("has_critics"):
             raise ckpt.CheckpointError(
                 f"{path} has no critics to guide with (method "
                 f"{meta.get('config', {}).get('method')!r} trains none); name an HVD run "
                 "trained on the same data")
-        config = HVDConfig.from_checkpoint(meta["config"], where=str(algo / "hvd.json"))
-        q = HierarchicalQNetwork(features, ActionHierarchy.from_dict(meta["hierarchy"]),
-                                 config.chunk_size,
-                                 critic_config(config.critic_preset, **config.critic))
+        config = HVDConfig.from_checkpoint(meta["config"], where=str(folder.hvd_json))
+        q = build_critics(config, features, ActionHierarchy.from_dict(meta["hierarchy"]),
+                          value=False).q
         try:
-            q.load_state_dict(ckpt.load_tensors(algo / "q_target.safetensors"))
+            q.load_state_dict(ckpt.load_tensors(folder.q_target))
         except RuntimeError as err:
-            raise ckpt.CheckpointError(f"{algo / 'q_target.safetensors'} does not fit the "
-                                       f"critic its config describes ({str(err)[:200]})") from err
+            raise ckpt.CheckpointError(f"{folder.q_target} does not fit the critic its config "
+                                       f"describes ({str(err)[:200]})") from err
         scorer = cls(q, Normalizer.from_dict(meta["normalizer"]), features.tasks, device)
         scorer.config = config
         return scorer

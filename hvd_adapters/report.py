@@ -6,18 +6,24 @@ import json
 import resource
 from pathlib import Path
 
+from hvd_adapters.checkpoint import RunFolder
 from hvd_adapters.config import CRITIC_METHODS
 from hvd_adapters.critic_diagnostics import diagnostic_lines
 
 
-def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds: float) -> dict:
-    logs = out / "logs" / "metrics.jsonl"
+def write_summary(out: Path, policy, data, policy_name: str, root: Path | None,
+                  seconds: float) -> dict:
+    """summary.json, summary.md and curves.png of the run folder `out`, from its log and the
+    trained policy; `root`: the dataset folder (None: data given in memory)."""
+    run = RunFolder(out)
+    logs = run.metrics
     records = [json.loads(line) for line in logs.read_text().splitlines()] if logs.exists() else []
     last = {}
     for record in records:
         last[record["phase"]] = record
     summary = {
-        "policy": policy_name, "dataset": str(root), "method": policy.config.method,
+        "policy": policy_name, "dataset": str(root) if root is not None else None,
+        "method": policy.config.method,
         # how HVD's per-level weights reach the loss: per element, or per sample (generic
         # LeRobot policies whose loss is only per sample; docs/PLUGINS.md)
         "loss_mode": getattr(policy.adapter, "loss_mode", "element"),
@@ -42,12 +48,14 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path, seconds
                    "policy_window_offset": policy.adapter.spec.action_offset},
         "seconds": round(seconds, 1),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "checkpoint": str(out / "checkpoints"),
+        "checkpoint": str(run.checkpoints),
+        # what reading the dataset skipped (short episodes) and its frames' fingerprint
+        "data_report": policy.data_report,
     }
     if records:
-        summary["curves"] = plot_curves(records, out / "curves.png")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    (out / "summary.md").write_text(summary_text(summary) + "\n")
+        summary["curves"] = plot_curves(records, run.curves_png)
+    run.summary_json.write_text(json.dumps(summary, indent=2))
+    run.summary_md.write_text(summary_text(summary) + "\n")
     return summary
 
 
@@ -158,7 +166,8 @@ def plot_curves(records: list[dict], path: Path) -> str:
 
 def add_evaluation(run_dir: Path, report: dict) -> None:
     """Put a rollout evaluation (hvd_adapters.sim.evaluate) into the run's summary."""
-    path = Path(run_dir) / "summary.json"
+    run = RunFolder(run_dir)
+    path = run.summary_json
     if not path.is_file():
         return
     summary = json.loads(path.read_text())
@@ -168,4 +177,4 @@ def add_evaluation(run_dir: Path, report: dict) -> None:
         **{f"{task} success": round(r["success_rate"], 3) for task, r in report["tasks"].items()},
     }
     path.write_text(json.dumps(summary, indent=2))
-    (Path(run_dir) / "summary.md").write_text(summary_text(summary) + "\n")
+    run.summary_md.write_text(summary_text(summary) + "\n")

@@ -8,11 +8,7 @@
 
 from __future__ import annotations
 
-import copy
-import warnings
 from collections import deque
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -20,26 +16,18 @@ import numpy as np
 import torch
 
 from hvd_adapters import checkpoint as ckpt
-from hvd_adapters import engine, objectives
 from hvd_adapters.adapter import AdapterError, BackboneAdapter, build_adapter, get_adapter_class
-from hvd_adapters.config import CRITIC_METHODS, HVDConfig
-from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
+from hvd_adapters.config import HVDConfig
+from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork
 from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.data.offline import (
     DatasetError,
     OfflineData,
     no_expert_frames_message,
 )
-from hvd_adapters.distributed import is_main_process
-from hvd_adapters.folders import holds_files, mark_folder, run_lock
+from hvd_adapters.guided import CriticScorer, choose_chunk, compose, repeat_batch, seeded_rng
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
-
-CHECKPOINT_FORMAT = 1
-PRETRAINED = "pretrained_model"
-
-
-class UntrainedWarning(UserWarning):
-    """A phase asked to run with 0 steps: its model stays as initialised."""
+from hvd_adapters.training import train
 
 
 class ObservationError(ValueError):
@@ -79,7 +67,7 @@ class HVDPolicy:
         self._guidance_generator: torch.Generator | None = None  # seeded from config.seed
         self._guidance_scorer = None  # guided.CriticScorer, built on the first guided step
         self.last_guidance = None  # guided.GuidedChoice of the latest guided replan
-        self._runs: set[Path] = set()  # run folders this policy trains into (started, resumed)
+        self.run_dirs: set[Path] = set()  # run folders this policy trains into (started, resumed)
 
     # ---- set-up from data --------------------------------------------------------------
     def prepare(self, data: OfflineData) -> None:
@@ -115,62 +103,24 @@ class HVDPolicy:
                 fallback={"observation.state": data.state, "action": data.action})
         self.adapter.to(cfg.device)
 
-    # ---- training: the engine's (engine.Trainer), started from here -------------------
+    # ---- training: training.train, the one path of the command line and Python ------------
     def fit(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
             resume: dict | None = None, phases: tuple[str, ...] = ("critics", "policy")) -> None:
-        """Both phases; `phases=("critics",)` stops after phase 1 (a later `--resume` of the
-        run folder continues with phase 2). `resume`: the training state of a checkpoint
-        (`HVDPolicy.resume`). `run_dir` is locked while training (one writer); a run folder
-        holding another run is refused unless `resume` continues it."""
-        self._note_untrained(phases)
-        with self._writing(run_dir, resume):
-            engine.Trainer(self, data, run_dir).fit(resume, phases)
+        """Both phases (`training.train`); `phases=("critics",)` stops after phase 1 (a later
+        `--resume` of the run folder continues with phase 2). `resume`: the training state of
+        a checkpoint (`HVDPolicy.resume`). `run_dir` is locked while training (one writer); a
+        run folder holding another run is refused unless `resume` continues it."""
+        train(self, data, run_dir, resume=resume, phases=phases)
 
     def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                     resume: dict | None = None) -> None:
         """Phase 1 alone (the critics, then every sample's advantages, cached)."""
-        self._note_untrained(("critics",))
-        with self._writing(run_dir, resume):
-            engine.Trainer(self, data, run_dir).fit_critics(resume)
+        train(self, data, run_dir, resume=resume, phases=("critics",))
 
     def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                    resume: dict | None = None) -> None:
         """Phase 2 alone (after fit_critics for the methods with critics)."""
-        self._note_untrained(("policy",))
-        with self._writing(run_dir, resume):
-            engine.Trainer(self, data, run_dir).fit_policy(resume)
-
-    def _note_untrained(self, phases: tuple[str, ...]) -> None:
-        """Say so when a phase asked for has 0 steps: its model stays as initialised (the CLI
-        refuses this; from Python it measures costs or checks the plumbing)."""
-        cfg = self.config
-        zero = [name for name, phase, needed in (
-            ("critic_steps", "critics", cfg.method in CRITIC_METHODS),
-            ("policy_steps", "policy", True)) if phase in phases and needed
-            and getattr(cfg, name) == 0]
-        if zero:
-            warnings.warn(f"{' and '.join(zero)} = 0: that phase trains nothing and its model is "
-                          "saved as initialised", UntrainedWarning, stacklevel=3)
-
-    @contextmanager
-    def _writing(self, run_dir: str | Path | None, resume: dict | None) -> Iterator[None]:
-        """Hold `run_dir`'s lock, and refuse a folder that holds a run this policy neither
-        started nor resumes: its checkpoints and logs would mix with the new run's and `last`
-        would name a model of other settings."""
-        if run_dir is None or not is_main_process():  # rank 0 writes the run folder
-            yield
-            return
-        run = Path(run_dir)
-        with run_lock(run):
-            if resume is None and run.absolute() not in self._runs and _holds_run(run):
-                raise FileExistsError(
-                    f"run_dir {run} holds a run already (checkpoints/ or logs/); pass a new "
-                    "run_dir, or continue that run: policy, state = HVDPolicy.resume(run_dir); "
-                    "policy.fit(data, run_dir, resume=state)")
-            if not holds_files(run):
-                mark_folder(run, "run", "HVDPolicy.fit")
-            self._runs.add(run.absolute())
-            yield
+        train(self, data, run_dir, resume=resume, phases=("policy",))
 
     # ---- inference: the backbone's own -------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
@@ -242,8 +192,6 @@ class HVDPolicy:
 
     def guidance_scorer(self):
         """The critic that scores candidates: guidance_critics' target Q, or this run's."""
-        from hvd_adapters.guided import CriticScorer
-
         if self._guidance_scorer is None:
             cfg = self.config
             if cfg.guidance_critics is not None:
@@ -269,8 +217,6 @@ class HVDPolicy:
 
     def _guided_actions(self, batch: dict[str, Any], obs: dict[str, Any]) -> torch.Tensor:
         """N candidates in one batched backbone call, the critic's pick: [n_action_steps, D]."""
-        from hvd_adapters.guided import choose_chunk, compose, repeat_batch, seeded_rng
-
         cfg = self.config
         scorer = self.guidance_scorer()
         if self._guidance_generator is None:
@@ -366,200 +312,27 @@ class HVDPolicy:
                                    "environment's state")
         return value
 
-    # ---- persistence -------------------------------------------------------------------
-    def save_checkpoint(self, run_dir: Path, phase: str, step: int, complete: bool = False,
-                        training: engine.TrainingState | None = None) -> Path | None:
-        """Write checkpoints/<phase>-<step>/ (atomically), then point `checkpoints/last` at it (a
-        relative symlink) and prune to `keep_last`; only rank 0 writes (others return None).
-        Returns the folder.
-
-        `complete`: the phase has finished (for phase 1: the advantages are cached). `training`:
-        the phase's optimiser and LR schedule, written to training_state/ so that the run resumes
-        mid-phase (ignored once the phase is complete); None writes none."""
-        if not is_main_process():
-            return None
-        checkpoints = Path(run_dir) / "checkpoints"
-        name = f"{phase}-{step:06d}"
-        where = {"phase": phase, "step": step, "complete": complete}
-        path = ckpt.atomic_dir(checkpoints / name,
-                               lambda directory: self._write(directory, where, training))
-        ckpt.point_last(checkpoints, name)
-        ckpt.prune(Path(run_dir), self.config.keep_last)
-        return path
-
+    # ---- checkpoints: checkpoint.py's --------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:
-        return ckpt.atomic_dir(Path(directory), self._write)
-
-    def _write(self, directory: Path, where: dict | None = None,
-               training: engine.TrainingState | None = None) -> None:
-        self._write_files(directory, where, training)
-        ckpt.write_checksums(directory)  # last: it covers every file written above
-
-    def _write_files(self, directory: Path, where: dict | None = None,
-                     training: engine.TrainingState | None = None) -> None:
-        """pretrained_model/ (the adapter's folder: for a LeRobot-based backbone a LeRobot
-        checkpoint, with LeRobot's processors carrying this run's statistics), algorithm/,
-        training_state/ (the RNG; with `where`, the checkpoint's phase, step and completeness,
-        state.json and `training`'s optimiser and schedule; None: a save_pretrained folder)."""
-        self.adapter.save_pretrained(directory / PRETRAINED)
-        ckpt.save_lerobot_processors(self.adapter, self.normalizer, directory / PRETRAINED)
-        algo = directory / "algorithm"
-        algo.mkdir()
-        ckpt.write_json(algo / "hvd.json", {
-            "format_version": CHECKPOINT_FORMAT,
-            "adapter": self.adapter_name,
-            "config": self.config.to_dict(),
-            "hierarchy": self.hierarchy.to_dict(),
-            "normalizer": self.normalizer.to_dict(),
-            "weight_stats": self.weight_stats,
-            "critic_stats": self.critic_stats,
-            "has_critics": self.q is not None,
-            "data_report": getattr(self, "data_report", None),
-        })
-        if self.q is not None:
-            ckpt.save_tensors(algo / "q.safetensors", self.q.state_dict())
-            ckpt.save_tensors(algo / "q_target.safetensors", self.q_target.state_dict())
-            ckpt.save_tensors(algo / "v.safetensors", self.v.state_dict())
-            if self.advantages is not None:
-                # both level credits (objectives.level_credit): u_i = Q_i - V and the increments
-                # Q_i - Q_{i-1}, whichever the run's weights read
-                cached = {"advantages": self.advantages,
-                          "increments": objectives.level_credit(self.advantages, "increment")}
-                if self.values is not None:
-                    cached["values"] = self.values
-                ckpt.save_tensors(algo / "advantages.safetensors", cached)
-        state_dir = directory / "training_state"
-        state_dir.mkdir()
-        ckpt.save_tensors(state_dir / "rng.safetensors", {
-            "torch": torch.get_rng_state(), "generator": self.generator.get_state()})
-        if where is None:
-            return
-        state = {"format_version": CHECKPOINT_FORMAT, **where, "optimizer": None,
-                 "scheduler": None}
-        if not where["complete"] and training is not None:
-            meta, tensors = ckpt.optimizer_to_files(training.optimizer)
-            ckpt.save_tensors(state_dir / "optimizer.safetensors", tensors)
-            state["optimizer"], state["scheduler"] = meta, training.scheduler.state_dict()
-        ckpt.write_json(state_dir / "state.json", state)
+        """A checkpoint folder of this policy, without training state (checkpoint.save_policy)."""
+        return ckpt.save_policy(self, directory)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, expect_adapter: str | None = None,
                         verify: bool = True) -> HVDPolicy:
-        """Load a run folder (its `last` checkpoint) or a checkpoint folder. Only JSON and
-        safetensors are read, after checking every file against the checkpoint's checksums
-        (`verify`). `expect_adapter`: refuse a checkpoint of another backbone."""
-        directory = ckpt.resolve(Path(directory)) if verify else Path(directory)
-        try:
-            return cls._load(directory, expect_adapter)
-        except ckpt.DamagedFileError as err:  # a checkpoint without checksums, damaged
-            raise ckpt.DamagedFileError(f"{err}; {ckpt.damage_fix(directory)}") from err
-
-    @classmethod
-    def _load(cls, directory: Path, expect_adapter: str | None) -> HVDPolicy:
-        meta = ckpt.read_json(directory / "algorithm" / "hvd.json")
-        if meta.get("format_version") != CHECKPOINT_FORMAT:
-            raise ckpt.CheckpointError(
-                f"{directory / 'algorithm' / 'hvd.json'}: format_version "
-                f"{meta.get('format_version')!r}, but this version of hvd-adapters reads format "
-                f"{CHECKPOINT_FORMAT}; load it with the hvd-adapters version that wrote it")
-        name = meta.get("adapter")
-        if expect_adapter is not None and name != expect_adapter:
-            raise ckpt.CheckpointError(
-                f"{directory / 'algorithm' / 'hvd.json'}: adapter is {name!r}, not "
-                f"{expect_adapter!r}; this checkpoint is from another backbone (use --policy "
-                f"{name}, or another run folder)")
-        try:
-            adapter_cls = get_adapter_class(name)
-        except AdapterError as err:
-            raise ckpt.CheckpointError(
-                f"{directory / 'algorithm' / 'hvd.json'}: adapter {name!r} is not installed "
-                f"({err})") from err
-        adapter = ckpt.load_adapter(adapter_cls, directory / PRETRAINED)
-        policy = cls(adapter, HVDConfig.from_checkpoint(meta["config"], where=str(directory)))
-        policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
-        policy.normalizer = Normalizer.from_dict(meta["normalizer"])
-        policy.weight_stats = meta.get("weight_stats", {})
-        policy.critic_stats = meta.get("critic_stats", {})
-        if meta.get("data_report") is not None:
-            policy.data_report = meta["data_report"]
-        if meta["has_critics"]:
-            algo = directory / "algorithm"
-            ccfg = critic_config(policy.config.critic_preset, **policy.config.critic)
-            features = adapter.features
-            policy.q = HierarchicalQNetwork(features, policy.hierarchy, policy.config.chunk_size,
-                                            ccfg)
-            _load_state(policy.q, algo / "q.safetensors")
-            policy.q_target = copy.deepcopy(policy.q).requires_grad_(False)
-            _load_state(policy.q_target, algo / "q_target.safetensors")
-            policy.v = ValueNetwork(features, ccfg)
-            _load_state(policy.v, algo / "v.safetensors")
-            if (algo / "advantages.safetensors").is_file():
-                cached = ckpt.load_tensors(algo / "advantages.safetensors")
-                policy.advantages, policy.values = cached["advantages"], cached.get("values")
-        return policy
+        """Load a run folder (its `last` checkpoint) or a checkpoint folder
+        (checkpoint.load_policy): only JSON and safetensors are read, after checking every
+        file against the checkpoint's checksums (`verify`). `expect_adapter`: refuse a
+        checkpoint of another backbone."""
+        return ckpt.load_policy(directory, cls, expect_adapter, verify)
 
     @classmethod
     def resume(cls, run_dir: str | Path, expect_adapter: str | None = None
                ) -> tuple[HVDPolicy, dict]:
-        """The policy and training state of a run folder's `checkpoints/last`, for
-        `policy.fit(data, run_dir, resume=state)`: the run continues bit-identically.
-
-        A damaged checkpoint (files that differ from its checksums.json, or cannot be read) is
-        passed over for the newest intact one; `state["damaged"]` lists what was passed over,
-        as (checkpoint, first problem), newest first."""
-        run_dir = Path(run_dir)
-        candidates = ckpt.checkpoints_newest_first(run_dir)
-        if not candidates:
-            raise ckpt.CheckpointError(
-                f"{run_dir}/checkpoints/last is missing or names no checkpoint: nothing to "
-                "resume (start the run without --resume, or pass the right --out)")
-        damaged: list[tuple[str, str]] = []
-        for checkpoint in candidates:
-            try:
-                policy, state = cls._resume_from(checkpoint, expect_adapter)
-            except ckpt.DamagedCheckpointError as err:
-                damaged.append((str(checkpoint), err.problems[0]))
-                continue
-            except ckpt.DamagedFileError as err:
-                damaged.append((str(checkpoint), str(err)))
-                continue
-            state["damaged"] = damaged
-            return policy, state
-        raise ckpt.CheckpointError(
-            f"{run_dir}: every checkpoint is damaged (newest: {damaged[0][0]}: {damaged[0][1]}); "
-            "nothing intact to resume: restore the run folder from a copy, or start the run "
-            "again in a new --out")
-
-    @classmethod
-    def _resume_from(cls, last: Path, expect_adapter: str | None) -> tuple[HVDPolicy, dict]:
-        ckpt.verify_checksums(last)
-        policy = cls.from_pretrained(last, expect_adapter=expect_adapter, verify=False)
-        state_dir = last / "training_state"
-        state = ckpt.read_json(state_dir / "state.json")
-        if state.get("format_version") != CHECKPOINT_FORMAT:
-            raise ckpt.CheckpointError(
-                f"{state_dir / 'state.json'}: format_version {state.get('format_version')!r}; "
-                f"this version resumes format {CHECKPOINT_FORMAT}")
-        state["rng"] = ckpt.load_tensors(state_dir / "rng.safetensors")
-        if state["optimizer"] is not None:
-            state["optimizer_tensors"] = ckpt.load_tensors(state_dir / "optimizer.safetensors")
-        state["checkpoint"] = str(last)
-        return policy, state
-
-
-def _holds_run(folder: Path) -> bool:
-    """Whether `folder` holds a run's training output: a checkpoint or a log."""
-    logs = folder / "logs"
-    return bool(ckpt.checkpoints_newest_first(folder)) or (logs.is_dir() and any(logs.iterdir()))
-
-
-def _load_state(module: torch.nn.Module, path: Path) -> None:
-    try:
-        module.load_state_dict(ckpt.load_tensors(path))
-    except RuntimeError as err:
-        raise ckpt.CheckpointError(
-            f"{path} does not fit the network its config describes ({str(err)[:300]}); was "
-            "it written by another version?") from err
+        """The policy and training state of a run folder's newest intact checkpoint
+        (checkpoint.resume_run), for `policy.fit(data, run_dir, resume=state)`: the run
+        continues bit-identically; `state["damaged"]` lists the damaged ones passed over."""
+        return ckpt.resume_run(run_dir, cls, expect_adapter)
 
 
 def wrap_policy(policy_or_adapter: BackboneAdapter | str, hierarchy: Any = "r1_21dof",

@@ -277,7 +277,7 @@ def test_zero_steps_are_refused_only_for_a_phase_that_runs(toy_root, tmp_path):
 
 def test_python_api_checks_the_same_settings_and_warns_on_zero_steps(toy_data):
     from hvd_adapters.config import ConfigError
-    from hvd_adapters.wrap import UntrainedWarning
+    from hvd_adapters.training import UntrainedWarning
 
     for bad in ({"policy_lr": -1}, {"critic_weight_decay": -1e-3}, {"log_every": 0},
                 {"warmup_steps": -3}):

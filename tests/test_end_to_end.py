@@ -8,7 +8,7 @@ import torch
 
 from hvd_adapters import engine
 from hvd_adapters.cli import main
-from hvd_adapters.engine import batch_maker, build_critics
+from hvd_adapters.engine import batch_maker, fresh_critics
 from hvd_adapters.sampling import sample_indices
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
 
@@ -56,7 +56,7 @@ def test_critics_learn_the_chunk_return(toy_data):
     """After training, Q of the last level tracks the chunk TD target better than at init."""
     policy = wrap_policy("dp", **{**FAST, "critic_steps": 150, "policy_steps": 0})
     policy.prepare(toy_data)
-    build_critics(policy, toy_data)
+    fresh_critics(policy, toy_data)
     from hvd_adapters.weights import critic_losses
 
     batches = batch_maker(policy, toy_data)
@@ -72,7 +72,7 @@ def test_advantages_are_q_target_minus_v_of_each_samples_own_chunk(toy_data):
 
     policy = wrap_policy("dp", **{**FAST, "policy_steps": 0})
     policy.prepare(toy_data)
-    build_critics(policy, toy_data)
+    fresh_critics(policy, toy_data)
     batches = batch_maker(policy, toy_data)
     advantages, values = compute_advantages(policy.q_target, policy.v, batches, batch_size=7)
     with torch.no_grad():

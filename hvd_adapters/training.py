@@ -1,0 +1,341 @@
+"""One training run into one run folder, the same whatever started it: `hvd-wrap train` (cli.py
+parses the command line and calls `train`) and `HVDPolicy.fit` from Python.
+
+`train` checks what can be checked before anything is written (the settings under several
+processes, the device, the run folder, the dataset, the policy against the dataset), starts the
+run folder (checkpoint.py's layout: config.json, train_config.json, the folder marker), holds
+its lock (folders.py) while engine.Trainer trains, and writes the summary (report.py). A run
+from Python and one from the command line with the same settings write the same files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import shutil
+import sys
+import time
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+
+from hvd_adapters import checkpoint as ckpt
+from hvd_adapters.config import (
+    CRITIC_METHODS,
+    ConfigError,
+    DatasetConfig,
+    HVDConfig,
+    HVDTrainConfig,
+)
+from hvd_adapters.data.offline import DatasetError, OfflineData
+from hvd_adapters.data.select import frames_fingerprint, training_data
+from hvd_adapters.distributed import dist_info, is_main_process
+from hvd_adapters.engine import Trainer
+from hvd_adapters.folders import BOOKKEEPING, MARKER, FolderLockedError, holds_files, run_lock
+from hvd_adapters.report import write_summary
+from hvd_adapters.stopping import Interrupted, stop_on_signals
+
+if TYPE_CHECKING:  # annotations only: wrap.py builds on this module (HVDPolicy.fit calls train)
+    from hvd_adapters.wrap import HVDPolicy
+
+PHASES = ("critics", "policy")
+RESUME_MAY_CHANGE = ("progress", "keep_last")  # settings a resumed run may set anew
+
+
+class UntrainedWarning(UserWarning):
+    """A phase asked to run with 0 steps: its model stays as initialised."""
+
+
+class RunFolderWriteError(OSError):
+    """A checkpoint or log that could not be written during training (a full disk, a quota);
+    the run folder keeps its newest complete checkpoint."""
+
+
+@dataclass
+class TrainedRun:
+    policy: HVDPolicy  # the trained policy (with resume=True: the one the run folder continued)
+    run_dir: Path | None
+    summary: dict | None  # summary.json's content; None where nothing was written
+    data_report: dict  # what reading the dataset skipped, its fingerprint
+
+
+def train(policy: HVDPolicy, data: OfflineData | str | Path | None = None,
+          run_dir: str | Path | None = None, *, settings: HVDTrainConfig | None = None,
+          resume: dict | bool | None = None, phases: tuple[str, ...] = PHASES,
+          started_by: str = "HVDPolicy.fit") -> TrainedRun:
+    """Train `policy` (its adapter and `policy.config`) on `data` into `run_dir` (None: nothing
+    is written). `phases=("critics",)` stops after phase 1, `("policy",)` runs phase 2 alone.
+
+    `data`: an OfflineData, used as it is, or a LeRobot dataset folder, read with the run's
+    tasks, expert episodes and short-episode rule (`data.select.training_data`).
+    `settings`: the HVDTrainConfig the command line resolved (its dataset root and flags, its
+    output_dir, saved as train_config.json); None: built from `policy.config`.
+    `resume`: a checkpoint's training state (`HVDPolicy.resume`), continuing the run it was
+    read from; True: continue `run_dir` from its newest intact checkpoint (`--resume`), or
+    start it again from step 0 where it has none. A run folder holding another run, or other
+    files, is refused unless the run is resumed or is one this policy started."""
+    started = time.perf_counter()
+    if settings is not None:
+        data = settings.dataset.root if data is None else data
+        run_dir = settings.output_dir if run_dir is None else run_dir
+    run = Path(run_dir) if run_dir is not None else None
+    note_untrained(policy.config, phases)
+    check_world_batches(policy.config)
+    check_device_available(policy.config.device)
+    if run is not None:
+        check_out_folder(run)
+    data, data_report, flags = _read_data(data, policy.config, settings)
+    restart = False
+    if resume is True:
+        policy, resume, restart = _continue_run(policy, run, data, data_report)
+    elif resume is not None:
+        _check_same_data(policy, data, data_report, run)
+    policy.data_report = data_report
+    policy.prepare(data)  # every check (dims, hierarchy) before anything is written
+    with _writing(policy, run, resume, restart) as fresh:
+        root = Path(data.root).resolve() if data.root else None
+        if fresh:
+            flat = {"policy": policy.adapter_name, "dataset": str(root) if root else None, **flags,
+                    **policy.config.to_dict()}
+            start_run_folder(run, flat, _train_settings(policy, settings, root, run).to_dict(),
+                             started_by)
+        _fit(policy, data, run, resume, phases)
+        summary = None
+        if run is not None and is_main_process():
+            summary = write_summary(run, policy, data, policy.adapter_name, root,
+                                    time.perf_counter() - started)
+    return TrainedRun(policy, run, summary, data_report)
+
+
+def _fit(policy: HVDPolicy, data: OfflineData, run: Path | None, resume: dict | None,
+         phases: tuple[str, ...]) -> None:
+    """engine.Trainer's two phases, SIGINT and SIGTERM asking it to stop at a checkpoint."""
+    try:
+        with stop_on_signals() as received:
+            Trainer(policy, data, run).fit(resume, phases)
+    except Interrupted as err:
+        err.signal = received["signal"] or err.signal
+        raise
+    except (FileExistsError, FileNotFoundError):
+        raise  # bad input, not a failed write
+    except OSError as err:  # a checkpoint or log that cannot be written: full disk, quota
+        raise RunFolderWriteError(
+            err.errno, f"cannot write the run folder {run} ({err.strerror or err}); it keeps "
+            f"its newest complete checkpoint: free space, then continue with `hvd-wrap --out "
+            f"{run} --resume`") from err
+
+
+# ---- checks before anything is written ----------------------------------------------------
+def note_untrained(config: HVDConfig, phases: tuple[str, ...]) -> None:
+    """Say so when a phase asked for has 0 steps: its model stays as initialised (the command
+    line refuses this; from Python it measures costs or checks the plumbing)."""
+    zero = [name for name, phase, needed in (
+        ("critic_steps", "critics", config.method in CRITIC_METHODS),
+        ("policy_steps", "policy", True)) if phase in phases and needed
+        and getattr(config, name) == 0]
+    if zero:
+        warnings.warn(f"{' and '.join(zero)} = 0: that phase trains nothing and its model is "
+                      "saved as initialised", UntrainedWarning, stacklevel=4)
+
+
+def check_world_batches(config: HVDConfig) -> None:
+    """Under several processes the batch sizes are global: each must split evenly."""
+    _, world = dist_info()
+    for name in ("critic_batch_size", "policy_batch_size"):
+        if world > 1 and getattr(config, name) % world:
+            raise ConfigError(f"{name}={getattr(config, name)} is the global batch; under "
+                              f"{world} processes it must be a multiple of {world}")
+
+
+def check_device_available(device: str) -> None:
+    """Refuse a device this machine lacks before anything is loaded or written."""
+    kind = torch.device(device).type
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r}: this machine has no CUDA GPU (torch "
+                          f"{torch.__version__}, CUDA build {torch.version.cuda}); use "
+                          "--set device=cpu, or run where a GPU is")
+    if kind == "cuda" and torch.device(device).index is not None \
+            and torch.device(device).index >= torch.cuda.device_count():
+        raise ConfigError(f"device {device!r}: this machine has {torch.cuda.device_count()} "
+                          "CUDA device(s)")
+    if kind == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"device {device!r}: MPS is not available here; use --set device=cpu")
+    if kind not in ("cpu", "cuda", "mps"):
+        raise ConfigError(f"device {device!r}: hvd-wrap trains on cpu, cuda or mps")
+
+
+def check_out_folder(out: Path) -> None:
+    """Refuse a run folder that cannot become a folder: it or a parent is a file, or the
+    nearest existing parent is not writable (a read-only filesystem, no permission)."""
+    existing = out.absolute()
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        where = "is a file" if existing == out.absolute() else f"lies under the file {existing}"
+        raise ConfigError(f"--out {out} {where}, not a folder; choose another --out")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {out}: {existing} is not writable (a read-only filesystem or "
+                          "no permission); choose an --out where you can write")
+
+
+def _read_data(data: OfflineData | str | Path | None, config: HVDConfig,
+               settings: HVDTrainConfig | None) -> tuple[OfflineData, dict, dict]:
+    """The frames the run trains on, the data report (skipped episodes, fingerprint) and the
+    dataset flags config.json keeps (expert episodes as "0,3,7", the short-episode rule)."""
+    dataset = settings.dataset if settings is not None else DatasetConfig()
+    experts = dataset.expert_episodes
+    flags = {"expert_episodes": ",".join(map(str, experts)) if experts else None,
+             "short_episodes": dataset.short_episodes}
+    if isinstance(data, OfflineData):
+        report = {"fingerprint": frames_fingerprint(data)}
+        return data, report, flags
+    if data is None:
+        raise DatasetError("no dataset to train on: pass a LeRobot v3 dataset root folder")
+    root = Path(data).resolve()
+    if not root.is_dir():
+        raise DatasetError(f"dataset {str(data)!r} resolves to {root}, which is not a folder; "
+                           "pass a LeRobot v3 dataset root folder")
+    frames, report = training_data(root, config.tasks, config.chunk_size,
+                                   dataset.short_episodes, experts)
+    report["fingerprint"] = frames_fingerprint(frames)
+    return frames, report, flags
+
+
+def _check_same_data(policy: HVDPolicy, data: OfflineData, data_report: dict,
+                     run: Path | None) -> None:
+    """A resumed run trains on the frames it started on (the fingerprint its checkpoint keeps;
+    a checkpoint that predates fingerprints is not checked)."""
+    trained_on = (policy.data_report or {}).get("fingerprint")
+    if trained_on is not None and trained_on != data_report["fingerprint"]:
+        raise DatasetError(f"--resume: {data.root or 'the dataset'} is not the dataset {run} "
+                           f"trained on: its {data.num_frames} frames hold other values (states, "
+                           "actions, rewards, ends or sources) than when the run started; resume "
+                           "on the run's own dataset, or start a new run")
+
+
+def _continue_run(policy: HVDPolicy, run: Path, data: OfflineData, data_report: dict
+                  ) -> tuple[HVDPolicy, dict | None, bool]:
+    """`--resume`: the policy and training state of `run`'s newest intact checkpoint, which
+    must hold the settings `policy.config` gives (but RESUME_MAY_CHANGE) and have trained on
+    `data`; (policy, None, True) for a run killed before its first checkpoint (it restarts)."""
+    if run is None:
+        raise ConfigError("--resume needs the run folder to continue (--out RUN)")
+    if not ckpt.checkpoints_newest_first(run):
+        return policy, None, True
+    config = policy.config
+    resumed, state = ckpt.resume_run(run, type(policy), expect_adapter=policy.adapter_name)
+    may_change = {k: getattr(resumed.config, k) for k in RESUME_MAY_CHANGE}
+    if resumed.config.to_dict() != {**config.to_dict(), **may_change}:
+        raise ConfigError(f"--resume: {state['checkpoint']} was written with other settings "
+                          f"than {ckpt.RunFolder(run).config_json}; the run folder is "
+                          "inconsistent")
+    _check_same_data(resumed, data, data_report, run)
+    for key in RESUME_MAY_CHANGE:
+        setattr(resumed.config, key, getattr(config, key))
+    if state["damaged"] and is_main_process():
+        passed = "; ".join(f"{Path(p).name}: {why}" for p, why in state["damaged"])
+        print(f"hvd-wrap: passed over {len(state['damaged'])} damaged checkpoint(s) "
+              f"({passed}); resuming from {state['checkpoint']}, the newest intact one",
+              file=sys.stderr)
+    return resumed, state, False
+
+
+# ---- the run folder -----------------------------------------------------------------------
+def _refuse_other_run(policy: HVDPolicy, run: Path, resume: dict | None, restart: bool) -> None:
+    """Refuse a run folder that holds a run this policy neither started nor resumes, or other
+    files: its checkpoints and logs would mix with the new run's, and `last` would name a model
+    of other settings."""
+    if resume is not None or restart or run.absolute() in policy.run_dirs or not holds_files(run):
+        return
+    if ckpt.holds_run(run):
+        what = (f"a run already ({ckpt.CHECKPOINTS}/ or {ckpt.LOGS}/); choose another run "
+                f"folder, or continue that run: `hvd-wrap --out {run} --resume`, or from "
+                "Python: policy, state = HVDPolicy.resume(run_dir); policy.fit(data, run_dir, "
+                "resume=state)")
+    else:
+        names = sorted(p.name for p in run.iterdir() if p.name not in BOOKKEEPING)
+        what = f"{names[:5]}; choose another --out (or add --resume to continue the run in it)"
+    raise FileExistsError(f"run folder {run} is not empty: it holds {what}")
+
+
+@contextmanager
+def _writing(policy: HVDPolicy, run: Path | None, resume: dict | None, restart: bool
+             ) -> Iterator[bool]:
+    """Hold `run`'s lock (one writer) from the moment the run folder is written until its
+    summary is; yields whether the run folder is to be started (a new run: its settings are
+    written). Only rank 0 writes the run folder."""
+    if run is None:
+        yield False
+        return
+    _refuse_other_run(policy, run, resume, restart)
+    _, world = dist_info()
+    if world > 1:
+        torch.distributed.barrier()  # every rank passed every check before rank 0 writes
+    if not is_main_process():
+        yield False
+        return
+    with contextlib.ExitStack() as holding:
+        try:
+            holding.enter_context(run_lock(run))
+        except FolderLockedError:
+            raise
+        except OSError as err:
+            raise ConfigError(f"--out {run}: cannot write the run folder "
+                              f"({err.strerror or err}); choose an --out on a writable "
+                              "filesystem") from err
+        _refuse_other_run(policy, run, resume, restart)  # another start wrote it meanwhile
+        fresh = resume is None and not restart and run.absolute() not in policy.run_dirs
+        if restart:
+            print(f"hvd-wrap: {run} has no complete checkpoint yet; restarting the run from "
+                  "step 0")
+            shutil.rmtree(ckpt.RunFolder(run).logs, ignore_errors=True)
+        policy.run_dirs.add(run.absolute())
+        yield fresh
+
+
+def _train_settings(policy: HVDPolicy, settings: HVDTrainConfig | None, root: Path | None,
+                    run: Path) -> HVDTrainConfig:
+    """train_config.json's content: the command line's resolved settings with the run folder
+    and dataset root as resolved, or (from Python) the same built from policy.config."""
+    if settings is None:
+        return HVDTrainConfig.from_dict({**policy.config.to_dict(),
+                                         "policy": {"type": policy.adapter_name},
+                                         "dataset": {"root": str(root) if root else None},
+                                         "output_dir": str(run)},
+                                        where="the policy's settings")
+    return dataclasses.replace(settings, output_dir=str(run),
+                               dataset=dataclasses.replace(settings.dataset, root=str(root)))
+
+
+def start_run_folder(out: Path, settings: dict, train_settings: dict, started_by: str) -> None:
+    """Create the run folder with its config.json (the flat HVDConfig fields, policy and
+    dataset: what --resume, explain and export read), train_config.json (the resolved
+    HVDTrainConfig, nested as parsed) and the marker (`started_by` made it), or nothing: a
+    failure (read-only, full disk) removes what was made and is reported as bad --out."""
+    run = ckpt.RunFolder(out)
+    made = [p for p in [out, *out.parents] if not p.exists()]
+    files = {run.config_json: settings, run.train_config_json: train_settings,
+             out / MARKER: {"kind": "run", "made_by": started_by}}
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for path, content in files.items():
+            tmp = path.with_name(f".{path.name}.tmp")
+            tmp.write_text(json.dumps(content, indent=2))
+            os.replace(tmp, path)
+    except OSError as err:
+        for path in made:  # deepest first: only folders this call created
+            shutil.rmtree(path, ignore_errors=True)
+        if out.is_dir():
+            for path in files:
+                path.with_name(f".{path.name}.tmp").unlink(missing_ok=True)
+                if not made:
+                    path.unlink(missing_ok=True)
+        raise ConfigError(f"--out {out}: cannot write the run folder ({err.strerror or err}); "
+                          "choose an --out on a writable filesystem") from err
