@@ -474,11 +474,11 @@ def test_policy_command_on_a_folder_without_a_run_names_critics(tmp_path, capsys
 
 
 def test_ctrl_c_during_start_up_is_one_line(toy_root, tmp_path, capsys, monkeypatch):
-    from hvd_adapters.data import select
+    from hvd_adapters import training
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
-    monkeypatch.setattr(select, "training_data", interrupted)
+    monkeypatch.setattr(training, "training_data", interrupted)  # the dataset read of a run
     out = tmp_path / "run"
     assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=1",
                  "--set", "policy_steps=1", "--out", str(out)]) == 130

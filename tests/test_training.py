@@ -1,0 +1,57 @@
+"""training.train is the one training path: a run started from Python (`HVDPolicy.fit`) and one
+started by `hvd-wrap` with the same settings write the same run folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from hvd_adapters import checkpoint as ckpt
+from hvd_adapters.cli import main
+from hvd_adapters.wrap import wrap_policy
+
+SETTINGS = {"critic_preset": "tiny", "chunk_size": 4, "critic_batch_size": 8,
+            "policy_batch_size": 4, "progress": False, "log_every": 1, "critic_steps": 2,
+            "policy_steps": 2}
+
+
+def _files(run: Path) -> list[str]:
+    return sorted(p.relative_to(run).as_posix() for p in run.rglob("*")
+                  if p.is_file() or p.is_symlink())
+
+
+@pytest.fixture(scope="module")
+def cli_run(toy_root, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "run"
+    flags = [arg for key, value in SETTINGS.items()
+             for arg in ("--set", f"{key}={str(value).lower()}")]
+    assert main(["--policy", "dp", "--dataset", str(toy_root), *flags, "--set",
+                 "policy_options.preset=tiny", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize("given", ["folder", "loaded"])
+def test_python_and_cli_runs_write_the_same_run_folder(cli_run, toy_root, toy_data, tmp_path,
+                                                       given):
+    run = tmp_path / "run"
+    policy = wrap_policy("dp", policy_options={"preset": "tiny"}, **SETTINGS)
+    policy.fit(toy_root if given == "folder" else toy_data, run_dir=run)
+    assert _files(run) == _files(cli_run)
+    for name in (ckpt.CONFIG_JSON, ckpt.SUMMARY_JSON, ckpt.TRAIN_CONFIG_JSON):
+        assert (run / name).is_file(), name
+    # the same settings, policy and dataset in config.json; train_config.json differs only in
+    # the run folder it names
+    assert json.loads((run / ckpt.CONFIG_JSON).read_text()) == \
+        json.loads((cli_run / ckpt.CONFIG_JSON).read_text())
+    python_train, cli_train = (json.loads((r / ckpt.TRAIN_CONFIG_JSON).read_text())
+                               for r in (run, cli_run))
+    assert python_train.pop("output_dir") == str(run)
+    assert cli_train.pop("output_dir") == str(cli_run)
+    assert python_train == cli_train
+    if given == "folder":  # the same frames read the same way: the same training
+        python_cached, cli_cached = (ckpt.load_tensors(ckpt.CheckpointFolder(
+            ckpt.last_checkpoint(r)).advantages) for r in (run, cli_run))
+        assert torch.equal(python_cached["advantages"], cli_cached["advantages"])
