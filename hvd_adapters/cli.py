@@ -25,7 +25,9 @@ import signal
 import sys
 import time
 import warnings
+from importlib.metadata import entry_points
 from pathlib import Path
+from typing import get_type_hints
 
 import torch
 
@@ -40,9 +42,13 @@ from hvd_adapters.config import (
     settings_help,
 )
 from hvd_adapters.critics.networks import CRITIC_PRESETS
+from hvd_adapters.data.labeling import label_dataset
 from hvd_adapters.data.offline import DatasetError
+from hvd_adapters.data.toy import make_toy_dataset
+from hvd_adapters.distributed import init as init_distributed
+from hvd_adapters.explain import explain
+from hvd_adapters.hierarchy import DEFAULT_PRESET, HierarchyError, example_hierarchy
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
-from hvd_adapters.hierarchy import HierarchyError
 from hvd_adapters.recipes import (
     layer_settings,
     load_recipe,
@@ -88,8 +94,6 @@ def resolve_dataset(name: str) -> Path:
     if name == "toy":
         local = DATA_HOME / "toy"
         if not (local / "meta" / "info.json").is_file():
-            from hvd_adapters.data.toy import make_toy_dataset
-
             # episodes of at least one default chunk: the toy trains at default settings
             make_toy_dataset(local, overwrite=True, min_frames=2 * HVDConfig().chunk_size)
         return local
@@ -145,9 +149,6 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _settings_names(cls: type = HVDTrainConfig, prefix: str = "") -> set[str]:
     """Every setting's dotted name (policy.type, critic_steps, ...)."""
-    import dataclasses
-    from typing import get_type_hints
-
     names = set()
     for name, hint in get_type_hints(cls).items():
         if dataclasses.is_dataclass(hint):
@@ -352,9 +353,7 @@ def _init_distributed() -> tuple[int, int]:
     accelerate (hvd_adapters.distributed.init); (0, 1) for one process."""
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         return 0, 1
-    from hvd_adapters.distributed import init
-
-    return init()
+    return init_distributed()
 
 
 def _note_the_scale(config) -> None:
@@ -373,10 +372,6 @@ def _note_the_scale(config) -> None:
 def list_text() -> str:
     """What `hvd-wrap list` prints: what --policy, --set hierarchy=, --set critic_preset= and
     --recipe can name, with each hierarchy preset's layout."""
-    from importlib.metadata import entry_points
-
-    from hvd_adapters.hierarchy import DEFAULT_PRESET, example_hierarchy
-
     lines = [f"adapters (--policy NAME): {', '.join(sorted(registered_adapters()))}"]
     for family in sorted(ep.name for ep in entry_points(group="hvd_adapters.families")):
         if family == "lerobot":
@@ -420,16 +415,12 @@ def run_list(_args) -> int:
 
 
 def run_explain(args) -> int:
-    from hvd_adapters.explain import explain
-
     out = explain(args.run, args.episode, args.compare)
     print(f"wrote {out}/episode_{args.episode}.png, episode_{args.episode}.csv, stage_weights.csv")
     return EXIT_OK
 
 
 def run_label(args) -> int:
-    from hvd_adapters.data.labeling import label_dataset
-
     out = label_dataset(args.dataset, args.annotations, args.out,
                         parse_expert_episodes(args.truncated_episodes, "--truncated-episodes",
                                               "truncated")

@@ -659,7 +659,8 @@ def check_hierarchy_setting(spec: str | Mapping, level_order: list[str] | None) 
 
 def _check_device(device: object) -> None:
     """A device string torch reads (cpu, cuda, cuda:1, mps, ...); whether this machine has it
-    is checked where a run starts (cli.run_training), not when a checkpoint is loaded."""
+    is checked where a run starts (training.check_device_available), not when a checkpoint is
+    loaded."""
     import torch
 
     try:

@@ -20,14 +20,15 @@ import torch
 
 from hvd_adapters.data.offline import DatasetError, OfflineData
 from hvd_adapters.frames import training_frames
+from hvd_adapters.objectives import level_credit
+from hvd_adapters.weights import advantage_weights
+from hvd_adapters.wrap import HVDPolicy
 
 
 def run_frames(run_dir: Path, columns: tuple[str, ...] = ()):
     """A trained HVD run and its training frames, in the rows of its cached advantages:
     (HVDPolicy, OfflineData) (hvd_adapters.frames.training_frames). `columns`: extra per-frame
     dataset columns to read along."""
-    from hvd_adapters.wrap import HVDPolicy
-
     run_dir = Path(run_dir)
     policy = HVDPolicy.from_pretrained(run_dir)
     if policy.advantages is None:
@@ -48,9 +49,6 @@ def run_credit(run_dir: Path
                ) -> tuple[OfflineData, torch.Tensor, tuple[str, ...], dict[str, torch.Tensor]]:
     """run_weights, and both level credits [N, L] by name ("paper": u_i = Q_i - V,
     "increment": Q_i - Q_{i-1})."""
-    from hvd_adapters.objectives import level_credit
-    from hvd_adapters.weights import advantage_weights
-
     policy, data = run_frames(run_dir)
     weights, _ = advantage_weights(policy.advantages, policy.config, policy.values)
     credit = {mode: level_credit(policy.advantages, mode) for mode in ("paper", "increment")}

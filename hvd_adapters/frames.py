@@ -44,7 +44,8 @@ class TrainingFrames:
 
 def run_settings(checkpoint: Path) -> dict:
     """The settings hvd-wrap saved for the run of `checkpoint` (a run folder or one of its
-    checkpoints): its config.json, {} for a run trained from Python (no config.json)."""
+    checkpoints): its config.json, {} for a checkpoint outside a run folder (a save_pretrained
+    folder) or a run folder without one."""
     checkpoint = Path(checkpoint)
     for folder in (checkpoint, checkpoint.parent.parent):
         run = RunFolder(folder)
@@ -81,7 +82,7 @@ def training_frames(checkpoint: str | Path, tasks: list | None, chunk_size: int,
                     fingerprint: str | None = None) -> TrainingFrames:
     """The frames the run of `checkpoint` trained on. `tasks`, `chunk_size`: the run's
     (HVDConfig). The dataset, expert episodes and short-episode rule default to what the run
-    folder's config.json saved; pass them for a run trained from Python. `num_frames`: the rows
+    folder's config.json saved; pass them for a folder without one. `num_frames`: the rows
     of the run's cached advantages; a dataset giving another count is refused, naming both.
     `fingerprint`: the run's data_report one (data.select.frames_fingerprint); a dataset whose
     frames differ from it is refused too."""
@@ -89,8 +90,8 @@ def training_frames(checkpoint: str | Path, tasks: list | None, chunk_size: int,
     root = dataset_root if dataset_root is not None else settings.get("dataset")
     if root is None:
         raise DatasetError(f"which dataset was {checkpoint} trained on? Its run folder has no "
-                           "config.json (a run trained from Python): pass the dataset root "
-                           "(--dataset ROOT)")
+                           "config.json naming it (or it trained on data in memory): pass the "
+                           "dataset root (--dataset ROOT)")
     experts = expert_episodes if expert_episodes is not None else episode_list(
         settings.get("expert_episodes"))
     short = short_episodes or settings.get("short_episodes") or "skip"
