@@ -31,9 +31,10 @@ from common import write_results
 from hvd_adapters import objectives
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.data.offline import load_lerobot_dataset
-from hvd_adapters.engine import batch_maker, build_critics
+from hvd_adapters.engine import batch_maker, fresh_critics
 from hvd_adapters.hierarchy import ActionHierarchy
-from hvd_adapters.train import critic_losses, make_optimizer
+from hvd_adapters.optim import make_optimizer
+from hvd_adapters.weights import critic_losses
 from hvd_adapters.wrap import wrap_policy
 
 # Each backbone at its CPU size, on toy data with what it reads (the critic reads it too).
@@ -100,7 +101,7 @@ def main() -> None:
                          policy_steps=0, policy_options=BACKBONES[args.backbone]["options"],
                          progress=False)
     policy.prepare(data)
-    build_critics(policy, data)
+    fresh_critics(policy, data)
     batches = batch_maker(policy, data)
     adapter = policy.adapter
     b = p["batch"]

@@ -277,7 +277,7 @@ def test_zero_steps_are_refused_only_for_a_phase_that_runs(toy_root, tmp_path):
 
 def test_python_api_checks_the_same_settings_and_warns_on_zero_steps(toy_data):
     from hvd_adapters.config import ConfigError
-    from hvd_adapters.wrap import UntrainedWarning
+    from hvd_adapters.training import UntrainedWarning
 
     for bad in ({"policy_lr": -1}, {"critic_weight_decay": -1e-3}, {"log_every": 0},
                 {"warmup_steps": -3}):
@@ -474,11 +474,11 @@ def test_policy_command_on_a_folder_without_a_run_names_critics(tmp_path, capsys
 
 
 def test_ctrl_c_during_start_up_is_one_line(toy_root, tmp_path, capsys, monkeypatch):
-    from hvd_adapters.data import select
+    from hvd_adapters import training
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
-    monkeypatch.setattr(select, "training_data", interrupted)
+    monkeypatch.setattr(training, "training_data", interrupted)  # the dataset read of a run
     out = tmp_path / "run"
     assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=1",
                  "--set", "policy_steps=1", "--out", str(out)]) == 130

@@ -160,10 +160,12 @@ def cmd_eval(args) -> int:
     )
     if guidance:
         report["config"]["guidance"] = guidance
+    from hvd_adapters import checkpoint as ckpt  # torch: loaded by the commands that need it
+
     run = Path(args.policy_checkpoint) if args.policy_checkpoint else None
-    in_run = run is not None and (run / "summary.json").is_file() and not guidance
-    out = Path(args.out) if args.out else (run / "eval_report.json" if in_run
-                                           else Path("eval_report.json"))
+    in_run = run is not None and (run / ckpt.SUMMARY_JSON).is_file() and not guidance
+    out = Path(args.out) if args.out else (run / ckpt.EVAL_REPORT_JSON if in_run
+                                           else Path(ckpt.EVAL_REPORT_JSON))
     write_report(report, out)
     if in_run:
         from hvd_adapters.report import add_evaluation
