@@ -26,12 +26,14 @@ from pathlib import Path
 
 import credit_report
 import evidence
+import profile_cell
 from tables import METHODS, _md_table
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 EVIDENCE = "docs/EVIDENCE.md"
 CREDIT = "docs/EVIDENCE_CREDIT.md"
+PERFORMANCE = "docs/PERFORMANCE.md"  # written by profile_cell.render
 INDEX = "benchmarks/results/INDEX.md"
 README = "README.md"
 COMMAND = "python benchmarks/report.py"
@@ -345,6 +347,7 @@ SECTIONS = (
     Section("Cost and scale",
             ("cost_dp.json", "cost_pi0.json", "cost_wbvima.json", "scale_cpu.json",
              "optimizer_cpu.json"), section_cost),
+    Section("Where an evidence cell's time goes", ("profile_cpu.json",), None, page=PERFORMANCE),
 )
 
 
@@ -408,6 +411,7 @@ def pages() -> dict[str, str]:
         raise SystemExit(f"benchmarks/results holds {', '.join(unread)}, which no section of "
                          "benchmarks/report.py reads: add it to a Section's files, or delete it")
     return {EVIDENCE: evidence_page(), CREDIT: credit_page(), INDEX: index_page(),
+            PERFORMANCE: profile_cell.render(load("profile_cpu.json")),
             README: with_blocks((ROOT / README).read_text(), readme_blocks())}
 
 

@@ -39,7 +39,8 @@ def stale(path: str, generated: str, command: str) -> str | None:
 def test_the_evidence_pages_are_report_py_output(tmp_path):
     assert report.main(["--root", str(tmp_path)]) == 0
     written = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file())
-    assert written == sorted([report.EVIDENCE, report.CREDIT, report.INDEX, report.README])
+    assert written == sorted([report.EVIDENCE, report.CREDIT, report.INDEX, report.PERFORMANCE,
+                              report.README])
     problems = [stale(path, (tmp_path / path).read_text(), report.COMMAND) for path in written]
     assert not any(problems), "\n".join(p for p in problems if p)
 
