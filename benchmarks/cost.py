@@ -97,7 +97,7 @@ def main() -> None:
                                 **BACKBONES[args.backbone]["toy"])
     data = load_lerobot_dataset(root)
     chunk = 16
-    policy = wrap_policy(args.backbone, critic=p["critic"], chunk_size=chunk, critic_steps=0,
+    policy = wrap_policy(args.backbone, critic=p["critic"], critic_chunk_size=chunk, critic_steps=0,
                          policy_steps=0, policy_options=BACKBONES[args.backbone]["options"],
                          progress=False)
     policy.prepare(data)
@@ -240,7 +240,7 @@ def lerobot_native_pi0_step(root: Path, adapter, batch_size: int, p: dict) -> di
 
     cfg = adapter.policy.config
     fps = 10
-    delta = {"action": [i / fps for i in range(cfg.chunk_size)]}
+    delta = {"action": [i / fps for i in range(cfg.critic_chunk_size)]}
     dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root, delta_timestamps=delta)
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True,
                                          num_workers=0, drop_last=True)

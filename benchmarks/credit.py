@@ -34,7 +34,7 @@ advantages u_i = Q_i(s, a_<=i) - V(s), for both level credits (objectives.level_
   chunks (ideal: far below 1);
 - by episode outcome (`meta/wbsim_episodes.json`), for the non-expert sources: the AUC of a
   successful episode's chunks over a failed one's, by the whole-body advantage u_L = Q_L - V
-  (the increments' sum) and by the weights with value_baseline 1 (the advantage alone) and the
+  (the increments' sum) and by the weights with state_value_share 1 (the advantage alone) and the
   run's own;
 - V on failed episodes' last frames against their last reward (the time-out's partial score),
   and the run's held-out critic diagnostics (critic_diagnostics.py).
@@ -126,7 +126,7 @@ def own_parts(level: str, parts_in_level: list[int]) -> list[int]:
 
 def analyse(run_dir: Path) -> dict:
     policy, data = _read_run(run_dir)
-    cfg, chunk = policy.config, policy.config.chunk_size
+    cfg, chunk = policy.config, policy.config.critic_chunk_size
     error_part = data.columns["error_part"].numpy()
     corrected = data.columns.get("error_corrected")
     corrected = corrected.numpy() if corrected is not None else None
@@ -139,7 +139,7 @@ def analyse(run_dir: Path) -> dict:
     levels = list(policy.hierarchy.names)
     level_parts = _parts_of_levels(policy.hierarchy)
     out = {"run": str(run_dir), "levels": levels, "hierarchy": cfg.hierarchy,
-           "level_advantage": cfg.weighting_settings()["level_advantage"],
+           "level_credit": cfg.weighting_settings()["level_credit"],
            "residual": bool(cfg.critic.get("residual")), "frames": int(data.num_frames),
            "ground_truth": "error_part + error_corrected" if corrected is not None
            else "error_part only (every mistake counted as uncorrected)",
@@ -150,7 +150,7 @@ def analyse(run_dir: Path) -> dict:
     for mode in MODES:
         credit = level_credit(policy.advantages, mode).numpy()
         run_weights, _ = advantage_weights(
-            policy.advantages, dataclasses.replace(cfg, level_advantage=mode), policy.values)
+            policy.advantages, dataclasses.replace(cfg, level_credit=mode), policy.values)
         run_weights = run_weights.numpy()
         entry = {"auc": {}, "auc_onset": {}, "err_over_clean_weight": {},
                  "err_over_clean_weight_onset": {}, "mean_weight": {}}
@@ -234,7 +234,7 @@ def _outcome(policy, data, source: np.ndarray) -> dict | None:
         return None
     cfg, levels = policy.config, list(policy.hierarchy.names)
     whole = policy.advantages[:, -1].numpy()
-    alone, _ = advantage_weights(policy.advantages, dataclasses.replace(cfg, value_baseline=1.0),
+    alone, _ = advantage_weights(policy.advantages, dataclasses.replace(cfg, state_value_share=1.0),
                                  policy.values)
     own, _ = advantage_weights(policy.advantages, cfg, policy.values)
     rows = source != 0

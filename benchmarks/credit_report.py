@@ -28,7 +28,7 @@ training seed). The measures are `benchmarks/credit.py`'s:
 - *err/clean*: the mean phase-2 weight (the run's weighting, with that level credit) of onset
   chunks of the level's own part's mistakes over that of clean chunks;
 - *success AUC*: a successful non-expert episode's chunks over a failed one's, by the
-  whole-body advantage Q_L - V alone, and by the run's weight (value_baseline reads V(s));
+  whole-body advantage Q_L - V alone, and by the run's weight (state_value_share reads V(s));
 - *|V - r|*: V on failed episodes' last frames against their last reward (the time-out's score);
 - *held-out / train*: the TD loss on the held-out episodes over that on the train ones.
 """

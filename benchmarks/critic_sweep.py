@@ -9,7 +9,8 @@ without rolling out a policy.
 Each cell is the evidence harness's (benchmarks/evidence.py: the same regimes, datasets and
 critic settings, `tables.COMMON` at the evidence preset's 2,000 critic steps), trained with
 `hvd-wrap critics` (phase 1 only), `--jobs` at a time with one thread each. `--set` overrides a
-setting of every cell (critic_steps, gamma, tau, alpha, critic_holdout, ...). A run folder that
+setting of every cell (critic_steps, gamma, target_ema_rate, alpha, critic_holdout, ...). A run
+folder that
 holds finished critics of the same command is reused. The JSON records the commit, the command
 and, per run, credit.py's analysis.
 """
@@ -70,7 +71,7 @@ def main() -> int:
         key, _, value = item.partition("=")
         overrides[key] = yaml.safe_load(value)
     settings = {**COMMON, "policy_options.preset": "cpu",
-                "critic_steps": PRESETS["evidence"]["critic_steps"], "log_every": 200,
+                "critic_steps": PRESETS["evidence"]["critic_steps"], "log_freq": 200,
                 "progress": False, **overrides}
     cells = [(t, r, int(s)) for t in args.tasks.split(",") for r in args.regimes.split(",")
              for s in args.seeds.split(",")]

@@ -7,7 +7,7 @@ unguided one, as ratios measured in one process.
 
 dp: LeRobot's Diffusion Policy at the cpu preset (20 DDPM steps) on the toy dataset, state only;
 pi0: the tiny pi0 on the toy dataset with a head camera. Both with the cpu critic preset
-(chunk_size 16), untrained: latency does not depend on the weights. One thread
+(critic_chunk_size 16), untrained: latency does not depend on the weights. One thread
 (torch.set_num_threads(1)); every round times each variant in turn, so machine noise hits all;
 medians over rounds. Writes benchmarks/results/guidance_cost.json and .md.
 Target: dp, N = 16 under 4x the unguided latency.
@@ -44,7 +44,7 @@ def build(backbone: str, critic: str, chunk: int):
     root = make_toy_dataset(Path(tempfile.mkdtemp()) / "toy", episodes=(4, 2, 4),
                             **BACKBONES[backbone]["toy"])
     data = load_lerobot_dataset(root)
-    policy = wrap_policy(backbone, critic=critic, chunk_size=chunk, critic_steps=0,
+    policy = wrap_policy(backbone, critic=critic, critic_chunk_size=chunk, critic_steps=0,
                          policy_steps=0, policy_options=BACKBONES[backbone]["options"],
                          progress=False)
     policy.prepare(data)
@@ -106,7 +106,7 @@ def measure(backbone: str, rounds: int, steps: int, critic: str, chunk: int) -> 
     med = {name: statistics.median(t) for name, t in times.items()}
     base = med["unguided"]
     return {"backbone": backbone, "options": BACKBONES[backbone]["options"],
-            "critic_preset": critic, "chunk_size": chunk,
+            "critic_preset": critic, "critic_chunk_size": chunk,
             "n_action_steps": policy.adapter.spec.n_action_steps,
             "levels": list(policy.hierarchy.names), "rounds": rounds, "steps_per_round": steps,
             "median_s": med, "ratio_over_unguided": {k: v / base for k, v in med.items()},

@@ -201,7 +201,7 @@ def cell_config(critic_steps: int, policy_steps: int) -> HVDConfig:
     """An evidence HVD cell's settings (tables._job's: COMMON, dp's, method hvd), nested."""
     flat = {**COMMON, **BACKBONES["dp"]["settings"], **METHODS["hvd"][1],
             "critic_steps": critic_steps, "policy_steps": policy_steps,
-            "log_every": EVIDENCE["log_every"], "seed": EVIDENCE["seeds"][0], "progress": False}
+            "log_freq": EVIDENCE["log_freq"], "seed": EVIDENCE["seeds"][0], "progress": False}
     nested: dict = {}
     for key, value in flat.items():
         *parents, leaf = key.split(".")
@@ -571,7 +571,7 @@ def run(size_name: str, work: Path) -> dict:
         "benchmark": "profile", **git_commit(), "command": command_line(), "size": size_name,
         "settings": {"task": TASK, "episodes_per_source": size["episodes"],
                      "frames": trainer.data.num_frames, "dp_preset": "cpu",
-                     "critic_preset": cfg.critic_preset, "chunk_size": cfg.chunk_size,
+                     "critic_preset": cfg.critic_preset, "critic_chunk_size": cfg.critic_chunk_size,
                      "critic_batch_size": cfg.critic_batch_size,
                      "policy_batch_size": cfg.policy_batch_size, "policy_lr": cfg.policy_lr,
                      "method": cfg.method, "policy_sampling": cfg.policy_sampling,
@@ -632,7 +632,7 @@ def render(result: dict) -> str:
         "",
         f"The cell: DP `cpu` preset (U-Net down_dims 64/128/256, horizon 16, DDPM "
         f"{rp['denoising_steps']:.0f} steps), critic preset `{st['critic_preset']}`, chunk "
-        f"{st['chunk_size']}, critic batch {st['critic_batch_size']}, policy batch "
+        f"{st['critic_chunk_size']}, critic batch {st['critic_batch_size']}, policy batch "
         f"{st['policy_batch_size']}, method `{st['method']}` (sampling `{st['policy_sampling']}`), "
         f"on a WB-Sim {st['task']} dataset of {st['frames']} frames. Each step runs the library's "
         f"own loop (`engine.Trainer`, `sim.evaluate.evaluate`); stages are timed by wrapping the "

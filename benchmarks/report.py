@@ -165,7 +165,7 @@ def section_evidence_others() -> str:
              "uniformly (`policy_sampling`)"),
             ("evidence_16k_report.json", "Reported seeds of the weighted draw's first runs"),
             ("evidence_credit_tuning.json", "Tuning seed: each level's credit, increment "
-             "(the default) against Eq. 7's u_i (`level_advantage`)")):
+             "(the default) against Eq. 7's u_i (`level_credit`)")):
         data = load(name)
         parts.append(f"### {title}\n\n{preset_text(data)}, unless the row says otherwise.\n\n"
                      f"{provenance(name, data)}\n\n{evidence_tables(data)}")

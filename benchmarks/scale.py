@@ -42,7 +42,7 @@ from common import write_results
 # DP at its CPU preset; the images resized to 48x48 and cropped to 42x42 (LeRobot's resize_shape
 # and crop_ratio, the default crop's 84/96) so that 200 steps fit on two shared cores. The loader
 # still reads every 96x96 frame of the batch; a cheaper step only raises its share.
-RUN = {"chunk_size": 16, "critic": "tiny", "batch": 4,
+RUN = {"critic_chunk_size": 16, "critic": "tiny", "batch": 4,
        "dp": {"preset": "cpu", "diffusion": {"resize_shape": [48, 48], "crop_ratio": 0.875}}}
 
 
@@ -89,7 +89,7 @@ def worker_run(root: str, cache: str, critic_steps: int, policy_steps: int,
 
     for name in calls:
         setattr(windows.BatchMaker, name, timed(name))
-    policy = wrap_policy("dp", critic=RUN["critic"], chunk_size=RUN["chunk_size"],
+    policy = wrap_policy("dp", critic=RUN["critic"], critic_chunk_size=RUN["critic_chunk_size"],
                          critic_steps=critic_steps, policy_steps=policy_steps,
                          critic_batch_size=RUN["batch"], policy_batch_size=RUN["batch"],
                          policy_options=RUN["dp"], method=method, progress=False)

@@ -45,7 +45,7 @@ PRESETS = {
         "eval_max_steps": 20,
         "seeds": (0,),
         "table14_total": 6,
-        "log_every": 5,
+        "log_freq": 5,
         "budget_min": None,
         "second_task": "PenInsert",
     },
@@ -58,7 +58,7 @@ PRESETS = {
         "eval_max_steps": None,
         "seeds": (0,),
         "table14_total": 100,
-        "log_every": 100,
+        "log_freq": 100,
         "budget_min": 90,
         "second_task": "PenInsert",
     },
@@ -78,7 +78,7 @@ PRESETS = {
         "eval_max_steps": None,
         "seeds": (1, 2, 3),
         "table14_total": 100,
-        "log_every": 200,
+        "log_freq": 200,
         "budget_min": None,
         "second_task": "PenInsert",
     },
@@ -91,7 +91,7 @@ PRESETS = {
         "eval_max_steps": None,
         "seeds": (0, 1, 2),
         "table14_total": 100,
-        "log_every": 500,
+        "log_freq": 500,
         "budget_min": None,
         "second_task": "PenInsert",
     },
@@ -118,7 +118,7 @@ BACKBONES = {
 }
 COMMON = {
     "critic_preset": "cpu",
-    "chunk_size": 16,
+    "critic_chunk_size": 16,
     "critic_lr": 0.0003,
     "critic_batch_size": 64,
     "policy_batch_size": 32,
@@ -150,15 +150,15 @@ METHODS = {
                                                             "weighting": "paper"}),
     # the default weighting with Eq. 7's level credit u_i = Q_i - V in place of its increments
     "hvd_u_credit": ("HVD, default weighting, level credit u_i = Q_i - V",
-                     {"method": "hvd", "level_advantage": "paper"}),
+                     {"method": "hvd", "level_credit": "paper"}),
     "hvd_sharp": ("HVD, sharper weights (target_ess 0.2)", {"method": "hvd", "target_ess": 0.2}),
     # flatter than the default: on scarce Cup Upright BC on every successful episode (ESS 0.65
     # of the data, uniform within it) beat HVD, whose default ESS 0.5 also varies the weights
     # within successful episodes, where its advantages rank chunks at AUC ~0.5 (credit.py).
     # Tuning seed 0: 0.00 success, stage 0.08 (default 0.07): no gain
     "hvd_ess08": ("HVD, flatter weights (target_ess 0.8)", {"method": "hvd", "target_ess": 0.8}),
-    "hvd_mc": ("HVD, half Monte-Carlo critic targets (mc_mix 0.5)", {"method": "hvd",
-                                                                     "mc_mix": 0.5}),
+    "hvd_mc": ("HVD, half Monte-Carlo critic targets (mc_return_mix 0.5)", {"method": "hvd",
+                                                                     "mc_return_mix": 0.5}),
     "pct_bc": ("%BC (top 25 % by return)", {"method": "pct_bc"}),
     # scarce Cup Upright: 52 of its 80 episodes succeed, and only they return more than 0.3, so
     # the top 65 % are exactly the successes: BC on what HVD's default weights keep (their AUC of
@@ -221,7 +221,7 @@ def _job(
         **BACKBONES[policy]["settings"],
         "critic_steps": preset["critic_steps"],
         "policy_steps": preset["policy_steps"],
-        "log_every": preset["log_every"],
+        "log_freq": preset["log_freq"],
         **METHODS[method][1],
     }
     if settings["method"] in CRITIC_METHODS:  # the IL baselines train no critic

@@ -30,28 +30,28 @@ from hvd_adapters.weights import advantage_weights, effective_sample_size
 SETTINGS: dict[str, dict] = {
     "paper (Eq. 7, alpha 1)": {"weighting": "paper"},
     "paper, std switch": {"weighting": "paper", "advantage_normalization": "std"},
-    "Eq. 7, weight_alpha 10": {"weighting": "paper", "weight_alpha": 10.0},
+    "Eq. 7, weight_temperature 10": {"weighting": "paper", "weight_temperature": 10.0},
     "Eq. 7, standardized, ESS 0.5": {"weighting": "normalized", "weight_function": "eq7",
-                                     "value_baseline": 1.0},
-    "normalized, ESS 0.7": {"weighting": "normalized", "target_ess": 0.7, "value_baseline": 1.0},
-    "normalized, ESS 0.5": {"weighting": "normalized", "target_ess": 0.5, "value_baseline": 1.0},
-    "normalized, ESS 0.3": {"weighting": "normalized", "target_ess": 0.3, "value_baseline": 1.0},
+                                     "state_value_share": 1.0},
+    "normalized, ESS 0.7": {"weighting": "normalized", "target_ess": 0.7, "state_value_share": 1.0},
+    "normalized, ESS 0.5": {"weighting": "normalized", "target_ess": 0.5, "state_value_share": 1.0},
+    "normalized, ESS 0.3": {"weighting": "normalized", "target_ess": 0.3, "state_value_share": 1.0},
     "normalized, baseline 0.5, ESS 0.7": {"weighting": "normalized", "target_ess": 0.7,
-                                          "value_baseline": 0.5},
+                                          "state_value_share": 0.5},
     "normalized, baseline 0.5, ESS 0.5": {"weighting": "normalized", "target_ess": 0.5,
-                                          "value_baseline": 0.5},
+                                          "state_value_share": 0.5},
     "normalized, baseline 0.5, ESS 0.3": {"weighting": "normalized", "target_ess": 0.3,
-                                          "value_baseline": 0.5},
+                                          "state_value_share": 0.5},
     "normalized, baseline 0, ESS 0.5": {"weighting": "normalized", "target_ess": 0.5,
-                                        "value_baseline": 0.0},
+                                        "state_value_share": 0.0},
     "normalized, baseline 0.5, ESS 0.5, increment": {
-        "weighting": "normalized", "target_ess": 0.5, "value_baseline": 0.5,
-        "level_advantage": "increment"},
+        "weighting": "normalized", "target_ess": 0.5, "state_value_share": 0.5,
+        "level_credit": "increment"},
     "normalized, ESS 0.5, increment": {"weighting": "normalized", "target_ess": 0.5,
-                                       "value_baseline": 1.0, "level_advantage": "increment"},
-    "paper, increment": {"weighting": "paper", "level_advantage": "increment"},
+                                       "state_value_share": 1.0, "level_credit": "increment"},
+    "paper, increment": {"weighting": "paper", "level_credit": "increment"},
     "filtered BC (u > 0)": {"method": "filtered_bc"},
-    "filtered BC, baseline 0.5": {"method": "filtered_bc", "value_baseline": 0.5},
+    "filtered BC, baseline 0.5": {"method": "filtered_bc", "state_value_share": 0.5},
 }
 # Which part a level answers for, by name (WB-Sim's error_part: 0 base, 1 torso, 2 arms).
 LEVEL_PART = {"base": 0, "torso": 1, "arms": 2}
@@ -61,15 +61,15 @@ def sweep(run_dir: Path) -> dict:
     policy, data = run_frames(run_dir, columns=("error_part",))
     error_part = data.columns["error_part"].numpy()
     errors = chunk_holds(np.stack([error_part == p for p in PARTS], axis=1), data,
-                         policy.config.chunk_size)
+                         policy.config.critic_chunk_size)
     source = data.source.numpy()
     imperfect = source == 1
     clean = imperfect & ~errors.any(1)
     levels = list(policy.hierarchy.names)
     rows = []
     for label, overrides in SETTINGS.items():
-        # a row without level_advantage reads the paper's u_i, whatever the run used
-        config = policy.config.reweighted(**{"level_advantage": "paper", **overrides})
+        # a row without level_credit reads the paper's u_i, whatever the run used
+        config = policy.config.reweighted(**{"level_credit": "paper", **overrides})
         weights, stats = advantage_weights(policy.advantages, config, policy.values)
         w = weights.numpy()
         ess = effective_sample_size(weights).tolist()

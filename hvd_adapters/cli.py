@@ -34,11 +34,11 @@ import torch
 from hvd_adapters.adapter import AdapterError, registered_adapters
 from hvd_adapters.checkpoint import CheckpointError, RunFolder
 from hvd_adapters.config import (
-    ALIASES,
     CRITIC_METHODS,
     ConfigError,
     HVDConfig,
     HVDTrainConfig,
+    saved_settings,
     settings_help,
 )
 from hvd_adapters.critics.networks import CRITIC_PRESETS
@@ -96,7 +96,7 @@ def resolve_dataset(name: str) -> Path:
         local = DATA_HOME / "toy"
         if not (local / "meta" / "info.json").is_file():
             # episodes of at least one default chunk: the toy trains at default settings
-            make_toy_dataset(local, overwrite=True, min_frames=2 * HVDConfig().chunk_size)
+            make_toy_dataset(local, overwrite=True, min_frames=2 * HVDConfig().critic_chunk_size)
         return local
     if name.startswith("wb50-sim"):
         try:
@@ -141,7 +141,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                         help="continue the run in --out from its checkpoints/last (settings, "
                         "policy and dataset come from the run folder)")
     parser.add_argument("--short-episodes", choices=("skip", "refuse"), default=None,
-                        help="episodes shorter than one chunk (chunk_size frames): skip them "
+                        help="episodes shorter than one chunk (critic_chunk_size frames): skip "
+                             "them "
                         "(counted in the summary) or refuse the dataset (default: skip; "
                         "--dataset.short_episodes)")
     parser.set_defaults(settings_args=[])
@@ -187,7 +188,6 @@ def parse_long_forms(items: list[str]) -> tuple[dict, dict]:
         elif not has_value:
             value = "true"  # a bare --wandb.enable
         i += 1
-        name = ALIASES.get(name, name)
         if name == "config_path":
             words[name] = value
         elif name in known:
@@ -250,7 +250,17 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
             "(policy, dataset and every HVDConfig field, also in "
             "checkpoints/<step>/algorithm/hvd.json under 'config'): restore it from a copy, or "
             "start the run again in a new --out") from err
-    run_flags = {k: saved.pop(k) for k in ("expert_episodes", "short_episodes") if k in saved}
+    saved = saved_settings(saved)
+    # config.json is flat (HVDConfig's fields and the dataset's flags): nested as parsed
+    run_policy = {"type": policy_name, "device": saved.pop("device", "cpu")}
+    run_dataset = {"root": dataset_name}
+    for key in ("expert_episodes", "short_episodes"):
+        if saved.get(key, None) is not None:
+            run_dataset[key] = saved[key]
+        saved.pop(key, None)
+    experts = run_dataset.get("expert_episodes")
+    if isinstance(experts, str):  # written as "0,3,7"
+        run_dataset["expert_episodes"] = parse_expert_episodes(experts)
     given_policy = dict(given.pop("policy", None) or {})
     given_dataset = dict(given.pop("dataset", None) or {})  # its flags are the run's
     for flag, name, kept in (("--policy", args.policy or given_policy.pop("type", None),
@@ -260,15 +270,15 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
         if name and name != kept and Path(name).resolve() != Path(kept).resolve():
             raise ConfigError(f"--resume: {flag} {name!r} differs from the run's {kept!r} "
                               f"({saved_path}); drop {flag} or start a new run")
-    saved_tree = {**saved, **run_flags, "policy": policy_name, "dataset": dataset_name,
-                  "output_dir": str(out)}
+    saved_fields = {**saved, "device": run_policy["device"]}
+    saved_tree = {**saved, "policy": run_policy, "dataset": run_dataset, "output_dir": str(out)}
     tree, _ = layer_settings([(saved_tree, str(saved_path)),
                               ({**given, "policy": given_policy}, where)])
     resumed = HVDTrainConfig.from_dict(tree, where=where, shown=shown)
     new, defaults = resumed.algorithm().to_dict(), HVDConfig().to_dict()
     # settings a run folder predates take their defaults; progress and keep_last may change
     changed = sorted(k for k in new if k not in RESUME_MAY_CHANGE
-                     and new[k] != saved.get(k, defaults.get(k)))
+                     and new[k] != saved_fields.get(k, defaults.get(k)))
     if changed:
         raise ConfigError(f"--resume: settings {changed} differ from the run's "
                           f"({saved_path}); a resumed run keeps its settings")
@@ -352,7 +362,8 @@ def _note_the_scale(config) -> None:
         return
     print(f"hvd-wrap: note: {config.critic_steps:,} critic + {config.policy_steps:,} policy "
           f"steps (critic_preset {config.critic_preset}) on the CPU are the paper's scale: hours "
-          "to days here (README, 'Full scale'); a GPU: --set device=cuda. To check the whole "
+          "to days here (README, 'Full scale'); a GPU: --set policy.device=cuda. To check the "
+          "whole "
           "path on your data first: --set critic_preset=tiny --set \"policy_options={preset: "
           "tiny}\" --set critic_steps=200 --set policy_steps=200", file=sys.stderr, flush=True)
 

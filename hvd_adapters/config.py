@@ -40,19 +40,19 @@ WEIGHT_NORMALIZATION = get_args(WeightNormalization)
 # standardised advantages, an exponential weight whose temperature is set per level to reach a
 # target effective sample size, and weights scaled to mean 1 over the dataset, so beta keeps its
 # meaning at any temperature; Q_i is compared with half V(s), half the dataset's mean value
-# (value_baseline 0.5): with V(s) alone the advantages did not separate expert from rollout
+# (state_value_share 0.5): with V(s) alone the advantages did not separate expert from rollout
 # chunks on WB-Sim (benchmarks/weighting.py); and each level reads its own increment
-# Q_i - Q_{i-1} (level_advantage "increment"): at WB-Sim's branch states it keeps a base
+# Q_i - Q_{i-1} (level_credit "increment"): at WB-Sim's branch states it keeps a base
 # mistake out of the torso's and arms' credit, which Eq. 7's u_i gives to every level
 # (docs/EVIDENCE_CREDIT.md, benchmarks/credit.py).
 # "normalized" is the default: chosen on the weighting sweep's tuning seed (docs/EVIDENCE.md).
 WEIGHTING_PRESETS: dict[str, dict] = {
-    "paper": {"value_baseline": 1.0, "advantage_normalization": "none", "weight_function": "eq7",
-              "weight_alpha": None, "target_ess": None, "weight_normalization": "none",
-              "level_advantage": "paper"},
-    "normalized": {"value_baseline": 0.5, "advantage_normalization": "standardize",
-                   "weight_function": "exp", "weight_alpha": None, "target_ess": 0.5,
-                   "weight_normalization": "mean", "level_advantage": "increment"},
+    "paper": {"state_value_share": 1.0, "advantage_normalization": "none", "weight_function": "eq7",
+              "weight_temperature": None, "target_ess": None, "weight_normalization": "none",
+              "level_credit": "paper"},
+    "normalized": {"state_value_share": 0.5, "advantage_normalization": "standardize",
+                   "weight_function": "exp", "weight_temperature": None, "target_ess": 0.5,
+                   "weight_normalization": "mean", "level_credit": "increment"},
 }
 Weighting = Literal["normalized", "paper"]  # the keys of WEIGHTING_PRESETS (a test holds them)
 WEIGHTING_SETTINGS = tuple(WEIGHTING_PRESETS["paper"])
@@ -90,9 +90,10 @@ class HVDSettings:
     # a preset (r1_21dof, behavior_r1_23), "flat" (one level), {level: dims} or {levels: [...]}
     hierarchy: str | dict = "r1_21dof"
     level_order: list[str] | None = None  # a decomposition order of the levels (Table 15)
-    chunk_size: int = 20  # k: the critic's action chunk (paper: 20)
+    critic_chunk_size: int = 20  # k: the actions of one critic chunk (paper: 20)
     gamma: float = 1.0  # discount (paper: 1)
-    alpha: float = 1.0  # temperature of Eq. 6 (and of Eq. 7 unless weight_alpha is set; paper: 1)
+    # temperature of Eq. 6 (and of Eq. 7 unless weight_temperature is set; paper: 1)
+    alpha: float = 1.0
     beta: float = 1.0  # weight of L_BC in Eq. 10 (paper: 1)
     # weighted (the default) | uniform: phase 2 draws samples in proportion to their Eq. 10
     # weight, so a batch holds few samples the weights all but drop (IL baselines: the same as
@@ -100,28 +101,30 @@ class HVDSettings:
     # 0.40 (plentiful) and 0.27 against 0.00 (scarce); docs/EVIDENCE.md
     policy_sampling: PolicySampling = "weighted"
     reward_scale: float = 1.0  # rewards are multiplied by this before chunk returns (Eq. 4)
-    mc_mix: float = 0.0  # target = (1 - mc_mix) * Eq. 4's TD target + mc_mix * observed return
+    # target = (1 - mc_return_mix) * Eq. 4's TD target + mc_return_mix * the observed return
+    mc_return_mix: float = 0.0
     # clip of the weights; with weight_normalization mean, of a weight over its level's mean
-    w_max: float = 100.0
+    weight_clip: float = 100.0
     # --- weighting: a preset (WEIGHTING_PRESETS) and its settings; None takes the preset's ---
     weighting: Weighting = "normalized"  # normalized (the default) | paper (Eq. 7 exactly)
     # paper (u_i = Q_i - V, Eq. 7's input: a base mistake lowers every later level) | increment
     # (delta_i = Q_i - Q_{i-1}, Q_0 = V: each level only its own share; they sum to Q_L - V);
     # None: the preset's
-    level_advantage: LevelAdvantage | None = None
+    level_credit: LevelAdvantage | None = None
     # share of V(s) in what Q_i is compared with: 1 is Eq. 7's u_i = Q_i - V(s); below 1 the
     # rest is the dataset's mean value, so chunks from states that go well weigh more (as in
     # reward-weighted regression); 0: u_i = Q_i - mean V
-    value_baseline: float | None = None  # share of V(s) in the baseline of u_i; None: preset's
+    state_value_share: float | None = None  # share of V(s) in the baseline of u_i; None: preset's
     # none | std (u/std) | standardize ((u-mean)/std); None: the preset's
     advantage_normalization: AdvantageNormalization | None = None
-    # eq7 | exp (AWR: exp(weight_alpha*u)) | filter (u > 0); None: the preset's
+    # eq7 | exp (AWR: exp(weight_temperature*u)) | filter (u > 0); None: the preset's
     weight_function: WeightFunction | None = None
-    weight_alpha: float | None = None  # temperature of the weights; None: alpha (or target_ess)
-    target_ess: float | None = None  # choose weight_alpha per level so ESS/N is this (0, 1]
+    # temperature of the weights (Eq. 7's alpha for them); None: alpha (or target_ess)
+    weight_temperature: float | None = None
+    target_ess: float | None = None  # choose weight_temperature per level so ESS/N is this (0, 1]
     # none | mean (each level's weights to mean 1); None: the preset's
     weight_normalization: WeightNormalization | None = None
-    tau: float = 0.005  # EMA rate of the target Q copy
+    target_ema_rate: float = 0.005  # EMA rate of the target Q copy
     stats_from: StatsFrom = "expert"  # normalisation statistics from the expert subset or all
     # train on these tasks (prompts or task indices); None: all tasks = one language-conditioned
     # critic and policy (multi-task, Table 3)
@@ -142,7 +145,7 @@ class HVDSettings:
     policy_batch_size: int = 32  # the global batch of phase 2
     policy_lr: float | None = None  # None: the adapter's default (the paper's table for it)
     policy_weight_decay: float | None = None  # None: the adapter's default
-    warmup_steps: int | None = None  # learning-rate warm-up; None: the adapter's default
+    policy_warmup_steps: int | None = None  # learning-rate warm-up; None: the adapter's default
     # --- inference: critic-guided action selection (hvd_adapters/guided.py) ---
     guidance_samples: int = 1  # N candidate chunks scored by the critic per replan; 1: off
     guidance_rule: GuidanceRule = "argmax"  # argmax | softmax (draw with p ~ exp(A / temp))
@@ -159,18 +162,18 @@ class HVDSettings:
 @dataclass
 class HVDConfig(HVDSettings):
     device: str = "cpu"  # cpu | cuda | cuda:N | mps
-    log_every: int = 50  # log the losses every N steps
-    save_every: int = 0  # checkpoint every N steps; 0: only at the end of each phase
+    log_freq: int = 50  # log the losses every N steps
+    save_freq: int = 0  # checkpoint every N steps; 0: only at the end of each phase
 
     def validate(self) -> HVDConfig:
         _check_types(self)
         for name, allowed in (("method", METHODS), ("weighting", tuple(WEIGHTING_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} {getattr(self, name)!r} is not one of {allowed}")
-        if self.value_baseline is not None and not 0 <= self.value_baseline <= 1:
-            raise ConfigError(f"value_baseline must be in [0, 1], got {self.value_baseline}")
-        if self.weight_alpha is not None and self.weight_alpha <= 0:
-            raise ConfigError(f"weight_alpha must be > 0, got {self.weight_alpha}")
+        if self.state_value_share is not None and not 0 <= self.state_value_share <= 1:
+            raise ConfigError(f"state_value_share must be in [0, 1], got {self.state_value_share}")
+        if self.weight_temperature is not None and self.weight_temperature <= 0:
+            raise ConfigError(f"weight_temperature must be > 0, got {self.weight_temperature}")
         if self.target_ess is not None and not 0 < self.target_ess <= 1:
             raise ConfigError(f"target_ess must be in (0, 1] (a share of the dataset), got "
                               f"{self.target_ess}")
@@ -179,16 +182,16 @@ class HVDConfig(HVDSettings):
         if not 0 <= self.critic_holdout <= 0.5:
             raise ConfigError(f"critic_holdout must be in [0, 0.5] (a share of the episodes "
                               f"left out of phase 1; 0 keeps them all), got {self.critic_holdout}")
-        if not 0 <= self.mc_mix <= 1:
-            raise ConfigError(f"mc_mix must be in [0, 1], got {self.mc_mix}")
+        if not 0 <= self.mc_return_mix <= 1:
+            raise ConfigError(f"mc_return_mix must be in [0, 1], got {self.mc_return_mix}")
         if self.reward_scale <= 0:
             raise ConfigError(f"reward_scale must be > 0, got {self.reward_scale}")
-        if self.w_max <= 0:
-            raise ConfigError(f"w_max must be > 0, got {self.w_max}")
-        for name in ("chunk_size", "critic_batch_size", "policy_batch_size"):
+        if self.weight_clip <= 0:
+            raise ConfigError(f"weight_clip must be > 0, got {self.weight_clip}")
+        for name in ("critic_chunk_size", "critic_batch_size", "policy_batch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("critic_steps", "policy_steps", "save_every"):
+        for name in ("critic_steps", "policy_steps", "save_freq"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         self._validate_optimisation()
@@ -210,8 +213,8 @@ class HVDConfig(HVDSettings):
         self._validate_guidance()
         if self.alpha <= 0:
             raise ConfigError(f"alpha must be > 0, got {self.alpha}")
-        if not 0 < self.tau <= 1:
-            raise ConfigError(f"tau must be in (0, 1], got {self.tau}")
+        if not 0 < self.target_ema_rate <= 1:
+            raise ConfigError(f"target_ema_rate must be in (0, 1], got {self.target_ema_rate}")
         if not 0 < self.gamma <= 1:
             raise ConfigError(f"gamma must be in (0, 1], got {self.gamma}")
         return self
@@ -227,12 +230,12 @@ class HVDConfig(HVDSettings):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be >= 0 (0: no weight decay), got {value}")
-        if self.warmup_steps is not None and self.warmup_steps < 0:
-            raise ConfigError(f"warmup_steps must be >= 0 (0: no warm-up), got "
-                              f"{self.warmup_steps}")
-        if self.log_every < 1:
-            raise ConfigError(f"log_every must be >= 1 (log the losses every N steps), got "
-                              f"{self.log_every}")
+        if self.policy_warmup_steps is not None and self.policy_warmup_steps < 0:
+            raise ConfigError(f"policy_warmup_steps must be >= 0 (0: no warm-up), got "
+                              f"{self.policy_warmup_steps}")
+        if self.log_freq < 1:
+            raise ConfigError(f"log_freq must be >= 1 (log the losses every N steps), got "
+                              f"{self.log_freq}")
 
     def _validate_guidance(self) -> None:
         if self.guidance_samples < 1:
@@ -261,15 +264,15 @@ class HVDConfig(HVDSettings):
         """The weighting settings this run uses: the preset's, overridden by explicit ones.
         filtered_bc is its own weighting: 1 where u > 0, scaled to mean 1 (BC on the kept)."""
         if self.method == "filtered_bc":
-            baseline = self.value_baseline if self.value_baseline is not None else 1.0
-            return {"value_baseline": baseline, "advantage_normalization": "none",
+            baseline = self.state_value_share if self.state_value_share is not None else 1.0
+            return {"state_value_share": baseline, "advantage_normalization": "none",
                     "weight_function": "filter",
-                    "weight_alpha": None, "target_ess": None, "weight_normalization": "mean",
-                    "level_advantage": self.level_advantage or "paper"}
+                    "weight_temperature": None, "target_ess": None, "weight_normalization": "mean",
+                    "level_credit": self.level_credit or "paper"}
         preset = WEIGHTING_PRESETS[self.weighting]
         out = {k: (getattr(self, k) if getattr(self, k) is not None else v)
                for k, v in preset.items()}
-        if out["weight_alpha"] is not None:
+        if out["weight_temperature"] is not None:
             out["target_ess"] = None  # an explicit temperature wins over the automatic one
         return out
 
@@ -288,11 +291,13 @@ class HVDConfig(HVDSettings):
 
     @classmethod
     def from_checkpoint(cls, data: Mapping, where: str) -> HVDConfig:
-        """A checkpoint's saved settings (hvd.json's "config", every field written). One saved
-        before `level_advantage` existed weighted each level by u_i = Q_i - V: it is read
-        back as level_advantage "paper", so its phase 2 goes on with the weights it began."""
-        if "level_advantage" not in data:
-            data = {**data, "level_advantage": "paper"}
+        """A checkpoint's saved settings (hvd.json's "config", every field written), under
+        their present names (saved_settings). One saved before the level credit was a setting
+        weighted each level by u_i = Q_i - V: it is read back as level_credit "paper", so its
+        phase 2 goes on with the weights it began."""
+        data = saved_settings(data)
+        if "level_credit" not in data:
+            data = {**data, "level_credit": "paper"}
         return cls.from_dict(data, where)
 
     @classmethod
@@ -375,8 +380,8 @@ class HVDTrainConfig(HVDSettings):
                                   f"{option} {policy_options[option]!r} differ; give one")
             policy_options[option] = self.policy.path
         values.update(loggers=loggers, policy_options=policy_options)
-        return HVDConfig(**values, device=self.policy.device, log_every=self.log_freq,
-                         save_every=self.save_freq)
+        return HVDConfig(**values, device=self.policy.device, log_freq=self.log_freq,
+                         save_freq=self.save_freq)
 
     def validate(self) -> HVDTrainConfig:
         _check_types(self)
@@ -395,10 +400,9 @@ class HVDTrainConfig(HVDSettings):
     @classmethod
     def from_dict(cls, data: Mapping, where: str = "settings",
                   shown: Mapping[str, str] | None = None) -> HVDTrainConfig:
-        """From a recipe's / --set's / train_config.json's tree; HVDConfig's names
-        (device, log_every, save_every) and the short forms (policy: NAME, dataset: NAME,
-        expert_episodes, short_episodes at the top) are read as the nested settings.
-        `shown`: {nested name: the name the user wrote}, for messages."""
+        """From a recipe's / --set's / train_config.json's tree; the short forms `policy: NAME`
+        and `dataset: NAME` are read as policy.type and dataset.root. `shown`: {nested name:
+        the name the user wrote}, for messages."""
         data, names = normalize_settings(data, where)
         shown = {**names, **(shown or {})}
         values = typed_fields(cls, data, where, shown=shown)
@@ -408,16 +412,25 @@ class HVDTrainConfig(HVDSettings):
         return cls(**values).validate()
 
 
-# settings an older run folder or recipe writes under HVDConfig's name / at the top level
-ALIASES = {"device": "policy.device", "log_every": "log_freq", "save_every": "save_freq",
-           "expert_episodes": "dataset.expert_episodes",
-           "short_episodes": "dataset.short_episodes"}
+# Settings a run folder written before their present names holds under their earlier ones
+# (config.json, hvd.json's "config"): read back under the present name, so an existing run
+# resumes, loads and exports. A recipe or --set with an earlier name is refused, pointing to the
+# present one (_unknown_text).
+RENAMED = {"chunk_size": "critic_chunk_size", "value_baseline": "state_value_share",
+           "w_max": "weight_clip", "mc_mix": "mc_return_mix", "tau": "target_ema_rate",
+           "weight_alpha": "weight_temperature", "level_advantage": "level_credit",
+           "log_every": "log_freq", "save_every": "save_freq",
+           "warmup_steps": "policy_warmup_steps"}
+
+
+def saved_settings(data: Mapping) -> dict:
+    """A run folder's saved HVDConfig fields under their present names (RENAMED)."""
+    return {RENAMED.get(k, k): v for k, v in data.items()}
 
 
 def normalize_settings(data: Mapping, where: str) -> tuple[dict, dict]:
-    """The settings tree with `policy: NAME` -> policy.type, `dataset: NAME` -> dataset.root
-    and the ALIASES moved to their nested place; and {nested name: the name the user wrote}
-    for messages."""
+    """The settings tree with `policy: NAME` -> policy.type and `dataset: NAME` ->
+    dataset.root; and {nested name: the name the user wrote} for messages."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: the settings must be a mapping, got {data!r}")
     out, shown = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in data.items()}, {}
@@ -427,22 +440,6 @@ def normalize_settings(data: Mapping, where: str) -> tuple[dict, dict]:
             shown[f"{key}.{inner}"] = key
     if isinstance(out.get("loggers"), str):  # loggers=tensorboard: one logger
         out["loggers"] = [out["loggers"]]
-    saved = out.get("expert_episodes")
-    if isinstance(saved, str) and all(x.strip().isdigit() for x in saved.split(",")):
-        out["expert_episodes"] = [int(x) for x in saved.split(",")]  # config.json's "0,3,7"
-    for old, new in ALIASES.items():
-        if old not in out:
-            continue
-        value = out.pop(old)
-        block, _, name = new.rpartition(".")
-        target = out.setdefault(block, {}) if block else out
-        if not isinstance(target, dict):
-            continue  # `policy: 5`: reported as the block's type
-        if name in target and target[name] != value:
-            raise ConfigError(f"{where}: {old} and {new} are the same setting and differ "
-                              f"({value!r} vs {target[name]!r}); give one")
-        target[name] = value
-        shown[new] = old
     return out, shown
 
 
@@ -488,7 +485,8 @@ def _typed_fields(cls: type, data: Mapping, prefix: str, problems: list[str],
 
 
 def _unknown_text(block: str, unknown: list[str], names: list[str]) -> str:
-    close = {k: difflib.get_close_matches(k, names, n=1, cutoff=0.8) for k in unknown}
+    close = {k: ([RENAMED[k]] if RENAMED.get(k) in names
+                 else difflib.get_close_matches(k, names, n=1, cutoff=0.8)) for k in unknown}
     hints_text = ", ".join(f"{k!r} -> {m[0]!r}" for k, m in close.items() if m)
     return ((f"{block}: " if block else "") + f"unknown setting(s) {unknown}"
             + (f" (did you mean: {hints_text}?)" if hints_text else "") + f"; allowed: {names}")
@@ -713,5 +711,4 @@ def settings_help() -> str:
         lines.append(f"  --{name} {type_name} (default: {default})  {text}")
     lines.append("policy_options.*: the adapter's own options (see `hvd-wrap list` and the "
                  "adapter's docs)")
-    lines.append("aliases: " + ", ".join(f"{old} = {new}" for old, new in ALIASES.items()))
     return "\n".join(lines)

@@ -162,7 +162,7 @@ class Phase:
 def run_phase(phase: Phase, cfg: HVDConfig, log: RunLog, optimizer: torch.optim.Optimizer,
               scheduler, start_step: int = 0, on_save=None) -> None:
     """Steps start_step .. phase.steps of `phase`. `on_save(phase, step) -> Path` writes a
-    checkpoint: every save_every steps, on SIGINT, and of the last good state when a loss or
+    checkpoint: every save_freq steps, on SIGINT, and of the last good state when a loss or
     gradient is not finite (the bad step is not applied)."""
     stream = sample_indices(phase.pool, phase.batch_size, cfg.seed, phase.name, start_step,
                             phase.pool_probabilities)
@@ -190,7 +190,7 @@ def run_phase(phase: Phase, cfg: HVDConfig, log: RunLog, optimizer: torch.optim.
         if phase.after_step is not None:
             phase.after_step()
         done = step + 1
-        if done % cfg.log_every == 0 or done == phase.steps:
+        if done % cfg.log_freq == 0 or done == phase.steps:
             elapsed = time.perf_counter() - started
             log.log({"phase": phase.name, "step": done, "lr": scheduler.get_last_lr()[0],
                      **stats, "grad_norm": grad_norm.item(),
@@ -217,8 +217,8 @@ def _grad_norm(params) -> torch.Tensor:
 
 def _finish_step(phase: str, done: int, total: int, cfg: HVDConfig, on_save,
                  stop_after) -> None:
-    """After a step: checkpoint every save_every steps, honour SIGINT, the test kill switch."""
-    if on_save is not None and cfg.save_every and done % cfg.save_every == 0 and done < total:
+    """After a step: checkpoint every save_freq steps, honour SIGINT, the test kill switch."""
+    if on_save is not None and cfg.save_freq and done % cfg.save_freq == 0 and done < total:
         on_save(phase, done)
     _, world = dist_info()
     stop = stop_requested()
@@ -241,7 +241,7 @@ def _non_finite(phase: str, step: int, what: str, stats: dict, on_save,
     raise NonFiniteLoss(
         f"{phase} step {step + 1}: the {what} is not finite ({shown}); the step was not applied"
         + (f"; the last good state (step {step}) is saved at {path}" if path else "")
-        + ". Check the data for outliers, lower the learning rate, or lower alpha/w_max",
+        + ". Check the data for outliers, lower the learning rate, or lower alpha/weight_clip",
         phase, step, path)
 
 
@@ -281,7 +281,7 @@ def critic_phase(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Val
     model = wrap_module(CriticLoss(q, v), find_unused=False)
 
     def loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        batch = batches.critic_batch(idx, monte_carlo=cfg.mc_mix > 0)
+        batch = batches.critic_batch(idx, monte_carlo=cfg.mc_return_mix > 0)
         total, stats = model(q_target, batch, cfg)
         stats["loss"] = total.detach().item()
         if world > 1:
@@ -298,7 +298,7 @@ def critic_phase(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Val
     pool = trains.nonzero().squeeze(1)
     return Phase("critics", "phase 1: critics", "critic", cfg.critic_steps, cfg.critic_batch_size,
                  pool, list(q.parameters()) + list(v.parameters()), loss,
-                 after_step=lambda: objectives.ema_update(q_target, q, cfg.tau),
+                 after_step=lambda: objectives.ema_update(q_target, q, cfg.target_ema_rate),
                  postfix=("loss_q", "loss_v"))
 
 
@@ -377,7 +377,7 @@ def as_data(data: OfflineData | str | Path) -> OfflineData:
 def batch_maker(policy, data: OfflineData) -> BatchMaker:
     """The batches of both phases over `data`, normalised by the policy's normaliser."""
     cfg = policy.config
-    windows = build_chunk_windows(data, cfg.chunk_size, cfg.gamma, cfg.reward_scale)
+    windows = build_chunk_windows(data, cfg.critic_chunk_size, cfg.gamma, cfg.reward_scale)
     return BatchMaker(data, policy.normalizer, windows, policy.adapter.spec, cfg.device)
 
 
@@ -449,7 +449,7 @@ class Trainer:
         policy.advantages, policy.values = compute_advantages(policy.q_target, policy.v, batches)
         policy.critic_stats = critic_diagnostics(
             policy.advantages, policy.values, batches.windows, data, held_out,
-            policy.hierarchy.names, cfg.chunk_size)
+            policy.hierarchy.names, cfg.critic_chunk_size)
         weights, clip_stats = advantage_weights(policy.advantages, cfg, policy.values)
         policy.weight_stats = weight_diagnostics(
             policy.advantages, weights, data.source, policy.hierarchy.names, clip_stats)
@@ -493,7 +493,8 @@ class Trainer:
         opt = policy.adapter.default_optimizer()
         lr = cfg.policy_lr if cfg.policy_lr is not None else opt["lr"]
         wd = cfg.policy_weight_decay if cfg.policy_weight_decay is not None else opt["weight_decay"]
-        warmup = cfg.warmup_steps if cfg.warmup_steps is not None else opt["warmup_steps"]
+        warmup = (cfg.policy_warmup_steps if cfg.policy_warmup_steps is not None
+                  else opt["warmup_steps"])
         warmup = min(warmup, cfg.policy_steps // 10)
         optimizer = make_optimizer(policy.adapter.trainable_parameters(), lr, wd, opt["betas"],
                                    opt["eps"])

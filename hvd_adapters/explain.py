@@ -5,7 +5,7 @@
   stage boundaries shaded, the flat critic's single weight beside them when a flat run is given;
 - `explain/episode_<N>.csv`: those weights, one row per frame, beside both level credits the
   weights can read (objectives.level_credit): `u_<level>` = Q_i - V (Eq. 7's input) and
-  `delta_<level>` = Q_i - Q_{i-1} (the level's own share; the run's `level_advantage` says which
+  `delta_<level>` = Q_i - Q_{i-1} (the level's own share; the run's `level_credit` says which
   its weights use);
 - `explain/stage_weights.csv` (Table 11): the mean weight per task, stage and level over the
   whole dataset, one row per (task, stage, level).
@@ -33,7 +33,7 @@ def run_frames(run_dir: Path, columns: tuple[str, ...] = ()):
     policy = HVDPolicy.from_pretrained(run_dir)
     if policy.advantages is None:
         raise DatasetError(f"{run_dir} has no critics (an IL run?); explain needs an HVD run")
-    frames = training_frames(run_dir, policy.config.tasks, policy.config.chunk_size,
+    frames = training_frames(run_dir, policy.config.tasks, policy.config.critic_chunk_size,
                              num_frames=policy.advantages.shape[0], columns=columns,
                              fingerprint=(policy.data_report or {}).get("fingerprint"))
     return policy, frames.data

@@ -158,8 +158,8 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
     cached = ckpt.load_tensors(ckpt.CheckpointFolder(source).advantages)
     advantages, values = cached["advantages"], cached.get("values")
     try:  # the frames (and expert flags) the run trained on, in its advantages' rows
-        frames = training_frames(source, config.tasks, config.chunk_size, advantages.shape[0],
-                                 dataset_root, expert_episodes,
+        frames = training_frames(source, config.tasks, config.critic_chunk_size,
+                                 advantages.shape[0], dataset_root, expert_episodes,
                                  fingerprint=(meta.get("data_report") or {}).get("fingerprint"))
     except DatasetError as err:
         raise ExportError(str(err)) from err

@@ -15,7 +15,7 @@ encoded once), and the chunk executed is
   critic call of N composites; L calls in all. Dims of no level (`ignored`) come with the
   candidate chosen at the last level.
 
-The critic scores k = chunk_size actions; the backbone returns n_action_steps. A shorter
+The critic scores k = critic_chunk_size actions; the backbone returns n_action_steps. A shorter
 candidate is padded to k by repeating its last action, the way training pads a chunk that runs
 past its episode's end (data/windows.py); a longer one is cut to its first k (`fit_chunk`).
 The critic sees what training fed it (BatchMaker.observation): the current frame's normalised

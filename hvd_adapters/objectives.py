@@ -85,14 +85,14 @@ def level_credit(advantage: torch.Tensor, mode: str = "paper") -> torch.Tensor:
         return advantage
     if mode == "increment":
         return torch.diff(advantage, dim=-1, prepend=torch.zeros_like(advantage[..., :1]))
-    raise ValueError(f"level_advantage {mode!r} is not one of ('paper', 'increment')")
+    raise ValueError(f"level_credit {mode!r} is not one of ('paper', 'increment')")
 
 
 def advantage_weights(
-    advantage: torch.Tensor, alpha: float | torch.Tensor = 1.0, w_max: float = 100.0
+    advantage: torch.Tensor, alpha: float | torch.Tensor = 1.0, weight_clip: float = 100.0
 ) -> torch.Tensor:
     """Per-level advantage weights (Eq. 7): w_i = alpha |exp(alpha u_i) - 1| / |u_i|, clipped at
-    w_max.
+    weight_clip.
 
     This is |f'(u)| / |u| of Eq. 6's loss f(u) = exp(alpha u) - alpha u. Written with
     x = alpha u it is alpha^2 * |expm1(x) / x|, whose limit at u -> 0 is alpha^2; near 0 the
@@ -103,21 +103,21 @@ def advantage_weights(
     small = x.abs() < SMALL_X
     safe_x = torch.where(small, torch.ones_like(x), x)
     ratio = torch.where(small, 1.0 + x / 2.0 + x * x / 6.0, torch.expm1(safe_x) / safe_x)
-    return (alpha * alpha * ratio.abs()).clamp(max=w_max)
+    return (alpha * alpha * ratio.abs()).clamp(max=weight_clip)
 
 
 def exp_advantage_weights(
-    advantage: torch.Tensor, alpha: float | torch.Tensor = 1.0, w_max: float = 100.0
+    advantage: torch.Tensor, alpha: float | torch.Tensor = 1.0, weight_clip: float = 100.0
 ) -> torch.Tensor:
     """AWR's exponential weights (Peng et al. 2019; IQL's policy extraction), an alternative to
-    Eq. 7 that offline-RL users know: w_i = exp(alpha * u_i), clipped at w_max.
+    Eq. 7 that offline-RL users know: w_i = exp(alpha * u_i), clipped at weight_clip.
 
     Unlike Eq. 7 it is 1 at u = 0 whatever alpha is, so alpha sharpens the weights without
     inflating L_RL against beta * L_BC. `alpha` a float or a tensor broadcast against u (one
     temperature per level). Input any shape.
     """
     x = (alpha * advantage).clamp(-U_CLIP, U_CLIP)
-    return torch.exp(x).clamp(max=w_max)
+    return torch.exp(x).clamp(max=weight_clip)
 
 
 def filter_weights(advantage: torch.Tensor) -> torch.Tensor:

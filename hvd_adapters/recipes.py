@@ -16,7 +16,6 @@ import yaml
 
 from hvd_adapters.adapter import get_adapter_class, registered_adapters
 from hvd_adapters.config import (
-    ALIASES,
     ConfigError,
     HVDConfig,
     HVDTrainConfig,
@@ -151,7 +150,7 @@ def resolve_train_config(recipe: str | None, overrides: list[str], policy_flag: 
         layers.append(({"dataset": {"root": dataset_flag}}, "--dataset"))
     tree, shown = layer_settings(layers)
     # every mistyped or unknown key first: a misspelt `polcy:` is named, not "no policy given"
-    typed_fields(HVDTrainConfig, tree, where, also_allowed=(*RECIPE_KEYS, *ALIASES), shown=shown)
+    typed_fields(HVDTrainConfig, tree, where, also_allowed=RECIPE_KEYS, shown=shown)
     policy = tree.get("policy", {})
     if policy.get("path") and not policy.get("type"):
         policy["type"] = f"lerobot:{policy['path']}"  # LeRobot's --policy.path alone

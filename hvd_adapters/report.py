@@ -43,7 +43,7 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path | None,
         # last state); a failure or time-out written so never reaches the critic as a failure
         "episodes_not_done": data.episodes_not_done(),
         # which actions a sample's weight scores (the critic chunk) and which it trains
-        "chunks": {"critic_chunk": policy.config.chunk_size,
+        "chunks": {"critic_chunk": policy.config.critic_chunk_size,
                    "policy_window": policy.adapter.spec.horizon,
                    "policy_window_offset": policy.adapter.spec.action_offset},
         "seconds": round(seconds, 1),
@@ -96,7 +96,7 @@ def summary_text(s: dict) -> str:
         if c and c["critic_chunk"] != c["policy_window"]:
             lines.append(f"  - the critic scores chunks of {c['critic_chunk']} actions, the "
                          f"policy trains windows of {c['policy_window']} (from step h"
-                         f"{c['policy_window_offset']:+d}): set chunk_size="
+                         f"{c['policy_window_offset']:+d}): set critic_chunk_size="
                          f"{c['policy_window']} so a weight scores the actions it weighs")
     if s["last_policy_log"]:
         p = s["last_policy_log"]
@@ -128,7 +128,7 @@ def weight_lines(weights: dict) -> list[str]:
         by = ", ".join(f"{k} {v:.3f}" for k, v in lvl["weight_mean_by_source"].items())
         extra = ""
         if "ess" in lvl:
-            alpha = lvl.get("weight_alpha")
+            alpha = lvl.get("weight_temperature")
             extra = (f", ESS {lvl['ess']:.2f}, clipped {lvl['fraction_clipped']:.1%}"
                      + (f", alpha_w {alpha:.3g}" if alpha is not None else ""))
         lines.append(f"  - {name}: mean {lvl['weight_mean']:.3f} +- {lvl['weight_std']:.3f} "
@@ -136,7 +136,7 @@ def weight_lines(weights: dict) -> list[str]:
     if weights.get("nearly_flat"):
         lines.append("  - every level's weight std is below 0.05: the weights are nearly flat, "
                      "so HVD is acting as BC on all data plus BC on the experts; try "
-                     "weighting=normalized (or a higher weight_alpha / lower target_ess)")
+                     "weighting=normalized (or a higher weight_temperature / lower target_ess)")
     return lines
 
 

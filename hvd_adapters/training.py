@@ -160,13 +160,15 @@ def check_device_available(device: str) -> None:
     if kind == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"device {device!r}: this machine has no CUDA GPU (torch "
                           f"{torch.__version__}, CUDA build {torch.version.cuda}); use "
-                          "--set device=cpu, or run where a GPU is")
+                          "--set policy.device=cpu (wrap_policy: device='cpu'), or run where a "
+                          "GPU is")
     if kind == "cuda" and torch.device(device).index is not None \
             and torch.device(device).index >= torch.cuda.device_count():
         raise ConfigError(f"device {device!r}: this machine has {torch.cuda.device_count()} "
                           "CUDA device(s)")
     if kind == "mps" and not torch.backends.mps.is_available():
-        raise ConfigError(f"device {device!r}: MPS is not available here; use --set device=cpu")
+        raise ConfigError(f"device {device!r}: MPS is not available here; use --set "
+                          "policy.device=cpu")
     if kind not in ("cpu", "cuda", "mps"):
         raise ConfigError(f"device {device!r}: hvd-wrap trains on cpu, cuda or mps")
 
@@ -202,7 +204,7 @@ def _read_data(data: OfflineData | str | Path | None, config: HVDConfig,
     if not root.is_dir():
         raise DatasetError(f"dataset {str(data)!r} resolves to {root}, which is not a folder; "
                            "pass a LeRobot v3 dataset root folder")
-    frames, report = training_data(root, config.tasks, config.chunk_size,
+    frames, report = training_data(root, config.tasks, config.critic_chunk_size,
                                    dataset.short_episodes, experts)
     report["fingerprint"] = frames_fingerprint(frames)
     return frames, report, flags
@@ -305,8 +307,10 @@ def _train_settings(policy: HVDPolicy, settings: HVDTrainConfig | None, root: Pa
     """train_config.json's content: the command line's resolved settings with the run folder
     and dataset root as resolved, or (from Python) the same built from policy.config."""
     if settings is None:
-        return HVDTrainConfig.from_dict({**policy.config.to_dict(),
-                                         "policy": {"type": policy.adapter_name},
+        fields = policy.config.to_dict()
+        device = fields.pop("device")  # the train config's policy.device
+        return HVDTrainConfig.from_dict({**fields, "policy": {"type": policy.adapter_name,
+                                                              "device": device},
                                          "dataset": {"root": str(root) if root else None},
                                          "output_dir": str(run)},
                                         where="the policy's settings")

@@ -27,9 +27,9 @@ def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Va
         next_value = v(batch["next_obs"])
         target = objectives.chunk_td_target(batch["chunk_return"], next_value,
                                             batch["terminal"], batch["discount"])
-        if cfg.mc_mix > 0:
+        if cfg.mc_return_mix > 0:
             target = objectives.mixed_target(target, batch["mc_return"], batch["mc_discount"],
-                                             v(batch["episode_end_obs"]), cfg.mc_mix)
+                                             v(batch["episode_end_obs"]), cfg.mc_return_mix)
         q_tgt = q_target(batch["obs"], batch["chunk_actions"])
     q_values = q(batch["obs"], batch["chunk_actions"])
     value = v(batch["obs"])
@@ -49,7 +49,7 @@ def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Va
 def compute_advantages(q_target: HierarchicalQNetwork, v: ValueNetwork, batches: BatchMaker,
                        batch_size: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
     """u_i = Q_target_i(s, a_{<=i}) - V(s) for every sample of the dataset, [N, L], and V(s),
-    [N] (for HVDConfig.value_baseline).
+    [N] (for HVDConfig.state_value_share).
 
     A chunk without a TD target (a truncated episode's last frame) was never fitted: its
     advantage is 0, no evidence either way."""
@@ -74,27 +74,27 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
     """Per-level weights [N, L] of every sample, once (critics are frozen in phase 2), by the
     run's weighting settings (HVDConfig.weighting_settings), + their stats.
 
-    0. each level's credit by `level_advantage` (objectives.level_credit): u_i = Q_i - V as
-       cached, or the increments Q_i - Q_{i-1}; then, with value_baseline kappa < 1,
+    0. each level's credit by `level_credit` (objectives.level_credit): u_i = Q_i - V as
+       cached, or the increments Q_i - Q_{i-1}; then, with state_value_share kappa < 1,
        + (1 - kappa) (V(s) - mean V) on every level (`values`: V(s), [N]), i.e. Q_i (or the
        increment) compared with kappa V(s) + (1 - kappa) mean V;
     1. advantages u [N, L]: as they are, divided by each level's std ("std"), or centred and
        divided ("standardize");
     2. a weight function of alpha_w * u: Eq. 7 ("eq7"), AWR's exp ("exp") or the filter
-       1[u > 0]; alpha_w is weight_alpha, alpha (Eq. 6's temperature, the paper's tie), or per
+       1[u > 0]; alpha_w is weight_temperature, alpha (Eq. 6's temperature, the paper's tie), or per
        level the temperature whose weights have an effective sample size of target_ess * N;
-    3. clipped at w_max; with weight_normalization "mean", each level scaled to mean 1 with no
-       weight above w_max times the mean.
+    3. clipped at weight_clip; with weight_normalization "mean", each level scaled to mean 1 with no
+       weight above weight_clip times the mean.
     """
     settings = cfg.weighting_settings()
-    u = objectives.level_credit(advantages.float(), settings["level_advantage"])
-    if settings["value_baseline"] < 1:
+    u = objectives.level_credit(advantages.float(), settings["level_credit"])
+    if settings["state_value_share"] < 1:
         if values is None:
-            raise ValueError("value_baseline < 1 needs the values V(s) cached with the "
+            raise ValueError("state_value_share < 1 needs the values V(s) cached with the "
                              "advantages; this run's phase 1 predates them: train its critics "
                              "again (hvd-wrap critics)")
         centred = (values.float() - values.float().mean()).unsqueeze(1)
-        u = u + (1.0 - settings["value_baseline"]) * centred
+        u = u + (1.0 - settings["state_value_share"]) * centred
     if settings["advantage_normalization"] == "std":
         u = u / u.std(dim=0, keepdim=True).clamp(min=1e-8)
     elif settings["advantage_normalization"] == "standardize":
@@ -107,13 +107,14 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
         temperature = torch.tensor([ess_temperature(u[:, i], function, settings["target_ess"])
                                     for i in range(levels)])
     else:
-        alpha_w = settings["weight_alpha"] if settings["weight_alpha"] is not None else cfg.alpha
+        alpha_w = (settings["weight_temperature"] if settings["weight_temperature"] is not None
+                   else cfg.alpha)
         temperature = torch.full((levels,), float(alpha_w))
     if settings["weight_normalization"] == "mean":
-        # Mean 1 per level, and no weight above w_max times that mean. Scaled in log space (the
-        # weights' constant factor cancels), so neither exp's overflow clip nor w_max acts on
-        # the raw scale, where both depend on the temperature: at a sharp target_ess a whole
-        # high-advantage mode passed a raw w_max, the clip made the weights a filter of that
+        # Mean 1 per level, and no weight above weight_clip times that mean. Scaled in log space
+        # (the weights' constant factor cancels), so neither exp's overflow clip nor weight_clip
+        # acts on the raw scale, where both depend on the temperature: at a sharp target_ess a whole
+        # high-advantage mode passed a raw weight_clip, the clip made the weights a filter of that
         # mode and the ESS stayed above the target (0.36-0.54 for 0.2 on WB-Sim).
         if function == "filter":
             log_w = torch.log(_weight_function(u, function, temperature, float("inf")).double())
@@ -123,14 +124,14 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
         # a level whose weights are all 0 (the filter with no positive advantage) stays 0
         unclipped = torch.where(torch.isfinite(log_total),
                                 torch.exp(log_w - log_total + math.log(len(u))), 0.0)
-        cap = _cap_over_mean(unclipped, cfg.w_max)
+        cap = _cap_over_mean(unclipped, cfg.weight_clip)
         weights = unclipped.clamp(max=cap)
         weights = (weights / weights.mean(dim=0, keepdim=True).clamp(min=1e-12)).float()
         clipped = (unclipped >= cap).float()
     else:
         unclipped = _weight_function(u, function, temperature, float("inf"))
-        weights = unclipped.clamp(max=cfg.w_max)
-        clipped = (unclipped >= cfg.w_max).float()
+        weights = unclipped.clamp(max=cfg.weight_clip)
+        clipped = (unclipped >= cfg.weight_clip).float()
     return weights, {"fraction_clipped": clipped.mean().item(),
                      "fraction_clipped_by_level": clipped.mean(dim=0).tolist(),
                      "weight_alpha_by_level": temperature.tolist(), **settings}
@@ -153,13 +154,13 @@ def _cap_over_mean(weights: torch.Tensor, ratio: float, iterations: int = 200) -
     return torch.where(possible, cap, torch.full_like(cap, float("inf")))
 
 
-def _weight_function(u: torch.Tensor, function: str, alpha: torch.Tensor, w_max: float
+def _weight_function(u: torch.Tensor, function: str, alpha: torch.Tensor, weight_clip: float
                      ) -> torch.Tensor:
     if function == "filter":
         return objectives.filter_weights(u)
     if function == "exp":
-        return objectives.exp_advantage_weights(u, alpha, w_max)
-    return objectives.advantage_weights(u, alpha, w_max)
+        return objectives.exp_advantage_weights(u, alpha, weight_clip)
+    return objectives.advantage_weights(u, alpha, weight_clip)
 
 
 def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
@@ -172,8 +173,8 @@ def ess_temperature(u: torch.Tensor, function: str, target: float,
                     lo: float = 1e-3, hi: float = 1e3, iterations: int = 60) -> float:
     """The temperature alpha_w whose weights of u [N] reach ESS/N = target, by bisection in
     log alpha. ESS is computed from log-weights, unclipped (ESS falls monotonically as alpha
-    grows only without the w_max and overflow clips); the run's stats show the ESS the clipped
-    weights reach (with weight_normalization "mean", the target unless w_max caps many).
+    grows only without the weight_clip and overflow clips); the run's stats show the ESS the clipped
+    weights reach (with weight_normalization "mean", the target unless weight_clip caps many).
     Where even `hi` keeps ESS above the target (equal advantages), `hi` is returned."""
     z = u.double()
 
@@ -229,7 +230,7 @@ def weight_diagnostics(advantages: torch.Tensor, weights: torch.Tensor, source: 
                  "weight_mean": weights[:, i].mean().item(),
                  "weight_std": weights[:, i].std().item(),
                  "fraction_clipped": clip_stats["fraction_clipped_by_level"][i],
-                 "weight_alpha": None if math.isnan(alpha_w) else alpha_w,
+                 "weight_temperature": None if math.isnan(alpha_w) else alpha_w,
                  "ess": ess[i].item(), "weight_mean_by_source": {}}
         for sid, sname in SOURCE_NAMES.items():
             mask = source == sid

@@ -96,7 +96,7 @@ class HVDPolicy:
         if self.normalizer is None:
             rows = data.is_expert if cfg.stats_from == "expert" else torch.ones_like(data.is_expert)
             if not rows.any():
-                raise DatasetError(no_expert_frames_message(data, cfg.chunk_size))
+                raise DatasetError(no_expert_frames_message(data, cfg.critic_chunk_size))
             self.normalizer = Normalizer.fit(
                 {"observation.state": data.state[rows], "action": data.action[rows]},
                 spec.normalization,

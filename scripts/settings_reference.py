@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from hvd_adapters.config import ALIASES, setting_rows
+from hvd_adapters.config import RENAMED, setting_rows
 from hvd_adapters.critics.networks import CRITIC_PRESETS
 
 OUT = Path(__file__).resolve().parents[1] / "docs" / "SETTINGS.md"
@@ -49,8 +49,11 @@ def page() -> str:
         "## The policy (`policy_options.*`)", "",
         "The adapter's own options: `hvd-wrap list` names each adapter's presets, and its "
         "page (docs/WBVIMA.md, docs/PI0.md, docs/BRING_YOUR_OWN_POLICY.md) its options.", "",
-        "## Other names read as these settings", "",
-        *[f"- `{old}` = `{new}`" for old, new in ALIASES.items()],
+        "## Earlier names", "",
+        "Each setting has one name. A run folder that saved a setting under an earlier name "
+        "is read back under the present one (resume, load, export); a recipe or `--set` "
+        "with an earlier name is refused, naming the present one.", "",
+        *[f"- `{old}` is `{new}`" for old, new in RENAMED.items()],
     ]
     return "\n".join(lines) + "\n"
 

@@ -23,10 +23,11 @@ from hvd_adapters.wrap import HVDPolicy, wrap_policy
 # here, outside any test's capsys, that stream outlives the tests (a first import inside a
 # capsys test would leave later tests logging into its closed stream)
 
-TINY = ["--set", "critic_preset=tiny", "--set", "chunk_size=4", "--set", "critic_batch_size=8",
+TINY = ["--set", "critic_preset=tiny", "--set", "critic_chunk_size=4", "--set",
+        "critic_batch_size=8",
         "--set", "policy_batch_size=4", "--set", "policy_options.preset=tiny",
-        "--set", "progress=false", "--set", "log_every=1"]
-FAST = dict(critic="tiny", critic_steps=2, policy_steps=2, chunk_size=4, log_every=1,
+        "--set", "progress=false", "--set", "log_freq=1"]
+FAST = dict(critic="tiny", critic_steps=2, policy_steps=2, critic_chunk_size=4, log_freq=1,
             critic_batch_size=8, policy_batch_size=4, policy_options={"preset": "tiny"},
             progress=False)
 
@@ -223,7 +224,7 @@ def test_a_second_writer_is_refused_while_a_run_trains_and_sigterm_saves_it(toy_
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
     args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=100000",
-            "--set", "policy_steps=2", "--set", "save_every=20", "--out", str(run)]
+            "--set", "policy_steps=2", "--set", "save_freq=20", "--out", str(run)]
     proc = subprocess.Popen([sys.executable, "-m", "hvd_adapters.cli", *args], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -255,8 +256,8 @@ def test_a_second_writer_is_refused_while_a_run_trains_and_sigterm_saves_it(toy_
     ("critic_lr=-1", "critic_lr must be a learning rate > 0"),
     ("critic_lr=.nan", "critic_lr must be a learning rate > 0"),
     ("policy_weight_decay=-1", "policy_weight_decay must be >= 0 (0: no weight decay), got -1"),
-    ("log_every=0", "log_every must be >= 1"),
-    ("warmup_steps=-3", "warmup_steps must be >= 0 (0: no warm-up), got -3"),
+    ("log_freq=0", "log_freq must be >= 1"),
+    ("policy_warmup_steps=-3", "policy_warmup_steps must be >= 0 (0: no warm-up), got -3"),
     ("critic_steps=0", "critic_steps must be >= 1 for method 'hvd'"),
     ("policy_steps=0", "policy_steps must be >= 1, got 0"),
 ])
@@ -279,8 +280,8 @@ def test_python_api_checks_the_same_settings_and_warns_on_zero_steps(toy_data):
     from hvd_adapters.config import ConfigError
     from hvd_adapters.training import UntrainedWarning
 
-    for bad in ({"policy_lr": -1}, {"critic_weight_decay": -1e-3}, {"log_every": 0},
-                {"warmup_steps": -3}):
+    for bad in ({"policy_lr": -1}, {"critic_weight_decay": -1e-3}, {"log_freq": 0},
+                {"policy_warmup_steps": -3}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             wrap_policy("dp", **{**FAST, **bad})
     with pytest.warns(UntrainedWarning, match="policy_steps = 0"):
@@ -350,7 +351,7 @@ def test_full_disk_is_one_error_line_and_the_run_resumes(toy_root, tmp_path, cap
     monkeypatch.setattr(ckpt, writer, full_disk)
     run = tmp_path / "run"
     args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=3",
-            "--set", "policy_steps=1", "--set", "save_every=1", "--out", str(run)]
+            "--set", "policy_steps=1", "--set", "save_freq=1", "--out", str(run)]
     assert main(args) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.count("hvd-wrap: error: ") == 1, err
@@ -452,7 +453,7 @@ def test_toy_dataset_name_fits_the_default_chunk_size(tmp_path, monkeypatch):
 
     monkeypatch.setattr(cli, "DATA_HOME", tmp_path)
     root = cli.resolve_dataset("toy")
-    data, report = training_data(root, None, HVDConfig().chunk_size, "refuse", None)
+    data, report = training_data(root, None, HVDConfig().critic_chunk_size, "refuse", None)
     assert report["episodes_skipped"] == 0 and data.is_expert.any()
 
 

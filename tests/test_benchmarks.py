@@ -86,7 +86,7 @@ def _tiny_wbsim_run(tmp_path) -> tuple[Path, Path]:
     assert main(["--policy", "dp", "--dataset", str(data), "--out", str(run),
                  "--set", "critic_preset=tiny", "--set", "critic_steps=2",
                  "--set", "policy_steps=1",
-                 "--set", "chunk_size=4", "--set", "policy_options={preset: tiny}",
+                 "--set", "critic_chunk_size=4", "--set", "policy_options={preset: tiny}",
                  "--set", "progress=false"]) == 0
     return data, run
 

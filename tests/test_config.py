@@ -51,7 +51,7 @@ def _config(argv: list[str]) -> HVDTrainConfig:
     (["--set", "policy.typ=dp"], ["policy: unknown setting(s) ['typ'] (did you mean: "
                                   "'typ' -> 'type'?); allowed: ['device', 'path', 'type']"]),
     (["--save_freq=often"], ["save_freq must be int, got 'often' (str)"]),
-    (["--set", "save_every=often"], ["save_every must be int, got 'often' (str)"]),
+    (["--set", "save_freq=often"], ["save_freq must be int, got 'often' (str)"]),
     (["--wandb.enable=maybe"], ["wandb.enable must be bool, got 'maybe' (str)"]),
     (["--critc_steps=3"], ["unknown setting(s) ['critc_steps'] (did you mean: 'critc_steps' "
                            "-> 'critic_steps'?)"]),
@@ -77,8 +77,8 @@ def test_types_are_the_annotations_not_their_text():
         HVDConfig.from_dict({"tasks": 3})
     with pytest.raises(ConfigError, match="progress must be bool, got 1"):
         HVDConfig.from_dict({"progress": 1})
-    with pytest.raises(ConfigError, match="chunk_size must be int, got True"):
-        HVDConfig.from_dict({"chunk_size": True})
+    with pytest.raises(ConfigError, match="critic_chunk_size must be int, got True"):
+        HVDConfig.from_dict({"critic_chunk_size": True})
     with pytest.raises(ConfigError, match="critic_steps must be int, got 2.5"):
         HVDConfig.from_dict({"critic_steps": 2.5})
     assert HVDConfig.from_dict({"alpha": 2}).alpha == 2.0  # an int is a float
@@ -108,7 +108,7 @@ def test_lerobot_names_and_short_forms_give_the_same_config(tmp_path, monkeypatc
     monkeypatch.setattr(importlib.util, "find_spec",
                         lambda name, *a: object() if name == "wandb" else find_spec(name, *a))
     short = _config(["--policy", "dp", "--dataset", "toy", "--out", str(tmp_path / "r"),
-                     "--set", "save_every=5", "--set", "log_every=7", "--set", "device=cpu",
+                     "--set", "save_freq=5", "--set", "log_freq=7", "--set", "policy.device=cpu",
                      "--set", "critic.width=64", "--set", "policy_options.preset=tiny",
                      "--expert-episodes", "0,3", "--short-episodes", "refuse",
                      "--set", "loggers=[wandb]"])
@@ -120,7 +120,7 @@ def test_lerobot_names_and_short_forms_give_the_same_config(tmp_path, monkeypatc
     assert short.algorithm() == lerobot.algorithm()
     assert dataclasses.replace(short, loggers=[], wandb=lerobot.wandb) == lerobot
     algo = lerobot.algorithm()
-    assert (algo.save_every, algo.log_every, algo.device) == (5, 7, "cpu")
+    assert (algo.save_freq, algo.log_freq, algo.device) == (5, 7, "cpu")
     assert algo.critic == {"width": 64} and algo.loggers == ["wandb"]
     assert lerobot.dataset.expert_episodes == [0, 3]
     assert lerobot.output_dir == str(tmp_path / "r")
@@ -151,11 +151,20 @@ def test_recipe_then_set_then_long_forms_then_flags(tmp_path):
     assert _config([f"--config_path={recipe}"]).critic_steps == 10
 
 
-def test_an_alias_and_its_name_must_agree():
-    with pytest.raises(ConfigError, match="save_every and save_freq are the same setting and "
-                                          "differ"):
-        HVDTrainConfig.from_dict({"save_every": 1, "save_freq": 2})
-    assert HVDTrainConfig.from_dict({"save_every": 2, "save_freq": 2}).save_freq == 2
+def test_each_setting_has_one_name_and_an_earlier_name_points_to_it():
+    for earlier, present in (("chunk_size", "critic_chunk_size"), ("w_max", "weight_clip"),
+                             ("device", None), ("log_every", "log_freq")):
+        with pytest.raises(ConfigError) as err:
+            HVDTrainConfig.from_dict({earlier: 1})
+        assert f"unknown setting(s) ['{earlier}']" in str(err.value)
+        if present:
+            assert f"'{earlier}' -> '{present}'" in str(err.value)
+    # a run folder's saved fields under an earlier name are read back under the present one
+    saved = {**HVDConfig().to_dict(), "mc_mix": 0.25, "tau": 0.01}
+    for name in ("mc_return_mix", "target_ema_rate"):
+        del saved[name]
+    loaded = HVDConfig.from_checkpoint(saved, "hvd.json")
+    assert (loaded.mc_return_mix, loaded.target_ema_rate) == (0.25, 0.01)
 
 
 def test_policy_path_goes_to_the_adapters_checkpoint_option(tmp_path):
@@ -213,7 +222,7 @@ def test_help_comes_from_the_main_form_too(capsys):
 # ---- the run folder: config.json as before, train_config.json beside it ------------------------
 FEW = ["--set", "critic_steps=1", "--set", "policy_steps=1", "--set", "critic_preset=tiny",
        "--set", "policy_options.preset=tiny", "--set", "progress=false", "--set",
-       "critic_batch_size=8", "--set", "policy_batch_size=4", "--set", "chunk_size=4"]
+       "critic_batch_size=8", "--set", "policy_batch_size=4", "--set", "critic_chunk_size=4"]
 
 
 def test_run_saves_train_config_and_config_and_resumes(toy_root, tmp_path, capsys):
@@ -226,7 +235,7 @@ def test_run_saves_train_config_and_config_and_resumes(toy_root, tmp_path, capsy
     assert saved["log_freq"] == 1 and saved["critic"] == {"width": 16}
     again = HVDTrainConfig.from_dict(saved, where="train_config.json")
     flat = json.loads((out / "config.json").read_text())  # what explain/export/--resume read
-    assert flat["policy"] == "dp" and flat["log_every"] == 1 and flat["critic"] == {"width": 16}
+    assert flat["policy"] == "dp" and flat["log_freq"] == 1 and flat["critic"] == {"width": 16}
     assert again.algorithm().to_dict() == {k: v for k, v in flat.items()
                                            if k in HVDConfig().to_dict()}
     # a resumed run takes its settings from the folder; one that differs is refused
@@ -237,22 +246,22 @@ def test_run_saves_train_config_and_config_and_resumes(toy_root, tmp_path, capsy
 
 
 def test_an_old_run_folders_config_json_still_resumes(tmp_path):
-    """A config.json written before the nested config (flat, device/log_every/save_every,
+    """A config.json written before the nested config (flat, device/log_freq/save_freq,
     expert_episodes as "0,3"): --resume reads it into the same settings."""
     run = tmp_path / "old"
     run.mkdir()
     old = {"policy": "dp", "dataset": "/data/x", "expert_episodes": "0,3",
-           "short_episodes": "refuse", **HVDConfig(critic_steps=7, device="cpu", log_every=3,
-                                                   save_every=2, critic={"width": 8}).to_dict()}
+           "short_episodes": "refuse", **HVDConfig(critic_steps=7, device="cpu", log_freq=3,
+                                                   save_freq=2, critic={"width": 8}).to_dict()}
     del old["guidance_level"]  # a setting the folder predates: takes its default
     (run / "config.json").write_text(json.dumps(old))
     config = _config(["--out", str(run), "--resume", "--set", "keep_last=2"])
     algo = config.algorithm()
-    assert (algo.critic_steps, algo.log_every, algo.save_every, algo.keep_last) == (7, 3, 2, 2)
+    assert (algo.critic_steps, algo.log_freq, algo.save_freq, algo.keep_last) == (7, 3, 2, 2)
     assert algo.critic == {"width": 8} and algo.guidance_level == "whole"
     assert config.dataset.expert_episodes == [0, 3]
     assert config.dataset.short_episodes == "refuse" and config.policy.type == "dp"
-    with pytest.raises(ConfigError, match=r"settings \['log_every'\] differ from the run's"):
+    with pytest.raises(ConfigError, match=r"settings \['log_freq'\] differ from the run's"):
         _config(["--out", str(run), "--resume", "--log_freq=9"])
 
 

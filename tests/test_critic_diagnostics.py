@@ -77,7 +77,7 @@ def test_a_run_summary_reports_the_held_out_critic(tmp_path, toy_data):
 
     policy = wrap_policy("dp", hierarchy="r1_21dof", critic="tiny",
                          policy_options={"preset": "tiny"}, critic_steps=4, policy_steps=2,
-                         chunk_size=4, progress=False)
+                         critic_chunk_size=4, progress=False)
     policy.fit(toy_data, run_dir=tmp_path / "run")
     d = policy.critic_stats
     assert d["held_out_episodes"] >= 1 and {"train", "held_out"} <= set(d["splits"])

@@ -76,10 +76,10 @@ def test_two_process_ddp_matches_one_process(toy_root, tmp_path):
     entry = tmp_path / "entry.py"
     entry.write_text(ENTRY)
     args = ["--policy", "dp", "--dataset", str(toy_root), "--set", "critic_preset=tiny",
-            "--set", "chunk_size=4", "--set", "critic_batch_size=16", "--set",
+            "--set", "critic_chunk_size=4", "--set", "critic_batch_size=16", "--set",
             "policy_batch_size=8", "--set", "policy_options.preset=tiny", "--set",
-            "progress=false", "--set", "log_every=1", "--set", "critic_steps=6",
-            "--set", "policy_steps=4", "--set", "save_every=3"]
+            "progress=false", "--set", "log_freq=1", "--set", "critic_steps=6",
+            "--set", "policy_steps=4", "--set", "save_freq=3"]
     one = _run([sys.executable, str(entry), *args, "--out", str(tmp_path / "one")])
     assert one.returncode == 0, one.stderr[-3000:]
     two = _run([*_launch(str(entry)), *args, "--out", str(tmp_path / "two")])
@@ -138,10 +138,10 @@ def test_ddp_kill_and_resume_is_bit_identical(toy_root, tmp_path):
     """Real noise (each rank its own, reseeded per step): a killed DDP run resumed under DDP
     reaches the weights of an uninterrupted DDP run exactly."""
     args = ["--policy", "dp", "--dataset", str(toy_root), "--set", "critic_preset=tiny",
-            "--set", "chunk_size=4", "--set", "critic_batch_size=16", "--set",
+            "--set", "critic_chunk_size=4", "--set", "critic_batch_size=16", "--set",
             "policy_batch_size=8", "--set", "policy_options.preset=tiny", "--set",
-            "progress=false", "--set", "log_every=1", "--set", "critic_steps=4",
-            "--set", "policy_steps=5", "--set", "save_every=2"]
+            "progress=false", "--set", "log_freq=1", "--set", "critic_steps=4",
+            "--set", "policy_steps=5", "--set", "save_freq=2"]
     launch = _launch("-m", "hvd_adapters.cli")
     ref = _run([*launch, *args, "--out", str(tmp_path / "ref")])
     assert ref.returncode == 0, ref.stderr[-3000:]

@@ -52,7 +52,7 @@ TINY_STEPS = 4
 TINY = ["--set", f"critic_steps={TINY_STEPS}", "--set", f"policy_steps={TINY_STEPS}",
         "--set", "critic_preset=tiny", "--set", "policy_options.preset=tiny",
         "--set", "critic_batch_size=8", "--set", "policy_batch_size=8",
-        "--set", "log_every=2", "--set", "progress=false"]
+        "--set", "log_freq=2", "--set", "progress=false"]
 TRAINING = {"train", "critics"}  # hvd-wrap sub-commands that train (a bare `--policy` too)
 DATASET_PLACEHOLDERS = ("path/to/your_dataset", "PATH/TO/LEROBOT_V3_DATASET",
                         "PATH/TO/DATASET", "path/to/lerobot_v3_root", "path/to/root")

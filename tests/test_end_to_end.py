@@ -12,7 +12,7 @@ from hvd_adapters.engine import batch_maker, fresh_critics
 from hvd_adapters.sampling import sample_indices
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
 
-FAST = dict(critic="tiny", critic_steps=12, policy_steps=6, chunk_size=4, log_every=3,
+FAST = dict(critic="tiny", critic_steps=12, policy_steps=6, critic_chunk_size=4, log_freq=3,
             critic_batch_size=16, policy_batch_size=8, policy_options={"preset": "tiny"},
             progress=False)
 
@@ -131,7 +131,7 @@ def test_cli_main_form_writes_run_folder(toy_root, tmp_path, capsys):
     out = tmp_path / "cli-run"
     code = main(["--policy", "dp", "--dataset", str(toy_root), "--out", str(out),
                  "--set", "critic_preset=tiny", "--set", "critic_steps=6", "--set",
-                 "policy_steps=4", "--set", "chunk_size=4", "--set", "log_every=2",
+                 "policy_steps=4", "--set", "critic_chunk_size=4", "--set", "log_freq=2",
                  "--set", "policy_options={preset: tiny}", "--set", "progress=false"])
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -141,7 +141,7 @@ def test_cli_main_form_writes_run_folder(toy_root, tmp_path, capsys):
     assert text.startswith("# HVD run: dp / hvd") and "batch drawn by weight" in text
     assert json.loads((out / "config.json").read_text())["critic_steps"] == 6
     printed = capsys.readouterr().out
-    assert "- weights (value_baseline 0.5" in printed and "ESS" in printed
+    assert "- weights (state_value_share 0.5" in printed and "ESS" in printed
 
 
 @pytest.mark.parametrize("args,message", [

@@ -7,8 +7,8 @@ import pytest
 from hvd_adapters.cli import main
 
 TINY = ["--set", "critic_preset=tiny", "--set", "critic_steps=8", "--set", "policy_steps=2",
-        "--set", "chunk_size=4", "--set", "policy_options={preset: tiny}", "--set",
-        "progress=false", "--set", "log_every=2"]
+        "--set", "critic_chunk_size=4", "--set", "policy_options={preset: tiny}", "--set",
+        "progress=false", "--set", "log_freq=2"]
 
 
 @pytest.fixture(scope="module")

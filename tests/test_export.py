@@ -31,7 +31,7 @@ from hvd_adapters.wrap import HVDPolicy, wrap_policy
 
 STATE = "observation.state"
 
-FAST = dict(critic="tiny", critic_steps=6, policy_steps=4, chunk_size=4, log_every=2,
+FAST = dict(critic="tiny", critic_steps=6, policy_steps=4, critic_chunk_size=4, log_freq=2,
             critic_batch_size=16, policy_batch_size=8, policy_options={"preset": "tiny"},
             progress=False)
 
@@ -238,7 +238,7 @@ def test_lerobot_train_trains_smolvla_with_hvds_sample_weights(tmp_path):
     root = tmp_path / "cam"
     _image_dataset(root)
     policy = wrap_policy("lerobot_smolvla", hierarchy={"arm": "0:4", "gripper": "4:6"},
-                         **{**FAST, "chunk_size": 3})
+                         **{**FAST, "critic_chunk_size": 3})
     policy.fit(root, run_dir=tmp_path / "run")
     assert policy.adapter.loss_mode == "sample"
     weights = export_sample_weights(tmp_path / "run", tmp_path / "w.safetensors", root)

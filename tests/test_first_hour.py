@@ -21,7 +21,7 @@ from hvd_adapters.hierarchy import HierarchyError, resolve_hierarchy
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--set", "critic_preset=tiny", "--set", "policy_options={preset: tiny}",
         "--set", "critic_steps=4", "--set", "policy_steps=4", "--set", "critic_batch_size=8",
-        "--set", "policy_batch_size=8", "--set", "log_every=2", "--set", "progress=false"]
+        "--set", "policy_batch_size=8", "--set", "log_freq=2", "--set", "progress=false"]
 EXPERTS = "0,1"
 
 

@@ -20,7 +20,8 @@ from hypothesis import strategies as st
 from hvd_adapters import checkpoint as ckpt
 from hvd_adapters.cli import main
 
-FAST = ["--set", "critic_preset=tiny", "--set", "chunk_size=4", "--set", "critic_batch_size=8",
+FAST = ["--set", "critic_preset=tiny", "--set", "critic_chunk_size=4", "--set",
+        "critic_batch_size=8",
         "--set", "policy_batch_size=4", "--set", "policy_options.preset=tiny",
         "--set", "progress=false", "--set", "critic_steps=1", "--set", "policy_steps=1"]
 SETTINGS = dict(deadline=None, derandomize=True, database=None,
@@ -57,16 +58,16 @@ _NOT_INT = st.one_of(_WORD, st.floats(allow_nan=True).map(lambda x: x + 0.5),
                      st.lists(st.integers(), max_size=3))
 _BAD_SETTING = st.one_of(
     _WORD.filter(lambda w: w not in _fields()).map(lambda w: f"{w}=1"),  # unknown key
-    st.tuples(st.sampled_from(["critic_steps", "policy_steps", "chunk_size", "seed",
-                               "critic_batch_size", "save_every", "keep_last"]), _NOT_INT)
+    st.tuples(st.sampled_from(["critic_steps", "policy_steps", "critic_chunk_size", "seed",
+                               "critic_batch_size", "save_freq", "keep_last"]), _NOT_INT)
     .map(lambda kv: f"{kv[0]}={json.dumps(kv[1])}"),  # mistyped int
-    st.tuples(st.sampled_from(["chunk_size", "critic_batch_size", "policy_batch_size"]),
+    st.tuples(st.sampled_from(["critic_chunk_size", "critic_batch_size", "policy_batch_size"]),
               st.integers(-5, 0)).map(lambda kv: f"{kv[0]}={kv[1]}"),
-    st.tuples(st.sampled_from(["critic_steps", "keep_last", "log_every"]),
+    st.tuples(st.sampled_from(["critic_steps", "keep_last", "log_freq"]),
               st.integers(-99, -1)).map(lambda kv: f"{kv[0]}={kv[1]}"),
-    st.tuples(st.sampled_from(["method", "stats_from", "critic_preset", "device"]), _WORD)
+    st.tuples(st.sampled_from(["method", "stats_from", "critic_preset", "policy.device"]), _WORD)
     .map(lambda kv: f"{kv[0]}={kv[1]}zz"),  # not one of the allowed values
-    st.tuples(st.sampled_from(["alpha", "tau", "gamma"]), st.floats(-10, 0))
+    st.tuples(st.sampled_from(["alpha", "target_ema_rate", "gamma"]), st.floats(-10, 0))
     .map(lambda kv: f"{kv[0]}={kv[1]}"),
     _WORD.filter(lambda w: w not in _critic_fields()).map(lambda w: f"critic.{w}=1"),
     st.sampled_from(["width", "depth", "num_heads"]).map(lambda k: f"critic.{k}=abc"),
@@ -79,15 +80,14 @@ _BAD_SETTING = st.one_of(
 
 
 def _fields() -> set[str]:
-    """Every top-level key `hvd-wrap train` accepts, as its parser reads them: HVDTrainConfig's
-    fields (policy, dataset and LeRobot's `output_dir`, `save_freq`, ... included) and the ALIASES
-    it moves into place (`save_every`, `device`, ...), so that the unknown-key strategy never
-    draws a known one."""
+    """Every top-level key `hvd-wrap train` accepts: HVDTrainConfig's fields (policy, dataset
+    and LeRobot's `output_dir`, `save_freq`, ... included), so that the unknown-key strategy
+    never draws a known one."""
     import dataclasses
 
-    from hvd_adapters.config import ALIASES, HVDTrainConfig
+    from hvd_adapters.config import HVDTrainConfig
 
-    return {f.name for f in dataclasses.fields(HVDTrainConfig)} | set(ALIASES)
+    return {f.name for f in dataclasses.fields(HVDTrainConfig)}
 
 
 def _critic_fields() -> set[str]:

@@ -22,7 +22,7 @@ from hvd_adapters.wrap import HVDPolicy, wrap_policy
 
 STATE = "observation.state"
 # dp tiny: n_action_steps 4; the critic's chunk k = 6 > 4, so candidates are padded to k
-FAST = dict(critic="tiny", critic_steps=6, policy_steps=2, chunk_size=6, log_every=2,
+FAST = dict(critic="tiny", critic_steps=6, policy_steps=2, critic_chunk_size=6, log_freq=2,
             critic_batch_size=16, policy_batch_size=8, policy_options={"preset": "tiny"},
             progress=False)
 
@@ -56,7 +56,7 @@ def _q_by_forward(policy: HVDPolicy, obs: dict, chunks: torch.Tensor) -> torch.T
     scorer = policy.guidance_scorer()
     critic_obs = repeat_batch(scorer.env_observation(obs), chunks.shape[0])
     with torch.no_grad():
-        return policy.q_target(critic_obs, fit_chunk(chunks, policy.config.chunk_size))
+        return policy.q_target(critic_obs, fit_chunk(chunks, policy.config.critic_chunk_size))
 
 
 def test_fit_chunk_pads_with_the_last_action_and_cuts_to_k():
@@ -301,7 +301,7 @@ def test_the_critic_reads_the_cameras_and_point_cloud_a_state_only_policy_does_n
     batches = batch_maker(policy, data)
     critic_obs = repeat_batch(batches.observation(torch.tensor([2])), 3)
     with torch.no_grad():
-        q = policy.q_target(critic_obs, fit_chunk(calls[0][1], policy.config.chunk_size))
+        q = policy.q_target(critic_obs, fit_chunk(calls[0][1], policy.config.critic_chunk_size))
     assert torch.allclose(policy.last_guidance.q, q, atol=1e-5)
 
 
@@ -320,7 +320,7 @@ def test_guided_lerobot_pi0_plans_once_and_executes_the_highest_q_chunk(toy_root
     data = load_lerobot_dataset(toy_root_rgb_pcd, load_images=True)
     run = tmp_path / "pi0"
     options = {"preset": "tiny", "pi0": {"max_state_dim": data.features().state_dim}}
-    wrap_policy("pi0", **{**FAST, "chunk_size": 4, "policy_options": options}).fit(
+    wrap_policy("pi0", **{**FAST, "critic_chunk_size": 4, "policy_options": options}).fit(
         data, run_dir=run)
     pretrained = run / "checkpoints" / "last" / "pretrained_model"
     cfg = PreTrainedConfig.from_pretrained(pretrained)

@@ -19,7 +19,7 @@ from hvd_adapters.wrap import HVDPolicy, wrap_policy
 STATE = "observation.state"
 ENV_STATE = "observation.environment_state"
 HEAD = "observation.images.head"
-FAST = dict(critic="tiny", critic_steps=4, policy_steps=3, chunk_size=4, log_every=2,
+FAST = dict(critic="tiny", critic_steps=4, policy_steps=3, critic_chunk_size=4, log_freq=2,
             critic_batch_size=16, policy_batch_size=8, policy_options={"preset": "tiny"},
             progress=False)
 

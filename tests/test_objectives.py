@@ -64,7 +64,7 @@ def test_weights_are_continuous_across_the_small_branch():
 @given(st.floats(min_value=-1e4, max_value=1e4, allow_nan=False),
        st.floats(min_value=0.05, max_value=5.0))
 def test_weights_finite_and_clipped_for_large_advantages(u, alpha):
-    w = obj.advantage_weights(torch.tensor([u], dtype=torch.float32), alpha, w_max=50.0)
+    w = obj.advantage_weights(torch.tensor([u], dtype=torch.float32), alpha, weight_clip=50.0)
     assert torch.isfinite(w).all()
     assert 0 <= w.item() <= 50.0
 

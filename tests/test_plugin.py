@@ -80,7 +80,7 @@ def test_hvd_wrap_trains_a_plugin_end_to_end(installed_plugin, toy_root, tmp_pat
     assert PLUGIN in capsys.readouterr().out
     code = main(["--policy", PLUGIN, "--dataset", str(toy_root), "--out", str(out),
                  "--set", "critic_preset=tiny", "--set", "critic_steps=6", "--set",
-                 "policy_steps=4", "--set", "chunk_size=4", "--set", "log_every=2",
+                 "policy_steps=4", "--set", "critic_chunk_size=4", "--set", "log_freq=2",
                  "--set", "policy_options={preset: tiny}", "--set", "progress=false"])
     assert code == 0, capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())

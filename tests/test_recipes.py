@@ -14,9 +14,9 @@ BASES = sorted((RECIPE_DIR / "base").glob("*.yaml"))  # what the recipes start f
 RECIPES = sorted(r for r in RECIPE_DIR.rglob("*.yaml") if r not in BASES)
 SMALL = [r for r in RECIPES if r.parent.name == "wb50-sim"]
 FEW_STEPS = ["--set", "critic_steps=2", "--set", "policy_steps=2", "--set", "critic_preset=tiny",
-             "--set", "policy_options.preset=tiny", "--set", "log_every=1", "--set",
+             "--set", "policy_options.preset=tiny", "--set", "log_freq=1", "--set",
              "progress=false", "--set", "critic_batch_size=8", "--set", "policy_batch_size=4",
-             "--set", "chunk_size=4"]
+             "--set", "critic_chunk_size=4"]
 
 
 def test_there_is_a_recipe_per_backbone_dataset_and_variant():

@@ -25,9 +25,10 @@ from hvd_adapters.engine import batch_maker
 from hvd_adapters.wrap import HVDPolicy
 
 REPO = Path(__file__).resolve().parent.parent
-TINY = ["--set", "critic_preset=tiny", "--set", "chunk_size=4", "--set", "critic_batch_size=16",
+TINY = ["--set", "critic_preset=tiny", "--set", "critic_chunk_size=4", "--set",
+        "critic_batch_size=16",
         "--set", "policy_batch_size=8", "--set", "policy_options.preset=tiny",
-        "--set", "progress=false", "--set", "log_every=1"]
+        "--set", "progress=false", "--set", "log_freq=1"]
 
 
 def _env(**extra: str) -> dict:
@@ -69,7 +70,7 @@ def _snapshot(folder: Path) -> dict:
 # ---- 2. crash safety -------------------------------------------------------------------
 def test_kill_in_both_phases_then_resume_is_bit_identical(toy_root, tmp_path):
     args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=9",
-            "--set", "policy_steps=6", "--set", "save_every=3"]
+            "--set", "policy_steps=6", "--set", "save_freq=3"]
     ref = _cli([*args, "--out", str(tmp_path / "ref")])
     assert ref.returncode == 0, ref.stderr[-2000:]
 
@@ -95,7 +96,7 @@ def test_kill_in_both_phases_then_resume_is_bit_identical(toy_root, tmp_path):
 def test_real_sigkill_mid_phase_1_resumes_bit_identically(toy_root, tmp_path):
     """SIGKILL at an arbitrary moment (not a chosen step), then --resume."""
     args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=3000",
-            "--set", "policy_steps=4", "--set", "save_every=5"]
+            "--set", "policy_steps=4", "--set", "save_freq=5"]
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "hvd_adapters.cli", *args, "--out", str(run)],
                             cwd=REPO, env=_env(), stdout=subprocess.DEVNULL,
@@ -126,7 +127,7 @@ def test_real_sigkill_mid_phase_1_resumes_bit_identically(toy_root, tmp_path):
 def test_sigint_saves_a_checkpoint_and_exits_130(toy_root, tmp_path):
     run = tmp_path / "run"
     args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=3000",
-            "--set", "policy_steps=4", "--set", "save_every=5", "--out", str(run)]
+            "--set", "policy_steps=4", "--set", "save_freq=5", "--out", str(run)]
     proc = subprocess.Popen([sys.executable, "-m", "hvd_adapters.cli", *args], cwd=REPO,
                             env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
@@ -194,8 +195,8 @@ def test_nan_critic_loss_stops_with_the_last_good_checkpoint(toy_root, tmp_path,
 def test_value_loss_clipping_is_logged(toy_data, tmp_path):
     from hvd_adapters.wrap import wrap_policy
 
-    policy = wrap_policy("dp", critic="tiny", critic_steps=2, policy_steps=0, chunk_size=4,
-                         log_every=1, critic_batch_size=8, policy_options={"preset": "tiny"},
+    policy = wrap_policy("dp", critic="tiny", critic_steps=2, policy_steps=0, critic_chunk_size=4,
+                         log_freq=1, critic_batch_size=8, policy_options={"preset": "tiny"},
                          progress=False)
     policy.fit_critics(toy_data, run_dir=tmp_path / "run")
     from hvd_adapters.weights import critic_losses
@@ -270,12 +271,14 @@ def test_short_episodes_refused_or_skipped_and_reported(toy_root, toy_data, tmp_
     chunk = min(lengths) + 1  # the shortest episode(s) are shorter than one chunk
     short = [i for i, n in enumerate(lengths) if n < chunk]
     names = ", ".join(f"episode_index {int(toy_data.episode_index[i])}" for i in short[:10])
-    args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", f"chunk_size={chunk}",
+    args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set",
+            f"critic_chunk_size={chunk}",
             "--set", "critic_steps=2", "--set", "policy_steps=2"]
     out = tmp_path / "refused"
     assert main([*args, "--short-episodes", "refuse", "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert (f"{len(short)} episode(s) are shorter than one chunk (chunk_size={chunk} frames): "
+    assert (f"{len(short)} episode(s) are shorter than one chunk "
+            f"(critic_chunk_size={chunk} frames): "
             f"{names}") in err
     assert "--short-episodes skip" in err and not out.exists()
     out = tmp_path / "skipped"
@@ -317,7 +320,7 @@ def test_action_dim_differing_from_the_adapter_is_refused(toy_data):
     features = toy_data.features()
     features.action_dim = 14
     adapter = build_adapter("dp", features, {"preset": "tiny"})
-    policy = HVDPolicy(adapter, HVDConfig(chunk_size=4))
+    policy = HVDPolicy(adapter, HVDConfig(critic_chunk_size=4))
     with pytest.raises(AdapterError, match=r"expects action dim 14 .* has 21 \(feature 'action'\)"):
         policy.prepare(toy_data)
 
@@ -450,7 +453,7 @@ def test_resume_refuses_changed_settings_and_missing_checkpoints(finished_run, t
 def test_resume_before_the_first_checkpoint_restarts_the_run(toy_root, tmp_path):
     run = tmp_path / "run"
     args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=4",
-            "--set", "policy_steps=2", "--set", "save_every=3"]
+            "--set", "policy_steps=2", "--set", "save_freq=3"]
     assert _cli([*args, "--out", str(run)], HVD_STOP_AFTER_STEP="critics:2").returncode == 137
     assert not (run / "checkpoints").exists() and (run / "logs" / "metrics.jsonl").is_file()
     resumed = _cli(["--out", str(run), "--resume"])

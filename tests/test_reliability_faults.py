@@ -15,9 +15,10 @@ from hvd_adapters import checkpoint as ckpt
 from hvd_adapters.cli import main
 from hvd_adapters.wrap import HVDPolicy
 
-TINY = ["--set", "critic_preset=tiny", "--set", "chunk_size=4", "--set", "critic_batch_size=16",
+TINY = ["--set", "critic_preset=tiny", "--set", "critic_chunk_size=4", "--set",
+        "critic_batch_size=16",
         "--set", "policy_batch_size=8", "--set", "policy_options.preset=tiny",
-        "--set", "progress=false", "--set", "log_every=1"]
+        "--set", "progress=false", "--set", "log_freq=1"]
 
 
 def _snapshot(folder: Path) -> dict:
@@ -40,7 +41,7 @@ def saved_run(toy_root, tmp_path_factory):
     """A finished tiny run with checkpoints critics-2, critics-4, policy-2, policy-4."""
     out = tmp_path_factory.mktemp("runs") / "run"
     assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=4",
-                 "--set", "policy_steps=4", "--set", "save_every=2", "--out", str(out)]) == 0
+                 "--set", "policy_steps=4", "--set", "save_freq=2", "--out", str(out)]) == 0
     return out
 
 
@@ -166,7 +167,7 @@ def test_damaged_last_pointer_and_config(saved_run, tmp_path, capsys):
 def test_keep_last_prunes_old_checkpoints(toy_root, tmp_path):
     out = tmp_path / "run"
     assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=3",
-                 "--set", "policy_steps=3", "--set", "save_every=1", "--set", "keep_last=2",
+                 "--set", "policy_steps=3", "--set", "save_freq=1", "--set", "keep_last=2",
                  "--out", str(out)]) == 0
     names = sorted(p.name for p in (out / "checkpoints").iterdir()
                    if p.is_dir() and not p.is_symlink())
@@ -240,13 +241,13 @@ def test_custom_hierarchy_from_the_command_line(toy_root, tmp_path, capsys, hier
      "the 'dp' policy refused its options (policy_options {'preset': 'tiny', 'diffusion': "
      "{'horizon': 'abc'}}): TypeError"),
     ("policy_options.diffusion.foo=1", "unexpected keyword argument 'foo'"),
-    ("device=banana", "device 'banana' is not a torch device; use cpu, cuda, cuda:N or mps"),
-    ("device=cuda", "device 'cuda': this machine has no CUDA GPU"),
+    ("policy.device=banana", "device 'banana' is not a torch device; use cpu, cuda, cuda:N or mps"),
+    ("policy.device=cuda", "device 'cuda': this machine has no CUDA GPU"),
 ], ids=["critic-preset", "critic-key", "critic-type", "critic-tuple", "critic-not-dict",
         "lerobot-type", "lerobot-key", "device-name", "device-cuda"])
 def test_bad_setting_is_refused_before_anything_is_written(toy_root, tmp_path, capsys, setting,
                                                            message):
-    if setting == "device=cuda" and torch.cuda.is_available():
+    if setting == "policy.device=cuda" and torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
     out = tmp_path / "never"
     code = main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=1",

@@ -19,9 +19,10 @@ from hvd_adapters.hierarchy import PRESETS
 from hvd_adapters.recipes import resolve_settings
 from hvd_adapters.report import _in_hierarchy_order
 
-TINY = ["--set", "critic_preset=tiny", "--set", "chunk_size=4", "--set", "critic_batch_size=16",
+TINY = ["--set", "critic_preset=tiny", "--set", "critic_chunk_size=4", "--set",
+        "critic_batch_size=16",
         "--set", "policy_batch_size=8", "--set", "policy_options.preset=tiny",
-        "--set", "progress=false", "--set", "log_every=1"]
+        "--set", "progress=false", "--set", "log_freq=1"]
 
 
 def _recipe(tmp_path: Path, text: str) -> Path:
@@ -42,11 +43,13 @@ def test_misspelt_policy_key_is_named_with_its_close_match(tmp_path, capsys):
 
 
 def test_misspelt_keys_suggest_close_matches_only(tmp_path):
-    recipe = _recipe(tmp_path, "policy: dp\ndatset: toy\nchunk_sise: 4\n_target_: os.system\n")
+    recipe = _recipe(tmp_path,
+                     "policy: dp\ndatset: toy\ncritic_chunk_sise: 4\n_target_: os.system\n")
     with pytest.raises(ConfigError) as err:
         resolve_settings(str(recipe), [], None, None)
-    assert (f"{recipe}: unknown setting(s) ['_target_', 'chunk_sise', 'datset'] (did you mean: "
-            "'chunk_sise' -> 'chunk_size', 'datset' -> 'dataset'?); allowed: [") in str(err.value)
+    assert (f"{recipe}: unknown setting(s) ['_target_', 'critic_chunk_sise', 'datset'] "
+            "(did you mean: 'critic_chunk_sise' -> 'critic_chunk_size', 'datset' -> "
+            "'dataset'?); allowed: [") in str(err.value)
     with pytest.raises(ConfigError, match=r"\['polcy'\] \(did you mean: 'polcy' -> 'policy'\?\)"):
         resolve_settings(None, ["polcy=dp"], None, "toy")
 
@@ -145,14 +148,14 @@ def test_all_expert_episodes_skipped_as_short_is_said(toy_root, toy_data, tmp_pa
     assert bool((lengths[~expert] >= chunk).any())  # other episodes are long enough
     out = tmp_path / "never"
     assert main(["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set",
-                 f"chunk_size={chunk}", "--out", str(out)]) == 2
+                 f"critic_chunk_size={chunk}", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     longest = chunk - 1
     assert (f"{toy_root}: stats_from='expert' but no expert frames are left: all "
             f"{int(expert.sum())} expert episode(s) (source 0) are shorter than one chunk "
-            f"(chunk_size={chunk} frames; the longest has {longest}) and were skipped "
-            f"(short_episodes=skip); lower chunk_size to {longest} or less (--set "
-            f"chunk_size={longest}), or set stats_from=all") in err
+            f"(critic_chunk_size={chunk} frames; the longest has {longest}) and were skipped "
+            f"(short_episodes=skip); lower critic_chunk_size to {longest} or less (--set "
+            f"critic_chunk_size={longest}), or set stats_from=all") in err
     assert "Traceback" not in err and not out.exists()
 
 

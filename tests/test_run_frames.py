@@ -15,7 +15,8 @@ from hvd_adapters.data.toy import make_toy_dataset
 
 TASKS = ("put the cup upright", "insert the pen into the holder")
 FAST = ["--set", "critic_preset=tiny", "--set", "critic_steps=4", "--set", "policy_steps=2",
-        "--set", "chunk_size=4", "--set", "log_every=2", "--set", "policy_options={preset: tiny}",
+        "--set", "critic_chunk_size=4", "--set", "log_freq=2", "--set",
+        "policy_options={preset: tiny}",
         "--set", "progress=false", "--set", "critic_batch_size=16", "--set",
         "policy_batch_size=8"]
 
@@ -60,7 +61,7 @@ def test_explain_and_export_read_the_same_frames(two_task_run):
 
     root, run = two_task_run
     policy, data = run_frames(run)
-    frames = training_frames(run, policy.config.tasks, policy.config.chunk_size,
+    frames = training_frames(run, policy.config.tasks, policy.config.critic_chunk_size,
                              num_frames=policy.advantages.shape[0])
     assert data.num_frames == frames.data.num_frames == policy.advantages.shape[0]
     assert torch.equal(data.episode, frames.data.episode)

@@ -121,19 +121,20 @@ def _cfg(**kw) -> HVDConfig:
 
 def test_the_default_weighting_is_normalized_and_paper_is_eq7_exactly():
     assert HVDConfig().weighting_settings() == {
-        "value_baseline": 0.5, "advantage_normalization": "standardize",
-        "weight_function": "exp", "weight_alpha": None, "target_ess": 0.5,
-        "weight_normalization": "mean", "level_advantage": "increment"}
-    assert HVDConfig(weighting="paper").weighting_settings()["level_advantage"] == "paper"
+        "state_value_share": 0.5, "advantage_normalization": "standardize",
+        "weight_function": "exp", "weight_temperature": None, "target_ess": 0.5,
+        "weight_normalization": "mean", "level_credit": "increment"}
+    assert HVDConfig(weighting="paper").weighting_settings()["level_credit"] == "paper"
     u = torch.randn(50, 3) * 0.3
-    w, stats = advantage_weights(u, _cfg(weighting="paper", alpha=2.0, w_max=1e9))
+    w, stats = advantage_weights(u, _cfg(weighting="paper", alpha=2.0, weight_clip=1e9))
     assert torch.allclose(w, objectives.advantage_weights(u, 2.0, 1e9))
     assert stats["weight_function"] == "eq7"
 
 
 def test_separate_weight_temperature():
     u = torch.randn(50, 2)
-    w, _ = advantage_weights(u, _cfg(weighting="paper", alpha=1.0, weight_alpha=3.0, w_max=1e9))
+    w, _ = advantage_weights(u, _cfg(weighting="paper", alpha=1.0, weight_temperature=3.0,
+                                     weight_clip=1e9))
     assert torch.allclose(w, objectives.advantage_weights(u, 3.0, 1e9))
 
 
@@ -142,7 +143,7 @@ def test_normalized_weighting_reaches_the_target_ess_with_mean_one():
     u = torch.randn(4000, 3, generator=gen) * torch.tensor([0.01, 0.1, 1.0]) + 5.0
     for target in (0.3, 0.7):
         w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=target,
-                                             value_baseline=1.0))
+                                             state_value_share=1.0))
         assert torch.allclose(w.mean(0), torch.ones(3), atol=1e-5)
         # standardised: the level's scale does not matter, every level reaches the target
         assert effective_sample_size(w).tolist() == pytest.approx([target] * 3, abs=0.01)
@@ -151,24 +152,24 @@ def test_normalized_weighting_reaches_the_target_ess_with_mean_one():
 
 def test_a_sharp_target_ess_is_reached_when_one_mode_has_high_advantages():
     # WB-Sim's advantages are bimodal (expert-like chunks high, the rest low). With the clip on
-    # the raw scale, the whole top mode hit w_max and the ESS stuck at its share (0.30 here).
+    # the raw scale, the whole top mode hit weight_clip and the ESS stuck at its share (0.30 here).
     gen = torch.Generator().manual_seed(0)
     u = torch.cat([3.0 + 0.1 * torch.randn(1200, 1, generator=gen),
                    0.1 * torch.randn(2800, 1, generator=gen)])
     for target in (0.2, 0.1):
         for function in ("exp", "eq7"):
-            w, stats = advantage_weights(u, _cfg(target_ess=target, value_baseline=1.0,
+            w, stats = advantage_weights(u, _cfg(target_ess=target, state_value_share=1.0,
                                                  weight_function=function))
             assert effective_sample_size(w).item() == pytest.approx(target, abs=0.01)
             assert w.mean().item() == pytest.approx(1.0, abs=1e-5)
             assert stats["fraction_clipped"] == 0.0
 
 
-def test_with_mean_normalization_w_max_bounds_a_weight_over_the_mean_weight():
+def test_with_mean_normalization_weight_clip_bounds_a_weight_over_the_mean_weight():
     u = torch.tensor([[0.0]] * 9 + [[10.0]])
-    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_alpha=1.0, w_max=5.0,
-                                         value_baseline=1.0, advantage_normalization="none",
-                                         target_ess=None))
+    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_temperature=1.0,
+                                         weight_clip=5.0, state_value_share=1.0,
+                                         advantage_normalization="none", target_ess=None))
     assert w.max().item() == pytest.approx(5.0) and w.mean().item() == pytest.approx(1.0)
     assert w[:9, 0].tolist() == pytest.approx([5 / 9] * 9)
     assert stats["fraction_clipped"] == pytest.approx(0.1)
@@ -177,27 +178,28 @@ def test_with_mean_normalization_w_max_bounds_a_weight_over_the_mean_weight():
 def test_weights_rank_by_advantage_under_every_function():
     u = torch.linspace(-1, 1, 11).unsqueeze(1)
     for function in ("eq7", "exp"):
-        w, _ = advantage_weights(u, _cfg(weight_function=function, weight_alpha=2.0,
-                                         value_baseline=1.0))
+        w, _ = advantage_weights(u, _cfg(weight_function=function, weight_temperature=2.0,
+                                         state_value_share=1.0))
         assert (w[1:] > w[:-1]).all()
 
 
 def test_standardize_centres_and_std_does_not():
     u = torch.tensor([[1.0], [1.1], [1.2]])
     centred, _ = advantage_weights(u, _cfg(advantage_normalization="standardize",
-                                           weight_function="exp", weight_alpha=1.0,
-                                           value_baseline=1.0, weight_normalization="none"))
+                                           weight_function="exp", weight_temperature=1.0,
+                                           state_value_share=1.0, weight_normalization="none"))
     assert centred[1].item() == pytest.approx(1.0)  # the mean advantage gets weight exp(0)
-    divided, _ = advantage_weights(u, _cfg(advantage_normalization="std", w_max=1e9,
-                                           weight_function="exp", weight_alpha=1.0,
-                                           value_baseline=1.0, weight_normalization="none"))
+    divided, _ = advantage_weights(u, _cfg(advantage_normalization="std", weight_clip=1e9,
+                                           weight_function="exp", weight_temperature=1.0,
+                                           state_value_share=1.0, weight_normalization="none"))
     assert divided[1].item() == pytest.approx(torch.exp(torch.tensor(11.0)).item(), rel=1e-4)
 
 
 def test_clipping_counts_the_clipped_share():
     u = torch.tensor([[0.0], [10.0]])
-    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_alpha=1.0, w_max=5.0,
-                                         value_baseline=1.0, weight_normalization="none",
+    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_temperature=1.0,
+                                         weight_clip=5.0, state_value_share=1.0,
+                                         weight_normalization="none",
                                          advantage_normalization="none"))
     assert w[:, 0].tolist() == [1.0, 5.0] and stats["fraction_clipped"] == 0.5
 
@@ -212,7 +214,7 @@ def test_filtered_bc_keeps_positive_advantages_per_level():
                                  _cfg(method="filtered_bc", advantage_normalization="none"))
     assert w[:, 1].tolist() == [0.0, 0.0] and w[:, 0].tolist() == [2.0, 0.0]
     assert stats["fraction_clipped"] == 0.0
-    # fewer kept samples than N / w_max: no cap can hold, the kept ones keep 1 / share each
+    # fewer kept samples than N / weight_clip: no cap can hold, the kept ones keep 1 / share each
     u = torch.tensor([[1.0]] + [[-1.0]] * 199)
     w, stats = advantage_weights(u, _cfg(method="filtered_bc", advantage_normalization="none"))
     assert w[0, 0].item() == pytest.approx(200.0) and w[1:].abs().max().item() == 0.0
@@ -236,7 +238,7 @@ def test_diagnostics_report_ess_and_flat_weights():
     assert diag["nearly_flat"]
     assert diag["levels"]["base"]["ess"] == pytest.approx(1.0, abs=1e-3)
     w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=0.5,
-                                         value_baseline=1.0))
+                                         state_value_share=1.0))
     diag = weight_diagnostics(u, w, source, ("base", "arms"), stats)
     assert not diag["nearly_flat"]
     assert diag["levels"]["arms"]["ess"] == pytest.approx(0.5, abs=0.02)
@@ -267,21 +269,21 @@ def test_monte_carlo_returns_follow_the_episode_end_rule():
 def test_value_baseline_compares_q_with_the_mean_value():
     u = torch.tensor([[0.0], [0.0], [0.0]])
     values = torch.tensor([1.0, 2.0, 3.0])
-    cfg = _cfg(weight_function="exp", weight_alpha=1.0, value_baseline=0.0,
+    cfg = _cfg(weight_function="exp", weight_temperature=1.0, state_value_share=0.0,
                weight_normalization="none", advantage_normalization="none")
     w, _ = advantage_weights(u, cfg, values)
     assert w[:, 0].tolist() == pytest.approx(torch.exp(torch.tensor([-1.0, 0.0, 1.0])).tolist())
-    half, _ = advantage_weights(u, dataclasses.replace(cfg, value_baseline=0.5), values)
+    half, _ = advantage_weights(u, dataclasses.replace(cfg, state_value_share=0.5), values)
     assert half[2, 0].item() == pytest.approx(torch.exp(torch.tensor(0.5)).item())
     with pytest.raises(ValueError, match="cached"):
         advantage_weights(u, cfg)
 
 
 def test_reweighted_resets_every_weighting_setting_then_applies_the_changes():
-    cfg = _cfg(weighting="paper", advantage_normalization="std", weight_alpha=3.0)
+    cfg = _cfg(weighting="paper", advantage_normalization="std", weight_temperature=3.0)
     other = cfg.reweighted(weighting="normalized")
     assert other.weighting_settings() == HVDConfig().weighting_settings()
-    assert other.alpha == cfg.alpha and cfg.weight_alpha == 3.0
+    assert other.alpha == cfg.alpha and cfg.weight_temperature == 3.0
 
 
 # ---- level credit -----------------------------------------------------------------------
@@ -301,24 +303,24 @@ def test_increments_sum_to_the_whole_body_advantage_and_credit_each_level_alone(
 
 def test_level_advantage_setting_chooses_what_the_weights_read():
     u = torch.tensor([[-0.5, -0.5, -0.2], [0.1, 0.3, 0.6]])
-    paper, _ = advantage_weights(u, _cfg(weighting="paper", w_max=1e9))
-    inc, stats = advantage_weights(u, _cfg(weighting="paper", w_max=1e9,
-                                           level_advantage="increment"))
+    paper, _ = advantage_weights(u, _cfg(weighting="paper", weight_clip=1e9))
+    inc, stats = advantage_weights(u, _cfg(weighting="paper", weight_clip=1e9,
+                                           level_credit="increment"))
     assert torch.allclose(paper, objectives.advantage_weights(u, 1.0, 1e9))
     assert torch.allclose(inc, objectives.advantage_weights(
         objectives.level_credit(u, "increment"), 1.0, 1e9))
-    assert stats["level_advantage"] == "increment"
+    assert stats["level_credit"] == "increment"
     # the torso's weight under a base mistake: below 1 by the paper's u, exactly alpha^2 = 1
     # by its own increment (it did nothing wrong)
     assert paper[0, 1] < 0.9 and inc[0, 1].item() == pytest.approx(1.0)
-    with pytest.raises(ConfigError, match="level_advantage"):
-        _cfg(level_advantage="sum")
+    with pytest.raises(ConfigError, match="level_credit"):
+        _cfg(level_credit="sum")
 
 
 def test_a_checkpoint_from_before_level_advantage_keeps_the_papers_credit():
     saved = HVDConfig().to_dict()
-    del saved["level_advantage"]
+    del saved["level_credit"]
     old = HVDConfig.from_checkpoint(saved, "hvd.json")
-    assert old.weighting_settings()["level_advantage"] == "paper"
+    assert old.weighting_settings()["level_credit"] == "paper"
     assert HVDConfig.from_checkpoint(HVDConfig().to_dict(), "hvd.json").weighting_settings()[
-        "level_advantage"] == "increment"
+        "level_credit"] == "increment"

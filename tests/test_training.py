@@ -13,8 +13,8 @@ from hvd_adapters import checkpoint as ckpt
 from hvd_adapters.cli import main
 from hvd_adapters.wrap import wrap_policy
 
-SETTINGS = {"critic_preset": "tiny", "chunk_size": 4, "critic_batch_size": 8,
-            "policy_batch_size": 4, "progress": False, "log_every": 1, "critic_steps": 2,
+SETTINGS = {"critic_preset": "tiny", "critic_chunk_size": 4, "critic_batch_size": 8,
+            "policy_batch_size": 4, "progress": False, "log_freq": 1, "critic_steps": 2,
             "policy_steps": 2}
 
 

@@ -26,15 +26,15 @@ class Critics:
 def build_critics(config: HVDConfig, features: DatasetFeatures, hierarchy: ActionHierarchy, *,
                   seed: int | None = None, device: str | torch.device | None = None,
                   value: bool = True) -> Critics:
-    """Q for `hierarchy` over `features` (config.chunk_size actions per chunk, the critic preset
-    and overrides of `config`), its target copy, and V unless `value` is False. `seed`: the
+    """Q for `hierarchy` over `features` (config.critic_chunk_size actions per chunk, the critic
+    preset and overrides of `config`), its target copy, and V unless `value` is False. `seed`: the
     global torch RNG is seeded with it first (training passes seed + 1); None leaves it as it
     is, the networks' initial draws taken from it in this order: Q, then V. `device`: where they
     are moved (None: the CPU, where they are built)."""
     ccfg = critic_config(config.critic_preset, **config.critic)
     if seed is not None:
         torch.manual_seed(seed)
-    q = HierarchicalQNetwork(features, hierarchy, config.chunk_size, ccfg)
+    q = HierarchicalQNetwork(features, hierarchy, config.critic_chunk_size, ccfg)
     v = ValueNetwork(features, ccfg) if value else None
     if device is not None:
         q = q.to(device)

@@ -382,14 +382,15 @@ def drop_short_episodes(data: OfflineData, chunk_size: int, mode: str = "skip"
     root = data.root or "the dataset"
     if mode == "refuse":
         raise DatasetError(
-            f"{root}: {int(short.sum())} episode(s) are shorter than one chunk (chunk_size="
-            f"{chunk_size} frames): {', '.join(names[:10])}{' ...' if len(names) > 10 else ''}; "
-            "drop them, lower chunk_size, or pass --short-episodes skip"
+            f"{root}: {int(short.sum())} episode(s) are shorter than one chunk "
+            f"(critic_chunk_size={chunk_size} frames): {', '.join(names[:10])}"
+            f"{' ...' if len(names) > 10 else ''}; "
+            "drop them, lower critic_chunk_size, or pass --short-episodes skip"
         )
     if bool(short.all()):
         raise DatasetError(
-            f"{root}: every episode is shorter than one chunk (chunk_size={chunk_size} "
-            "frames); lower chunk_size"
+            f"{root}: every episode is shorter than one chunk (critic_chunk_size={chunk_size} "
+            "frames); lower critic_chunk_size"
         )
     report.update(episodes_skipped=int(short.sum()), frames_skipped=int(lengths[short].sum()),
                   skipped=[int(data.episode_index[e]) if data.episode_index is not None
@@ -415,9 +416,9 @@ def no_expert_frames_message(data: OfflineData, chunk_size: int) -> str:
         longest = skipped["longest"]
         return (f"{root}: stats_from='expert' but no expert frames are left: all "
                 f"{skipped['episodes']} expert episode(s) (source 0) are shorter than one chunk "
-                f"(chunk_size={chunk_size} frames; the longest has {longest}) and were skipped "
-                f"(short_episodes=skip); lower chunk_size to {longest} or less "
-                f"(--set chunk_size={longest}), or set stats_from=all to train without expert "
-                "statistics (--short-episodes refuse lists the short episodes)")
+                f"(critic_chunk_size={chunk_size} frames; the longest has {longest}) and were "
+                f"skipped (short_episodes=skip); lower critic_chunk_size to {longest} or less "
+                f"(--set critic_chunk_size={longest}), or set stats_from=all to train without "
+                "expert statistics (--short-episodes refuse lists the short episodes)")
     return (f"{root}: stats_from='expert' but the dataset has no expert frames (source 0); set "
             "stats_from=all or mark the expert episodes")

@@ -115,7 +115,7 @@ def make_toy_dataset(
     head-camera image and/or a point cloud per frame when asked. With several `tasks`, the
     episodes of each source take them in turn (a multi-task dataset; the dynamics are one).
     `min_frames`: every episode at least this long (see _rollout), e.g. one chunk of the
-    default chunk_size, so that no episode is skipped as shorter than a chunk."""
+    default critic_chunk_size, so that no episode is skipped as shorter than a chunk."""
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

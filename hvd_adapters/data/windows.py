@@ -178,7 +178,7 @@ class BatchMaker:
 
     def critic_batch(self, idx: torch.Tensor, monte_carlo: bool = False) -> dict[str, object]:
         """`monte_carlo`: also the Monte-Carlo return and the episode's last observation (the
-        bootstrap state of a truncated end), for HVDConfig.mc_mix."""
+        bootstrap state of a truncated end), for HVDConfig.mc_return_mix."""
         w = self.windows
         batch = {
             "obs": self.observation(idx),

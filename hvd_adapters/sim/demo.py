@@ -32,8 +32,9 @@ METHODS = {  # name -> (label, the settings that make it that method)
 }
 # The evidence benchmark's dp settings (benchmarks/tables.py BACKBONES["dp"], COMMON); steps are
 # the demo's arguments.
-SETTINGS = {"critic_preset": "cpu", "chunk_size": 16, "critic_lr": 3e-4, "critic_batch_size": 64,
-            "policy_batch_size": 32, "policy_lr": 1e-3, "policy_options.preset": "cpu"}
+SETTINGS = {"critic_preset": "cpu", "critic_chunk_size": 16, "critic_lr": 3e-4,
+            "critic_batch_size": 64, "policy_batch_size": 32, "policy_lr": 1e-3,
+            "policy_options.preset": "cpu"}
 PERTURBATIONS = "pose,object,distractor"
 
 
@@ -57,7 +58,7 @@ def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_s
         f"{workers} at a time ({critic_steps} critic + {policy_steps} policy steps, "
         f"{eval_episodes} perturbed rollouts each)")
     settings = {**SETTINGS, "critic_steps": critic_steps, "policy_steps": policy_steps,
-                "seed": seed, "progress": False, "log_every": max(policy_steps // 10, 1)}
+                "seed": seed, "progress": False, "log_freq": max(policy_steps // 10, 1)}
 
     def one(method: str) -> dict:
         return _train_and_evaluate(out / method, data, method, settings, task, eval_episodes,

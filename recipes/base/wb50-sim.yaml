@@ -8,6 +8,6 @@ tasks: [0]
 critic_preset: cpu
 critic_steps: 2000
 critic_batch_size: 64
-chunk_size: 16
+critic_chunk_size: 16
 critic_lr: 0.0003
 policy_lr: 0.001

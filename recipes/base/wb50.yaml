@@ -8,5 +8,5 @@ tasks: [0]
 critic_preset: paper
 critic_steps: 30000
 critic_batch_size: 32
-chunk_size: 20
+critic_chunk_size: 20
 policy_batch_size: 32

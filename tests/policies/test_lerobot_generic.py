@@ -178,7 +178,7 @@ def test_the_dp_adapter_and_lerobot_diffusion_record_the_same_element_loss():
     assert ours.shape == (3, dp.spec.horizon, 21) and torch.equal(ours, theirs)
 
 
-FAST = dict(critic="tiny", critic_steps=6, policy_steps=4, chunk_size=4, log_every=2,
+FAST = dict(critic="tiny", critic_steps=6, policy_steps=4, critic_chunk_size=4, log_freq=2,
             critic_batch_size=16, policy_batch_size=8, policy_options=TINY, progress=False)
 
 
@@ -200,7 +200,7 @@ def test_cli_trains_act_by_its_registered_name(toy_root, tmp_path):
     out = tmp_path / "act-run"
     code = main(["--policy", "act", "--dataset", str(toy_root), "--out", str(out),
                  "--set", "critic_preset=tiny", "--set", "critic_steps=4", "--set",
-                 "policy_steps=2", "--set", "chunk_size=4", "--set", "log_every=2",
+                 "policy_steps=2", "--set", "critic_chunk_size=4", "--set", "log_freq=2",
                  "--set", "policy_options={preset: tiny}", "--set", "progress=false"])
     assert code == 0
     assert json.loads((out / "summary.json").read_text())["policy"] == "act"

@@ -99,7 +99,7 @@ def test_trained_checkpoint_rolls_out_and_its_summary_shows_it(tmp_path):
     run = tmp_path / "run"
     assert main(["--policy", "dp", "--dataset", str(data), "--out", str(run),
                  "--set", "critic_preset=tiny", "--set", "critic_steps=2", "--set",
-                 "policy_steps=2", "--set", "chunk_size=4",
+                 "policy_steps=2", "--set", "critic_chunk_size=4",
                  "--set", "policy_options={preset: tiny}",
                  "--set", "progress=false"]) == 0
     assert main(["eval", "--policy-checkpoint", str(run), "--tasks", "CupUpright",
@@ -127,7 +127,8 @@ def test_point_cloud_policy_gets_a_point_cloud_env(tmp_path):
                         n_points=128, episodes_per_source={0: 1, 1: 0, 2: 1}, log=lambda *_: None)
     run = tmp_path / "run"
     assert main(["--policy", "wbvima", "--dataset", str(data), "--out", str(run),
-                 "--set", "method=il_all", "--set", "policy_steps=2", "--set", "chunk_size=4",
+                 "--set", "method=il_all", "--set", "policy_steps=2", "--set",
+                 "critic_chunk_size=4",
                  "--set", "policy_options={preset: tiny}", "--set", "progress=false"]) == 0
     policy = load_policy_for_rollout(str(run))
     needs = policy.observation_requirements()
