@@ -42,13 +42,22 @@ from common import (
 )
 from tables import METHODS, PRESETS, RESULTS, _job, _md_table, preset_for
 
+from hvd_adapters.sim import evidence_cell
+from hvd_adapters.sim.evaluate import (
+    bootstrap_rates,
+    difference_draws,
+    quantile_interval,
+)
 from hvd_adapters.sim.evaluate import wilson_interval as wilson
 
 SEEDS = {"tuning": (0,), "report": (1, 2, 3)}
 REGIMES = {
     "plentiful": None,  # WB-50's composition around 40 expert episodes
-    "scarce": ((0, 10), (1, 30), (2, 40)),
+    "scarce": tuple(evidence_cell.SCARCE_EPISODES.items()),
 }
+# the presets (tables.PRESETS) evidence runs at: the reported budget and the one at a third of
+# its cost
+EVIDENCE_PRESETS = ("evidence", "evidence_small_8k")
 CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
 ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
        "hvd_uniform", "hvd_arms_first", "hvd_residual", "hvd_u_credit")
@@ -77,10 +86,10 @@ def seed_range(seeds: tuple[int, ...]) -> str:
     return next(name for name, allowed in SEEDS.items() if set(seeds) <= set(allowed))
 
 
-def jobs_for(tasks, regimes, rows, seeds) -> list:
+def jobs_for(tasks, regimes, rows, seeds, preset_name: str = "evidence") -> list:
     jobs = []
     for task in tasks:
-        preset = preset_for("evidence", task)
+        preset = preset_for(preset_name, task)
         for regime in regimes:
             mix = REGIMES[regime]
             if mix is None:
@@ -89,7 +98,7 @@ def jobs_for(tasks, regimes, rows, seeds) -> list:
                 data = DataSpec(name=f"{task}_scarce", tasks=(task,), episodes_per_source=mix)
             for s in seeds:
                 for i, row in enumerate(rows):
-                    jobs.append(_job("evidence", preset, "dp", row, data, s,
+                    jobs.append(_job(preset_name, preset, "dp", row, data, s,
                                      {"table": "evidence", "task": task, "regime": regime,
                                       "priority": i if row in CORE else 10 + i}))
     return jobs
@@ -131,18 +140,6 @@ def included_results(jobs, paths) -> dict[str, dict]:
     return out
 
 
-def bootstrap_rates(per_seed: list[tuple[int, int]], rng: np.random.Generator,
-                    reps: int = 4000) -> np.ndarray:
-    """[reps] pooled success rates from (successes, rollouts) per training seed: resample the
-    seeds, then each drawn seed's rollouts (a binomial draw at its own rate), so the spread
-    between training seeds counts, which the pooled Wilson interval ignores."""
-    successes = np.array([s for s, _ in per_seed])
-    rollouts = np.array([n for _, n in per_seed])
-    pick = rng.integers(0, len(per_seed), (reps, len(per_seed)))
-    drawn = rng.binomial(rollouts[pick], successes[pick] / rollouts[pick])
-    return drawn.sum(axis=1) / rollouts[pick].sum(axis=1)
-
-
 def seed_counts(cell: dict) -> list[tuple[int, int]]:
     """A pooled cell's (successes, rollouts) per training seed."""
     return [(b["successes"], b["rollouts"]) for b in cell["by_seed"].values()]
@@ -151,12 +148,7 @@ def seed_counts(cell: dict) -> list[tuple[int, int]]:
 def bootstrap_interval(per_seed: list[tuple[int, int]], reps: int = 4000, seed: int = 0
                        ) -> tuple[float, float]:
     """95 % interval of the pooled success rate (bootstrap_rates)."""
-    return _quantiles(bootstrap_rates(per_seed, np.random.default_rng(seed), reps))
-
-
-def _quantiles(draws: np.ndarray) -> tuple[float, float]:
-    """The 95 % interval of bootstrap draws."""
-    return float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
+    return quantile_interval(bootstrap_rates(per_seed, np.random.default_rng(seed), reps))
 
 
 # (row, row it is compared with) for the differences the issue's goals name
@@ -184,7 +176,8 @@ def matched_pair(cell: dict, other: dict) -> tuple[dict, dict] | None:
     return (seed_subset(cell, common), seed_subset(other, common)) if common else None
 
 
-def differences(cells: list[dict], reps: int = 4000, seed: int = 0) -> list[dict]:
+def differences(cells: list[dict], reps: int = 4000, seed: int = 0,
+                preset_name: str = "evidence") -> list[dict]:
     """Success-rate differences of COMPARISONS within each task and regime where both cells
     have runs, with a 95 % interval: the two cells bootstrapped independently (their training
     seeds are separate runs), the quantiles of the difference of the draws.
@@ -193,18 +186,14 @@ def differences(cells: list[dict], reps: int = 4000, seed: int = 0) -> list[dict
     same comparison over the seeds both ran ("matched": True), so that a seed on which every
     row does well or badly, run by one row only, does not decide the difference."""
     by_key = {(c["task"], c["regime"], c["row"]): c for c in cells if c["rollouts"]}
-    preset = PRESETS["evidence"]["tasks"]
+    preset = PRESETS[preset_name]["tasks"]
 
     def record(task, regime, a, b, pairs, matched):  # pairs: (row a's cell, b's) per task
-        # Its draws come from one generator run on across the pairs (the tasks of a mean), so
-        # the tasks' draws are independent (a generator restarted per task would correlate them)
-        rng = np.random.default_rng(seed)
-        diff = np.mean([bootstrap_rates(seed_counts(x), rng, reps)
-                        - bootstrap_rates(seed_counts(y), rng, reps) for x, y in pairs], axis=0)
+        diff = difference_draws([(seed_counts(x), seed_counts(y)) for x, y in pairs], reps, seed)
         return {"task": task, "regime": regime, "row": a, "minus": b,
                 "difference": float(np.mean([x["success_rate"] - y["success_rate"]
                                              for x, y in pairs])),
-                "ci95_bootstrap": _quantiles(diff), "matched": matched,
+                "ci95_bootstrap": quantile_interval(diff), "matched": matched,
                 "tasks": [x["task"] for x, _ in pairs], "seeds": [x["seeds"] for x, _ in pairs],
                 "minus_seeds": [y["seeds"] for _, y in pairs]}
 
@@ -314,6 +303,9 @@ def table(cells: list[dict]) -> str:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=EVIDENCE_PRESETS, default="evidence",
+                   help="the budget (tables.PRESETS): evidence (16,000 policy steps, the dp cpu "
+                   "U-Net) or evidence_small_8k (8,000 steps, the dp cpu_small U-Net)")
     p.add_argument("--seeds", type=parse_seeds,
                    help="tuning (seed 0), report (seeds 1-3), or some seeds of one range, "
                    "e.g. 1,2 (default report)")
@@ -347,7 +339,8 @@ def main() -> int:
                 f"{', '.join(k for k, v in grid.items() if v is not None)}")
     args.seeds = args.seeds or parse_seeds("report")
     args.rows = args.rows or "core"
-    args.tasks = args.tasks or ",".join(PRESETS["evidence"]["tasks"])
+    preset = PRESETS[args.preset]
+    args.tasks = args.tasks or ",".join(preset["tasks"])
     args.regimes = args.regimes or "scarce,plentiful"
     rows = {"core": CORE, "all": ALL}.get(args.rows) or tuple(args.rows.split(","))
     unknown = [r for r in rows if r not in METHODS]
@@ -358,25 +351,26 @@ def main() -> int:
         p.error(f"regimes are {', '.join(REGIMES)}")
     if args.cells:  # in the given order
         jobs = [j for task, regime, row, seed in args.cells
-                for j in jobs_for([task], [regime], (row,), (seed,))]
+                for j in jobs_for([task], [regime], (row,), (seed,), args.preset)]
         args.seeds = tuple(sorted({seed for *_, seed in args.cells}))
     else:
-        jobs = jobs_for(args.tasks.split(","), regimes, rows, args.seeds)
+        jobs = jobs_for(args.tasks.split(","), regimes, rows, args.seeds, args.preset)
         jobs.sort(key=(lambda j: (j.labels["priority"], j.seed)) if args.order == "row"
                   else (lambda j: (j.seed, j.labels["priority"])))
     seeds_name = seed_range(args.seeds)
     work = (Path(args.work) / "evidence").resolve()
-    out = Path(args.out) if args.out else RESULTS / f"evidence_{seeds_name}.json"
+    out = Path(args.out) if args.out else RESULTS / f"{args.preset}_{seeds_name}.json"
 
     included = included_results(jobs, args.include)
 
     def write(results):
         results = {**included, **results}
         cells = pooled(jobs, results)
-        diffs = differences(cells)
+        diffs = differences(cells, preset_name=args.preset)
         write_results(out, {"benchmark": "evidence", "seeds": seeds_name,
                             "seed_list": list(args.seeds),
-                            "config": PRESETS["evidence"], "command": command_line(),
+                            "preset": args.preset, "config": preset,
+                            "command": command_line(),
                             "cells": cells, "differences": diffs,
                             "included": [{"key": r["key"], "from": r["included_from"],
                                           "as": r["included_as"]}
@@ -386,9 +380,9 @@ def main() -> int:
         if diffs:
             text += "\n\n" + difference_table(diffs)
         out.with_suffix(".md").write_text(
-            f"evidence ({seeds_name} seeds {list(args.seeds)}, dp cpu preset, "
-            f"{PRESETS['evidence']['policy_steps']} policy steps unless the row says otherwise, "
-            f"{PRESETS['evidence']['eval_episodes']} perturbed rollouts per run)\n\n{text}\n")
+            f"evidence ({seeds_name} seeds {list(args.seeds)}, {args.preset} preset, "
+            f"{preset['policy_steps']} policy steps unless the row says otherwise, "
+            f"{preset['eval_episodes']} perturbed rollouts per run)\n\n{text}\n")
         return text
 
     if args.report_only:

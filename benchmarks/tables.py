@@ -29,6 +29,7 @@ from common import (
 )
 
 from hvd_adapters.config import CRITIC_METHODS
+from hvd_adapters.sim import evidence_cell
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -82,6 +83,23 @@ PRESETS = {
         "budget_min": None,
         "second_task": "PenInsert",
     },
+    # evidence at a third of its cost: the dp cpu_small U-Net (half the channels, DDIM in 10
+    # steps at inference) at half the policy steps; its settings are hvd_adapters/sim/
+    # evidence_cell.py's, which `hvd-wrap demo` runs too
+    "evidence_small_8k": {
+        "tasks": ("CupUpright", "WipeBoard"),
+        "expert_episodes": 40,
+        "critic_steps": evidence_cell.BUDGET["critic_steps"],
+        "policy_steps": evidence_cell.BUDGET["policy_steps"],
+        "eval_episodes": evidence_cell.EVAL_EPISODES,
+        "eval_max_steps": None,
+        "seeds": (1, 2, 3),
+        "table14_total": 100,
+        "log_every": evidence_cell.BUDGET["log_every"],
+        "budget_min": None,
+        "second_task": "PenInsert",
+        "backbone_settings": {"dp": evidence_cell.DP_SETTINGS},
+    },
     "paper": {
         "tasks": ALL_TASKS,
         "expert_episodes": 100,
@@ -116,14 +134,7 @@ BACKBONES = {
         "critic_settings": STATE_CRITIC,
     },
 }
-COMMON = {
-    "critic_preset": "cpu",
-    "chunk_size": 16,
-    "critic_lr": 0.0003,
-    "critic_batch_size": 64,
-    "policy_batch_size": 32,
-    "policy_lr": 0.001,
-}
+COMMON = evidence_cell.TRAIN_SETTINGS
 METHODS = {
     "il_expert": ("IL (expert part)", {"method": "il_expert"}),
     # twice the evidence preset's policy steps: does IL on plentiful Cup Upright's expert part
@@ -220,6 +231,7 @@ def _job(
     settings = {
         **COMMON,
         **BACKBONES[policy]["settings"],
+        **preset.get("backbone_settings", {}).get(policy, {}),
         "critic_steps": preset["critic_steps"],
         "policy_steps": preset["policy_steps"],
         "log_every": preset["log_every"],

@@ -609,12 +609,20 @@ def run_label(args) -> int:
 def run_demo(args) -> int:
     """The README's main job (hvd_adapters/sim/demo.py): one task's scarce data, DP trained by
     imitation on the expert part, by %BC and with HVD, rolled out side by side."""
+    from hvd_adapters.sim import evidence_cell as cell
     from hvd_adapters.sim.demo import run_demo as demo
 
-    episodes = {0: args.expert_episodes, 1: args.imperfect_episodes, 2: args.rollout_episodes}
+    def given(value, default):
+        return default if value is None else value
+
+    episodes = {source: given(n, cell.SCARCE_EPISODES[source]) for source, n in
+                enumerate((args.expert_episodes, args.imperfect_episodes, args.rollout_episodes))}
     try:
-        demo(Path(args.out), args.task, episodes, args.critic_steps, args.policy_steps,
-             args.eval_episodes, args.workers, args.seed, log=lambda line: print(line, flush=True))
+        demo(Path(args.out), args.task, episodes,
+             given(args.critic_steps, cell.BUDGET["critic_steps"]),
+             given(args.policy_steps, cell.BUDGET["policy_steps"]),
+             given(args.eval_episodes, cell.EVAL_EPISODES), args.workers, args.seed,
+             log=lambda line: print(line, flush=True))
     except RuntimeError as err:  # a run failed: the message names its log
         print(f"hvd-wrap demo: {err}", file=sys.stderr)
         return EXIT_FAILED
@@ -661,18 +669,23 @@ def build_parser() -> argparse.ArgumentParser:
     explain_p.set_defaults(func=run_explain)
     demo_p = sub.add_parser("demo", help="the main job: on one simulated task's scarce data, DP by "
                             "imitation (expert part), by %%BC and with HVD, side by side")
+    # left out, each count is the evidence benchmark's cell's (hvd_adapters/sim/evidence_cell.py,
+    # read when the demo runs: importing WB-Sim here would slow every command)
+    cell = "default: the evidence benchmark's cell's, hvd_adapters/sim/evidence_cell.py"
     demo_p.add_argument("--out", default="runs/demo")
     demo_p.add_argument("--task", default="CupUpright", help="a WB-Sim task")
-    demo_p.add_argument("--expert-episodes", type=int, default=10)
-    demo_p.add_argument("--imperfect-episodes", type=int, default=30,
-                        help="imperfect teleoperation episodes")
-    demo_p.add_argument("--rollout-episodes", type=int, default=40,
-                        help="policy rollout episodes (failures and partial successes)")
-    demo_p.add_argument("--critic-steps", type=int, default=1000)
-    demo_p.add_argument("--policy-steps", type=int, default=3000)
-    demo_p.add_argument("--eval-episodes", type=int, default=30)
+    demo_p.add_argument("--expert-episodes", type=int, help=f"expert episodes ({cell})")
+    demo_p.add_argument("--imperfect-episodes", type=int,
+                        help=f"imperfect teleoperation episodes ({cell})")
+    demo_p.add_argument("--rollout-episodes", type=int,
+                        help=f"policy rollout episodes, failures and partial successes ({cell})")
+    demo_p.add_argument("--critic-steps", type=int, help=cell)
+    demo_p.add_argument("--policy-steps", type=int, help=cell)
+    demo_p.add_argument("--eval-episodes", type=int, help=cell)
     demo_p.add_argument("--workers", type=int, default=2, help="runs at a time, one thread each")
-    demo_p.add_argument("--seed", type=int, default=0)
+    demo_p.add_argument("--seed", type=int, default=0,
+                        help="the training seed (0: the evidence benchmark's tuning seed); the "
+                        "data are the benchmark's whatever it is")
     demo_p.set_defaults(func=run_demo)
     from hvd_adapters.export import register as register_export
 

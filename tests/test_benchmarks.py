@@ -276,17 +276,60 @@ def test_evidence_compares_rows_that_ran_different_seeds_on_the_seeds_both_ran()
     assert "| 1-2, matched | +0.00 |" in text and "| 1-3 | +0.23 |" in text
 
 
-def test_the_main_job_trains_as_the_evidence_benchmark_does():
-    """`hvd-wrap demo` prints the scarce regime's rows of benchmarks/evidence.py at a smaller
-    step count: same data mix, same dp settings."""
+def test_the_main_job_runs_the_evidence_benchmarks_scarce_cell(tmp_path):
+    """`hvd-wrap demo` trains and rolls out exactly what benchmarks/evidence.py's
+    evidence_small_8k preset does for the scarce regime: the same data, the same `hvd-wrap train`
+    and `hvd-wrap eval` arguments (but where the eval report is written)."""
+    import shlex
+
     import evidence
-    import tables
+    from common import BIN
+
+    from hvd_adapters.sim import demo, evidence_cell
+
+    work = tmp_path / "evidence"
+    for method in demo.METHODS:
+        for seed in (0, 2):
+            job = evidence.jobs_for(["CupUpright"], ["scarce"], (method,), (seed,),
+                                    "evidence_small_8k")[0]
+            assert dict(job.data.episodes_per_source) == evidence_cell.SCARCE_EPISODES
+            assert job.data.seed == evidence_cell.DATA_SEED
+            assert job.eval_episodes == evidence_cell.EVAL_EPISODES and job.eval_max_steps is None
+            tokens = shlex.split(job.script(work))
+            starts = [i for i, t in enumerate(tokens) if t == str(BIN / "hvd-wrap")]
+            train, evaluate = (tokens[i + 1:tokens.index(">", i)] for i in starts)
+            mine = demo.commands(work / "runs" / job.key, job.data.root(work),
+                                 evidence_cell.train_settings(method, seed), "CupUpright",
+                                 evidence_cell.EVAL_EPISODES, seed)
+            assert mine[0] == train
+            out = evaluate.index("--out") + 1
+            assert mine[1][:out] + mine[1][out + 1:] == evaluate[:out] + evaluate[out + 1:]
+
+
+def test_the_main_job_prints_hvds_difference_as_the_evidence_table_does():
+    import evidence
 
     from hvd_adapters.sim import demo
 
-    assert demo.SETTINGS == {**tables.COMMON, **tables.BACKBONES["dp"]["settings"]}
-    assert demo.SCARCE == dict(evidence.REGIMES["scarce"])
-    assert set(demo.METHODS) <= set(evidence.CORE) | {"pct_bc"}
+    counts = {"hvd": 9, "il_expert": 3, "pct_bc": 12}
+    rows = {m: {"label": label, "success_rate": counts[m] / 30, "successes": counts[m],
+                "rollouts": 30, "ci95": list(evidence.wilson(counts[m], 30)), "stage_score": 0.5}
+            for m, label in demo.METHODS.items()}
+    mine = demo.hvd_differences(rows)
+    jobs = evidence.jobs_for(["CupUpright"], ["scarce"], tuple(demo.METHODS), (0,),
+                             "evidence_small_8k")
+    results = {j.key: {"tasks": {"CupUpright": {
+        "success_rate": counts[j.labels["method"]] / 30, "episodes": 30, "stage_score": 0.5}}}
+        for j in jobs}
+    table = {d["minus"]: d for d in evidence.differences(evidence.pooled(jobs, results),
+                                                         preset_name="evidence_small_8k")
+             if d["row"] == "hvd" and not d["task"].startswith("mean")}
+    assert set(mine) == {"il_expert", "pct_bc"}
+    for other, d in mine.items():
+        assert d["difference"] == pytest.approx(table[other]["difference"])
+        assert d["ci95_bootstrap"] == pytest.approx(table[other]["ci95_bootstrap"])
+    text = demo.format_table("CupUpright", rows, mine)
+    assert "HVD - IL (expert part)" in text and "+0.20" in text and "-0.10" in text
 
 
 def test_the_scale_benchmark_generates_a_dataset_in_parts_and_merges_them(tmp_path, monkeypatch):

@@ -1,11 +1,14 @@
 """The README's main job (`hvd-wrap demo`, run by scripts/run.sh): the situation HVD is for, at a
 size this CPU finishes in minutes.
 
-One WB-Sim task in the scarce regime (few expert demonstrations, many imperfect teleoperation
-runs and policy rollouts), Diffusion Policy trained three ways on it: by imitation on the expert
-part, by %BC (imitation on the best episodes by return) and with HVD on all of it. Each is
-rolled out under the paper's perturbations and the table gives success with a 95 % Wilson
-interval, so a user sees how far apart the methods are and how sure the figures are.
+One cell of the evidence benchmark, exactly (hvd_adapters/sim/evidence_cell.py, the settings
+benchmarks/evidence.py's evidence_small_8k preset reads): one WB-Sim task in the scarce regime
+(few expert demonstrations, many imperfect teleoperation runs and policy rollouts), Diffusion
+Policy trained three ways on it: by imitation on the expert part, by %BC (imitation on the best
+episodes by return) and with HVD on all of it. Each is rolled out under the paper's
+perturbations; the table gives success with a 95 % Wilson interval and HVD's difference from
+each of the others with the evidence table's 95 % bootstrap interval, so a user sees how far
+apart the methods are and how sure the figures are, whichever way they fall.
 
 The runs are ordinary `hvd-wrap train` / `hvd-wrap eval` processes (their folders are normal
 runs: `hvd-wrap explain`, `export`, LeRobot's `from_pretrained` all work on them), `workers` at a
@@ -22,25 +25,25 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-# benchmarks/evidence.py's scarce regime: episodes per source (0 expert, 1 imperfect teleop,
-# 2 rollouts).
-SCARCE = {0: 10, 1: 30, 2: 40}
-METHODS = {  # name -> (label, the settings that make it that method)
-    "hvd": ("HVD (all data)", {"method": "hvd"}),
-    "il_expert": ("IL (expert part)", {"method": "il_expert"}),
-    "pct_bc": ("%BC (top 25 % of episodes)", {"method": "pct_bc"}),
-}
-# The evidence benchmark's dp settings (benchmarks/tables.py BACKBONES["dp"], COMMON); steps are
-# the demo's arguments.
-SETTINGS = {"critic_preset": "cpu", "chunk_size": 16, "critic_lr": 3e-4, "critic_batch_size": 64,
-            "policy_batch_size": 32, "policy_lr": 1e-3, "policy_options.preset": "cpu"}
-PERTURBATIONS = "pose,object,distractor"
+from hvd_adapters.sim.evaluate import difference_draws, quantile_interval
+from hvd_adapters.sim.evidence_cell import (
+    DATA_SEED,
+    PERTURBATIONS,
+    eval_seed,
+    train_settings,
+)
+
+# the rows, the longest run first (HVD trains critics too): name -> label (tables.METHODS')
+METHODS = {"hvd": "HVD (all data)", "il_expert": "IL (expert part)",
+           "pct_bc": "%BC (top 25 % by return)"}
 
 
 def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_steps: int,
              policy_steps: int, eval_episodes: int, workers: int, seed: int,
              log=print) -> dict:
-    """Generate the data, train and roll out every method, print and return the table's rows."""
+    """Generate the data, train and roll out every method, print and return the table's rows
+    and HVD's differences from the others; `seed` is the training seed (the data's is the
+    evidence benchmark's, DATA_SEED)."""
     from hvd_adapters.sim.dataset import make_dataset
 
     out = Path(out)
@@ -51,17 +54,17 @@ def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_s
         "rollout episodes ...")
     t0 = time.monotonic()
     data = make_dataset(out / "data" / "wb50-sim", size=episodes_per_source.get(0, 0),
-                        tasks=[task], seed=seed, log=lambda *_: None,
+                        tasks=[task], seed=DATA_SEED, log=lambda *_: None,
                         episodes_per_source=episodes_per_source)
     log(f"[demo] dataset ready in {time.monotonic() - t0:.0f} s; training {len(METHODS)} runs, "
         f"{workers} at a time ({critic_steps} critic + {policy_steps} policy steps, "
         f"{eval_episodes} perturbed rollouts each)")
-    settings = {**SETTINGS, "critic_steps": critic_steps, "policy_steps": policy_steps,
-                "seed": seed, "progress": False, "log_every": max(policy_steps // 10, 1)}
+    steps = {"critic_steps": critic_steps, "policy_steps": policy_steps}
 
     def one(method: str) -> dict:
-        return _train_and_evaluate(out / method, data, method, settings, task, eval_episodes,
-                                   seed, log)
+        return _train_and_evaluate(out / method, data, method,
+                                   {**train_settings(method, seed), **steps}, task,
+                                   eval_episodes, seed, log)
 
     with ThreadPoolExecutor(max_workers=max(workers, 1)) as pool:
         futures = {method: pool.submit(one, method) for method in METHODS}
@@ -71,19 +74,51 @@ def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_s
             pool.shutdown(cancel_futures=True)  # runs not started yet: do not start them
             raise
     rows = {}
-    for method, (label, _) in METHODS.items():
+    for method, label in METHODS.items():
         r = reports[method]["tasks"][task]
         rows[method] = {"label": label, "success_rate": r["success_rate"],
                         "ci95": r["success_ci95"],  # the eval report's Wilson interval
                         "successes": sum(e["success"] for e in r["episodes"]),
                         "rollouts": len(r["episodes"]), "stage_score": r["stage_score"],
-                        "train_s": reports[method]["train_s"]}
+                        "train_s": reports[method]["train_s"],
+                        "settings": {**train_settings(method, seed), **steps}}
+    differences = hvd_differences(rows)
     (out / "demo.json").write_text(json.dumps(
-        {"task": task, "episodes_per_source": episodes_per_source, "settings": settings,
-         "eval_episodes": eval_episodes, "perturbations": PERTURBATIONS, "rows": rows},
+        {"task": task, "episodes_per_source": episodes_per_source, "seed": seed,
+         "data_seed": DATA_SEED, "eval_episodes": eval_episodes, "eval_seed": eval_seed(seed),
+         "perturbations": PERTURBATIONS, "rows": rows, "differences": differences},
         indent=2))
-    log(format_table(task, rows))
+    log(format_table(task, rows, differences))
     return rows
+
+
+def hvd_differences(rows: dict) -> dict:
+    """{other row: HVD's success rate minus its, with the 95 % bootstrap interval of
+    benchmarks/evidence.py's difference table (one training seed: each row's rollouts drawn at
+    its own rate, hvd_adapters/sim/evaluate.py difference_draws)}."""
+    hvd = rows["hvd"]
+    out = {}
+    for method, row in rows.items():
+        if method == "hvd":
+            continue
+        draws = difference_draws([([(hvd["successes"], hvd["rollouts"])],
+                                   [(row["successes"], row["rollouts"])])])
+        out[method] = {"difference": hvd["success_rate"] - row["success_rate"],
+                       "ci95_bootstrap": list(quantile_interval(draws))}
+    return out
+
+
+def commands(run: Path, data: Path, settings: dict, task: str, eval_episodes: int,
+             seed: int) -> tuple[list[str], list[str]]:
+    """The `hvd-wrap train` and `hvd-wrap eval` arguments of one run (after `hvd-wrap`): those of
+    benchmarks/common.py Job.script for the evidence cell."""
+    train = ["train", "--policy", "dp", "--dataset", str(data), "--out", str(run)]
+    for key, value in settings.items():
+        train += ["--set", f"{key}={json.dumps(value)}"]
+    evaluate = ["eval", "--policy-checkpoint", str(run), "--tasks", task, "--episodes",
+                str(eval_episodes), "--perturbations", PERTURBATIONS, "--workers", "1",
+                "--seed", str(eval_seed(seed)), "--out", str(run / "eval_report.json")]
+    return train, evaluate
 
 
 def _train_and_evaluate(run: Path, data: Path, method: str, settings: dict, task: str,
@@ -91,13 +126,8 @@ def _train_and_evaluate(run: Path, data: Path, method: str, settings: dict, task
     """`hvd-wrap train` then `hvd-wrap eval` in child processes with one thread each; their
     output goes to the run's train.log / eval.log, and a failure names that log."""
     cli = [sys.executable, "-m", "hvd_adapters.cli"]
-    train = [*cli, "train", "--policy", "dp", "--dataset", str(data), "--out", str(run)]
-    for key, value in {**settings, **METHODS[method][1]}.items():
-        train += ["--set", f"{key}={json.dumps(value)}"]
+    train, evaluate = (cli + c for c in commands(run, data, settings, task, eval_episodes, seed))
     report_path = run / "eval_report.json"
-    evaluate = [*cli, "eval", "--policy-checkpoint", str(run), "--tasks", task, "--episodes",
-                str(eval_episodes), "--perturbations", PERTURBATIONS, "--workers", "1",
-                "--seed", str(10_000 + seed), "--out", str(report_path)]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     run.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
@@ -120,7 +150,7 @@ def _child(cmd: list[str], log_path: Path, env: dict) -> None:
                            + "\n".join(tail))
 
 
-def format_table(task: str, rows: dict) -> str:
+def format_table(task: str, rows: dict, differences: dict) -> str:
     n = next(iter(rows.values()))["rollouts"]
     lines = [f"[demo] {task}, scarce data, {n} perturbed rollouts each:",
              f"{'':28}{'success':>8}  {'95 % CI (Wilson)':>16}{'stage score':>13}"]
@@ -128,4 +158,9 @@ def format_table(task: str, rows: dict) -> str:
         lo, hi = row["ci95"]
         lines.append(f"{row['label']:28}{row['success_rate']:>8.2f}  "
                      f"{f'[{lo:.2f}, {hi:.2f}]':>16}{row['stage_score']:>13.2f}")
+    lines.append(f"{'':28}{'difference':>10}  {'95 % CI (bootstrap)':>19}")
+    for method, d in differences.items():
+        lo, hi = d["ci95_bootstrap"]
+        lines.append(f"{'HVD - ' + rows[method]['label']:28}{d['difference']:>+10.2f}  "
+                     f"{f'[{lo:+.2f}, {hi:+.2f}]':>19}")
     return "\n".join(lines)

@@ -29,6 +29,34 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def bootstrap_rates(per_seed: Sequence[tuple[int, int]], rng: np.random.Generator,
+                    reps: int = 4000) -> np.ndarray:
+    """[reps] pooled success rates from (successes, rollouts) per training seed: resample the
+    seeds, then each drawn seed's rollouts (a binomial draw at its own rate), so the spread
+    between training seeds counts, which the pooled Wilson interval ignores."""
+    successes = np.array([s for s, _ in per_seed])
+    rollouts = np.array([n for _, n in per_seed])
+    pick = rng.integers(0, len(per_seed), (reps, len(per_seed)))
+    drawn = rng.binomial(rollouts[pick], successes[pick] / rollouts[pick])
+    return drawn.sum(axis=1) / rollouts[pick].sum(axis=1)
+
+
+def difference_draws(pairs: Sequence[tuple[Sequence[tuple[int, int]], Sequence[tuple[int, int]]]],
+                     reps: int = 4000, seed: int = 0) -> np.ndarray:
+    """[reps] draws of the mean over `pairs` (one per task) of success rate a - rate b, each
+    (successes, rollouts) per training seed and bootstrapped independently (bootstrap_rates).
+    One generator runs on across the pairs, so the tasks' draws are independent (a generator
+    restarted per task would correlate them)."""
+    rng = np.random.default_rng(seed)
+    return np.mean([bootstrap_rates(a, rng, reps) - bootstrap_rates(b, rng, reps)
+                    for a, b in pairs], axis=0)
+
+
+def quantile_interval(draws: np.ndarray) -> tuple[float, float]:
+    """The 95 % interval of bootstrap draws."""
+    return float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
+
+
 class ScriptedPolicyFactory:
     """Picklable zero-arg factory for the scripted sources: "expert", "teleop", "stand-in"."""
 

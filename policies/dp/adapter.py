@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy, _make_noise_scheduler
 from safetensors.torch import load_file
 
 from hvd_adapters.adapter import (
@@ -42,9 +42,43 @@ from policies.lerobot_generic.recorders import ELEMENT_LOSSES
 
 STATE = "observation.state"
 ENV_STATE = "observation.environment_state"
+# The sampler of a trained DP (option `inference`, LeRobot's DiffusionConfig names): DDIM
+# (Song et al. 2021, Eq. 12 with eta = 0) reuses the DDPM's betas, so its forward process
+# (`add_noise`, Ho et al. 2020 Eq. 4), and with it training, is the DDPM's; only the reverse steps
+# differ, `num_inference_steps` of them, evenly spaced over the training timesteps.
+INFERENCE_SCHEDULERS = ("DDPM", "DDIM")
+INFERENCE_FIELDS = ("noise_scheduler_type", "num_inference_steps")
 # a state-only DP's environment state: zero-width ("empty"), or the state doubled ("state": DPs
 # saved before the zero-width one)
 ENV_STATE_MODES = ("empty", "state")
+
+
+def use_sampler(policy: DiffusionPolicy, inference: dict[str, Any]) -> None:
+    """Sample `policy` with the reverse process `inference` names (INFERENCE_FIELDS; a field
+    left out keeps the config's): its config says so too, so LeRobot's `from_pretrained` of the
+    saved checkpoint samples the same way."""
+    unknown = sorted(set(inference) - set(INFERENCE_FIELDS))
+    if unknown:
+        raise AdapterError(f"dp option inference: unknown fields {unknown}; allowed: "
+                           f"{', '.join(INFERENCE_FIELDS)}")
+    config = policy.config
+    scheduler = inference.get("noise_scheduler_type", config.noise_scheduler_type)
+    if scheduler not in INFERENCE_SCHEDULERS:
+        raise AdapterError(f"dp option inference.noise_scheduler_type={scheduler!r}: one of "
+                           f"{INFERENCE_SCHEDULERS}")
+    steps = inference.get("num_inference_steps", config.num_inference_steps)
+    if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool)
+                              or not 1 <= steps <= config.num_train_timesteps):
+        raise AdapterError(f"dp option inference.num_inference_steps={steps!r}: an integer from 1 "
+                           f"to num_train_timesteps ({config.num_train_timesteps}), or null for "
+                           "all of them")
+    config.noise_scheduler_type, config.num_inference_steps = scheduler, steps
+    policy.diffusion.noise_scheduler = _make_noise_scheduler(
+        scheduler, num_train_timesteps=config.num_train_timesteps, beta_start=config.beta_start,
+        beta_end=config.beta_end, beta_schedule=config.beta_schedule,
+        clip_sample=config.clip_sample, clip_sample_range=config.clip_sample_range,
+        prediction_type=config.prediction_type)
+    policy.diffusion.num_inference_steps = steps or config.num_train_timesteps
 
 
 class DiffusionPolicyAdapter(BackboneAdapter):
@@ -66,10 +100,11 @@ class DiffusionPolicyAdapter(BackboneAdapter):
         env_state = options.pop("env_state", "empty")
         if env_state not in ENV_STATE_MODES:
             raise AdapterError(f"dp option env_state={env_state!r}: one of {ENV_STATE_MODES}")
+        inference = dict(options.pop("inference", {}))
         if options:
             raise AdapterError(
                 f"unknown dp options {sorted(options)}; allowed: preset, diffusion (DiffusionConfig"
-                " fields), image_keys, env_state"
+                " fields), image_keys, env_state, inference"
             )
         input_features = {STATE: PolicyFeature(FeatureType.STATE, (features.state_dim,))}
         for key in image_keys:
@@ -96,6 +131,7 @@ class DiffusionPolicyAdapter(BackboneAdapter):
             **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()},
         )
         policy = DiffusionPolicy(config)
+        use_sampler(policy, inference)
         normalization = {STATE: "mean_std", "action": "min_max"}
         align_normalization(config, normalization)
         spec = AdapterSpec(
@@ -111,6 +147,8 @@ class DiffusionPolicyAdapter(BackboneAdapter):
         saved = {"preset": preset_name, "diffusion": {k: list(v) if isinstance(v, tuple) else v
                                                       for k, v in fields.items()},
                  "image_keys": list(image_keys), "env_state": env_state}
+        if inference:
+            saved["inference"] = inference
         return cls(policy, spec, features, saved)
 
     def _lerobot_batch(self, batch: dict[str, Any]) -> dict[str, Any]:

@@ -29,6 +29,22 @@ PRESETS: dict[str, dict] = {
         "spatial_softmax_num_keypoints": 16,
         "use_group_norm": True,  # random-init ResNet: GroupNorm, as LeRobot advises
     },
+    # The cpu preset at a quarter of its U-Net's convolution FLOPs (half the channels), sampled
+    # by DDIM in 10 of its 20 steps (adapter.py INFERENCE_SCHEDULERS: it trains as the DDPM);
+    # one thread trains it at 1.8x cpu's steps per second (benchmarks/evidence.py, preset
+    # evidence_small_8k).
+    "cpu_small": {
+        "n_obs_steps": 2,
+        "horizon": 16,
+        "n_action_steps": 8,
+        "down_dims": (32, 64, 128),
+        "diffusion_step_embed_dim": 64,
+        "num_train_timesteps": 20,
+        "noise_scheduler_type": "DDIM",
+        "num_inference_steps": 10,
+        "spatial_softmax_num_keypoints": 16,
+        "use_group_norm": True,
+    },
     # The contract suite's size: the smallest network LeRobot accepts.
     "tiny": {
         "n_obs_steps": 2,

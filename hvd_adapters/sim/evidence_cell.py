@@ -1,0 +1,38 @@
+"""One cell of the evidence benchmark at its CPU budget, in the one place both of its users read:
+benchmarks/tables.py (preset evidence_small_8k, run by benchmarks/evidence.py) and `hvd-wrap
+demo` (hvd_adapters/sim/demo.py), so that the demo's figures are that cell of the evidence table.
+
+A cell: one WB-Sim task's dataset (generated with DATA_SEED whatever the training seed), DP
+trained with TRAIN_SETTINGS + DP_SETTINGS + BUDGET's steps and one method's settings, then
+EVAL_EPISODES rollouts under PERTURBATIONS with evaluation seed eval_seed(training seed).
+"""
+
+from __future__ import annotations
+
+# benchmarks/evidence.py's scarce regime: episodes per source (0 expert, 1 imperfect
+# teleoperation, 2 policy rollouts); the plentiful one follows WB-50's composition instead
+SCARCE_EPISODES = {0: 10, 1: 30, 2: 40}
+DATA_SEED = 0
+# every backbone's training settings in the benchmarks (tables.COMMON)
+TRAIN_SETTINGS = {"critic_preset": "cpu", "chunk_size": 16, "critic_lr": 0.0003,
+                  "critic_batch_size": 64, "policy_batch_size": 32, "policy_lr": 0.001}
+# the dp U-Net of this budget: policies/dp/config.py's cpu_small (half cpu's channels, DDIM in
+# 10 of the 20 steps at inference)
+DP_SETTINGS = {"policy_options.preset": "cpu_small"}
+BUDGET = {"critic_steps": 2000, "policy_steps": 8000, "log_every": 200}
+EVAL_EPISODES = 30
+PERTURBATIONS = "pose,object,distractor"
+# the methods the demo trains, with the settings that make each one (tables.METHODS' rows)
+METHODS = {"il_expert": {"method": "il_expert"}, "pct_bc": {"method": "pct_bc"},
+           "hvd": {"method": "hvd"}}
+
+
+def eval_seed(seed: int) -> int:
+    """The rollouts' seed for a run of training seed `seed` (benchmarks/common.py Job.script)."""
+    return 10_000 + seed
+
+
+def train_settings(method: str, seed: int) -> dict:
+    """The `hvd-wrap train --set` settings of the cell's `method` run at training seed `seed`."""
+    return {**TRAIN_SETTINGS, **DP_SETTINGS, **BUDGET, **METHODS[method], "seed": seed,
+            "progress": False}
