@@ -1,7 +1,8 @@
 """Evidence that can tell methods apart: WB-Sim tasks in two regimes, every row a user would try,
 success rates with 95 % intervals over training seeds x rollouts.
 
-    python benchmarks/evidence.py [--seeds tuning|report|1,2] [--rows core|all|ROW,ROW]
+    python benchmarks/evidence.py [--preset evidence|evidence_small_8k]
+                                  [--seeds tuning|report|1,2] [--rows core|all|ROW,ROW]
                                   [--tasks CupUpright,WipeBoard] [--regimes scarce,plentiful]
                                   [--jobs 2] [--work runs/bench] [--out RESULTS.json]
     python benchmarks/evidence.py --cells WipeBoard:plentiful:hvd:1,CupUpright:scarce:hvd:2
@@ -18,9 +19,11 @@ ablations with the default weighting. Seeds 0 are for tuning (the weighting swee
 seeds are 1-3. Every run is rolled out with the paper's perturbations (pose, object,
 distractor); success is pooled over seeds x rollouts with a Wilson 95 % interval.
 
-Budget: the DP cpu U-Net at 16,000 policy steps (IL on plentiful Cup Upright's expert part:
-0.20-0.27 success at 8,000 steps, 0.43-0.83 at 16,000), 30 rollouts per run. Writes
-benchmarks/results/evidence_<seeds>.{json,md}, rewritten as each run finishes; finished runs
+Budget (--preset): evidence, the DP cpu U-Net at 16,000 policy steps (IL on plentiful Cup
+Upright's expert part: 0.20-0.27 success at 8,000 steps, 0.43-0.83 at 16,000), 30 rollouts per
+run; evidence_small_8k, the cpu_small U-Net (half the channels, DDIM in 10 steps at inference)
+at 8,000 policy steps, the cell `hvd-wrap demo` runs (hvd_adapters/sim/evidence_cell.py). Writes
+benchmarks/results/<preset>_<seeds>.{json,md}, rewritten as each run finishes; finished runs
 are reused by a later call with the same settings.
 """
 
