@@ -83,9 +83,10 @@ PRESETS = {
         "budget_min": None,
         "second_task": "PenInsert",
     },
-    # evidence at a third of its cost: the dp cpu_small U-Net (half the channels, DDIM in 10
-    # steps at inference) at half the policy steps; its settings are hvd_adapters/sim/
-    # evidence_cell.py's, which `hvd-wrap demo` runs too
+    # evidence's budget at half its policy steps on the dp cpu_small U-Net (half the channels,
+    # DDIM in 10 steps at inference): side by side with evidence on one core each it trained
+    # 2.0x the steps per CPU second, and a replan costs 69 ms of CPU against 237; its settings
+    # are hvd_adapters/sim/evidence_cell.py's, which `hvd-wrap demo` runs too
     "evidence_small_8k": {
         "tasks": ("CupUpright", "WipeBoard"),
         "expert_episodes": 40,
