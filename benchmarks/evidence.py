@@ -1,7 +1,7 @@
 """Evidence that can tell methods apart: WB-Sim tasks in two regimes, every row a user would try,
 success rates with 95 % intervals over training seeds x rollouts.
 
-    python benchmarks/evidence.py [--preset evidence|evidence_small_8k]
+    python benchmarks/evidence.py [--preset evidence|evidence_small_8k|evidence_demo_3k]
                                   [--seeds tuning|report|1,2] [--rows core|all|ROW,ROW]
                                   [--tasks CupUpright,WipeBoard] [--regimes scarce,plentiful]
                                   [--jobs 2] [--work runs/bench] [--out RESULTS.json]
@@ -22,7 +22,8 @@ distractor); success is pooled over seeds x rollouts with a Wilson 95 % interval
 Budget (--preset): evidence, the DP cpu U-Net at 16,000 policy steps (IL on plentiful Cup
 Upright's expert part: 0.20-0.27 success at 8,000 steps, 0.43-0.83 at 16,000), 30 rollouts per
 run; evidence_small_8k, the cpu_small U-Net (half the channels, DDIM in 10 steps at inference)
-at 8,000 policy steps, the cell `hvd-wrap demo` runs (hvd_adapters/sim/evidence_cell.py). Writes
+at 8,000 policy steps; evidence_demo_3k, the cell `hvd-wrap demo` runs
+(hvd_adapters/sim/evidence_cell.py). Writes
 benchmarks/results/<preset>_<seeds>.{json,md}, rewritten as each run finishes; finished runs
 are reused by a later call with the same settings.
 """
@@ -58,9 +59,9 @@ REGIMES = {
     "plentiful": None,  # WB-50's composition around 40 expert episodes
     "scarce": tuple(evidence_cell.SCARCE_EPISODES.items()),
 }
-# the presets (tables.PRESETS) evidence runs at: the reported budget and the one at a third of
-# its cost
-EVIDENCE_PRESETS = ("evidence", "evidence_small_8k")
+# the presets (tables.PRESETS) evidence runs at: the reported budget, a smaller U-Net at half
+# its steps, and the demo's cell
+EVIDENCE_PRESETS = ("evidence", "evidence_small_8k", evidence_cell.PRESET)
 CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
 ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
        "hvd_uniform", "hvd_arms_first", "hvd_residual", "hvd_u_credit")
@@ -308,7 +309,8 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=EVIDENCE_PRESETS, default="evidence",
                    help="the budget (tables.PRESETS): evidence (16,000 policy steps, the dp cpu "
-                   "U-Net) or evidence_small_8k (8,000 steps, the dp cpu_small U-Net)")
+                   f"U-Net), evidence_small_8k (8,000 steps, the dp cpu_small U-Net) or "
+                   f"{evidence_cell.PRESET} (`hvd-wrap demo`'s cell)")
     p.add_argument("--seeds", type=parse_seeds,
                    help="tuning (seed 0), report (seeds 1-3), or some seeds of one range, "
                    "e.g. 1,2 (default report)")

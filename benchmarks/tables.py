@@ -85,9 +85,25 @@ PRESETS = {
     },
     # evidence's budget at half its policy steps on the dp cpu_small U-Net (half the channels,
     # DDIM in 10 steps at inference): side by side with evidence on one core each it trained
-    # 2.0x the steps per CPU second, and a replan costs 69 ms of CPU against 237; its settings
-    # are hvd_adapters/sim/evidence_cell.py's, which `hvd-wrap demo` runs too
+    # 2.0x the steps per CPU second, and a replan costs 69 ms of CPU against 237; but it learns
+    # too little: IL on plentiful Cup Upright's expert part, tuning seed 0, 0.00 [0.00, 0.11]
+    # (stage score 0.00; its loss stays at 0.25 where cpu's reaches 0.05 by step 1,000)
     "evidence_small_8k": {
+        "tasks": ("CupUpright", "WipeBoard"),
+        "expert_episodes": 40,
+        "critic_steps": 2000,
+        "policy_steps": 8000,
+        "eval_episodes": 30,
+        "eval_max_steps": None,
+        "seeds": (1, 2, 3),
+        "table14_total": 100,
+        "log_every": 200,
+        "budget_min": None,
+        "second_task": "PenInsert",
+        "backbone_settings": {"dp": {"policy_options.preset": "cpu_small"}},
+    },
+    # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
+    evidence_cell.PRESET: {
         "tasks": ("CupUpright", "WipeBoard"),
         "expert_episodes": 40,
         "critic_steps": evidence_cell.BUDGET["critic_steps"],

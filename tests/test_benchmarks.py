@@ -278,7 +278,7 @@ def test_evidence_compares_rows_that_ran_different_seeds_on_the_seeds_both_ran()
 
 def test_the_main_job_runs_the_evidence_benchmarks_scarce_cell(tmp_path):
     """`hvd-wrap demo` trains and rolls out exactly what benchmarks/evidence.py's
-    evidence_small_8k preset does for the scarce regime: the same data, the same `hvd-wrap train`
+    evidence_cell.PRESET does for the scarce regime: the same data, the same `hvd-wrap train`
     and `hvd-wrap eval` arguments (but where the eval report is written)."""
     import shlex
 
@@ -291,7 +291,7 @@ def test_the_main_job_runs_the_evidence_benchmarks_scarce_cell(tmp_path):
     for method in demo.METHODS:
         for seed in (0, 2):
             job = evidence.jobs_for(["CupUpright"], ["scarce"], (method,), (seed,),
-                                    "evidence_small_8k")[0]
+                                    evidence_cell.PRESET)[0]
             assert dict(job.data.episodes_per_source) == evidence_cell.SCARCE_EPISODES
             assert job.data.seed == evidence_cell.DATA_SEED
             assert job.eval_episodes == evidence_cell.EVAL_EPISODES and job.eval_max_steps is None
@@ -309,7 +309,7 @@ def test_the_main_job_runs_the_evidence_benchmarks_scarce_cell(tmp_path):
 def test_the_main_job_prints_hvds_difference_as_the_evidence_table_does():
     import evidence
 
-    from hvd_adapters.sim import demo
+    from hvd_adapters.sim import demo, evidence_cell
 
     counts = {"hvd": 9, "il_expert": 3, "pct_bc": 12}
     rows = {m: {"label": label, "success_rate": counts[m] / 30, "successes": counts[m],
@@ -317,12 +317,12 @@ def test_the_main_job_prints_hvds_difference_as_the_evidence_table_does():
             for m, label in demo.METHODS.items()}
     mine = demo.hvd_differences(rows)
     jobs = evidence.jobs_for(["CupUpright"], ["scarce"], tuple(demo.METHODS), (0,),
-                             "evidence_small_8k")
+                             evidence_cell.PRESET)
     results = {j.key: {"tasks": {"CupUpright": {
         "success_rate": counts[j.labels["method"]] / 30, "episodes": 30, "stage_score": 0.5}}}
         for j in jobs}
     table = {d["minus"]: d for d in evidence.differences(evidence.pooled(jobs, results),
-                                                         preset_name="evidence_small_8k")
+                                                         preset_name=evidence_cell.PRESET)
              if d["row"] == "hvd" and not d["task"].startswith("mean")}
     assert set(mine) == {"il_expert", "pct_bc"}
     for other, d in mine.items():

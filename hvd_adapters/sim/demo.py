@@ -2,7 +2,7 @@
 size this CPU finishes in minutes.
 
 One cell of the evidence benchmark, exactly (hvd_adapters/sim/evidence_cell.py, the settings
-benchmarks/evidence.py's evidence_small_8k preset reads): one WB-Sim task in the scarce regime
+benchmarks/evidence.py's evidence_demo_3k preset reads): one WB-Sim task in the scarce regime
 (few expert demonstrations, many imperfect teleoperation runs and policy rollouts), Diffusion
 Policy trained three ways on it: by imitation on the expert part, by %BC (imitation on the best
 episodes by return) and with HVD on all of it. Each is rolled out under the paper's

@@ -1,6 +1,7 @@
-"""One cell of the evidence benchmark at its CPU budget, in the one place both of its users read:
-benchmarks/tables.py (preset evidence_small_8k, run by benchmarks/evidence.py) and `hvd-wrap
-demo` (hvd_adapters/sim/demo.py), so that the demo's figures are that cell of the evidence table.
+"""One cell of the evidence benchmark at the demo's budget, in the one place both of its users
+read: benchmarks/tables.py (preset PRESET, run by `benchmarks/evidence.py --preset PRESET`) and
+`hvd-wrap demo` (hvd_adapters/sim/demo.py), so that the demo's figures are that cell of the
+evidence table.
 
 A cell: one WB-Sim task's dataset (generated with DATA_SEED whatever the training seed), DP
 trained with TRAIN_SETTINGS + DP_SETTINGS + BUDGET's steps and one method's settings, then
@@ -16,10 +17,12 @@ DATA_SEED = 0
 # every backbone's training settings in the benchmarks (tables.COMMON)
 TRAIN_SETTINGS = {"critic_preset": "cpu", "chunk_size": 16, "critic_lr": 0.0003,
                   "critic_batch_size": 64, "policy_batch_size": 32, "policy_lr": 0.001}
-# the dp U-Net of this budget: policies/dp/config.py's cpu_small (half cpu's channels, DDIM in
-# 10 of the 20 steps at inference)
-DP_SETTINGS = {"policy_options.preset": "cpu_small"}
-BUDGET = {"critic_steps": 2000, "policy_steps": 8000, "log_every": 200}
+PRESET = "evidence_demo_3k"  # its name in benchmarks/tables.py PRESETS
+# the dp U-Net of the evidence preset (policies/dp/config.py cpu), at 3,000 policy steps so that
+# the demo's three runs end within 20 minutes on two cores: undertrained (the evidence preset
+# trains 16,000)
+DP_SETTINGS = {"policy_options.preset": "cpu"}
+BUDGET = {"critic_steps": 1000, "policy_steps": 3000, "log_every": 200}
 EVAL_EPISODES = 30
 PERTURBATIONS = "pose,object,distractor"
 # the methods the demo trains, with the settings that make each one (tables.METHODS' rows)

@@ -31,8 +31,9 @@ PRESETS: dict[str, dict] = {
     },
     # The cpu preset at a quarter of its U-Net's convolution FLOPs (half the channels), sampled
     # by DDIM in 10 of its 20 steps (adapter.py INFERENCE_SCHEDULERS: it trains as the DDPM);
-    # one thread trains it at 1.8x cpu's steps per second (benchmarks/evidence.py, preset
-    # evidence_small_8k).
+    # one thread trains it at 1.8-2.0x cpu's steps per second, but it learns too little: at
+    # 8,000 steps its loss stays at 0.25 (cpu: 0.05 by step 1,000), and IL on plentiful Cup
+    # Upright succeeds 0.00 (benchmarks/tables.py preset evidence_small_8k).
     "cpu_small": {
         "n_obs_steps": 2,
         "horizon": 16,
