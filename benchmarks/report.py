@@ -97,7 +97,8 @@ def seeds_text(seeds: list[int]) -> str:
 
 def preset_text(data: dict) -> str:
     c = data["config"]
-    return (f"Diffusion Policy at its cpu preset, {c['critic_steps']:,} critic + "
+    dp_preset = c.get("backbone_settings", {}).get("dp", {}).get("policy_options.preset", "cpu")
+    return (f"Diffusion Policy at its {dp_preset} preset, {c['critic_steps']:,} critic + "
             f"{c['policy_steps']:,} policy steps, {c['eval_episodes']} perturbed rollouts per run")
 
 
@@ -165,7 +166,9 @@ def section_evidence_others() -> str:
              "uniformly (`policy_sampling`)"),
             ("evidence_16k_report.json", "Reported seeds of the weighted draw's first runs"),
             ("evidence_credit_tuning.json", "Tuning seed: each level's credit, increment "
-             "(the default) against Eq. 7's u_i (`level_credit`)")):
+             "(the default) against Eq. 7's u_i (`level_credit`)"),
+            ("evidence_small_8k_tuning.json", "Tuning seed: a cheaper preset (U-Net "
+             "(32, 64, 128), 8,000 policy steps, DDIM in 10 steps), not adopted")):
         data = load(name)
         parts.append(f"### {title}\n\n{preset_text(data)}, unless the row says otherwise.\n\n"
                      f"{provenance(name, data)}\n\n{evidence_tables(data)}")
@@ -332,7 +335,8 @@ SECTIONS = (
             ("evidence_16k_rows.json",), section_evidence_rows),
     Section("The settings behind the defaults",
             ("evidence_16k_tuning.json", "evidence_16k_report.json",
-             "evidence_credit_tuning.json"), section_evidence_others),
+             "evidence_credit_tuning.json", "evidence_small_8k_tuning.json"),
+            section_evidence_others),
     Section("What the weights do", ("weighting_cup.json",), section_weighting),
     Section("What the critics credit",
             ("credit_cup.json", "credit_cpu.json", "credit_outcome_scarce.json",

@@ -29,6 +29,7 @@ from common import (
 )
 
 from hvd_adapters.config import CRITIC_METHODS
+from hvd_adapters.sim import evidence_cell
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -82,6 +83,40 @@ PRESETS = {
         "budget_min": None,
         "second_task": "PenInsert",
     },
+    # evidence's budget at half its policy steps on the dp cpu_small U-Net (half the channels,
+    # DDIM in 10 steps at inference): side by side with evidence on one core each it trained
+    # 2.0x the steps per CPU second, and a replan costs 69 ms of CPU against 237; but it learns
+    # too little: IL on plentiful Cup Upright's expert part, tuning seed 0, 0.00 [0.00, 0.11]
+    # (stage score 0.00; its loss stays at 0.25 where cpu's reaches 0.05 by step 1,000)
+    "evidence_small_8k": {
+        "tasks": ("CupUpright", "WipeBoard"),
+        "expert_episodes": 40,
+        "critic_steps": 2000,
+        "policy_steps": 8000,
+        "eval_episodes": 30,
+        "eval_max_steps": None,
+        "seeds": (1, 2, 3),
+        "table14_total": 100,
+        "log_freq": 200,
+        "budget_min": None,
+        "second_task": "PenInsert",
+        "backbone_settings": {"dp": {"policy_options.preset": "cpu_small"}},
+    },
+    # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
+    evidence_cell.PRESET: {
+        "tasks": ("CupUpright", "WipeBoard"),
+        "expert_episodes": 40,
+        "critic_steps": evidence_cell.BUDGET["critic_steps"],
+        "policy_steps": evidence_cell.BUDGET["policy_steps"],
+        "eval_episodes": evidence_cell.EVAL_EPISODES,
+        "eval_max_steps": None,
+        "seeds": (1, 2, 3),
+        "table14_total": 100,
+        "log_freq": evidence_cell.BUDGET["log_freq"],
+        "budget_min": None,
+        "second_task": "PenInsert",
+        "backbone_settings": {"dp": evidence_cell.DP_SETTINGS},
+    },
     "paper": {
         "tasks": ALL_TASKS,
         "expert_episodes": 100,
@@ -116,14 +151,7 @@ BACKBONES = {
         "critic_settings": STATE_CRITIC,
     },
 }
-COMMON = {
-    "critic_preset": "cpu",
-    "critic_chunk_size": 16,
-    "critic_lr": 0.0003,
-    "critic_batch_size": 64,
-    "policy_batch_size": 32,
-    "policy_lr": 0.001,
-}
+COMMON = evidence_cell.TRAIN_SETTINGS
 METHODS = {
     "il_expert": ("IL (expert part)", {"method": "il_expert"}),
     # twice the evidence preset's policy steps: does IL on plentiful Cup Upright's expert part
@@ -219,6 +247,7 @@ def _job(
     settings = {
         **COMMON,
         **BACKBONES[policy]["settings"],
+        **preset.get("backbone_settings", {}).get(policy, {}),
         "critic_steps": preset["critic_steps"],
         "policy_steps": preset["policy_steps"],
         "log_freq": preset["log_freq"],
