@@ -117,7 +117,22 @@ def headline(rows: dict) -> str:
         f"plentiful it is level with that imitation (mean over "
         f"{' and '.join(plentiful['tasks'])}: "
         f"{signed(plentiful['difference'], plentiful['ci95_bootstrap'])}) and ahead of "
-        f"imitation of all the data ({signed(il_all['difference'], il_all['ci95_bootstrap'])}).")
+        f"imitation of all the data ({signed(il_all['difference'], il_all['ci95_bootstrap'])}). "
+        + data_version_text())
+
+
+def data_version_text() -> str:
+    """What the reported seeds' data were, and the tuning seed's cell on today's data
+    (evidence_credit_tuning.json), so the headline is read with both."""
+    from hvd_adapters.sim.dataset import GENERATOR_VERSION
+
+    rows, now = load("evidence_16k_rows.json"), load("evidence_credit_tuning.json")
+    hvd = cell_of(now, "CupUpright", "scarce", "hvd")
+    return (f"Those runs trained at commit `{rows['commit'][:12]}` on WB-Sim data of generator "
+            f"version 1; on version {GENERATOR_VERSION}'s data, whose imperfect episodes branch "
+            f"from expert ones with one part's mistake, the tuning seed's scarce Cup Upright HVD "
+            f"succeeds {fig(hvd['success_rate'], hvd['ci95'])} (seed {seeds_text(hvd['seeds'])}, "
+            "`evidence_credit_tuning.json`); its reported seeds are not yet measured.")
 
 
 README_ROWS = ("il_expert", "il_all", "pct_bc", "hvd_paper", "hvd_flat", "hvd")
