@@ -179,6 +179,11 @@ METHODS = {
     # the default weighting with Eq. 7's level credit u_i = Q_i - V in place of its increments
     "hvd_u_credit": ("HVD, default weighting, level credit u_i = Q_i - V",
                      {"method": "hvd", "level_credit": "paper"}),
+    # u_i credit with phase 1 on every episode (critic_holdout 0): the default weighting's
+    # settings as they stood for the generator-1 evidence, on today's data
+    "hvd_u_credit_all_episodes": ("HVD, default weighting, u_i credit, critics on every episode",
+                                  {"method": "hvd", "level_credit": "paper",
+                                   "critic_holdout": 0.0}),
     "hvd_sharp": ("HVD, sharper weights (target_ess 0.2)", {"method": "hvd", "target_ess": 0.2}),
     # flatter than the default: on scarce Cup Upright BC on every successful episode (ESS 0.65
     # of the data, uniform within it) beat HVD, whose default ESS 0.5 also varies the weights
