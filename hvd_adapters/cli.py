@@ -255,9 +255,9 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
     run_policy = {"type": policy_name, "device": saved.pop("device", "cpu")}
     run_dataset = {"root": dataset_name}
     for key in ("expert_episodes", "short_episodes"):
-        if saved.get(key, None) is not None:
-            run_dataset[key] = saved[key]
-        saved.pop(key, None)
+        value = saved.pop(key, None)
+        if value is not None:
+            run_dataset[key] = value
     experts = run_dataset.get("expert_episodes")
     if isinstance(experts, str):  # written as "0,3,7"
         run_dataset["expert_episodes"] = parse_expert_episodes(experts)

@@ -25,6 +25,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from hvd_adapters.checkpoint import EVAL_REPORT_JSON
 from hvd_adapters.sim.evaluate import difference_draws, quantile_interval
 from hvd_adapters.sim.evidence_cell import (
     DATA_SEED,
@@ -117,7 +118,7 @@ def commands(run: Path, data: Path, settings: dict, task: str, eval_episodes: in
         train += ["--set", f"{key}={json.dumps(value)}"]
     evaluate = ["eval", "--policy-checkpoint", str(run), "--tasks", task, "--episodes",
                 str(eval_episodes), "--perturbations", PERTURBATIONS, "--workers", "1",
-                "--seed", str(eval_seed(seed)), "--out", str(run / "eval_report.json")]
+                "--seed", str(eval_seed(seed)), "--out", str(run / EVAL_REPORT_JSON)]
     return train, evaluate
 
 
@@ -127,7 +128,7 @@ def _train_and_evaluate(run: Path, data: Path, method: str, settings: dict, task
     output goes to the run's train.log / eval.log, and a failure names that log."""
     cli = [sys.executable, "-m", "hvd_adapters.cli"]
     train, evaluate = (cli + c for c in commands(run, data, settings, task, eval_episodes, seed))
-    report_path = run / "eval_report.json"
+    report_path = run / EVAL_REPORT_JSON
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     run.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
