@@ -240,7 +240,7 @@ def _get(key: str):
 
 
 def profile_phase1(policy: HVDPolicy, trainer: engine.Trainer, warmup: int) -> dict:
-    engine.build_critics(policy, trainer.data)
+    engine.fresh_critics(policy, trainer.data)
     batches, sec = trainer.batches, Sections()
     with ExitStack() as stack:
         _loop_steps(stack, sec)
