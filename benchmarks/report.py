@@ -183,7 +183,9 @@ def section_evidence_others() -> str:
             ("evidence_credit_tuning.json", "Tuning seed: each level's credit, increment "
              "(the default) against Eq. 7's u_i (`level_credit`)"),
             ("evidence_small_8k_tuning.json", "Tuning seed: a cheaper preset (U-Net "
-             "(32, 64, 128), 8,000 policy steps, DDIM in 10 steps), not adopted")):
+             "(32, 64, 128), 8,000 policy steps, DDIM in 10 steps), not adopted"),
+            ("evidence_generator2_tuning.json", "Tuning seed on generator-2 data: IL on the "
+             "expert part, and HVD with u_i credit and critics on every episode")):
         data = load(name)
         parts.append(f"### {title}\n\n{preset_text(data)}, unless the row says otherwise.\n\n"
                      f"{provenance(name, data)}\n\n{evidence_tables(data)}")
@@ -350,7 +352,8 @@ SECTIONS = (
             ("evidence_16k_rows.json",), section_evidence_rows),
     Section("The settings behind the defaults",
             ("evidence_16k_tuning.json", "evidence_16k_report.json",
-             "evidence_credit_tuning.json", "evidence_small_8k_tuning.json"),
+             "evidence_credit_tuning.json", "evidence_small_8k_tuning.json",
+             "evidence_generator2_tuning.json"),
             section_evidence_others),
     Section("What the weights do", ("weighting_cup.json",), section_weighting),
     Section("What the critics credit",
