@@ -36,6 +36,20 @@ RESULTS = Path(__file__).resolve().parent / "results"
 # Budgets. cpu: what fits this 2-core machine (the whole suite within 90 minutes, two one-thread
 # jobs at a time); quick: a smoke test of the machinery; paper: the paper's scale, for a GPU.
 ALL_TASKS = ("PenInsert", "CupUpright", "WipeBoard", "BasketCarry", "TrashDispose")
+# the evidence preset, which the cheaper presets below vary
+EVIDENCE = {
+    "tasks": ("CupUpright", "WipeBoard"),
+    "expert_episodes": 40,
+    "critic_steps": 2000,
+    "policy_steps": 16000,
+    "eval_episodes": 30,
+    "eval_max_steps": None,
+    "seeds": (1, 2, 3),
+    "table14_total": 100,
+    "log_freq": 200,
+    "budget_min": None,
+    "second_task": "PenInsert",
+}
 PRESETS = {
     "quick": {
         "tasks": ("CupUpright",),
@@ -70,51 +84,21 @@ PRESETS = {
     # The second task, chosen on IL alone (plentiful, seed 1): IL on the expert part succeeded
     # 0.27 on WipeBoard (stage 0.67), 0.00 on PenInsert (0.18: grasped, never inserted) and 0.00
     # on BasketCarry (0.33)
-    "evidence": {
-        "tasks": ("CupUpright", "WipeBoard"),
-        "expert_episodes": 40,
-        "critic_steps": 2000,
-        "policy_steps": 16000,
-        "eval_episodes": 30,
-        "eval_max_steps": None,
-        "seeds": (1, 2, 3),
-        "table14_total": 100,
-        "log_freq": 200,
-        "budget_min": None,
-        "second_task": "PenInsert",
-    },
+    "evidence": EVIDENCE,
     # evidence's budget at half its policy steps on the dp cpu_small U-Net (half the channels,
     # DDIM in 10 steps at inference): side by side with evidence on one core each it trained
     # 2.0x the steps per CPU second, and a replan costs 69 ms of CPU against 237; but it learns
     # too little: IL on plentiful Cup Upright's expert part, tuning seed 0, 0.00 [0.00, 0.11]
     # (stage score 0.00; its loss stays at 0.25 where cpu's reaches 0.05 by step 1,000)
-    "evidence_small_8k": {
-        "tasks": ("CupUpright", "WipeBoard"),
-        "expert_episodes": 40,
-        "critic_steps": 2000,
-        "policy_steps": 8000,
-        "eval_episodes": 30,
-        "eval_max_steps": None,
-        "seeds": (1, 2, 3),
-        "table14_total": 100,
-        "log_freq": 200,
-        "budget_min": None,
-        "second_task": "PenInsert",
-        "backbone_settings": {"dp": {"policy_options.preset": "cpu_small"}},
-    },
+    "evidence_small_8k": {**EVIDENCE, "policy_steps": 8000,
+                          "backbone_settings": {"dp": {"policy_options.preset": "cpu_small"}}},
     # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
     evidence_cell.PRESET: {
-        "tasks": ("CupUpright", "WipeBoard"),
-        "expert_episodes": 40,
+        **EVIDENCE,
         "critic_steps": evidence_cell.BUDGET["critic_steps"],
         "policy_steps": evidence_cell.BUDGET["policy_steps"],
         "eval_episodes": evidence_cell.EVAL_EPISODES,
-        "eval_max_steps": None,
-        "seeds": (1, 2, 3),
-        "table14_total": 100,
         "log_freq": evidence_cell.BUDGET["log_freq"],
-        "budget_min": None,
-        "second_task": "PenInsert",
         "backbone_settings": {"dp": evidence_cell.DP_SETTINGS},
     },
     "paper": {
