@@ -9,6 +9,8 @@
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +44,17 @@ class MissingObservationError(ObservationError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+@dataclass
+class BatchEpisode:
+    """One episode of a batched rollout (HVDPolicy.reset_batch): its slot (the index of its
+    seed in reset_batch's seeds), observation history, queued actions and guidance RNG."""
+
+    slot: int
+    generator: torch.Generator  # guided inference's draws, seeded from the episode's seed
+    history: deque | None = None
+    queue: deque = field(default_factory=deque)
+
+
 class HVDPolicy:
     """A backbone adapter with HVD's hierarchical critics, trained in two phases."""
 
@@ -67,6 +80,7 @@ class HVDPolicy:
         self._guidance_generator: torch.Generator | None = None  # seeded from config.seed
         self._guidance_scorer = None  # guided.CriticScorer, built on the first guided step
         self.last_guidance = None  # guided.GuidedChoice of the latest guided replan
+        self._batch: list[BatchEpisode] | None = None  # the live episodes of reset_batch
         self.run_dirs: set[Path] = set()  # run folders this policy trains into (started, resumed)
 
     # ---- set-up from data --------------------------------------------------------------
@@ -131,47 +145,126 @@ class HVDPolicy:
         with the evaluation's worker split."""
         self._obs_history = None
         self._action_queue.clear()
+        self._batch = None
         if self.adapter is not None:
             self.adapter.reset()
         if seed is not None:
-            episode_seed = (self.config.seed * 1_000_003 + int(seed)) % 2**63
+            episode_seed = self._episode_seed(seed)
             self._guidance_generator = torch.Generator().manual_seed(episode_seed)
             torch.manual_seed(episode_seed)  # the backbones sample from the global RNG
+
+    def _episode_seed(self, seed: int) -> int:
+        return (self.config.seed * 1_000_003 + int(seed)) % 2**63
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         """One environment step: obs holds "observation.state" [S] (and images HxWx3 uint8,
         a point cloud [P, 6], "task" str where used); returns the action [D] (float32)."""
+        self._obs_history = self._remember(self._obs_history, self._frame(obs))
         if not self._action_queue:
-            frame = self._frame(obs)
-            spec = self.adapter.spec
-            if self._obs_history is None:
-                self._obs_history = deque([frame] * spec.n_obs_steps, maxlen=spec.n_obs_steps)
-            self._obs_history.append(frame)
-            batch = self._history_batch()
-            self.adapter.eval()
-            if self.config.guidance_samples > 1:
-                actions = self._guided_actions(batch, obs)
-            else:
-                actions = self.adapter.sample_actions(batch)[0]  # [n_action_steps, D]
-            actions = self.normalizer.unnormalize("action", actions.float().cpu())
-            self._action_queue.extend(actions.numpy().astype(np.float32))
-        else:
-            # Keep the observation history current between replanning steps.
-            if self._obs_history is not None:
-                self._obs_history.append(self._frame(obs))
+            self._action_queue.extend(self._plan([self._obs_history], [obs], [None])[0])
         return self._action_queue.popleft()
 
-    def _history_batch(self) -> dict[str, Any]:
-        """The observation history as the adapter's batch of one (adapter.py's convention)."""
-        frames = list(self._obs_history)
-        batch: dict[str, Any] = {k: torch.stack([f[k] for f in frames]).unsqueeze(0)
-                                 for k in frames[-1] if k not in ("task", "task_index")}
-        task = frames[-1]["task"]
-        batch["task"] = [task]
+    def _remember(self, history: deque | None, frame: dict[str, Any]) -> deque:
+        """`history` with `frame` appended; an episode's first frame fills a new history of
+        n_obs_steps copies (nothing was observed before it)."""
+        if history is None:
+            n = self.adapter.spec.n_obs_steps
+            history = deque([frame] * n, maxlen=n)
+        history.append(frame)
+        return history
+
+    def _plan(self, histories: list[deque], observations: Sequence[dict[str, Any]],
+              generators: Sequence[torch.Generator | None]) -> np.ndarray:
+        """The next chunk of each history, unnormalised: float32 [B, n_action_steps, D]. One
+        adapter.sample_actions call for all B; guided, one guided call per history (with its
+        episode's generator; None: the policy's own)."""
+        self.adapter.eval()
+        if self.config.guidance_samples > 1:
+            actions = torch.stack([self._guided_actions(self._history_batch([history]), obs, gen)
+                                   for history, obs, gen in zip(histories, observations,
+                                                                generators, strict=True)])
+        else:
+            actions = self.adapter.sample_actions(self._history_batch(histories))
+        actions = self.normalizer.unnormalize("action", actions.float().cpu())
+        return actions.numpy().astype(np.float32)
+
+    def _history_batch(self, histories: list[deque] | None = None) -> dict[str, Any]:
+        """Observation histories (default: the one-env path's) as the adapter's batch, one row
+        per history (adapter.py's convention)."""
+        histories = [self._obs_history] if histories is None else histories
+        rows = [list(history) for history in histories]
+        batch: dict[str, Any] = {
+            k: torch.stack([torch.stack([f[k] for f in frames]) for frames in rows])
+            for k in rows[0][-1] if k not in ("task", "task_index")}
         tasks = self.adapter.features.tasks
-        batch["task_index"] = torch.tensor([tasks.index(task) if task in tasks else 0])
+        batch["task"] = [frames[-1]["task"] for frames in rows]
+        batch["task_index"] = torch.tensor([tasks.index(task) if task in tasks else 0
+                                            for task in batch["task"]])
         return batch
+
+    # ---- inference: several environments in lockstep ------------------------------------
+    def reset_batch(self, seeds: Sequence[int]) -> None:
+        """Start len(seeds) episodes together, one per environment, for `select_actions`;
+        slot k is the episode of seeds[k]. Started together, they replan on the same steps,
+        and a replan is one adapter.sample_actions call for every live episode.
+
+        Seeding: the global torch RNG (the backbones' sampling) is seeded once, from seeds[0]
+        and the run's seed as `reset(seeds[0])` seeds it. A batch of one then acts as the
+        one-env path; in a larger batch every replan draws the noise of all live episodes
+        together, so an episode's draws depend on the batch's composition (its size, its seeds,
+        which episodes are still live) and differ draw by draw from its one-env rollout's. A
+        given (batch size, seeds) is reproducible. Guided inference (guidance_samples > 1)
+        replans episode by episode, each with its own generator seeded as `reset(seed)` seeds
+        one: its actions are the one-env path's, at one guided call per episode
+        (`last_guidance`: the choice of the last episode replanned)."""
+        seeds = [int(s) for s in seeds]
+        if not seeds:
+            raise ValueError("reset_batch needs at least one episode seed, got none")
+        self.reset(seed=seeds[0])
+        self._batch = [BatchEpisode(k, torch.Generator().manual_seed(self._episode_seed(s)))
+                       for k, s in enumerate(seeds)]
+
+    @property
+    def live_slots(self) -> list[int]:
+        """The slots (indices into reset_batch's seeds) of the batch's episodes still running."""
+        return [episode.slot for episode in self._batch or ()]
+
+    def end_episodes(self, slots: Sequence[int]) -> None:
+        """Drop the episodes of `slots` (their environments ended): their histories and queues
+        are discarded; the others run on in step."""
+        ended = {int(s) for s in slots}
+        unknown = ended - set(self.live_slots)
+        if unknown:
+            raise ValueError(f"end_episodes: slots {sorted(unknown)} are not live episodes of "
+                             f"the batch (live: {self.live_slots})")
+        self._batch = [episode for episode in self._batch if episode.slot not in ended]
+
+    @torch.no_grad()
+    def select_actions(self, observations: Sequence[dict[str, Any]]) -> np.ndarray:
+        """One step of every live episode (`reset_batch`): observations[i] is the observation
+        of slot live_slots[i]'s environment, as select_action takes one; returns the actions
+        float32 [B, D], B = len(live_slots). The episodes whose queue ran out replan together
+        (`_plan`)."""
+        if self._batch is None:
+            raise RuntimeError("select_actions steps a batch of episodes: call "
+                               "reset_batch(seeds) first (select_action steps one)")
+        episodes = self._batch
+        if len(observations) != len(episodes):
+            raise ValueError(
+                f"select_actions got {len(observations)} observations for {len(episodes)} live "
+                f"episodes (slots {self.live_slots}); pass one per live slot, in that order, "
+                "and drop ended episodes with end_episodes(slots)")
+        for episode, obs in zip(episodes, observations, strict=True):
+            episode.history = self._remember(episode.history, self._frame(obs))
+        replan = [i for i, episode in enumerate(episodes) if not episode.queue]
+        if replan:
+            chunks = self._plan([episodes[i].history for i in replan],
+                                [observations[i] for i in replan],
+                                [episodes[i].generator for i in replan])
+            for i, chunk in zip(replan, chunks, strict=True):
+                episodes[i].queue.extend(chunk)
+        return np.stack([episode.queue.popleft() for episode in episodes])
 
     # ---- inference: critic-guided (hvd_adapters/guided.py) -----------------------------
     def configure_guidance(self, samples: int | None = None, rule: str | None = None,
@@ -215,19 +308,23 @@ class HVDPolicy:
             self._guidance_scorer = scorer
         return self._guidance_scorer
 
-    def _guided_actions(self, batch: dict[str, Any], obs: dict[str, Any]) -> torch.Tensor:
-        """N candidates in one batched backbone call, the critic's pick: [n_action_steps, D]."""
+    def _guided_actions(self, batch: dict[str, Any], obs: dict[str, Any],
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+        """N candidates in one batched backbone call, the critic's pick: [n_action_steps, D].
+        `generator`: the draws' RNG (a batched episode's); None: the policy's own."""
         cfg = self.config
         scorer = self.guidance_scorer()
-        if self._guidance_generator is None:
-            self._guidance_generator = torch.Generator().manual_seed(cfg.seed)
+        if generator is None:
+            if self._guidance_generator is None:
+                self._guidance_generator = torch.Generator().manual_seed(cfg.seed)
+            generator = self._guidance_generator
         critic_obs = scorer.env_observation(obs)  # a missing camera is named before sampling
-        with seeded_rng(self._guidance_generator, cfg.device):
+        with seeded_rng(generator, cfg.device):
             chunks = self.adapter.sample_actions(repeat_batch(batch, cfg.guidance_samples))
         choice = choose_chunk(scorer.q, critic_obs,
                               scorer.actions_from(chunks.float(), self.normalizer),
                               cfg.guidance_rule, cfg.guidance_temperature, cfg.guidance_level,
-                              self._guidance_generator)
+                              generator)
         choice.chunk = compose(chunks, choice.indices, scorer.q.level_dims)  # policy's space
         self.last_guidance = choice
         return choice.chunk

@@ -368,6 +368,7 @@ def test_full_disk_is_one_error_line_and_the_run_resumes(toy_root, tmp_path, cap
     (["--episodes", "0"], "--episodes must be >= 1, got 0"),
     (["--workers", "0"], "--workers must be >= 1, got 0"),
     (["--max-steps", "-1"], "--max-steps must be >= 1, got -1"),
+    (["--batch-size", "0"], "--batch-size must be >= 1, got 0"),
     (["--tasks", "Bogus,CupUpright"], "--tasks: ['Bogus'] are not WB-Sim tasks; known: PenInsert"),
 ])
 def test_eval_refuses_bad_flags_and_writes_no_report(tmp_path, capsys, flags, message):

@@ -133,7 +133,7 @@ def cmd_eval(args) -> int:
     from hvd_adapters.sim.evaluate import ScriptedPolicyFactory, evaluate, write_report
 
     for flag, value in (("--episodes", args.episodes), ("--workers", args.workers),
-                        ("--max-steps", args.max_steps)):
+                        ("--max-steps", args.max_steps), ("--batch-size", args.batch_size)):
         if value is not None and value < 1:
             return _error(f"{flag} must be >= 1, got {value}")
     unknown = [t for t in _tasks(args.tasks) or () if t not in TASK_NAMES]
@@ -157,6 +157,7 @@ def cmd_eval(args) -> int:
         num_workers=args.workers,
         seed=args.seed,
         max_steps=args.max_steps,
+        batch_size=args.batch_size,
     )
     if guidance:
         report["config"]["guidance"] = guidance
@@ -237,6 +238,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="cut every episode after this many steps (default: the task's limit)")
     p.add_argument("--perturbations", default="pose,object,distractor")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--batch-size", type=int, default=1, metavar="N",
+                   help="a trained policy rolls out N episodes per worker at a time, in "
+                   "lockstep, sampling them in one backbone call per replan (default 1: one "
+                   "at a time; the scripted sources always step one)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="JSON report path (default eval_report.json; "
                    "with --guidance-* flags: eval_report.json in the working folder)")

@@ -80,36 +80,81 @@ def _run_chunk(
     seeds: Sequence[int],
     perturbations: Sequence[str],
     max_steps: int | None,
+    batch_size: int = 1,
 ) -> list[dict]:
+    """Roll out one episode per seed; with batch_size > 1 and a policy of the batched API
+    (`steps_in_batches`), batch_size episodes at a time in lockstep."""
     from hvd_adapters.sim.env import WBSimEnv
 
     policy = policy_factory()
     # a policy that reads cameras or a point cloud says so; scripted sources read the state
     needs = policy.observation_requirements() if hasattr(policy, "observation_requirements") else {}
-    env = WBSimEnv(task, perturbations=tuple(perturbations), max_steps=max_steps, **needs)
+    batched = batch_size > 1 and steps_in_batches(policy)
+    envs = [WBSimEnv(task, perturbations=tuple(perturbations), max_steps=max_steps, **needs)
+            for _ in range(min(batch_size, len(seeds)) if batched else 1)]
     out = []
-    for seed in seeds:
-        if hasattr(policy, "bind"):
-            policy.bind(env)
-        obs, info = env.reset(seed=int(seed))
-        _reset_policy(policy, int(seed))
-        for _ in range(env.max_steps + env.task.n_stages + 1):
-            obs, _, term, trunc, info = env.step(policy.select_action(obs))
-            if term or trunc:
-                break
-        out.append(
-            {
-                "task": task,
-                "seed": int(seed),
-                "success": bool(info["success"]),
-                "score": float(info["score"]),
-                "stage_scores": info["stage_scores"],
-                "length": int(env.t),
-                "failure": info["failure"],
-            }
-        )
-    env.close()
+    if batched:
+        for start in range(0, len(seeds), batch_size):
+            out += _run_batch(policy, envs, task, [int(s) for s in seeds[start:start + batch_size]])
+    else:
+        env = envs[0]
+        for seed in seeds:
+            if hasattr(policy, "bind"):
+                policy.bind(env)
+            obs, info = env.reset(seed=int(seed))
+            _reset_policy(policy, int(seed))
+            for _ in range(env.max_steps + env.task.n_stages + 1):
+                obs, _, term, trunc, info = env.step(policy.select_action(obs))
+                if term or trunc:
+                    break
+            out.append(_episode_record(task, int(seed), env, info))
+    for env in envs:
+        env.close()
     return out
+
+
+def steps_in_batches(policy) -> bool:
+    """Whether `policy` rolls out several environments in lockstep: reset_batch(seeds),
+    select_actions(observations) -> [B, D], end_episodes(slots) (HVDPolicy's batched API)."""
+    return all(callable(getattr(policy, name, None))
+               for name in ("reset_batch", "select_actions", "end_episodes"))
+
+
+def _run_batch(policy, envs: Sequence[Any], task: str, seeds: list[int]) -> list[dict]:
+    """The episodes of `seeds` at once, seed k in envs[k], stepped in lockstep: each stops at
+    its own termination or truncation (and is dropped from the policy's batch), within the
+    one-env path's step limit. Records in seed order."""
+    obs, info = {}, {}
+    for k, seed in enumerate(seeds):
+        obs[k], info[k] = envs[k].reset(seed=seed)
+    policy.reset_batch(seeds)
+    live = list(range(len(seeds)))
+    env = envs[0]  # one task and max_steps: the same limit for every env
+    for _ in range(env.max_steps + env.task.n_stages + 1):
+        actions = policy.select_actions([obs[k] for k in live])
+        ended = []
+        for k, action in zip(live, actions, strict=True):
+            obs[k], _, term, trunc, info[k] = envs[k].step(action)
+            if term or trunc:
+                ended.append(k)
+        if ended:
+            policy.end_episodes(ended)
+            live = [k for k in live if k not in ended]
+        if not live:
+            break
+    return [_episode_record(task, seed, envs[k], info[k]) for k, seed in enumerate(seeds)]
+
+
+def _episode_record(task: str, seed: int, env, info: dict) -> dict:
+    return {
+        "task": task,
+        "seed": seed,
+        "success": bool(info["success"]),
+        "score": float(info["score"]),
+        "stage_scores": info["stage_scores"],
+        "length": int(env.t),
+        "failure": info["failure"],
+    }
 
 
 def _reset_policy(policy, seed: int) -> None:
@@ -129,9 +174,17 @@ def evaluate(
     num_workers: int = 2,
     seed: int = 0,
     max_steps: int | None = None,
+    batch_size: int = 1,
 ) -> dict:
     """Roll out ``policy_factory()`` (a picklable zero-arg callable returning an object with
     ``reset()`` / ``select_action(obs)``) and aggregate the paper's measures.
+
+    ``batch_size`` > 1: a policy of the batched API (`steps_in_batches`: HVDPolicy) rolls out
+    each worker's seeds batch_size episodes at a time, one environment per episode, in
+    lockstep, so a replan samples every live episode in one backbone call. The episodes,
+    seeds and records are the one-env path's; a batched policy's sampling noise is drawn per
+    batch (HVDPolicy.reset_batch), so its actions differ draw by draw from the one-env
+    path's. Other policies (the scripted sources) step one env.
 
     Returns {"tasks": {task: {"success_rate", "stage_score", "stage_means", "episodes"}},
              "average": {"success_rate", "stage_score"}, "config": {...}}.
@@ -142,7 +195,7 @@ def evaluate(
     # refused here, before a worker starts: a count of 0 reports NaN, an unknown task fails
     # inside a worker process
     for name, value in (("episodes_per_task", episodes_per_task), ("num_workers", num_workers),
-                        ("max_steps", max_steps)):
+                        ("max_steps", max_steps), ("batch_size", batch_size)):
         if value is not None and value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
     unknown = [t for t in tasks if t not in TASKS]
@@ -157,12 +210,14 @@ def evaluate(
     results: list[dict] = []
     if num_workers <= 1:
         for task, seeds in jobs:
-            results += _run_chunk(policy_factory, task, seeds, perturbations, max_steps)
+            results += _run_chunk(policy_factory, task, seeds, perturbations, max_steps,
+                                  batch_size)
     else:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=num_workers, mp_context=ctx) as pool:
             futs = [
-                pool.submit(_run_chunk, policy_factory, t, s, perturbations, max_steps)
+                pool.submit(_run_chunk, policy_factory, t, s, perturbations, max_steps,
+                            batch_size)
                 for t, s in jobs
             ]
             for f in futs:
@@ -174,6 +229,7 @@ def evaluate(
             "perturbations": list(perturbations),
             "seed": seed,
             "num_workers": num_workers,
+            "batch_size": batch_size,
         },
     }
     for task in tasks:
