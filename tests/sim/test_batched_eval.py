@@ -1,7 +1,8 @@
 """Batched evaluation (evaluate(batch_size=N), hvd-wrap eval --batch-size N): the same
 per-episode records as the one-env path for a deterministic policy, episodes of different
 lengths in one batch, more slots than episodes, a trained checkpoint's batched rollout
-reproducible, bad batch sizes refused."""
+reproducible and, with an observation-driven sampler, acting step for step as one env at a time,
+bad batch sizes refused."""
 
 from __future__ import annotations
 
@@ -142,3 +143,71 @@ def test_a_trained_checkpoint_rolls_out_in_batches_reproducibly(tiny, tmp_path):
     assert [r["length"] for r in _records(reports[0])] == [12] * 4
     assert [r["seed"] for r in _records(reports[0])] == sorted(r["seed"]
                                                                for r in _records(reports[0]))
+
+
+class ObservationPolicy:
+    """A trained tiny DP checkpoint whose sampler is replaced by a deterministic function of
+    each row's latest (normalised) state: its actions follow the observation, so a batched
+    rollout must reproduce the one-env rollout record for record; only the batch's
+    bookkeeping (which observation, history and queue belong to which episode) can differ."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __call__(self):
+        import torch
+
+        from hvd_adapters.wrap import load_policy_for_rollout
+
+        policy = load_policy_for_rollout(self.path)
+        spec = policy.adapter.spec
+
+        def sample_actions(batch):
+            state = batch["observation.state"][:, -1]  # [B, S]
+            dims = torch.arange(spec.action_dim) % state.shape[1]
+            chunk = torch.tanh(3 * state[:, dims]).unsqueeze(1)
+            return chunk.repeat(1, spec.n_action_steps, 1)
+
+        policy.adapter.sample_actions = sample_actions
+        return policy
+
+
+def test_an_observation_driven_policy_rolls_out_the_same_batched_as_one_env(tiny, tmp_path,
+                                                                           monkeypatch):
+    """Every env step's action, per episode seed, batched (episodes of 3 at a time, the last
+    batch of 2) and one env at a time: the same sequences."""
+    from hvd_adapters.cli import main
+
+    run = tmp_path / "run"
+    assert main(["--policy", "dp", "--dataset", str(tiny), "--out", str(run),
+                 "--set", "method=il_expert", "--set", "policy_steps=2",
+                 "--set", "policy_options={preset: tiny}", "--set", "progress=false"]) == 0
+    actions: dict[int, list[np.ndarray]] = {}
+    reset, step = WBSimEnv.reset, WBSimEnv.step
+
+    def logged_reset(env, *args, seed=None, **kwargs):
+        env.logged_seed = seed
+        actions[seed] = []
+        return reset(env, *args, seed=seed, **kwargs)
+
+    def logged_step(env, action):
+        actions[env.logged_seed].append(np.array(action, copy=True))
+        return step(env, action)
+
+    monkeypatch.setattr(WBSimEnv, "reset", logged_reset)
+    monkeypatch.setattr(WBSimEnv, "step", logged_step)
+    runs = []
+    for batch_size in (1, 3):
+        actions = {}
+        report = evaluate(ObservationPolicy(str(run)), [TASK], 5, PERTURBATIONS, num_workers=1,
+                          max_steps=30, batch_size=batch_size)
+        runs.append((report["tasks"][TASK]["episodes"], actions))
+    (one_env, one_env_actions), (batched, batched_actions) = runs
+    assert one_env == batched
+    assert sorted(one_env_actions) == sorted(batched_actions) and len(one_env_actions) == 5
+    for seed, sequence in one_env_actions.items():
+        assert len(sequence) == len(batched_actions[seed]) == 30
+        assert all(np.array_equal(a, b)
+                   for a, b in zip(sequence, batched_actions[seed], strict=True))
+    # the actions follow the observation: the episodes' first actions differ
+    assert len({one_env_actions[s][0].tobytes() for s in one_env_actions}) == 5
