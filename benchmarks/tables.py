@@ -92,6 +92,11 @@ PRESETS = {
     # (stage score 0.00; its loss stays at 0.25 where cpu's reaches 0.05 by step 1,000)
     "evidence_small_8k": {**EVIDENCE, "policy_steps": 8000,
                           "backbone_settings": {"dp": {"policy_options.preset": "cpu_small"}}},
+    # evidence's U-Net at a quarter of its policy steps, evaluated on the weights' moving average
+    # (policy_ema_decay, as Diffusion Policy evaluates)
+    "evidence_ema_4k": {**EVIDENCE, "policy_steps": 4000,
+                        "backbone_settings": {"dp": {"policy_options.preset": "cpu",
+                                                     "policy_ema_decay": 0.9999}}},
     # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
     evidence_cell.PRESET: {
         **EVIDENCE,

@@ -17,7 +17,10 @@ Layout of a run folder (LeRobot's, `lerobot/common/train_utils.py`'s `save_check
     <step>/algorithm/              hvd.json (normaliser, hierarchy, HVD config, diagnostics),
                                    q, q_target, v and the cached advantages (safetensors)
     <step>/training_state/         rng.safetensors; state.json (phase, step, the optimiser's
-                                   groups and scalars, the schedule) + optimizer.safetensors
+                                   groups and scalars, the schedule) + optimizer.safetensors;
+                                   with policy_ema_decay, mid-phase-2: policy_ema.safetensors
+                                   (the weight average; pretrained_model holds the raw weights
+                                   until the phase's last checkpoint, which holds the average)
     <step>/checksums.json          sha256 and size of every file above, written last
     checkpoints/last               a relative symlink to the newest complete checkpoint, as
                                    LeRobot's `update_last_checkpoint` makes it (runs written before
@@ -118,6 +121,7 @@ class CheckpointFolder:
     training_state = property(lambda self: self.root / TRAINING_STATE)
     rng = property(lambda self: self.root / TRAINING_STATE / "rng.safetensors")
     optimizer = property(lambda self: self.root / TRAINING_STATE / "optimizer.safetensors")
+    policy_ema = property(lambda self: self.root / TRAINING_STATE / "policy_ema.safetensors")
     state_json = property(lambda self: self.root / TRAINING_STATE / STATE_JSON)
     checksums = property(lambda self: self.root / CHECKSUMS)
 
@@ -309,6 +313,20 @@ def load_optimizer(optimizer: torch.optim.Optimizer, meta: dict, tensors: dict[s
             "(e.g. per-level Q heads, before they were stacked): finish that phase with the "
             "version that wrote it, or start the run again")
     optimizer.load_state_dict(state)
+
+
+def load_policy_ema(ema, state: dict, folder: CheckpointFolder) -> None:
+    """Load a mid-phase-2 checkpoint's policy weight average (optim.ParameterEMA) into `ema`;
+    a checkpoint written without one (policy_ema_decay was 0 then) is refused."""
+    if "policy_ema_steps" not in state or not folder.policy_ema.is_file():
+        raise CheckpointError(
+            f"{folder.root}: policy_ema_decay is set but this mid-phase checkpoint holds no "
+            f"policy weight average ({folder.policy_ema.name}); resume it with the settings it "
+            "was written with (policy_ema_decay 0), or start phase 2 again")
+    try:
+        ema.load(load_tensors(folder.policy_ema), int(state["policy_ema_steps"]))
+    except ValueError as err:
+        raise CheckpointError(f"{folder.policy_ema}: {err}; start phase 2 again") from err
 
 
 def atomic_dir(final: Path, write: Callable[[Path], None]) -> Path:
@@ -518,6 +536,9 @@ def _write_policy(policy: HVDPolicy, directory: Path, where: dict | None = None,
             meta, tensors = optimizer_to_files(training.optimizer)
             save_tensors(folder.optimizer, tensors)
             state["optimizer"], state["scheduler"] = meta, training.scheduler.state_dict()
+            if getattr(training, "ema", None) is not None:
+                save_tensors(folder.policy_ema, training.ema.state_tensors())
+                state["policy_ema_steps"] = training.ema.steps
         write_json(folder.state_json, state)
     write_checksums(directory)  # last: it covers every file written above
 

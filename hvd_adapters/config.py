@@ -146,6 +146,10 @@ class HVDSettings:
     policy_lr: float | None = None  # None: the adapter's default (the paper's table for it)
     policy_weight_decay: float | None = None  # None: the adapter's default
     policy_warmup_steps: int | None = None  # learning-rate warm-up; None: the adapter's default
+    # the policy phase keeps an exponential moving average of the policy's weights, as
+    # Diffusion Policy evaluates (optim.ParameterEMA: its decay warms up to this), and the run's
+    # policy is that average; 0: off (the last step's weights)
+    policy_ema_decay: float = 0.0
     # --- inference: critic-guided action selection (hvd_adapters/guided.py) ---
     guidance_samples: int = 1  # N candidate chunks scored by the critic per replan; 1: off
     guidance_rule: GuidanceRule = "argmax"  # argmax | softmax (draw with p ~ exp(A / temp))
@@ -230,6 +234,9 @@ class HVDConfig(HVDSettings):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be >= 0 (0: no weight decay), got {value}")
+        if not 0 <= self.policy_ema_decay < 1:
+            raise ConfigError(f"policy_ema_decay must be in [0, 1) (0: off; Diffusion Policy "
+                              f"uses 0.9999), got {self.policy_ema_decay}")
         if self.policy_warmup_steps is not None and self.policy_warmup_steps < 0:
             raise ConfigError(f"policy_warmup_steps must be >= 0 (0: no warm-up), got "
                               f"{self.policy_warmup_steps}")

@@ -46,7 +46,7 @@ from hvd_adapters.distributed import (
     wrap_module,
 )
 from hvd_adapters.objectives import per_element_weights, sample_weights
-from hvd_adapters.optim import cosine_schedule, make_optimizer
+from hvd_adapters.optim import ParameterEMA, cosine_schedule, make_optimizer
 from hvd_adapters.sampling import sample_indices, stream_seed
 from hvd_adapters.stopping import Interrupted, NonFiniteLoss, stop_after_step, stop_requested
 from hvd_adapters.weights import (
@@ -304,9 +304,11 @@ def critic_phase(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Val
 
 def policy_phase(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights_of,
                  is_expert: torch.Tensor, cfg: HVDConfig, beta: float,
-                 pool_probabilities: torch.Tensor | None = None) -> Phase:
+                 pool_probabilities: torch.Tensor | None = None,
+                 ema: ParameterEMA | None = None) -> Phase:
     """Phase 2: L = L_RL + beta L_BC (Eq. 8-10) over the samples in `pool`, drawn in shuffled
-    epochs or, with `pool_probabilities`, in proportion to them.
+    epochs or, with `pool_probabilities`, in proportion to them; `ema` (the policy's weight
+    average) is updated after every step.
 
     `element_weights_of(idx)` gives W [B, T, D] for samples idx (cached Eq. 7 weights, or ones
     for the IL baselines); `is_expert` [N] bool marks D^E. Under several ranks both means of
@@ -339,6 +341,7 @@ def policy_phase(adapter, batches: BatchMaker, pool: torch.Tensor, element_weigh
 
     return Phase("policy", "phase 2: policy", "policy", cfg.policy_steps, cfg.policy_batch_size,
                  pool, list(adapter.trainable_parameters()), loss, clip_norm=10.0,
+                 after_step=None if ema is None else ema.update,
                  pool_probabilities=pool_probabilities)
 
 
@@ -353,10 +356,11 @@ def fit_critics(q, q_target, v, batches: BatchMaker, cfg: HVDConfig, log: RunLog
 def fit_policy(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights_of, is_expert,
                cfg: HVDConfig, beta: float, log: RunLog, optimizer, scheduler,
                start_step: int = 0, on_save=None,
-               pool_probabilities: torch.Tensor | None = None) -> None:
+               pool_probabilities: torch.Tensor | None = None,
+               ema: ParameterEMA | None = None) -> None:
     """Phase 2 with a given optimiser and schedule (run_phase over policy_phase)."""
     run_phase(policy_phase(adapter, batches, pool, element_weights_of, is_expert, cfg, beta,
-                           pool_probabilities),
+                           pool_probabilities, ema),
               cfg, log, optimizer, scheduler, start_step, on_save)
 
 
@@ -364,10 +368,12 @@ def fit_policy(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights
 @dataclass
 class TrainingState:
     """What a mid-phase checkpoint holds beyond the policy: the phase's optimiser and schedule
-    (training_state/optimizer.safetensors and state.json)."""
+    (training_state/optimizer.safetensors and state.json) and, with policy_ema_decay, the
+    policy's weight average (training_state/policy_ema.safetensors)."""
 
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LRScheduler
+    ema: ParameterEMA | None = None
 
 
 def as_data(data: OfflineData | str | Path) -> OfflineData:
@@ -500,11 +506,15 @@ class Trainer:
                                    opt["eps"])
         scheduler = cosine_schedule(optimizer, warmup, cfg.policy_steps,
                                     opt["min_lr"] / lr if lr else 0.0)
-        start = self._restore(resume, optimizer, scheduler)
+        ema = (ParameterEMA(policy.adapter.trainable_parameters(), cfg.policy_ema_decay)
+               if cfg.policy_ema_decay > 0 else None)
+        start = self._restore(resume, optimizer, scheduler, ema)
         fit_policy(policy.adapter, batches, pool, element_weights_of, data.is_expert, cfg, beta,
                    self.log, optimizer, scheduler, start,
-                   self._saver(TrainingState(optimizer, scheduler)),
-                   None if probabilities is None else probabilities[pool])
+                   self._saver(TrainingState(optimizer, scheduler, ema)),
+                   None if probabilities is None else probabilities[pool], ema)
+        if ema is not None:  # the run's policy is the average (mid-phase checkpoints: the raw)
+            ema.copy_to_params()
         if self.run is not None:
             ckpt.save_checkpoint(policy, self.run, "policy", cfg.policy_steps, complete=True)
 
@@ -544,13 +554,18 @@ class Trainer:
             return ckpt.save_checkpoint(self.policy, run, phase, step, training=training)
         return on_save
 
-    def _restore(self, resume: dict | None, optimizer, scheduler) -> int:
-        """Load a checkpoint's optimiser, schedule and RNG into this phase; its start step."""
+    def _restore(self, resume: dict | None, optimizer, scheduler,
+                 ema: ParameterEMA | None = None) -> int:
+        """Load a checkpoint's optimiser, schedule, RNG (and the policy's weight average)
+        into this phase; its start step."""
         if resume is None:
             return 0
         if not resume["complete"]:  # before the log is touched: a misfit then changes nothing
+            folder = ckpt.CheckpointFolder(resume["checkpoint"])
             ckpt.load_optimizer(optimizer, resume["optimizer"], resume["optimizer_tensors"],
-                                ckpt.CheckpointFolder(resume["checkpoint"]).training_state)
+                                folder.training_state)
+            if ema is not None:
+                ckpt.load_policy_ema(ema, resume, folder)
         done_phase = "weights" if resume["phase"] == "critics" and resume["complete"] else None
         self.log.truncate_after(done_phase or resume["phase"], resume["step"])
         if not resume["complete"]:  # mid-phase; else the phase after it starts from step 0

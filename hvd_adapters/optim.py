@@ -34,3 +34,48 @@ def cosine_schedule(optimizer: torch.optim.Optimizer, warmup: int, total: int,
         progress = min(1.0, (step - warmup) / max(total - warmup, 1))
         return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+class ParameterEMA:
+    """An exponential moving average of parameters, the weights Diffusion Policy evaluates
+    (Chi et al. 2023, diffusers' EMAModel): after the optimiser's step t (0-based),
+    shadow <- d_t shadow + (1 - d_t) theta with d_t = min(max_decay, 1 - (1 + t)^-0.75), so the
+    first step copies the weights and the average's horizon grows with training."""
+
+    POWER = 0.75  # diffusers EMAModel's power for runs of under ~1M steps
+
+    def __init__(self, params, max_decay: float):
+        self.params = list(params)
+        self.max_decay = max_decay
+        self.shadow = [p.detach().clone() for p in self.params]
+        self.steps = 0  # updates so far (= the optimiser's steps in the phase)
+
+    def decay(self, step: int) -> float:
+        return min(self.max_decay, 1.0 - (1.0 + step) ** -self.POWER)
+
+    @torch.no_grad()
+    def update(self) -> None:
+        weight = 1.0 - self.decay(self.steps)
+        torch._foreach_lerp_(self.shadow, [p.detach() for p in self.params], weight)
+        self.steps += 1
+
+    @torch.no_grad()
+    def copy_to_params(self) -> None:
+        """Put the average into the parameters (the end of the phase: the run's policy)."""
+        for param, average in zip(self.params, self.shadow):
+            param.copy_(average)
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        return {f"shadow.{i}": s for i, s in enumerate(self.shadow)}
+
+    def load(self, tensors: dict[str, torch.Tensor], steps: int) -> None:
+        """Restore the average of a mid-phase checkpoint (state_tensors' files, its step)."""
+        if len(tensors) != len(self.shadow) or any(
+                tensors.get(f"shadow.{i}") is None or tensors[f"shadow.{i}"].shape != s.shape
+                for i, s in enumerate(self.shadow)):
+            raise ValueError(f"the checkpoint's policy average holds {len(tensors)} tensors that "
+                             f"do not match the policy's {len(self.shadow)} parameters")
+        with torch.no_grad():
+            for i, s in enumerate(self.shadow):
+                s.copy_(tensors[f"shadow.{i}"])
+        self.steps = steps
