@@ -59,9 +59,9 @@ REGIMES = {
     "plentiful": None,  # WB-50's composition around 40 expert episodes
     "scarce": tuple(evidence_cell.SCARCE_EPISODES.items()),
 }
-# the presets (tables.PRESETS) evidence runs at: the reported budget, a smaller U-Net at half
-# its steps, and the demo's cell
-EVIDENCE_PRESETS = ("evidence", "evidence_small_8k", evidence_cell.PRESET)
+# the presets evidence runs at: the reported budget, its cheaper variants and the demo's cell
+# (tables.PRESETS, each commented there)
+EVIDENCE_PRESETS = tuple(name for name in PRESETS if name.startswith("evidence"))
 CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
 ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
        "hvd_uniform", "hvd_arms_first", "hvd_residual", "hvd_u_credit")
@@ -309,8 +309,8 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=EVIDENCE_PRESETS, default="evidence",
                    help="the budget (tables.PRESETS): evidence (16,000 policy steps, the dp cpu "
-                   f"U-Net), evidence_small_8k (8,000 steps, the dp cpu_small U-Net) or "
-                   f"{evidence_cell.PRESET} (`hvd-wrap demo`'s cell)")
+                   f"U-Net), a cheaper variant of it, or {evidence_cell.PRESET} (`hvd-wrap "
+                   "demo`'s cell)")
     p.add_argument("--seeds", type=parse_seeds,
                    help="tuning (seed 0), report (seeds 1-3), or some seeds of one range, "
                    "e.g. 1,2 (default report)")
