@@ -105,6 +105,8 @@ class Job:
     eval_episodes: int
     seed: int = 0
     eval_max_steps: int | None = None
+    # rollouts stepped together (hvd-wrap eval --batch-size): one U-Net call per replan for all
+    eval_batch_size: int = 1
     labels: dict = field(default_factory=dict)  # what tables read: method, fraction, ...
 
     def fingerprint(self) -> str:
@@ -112,6 +114,8 @@ class Job:
         default changed (policy_sampling became weighted) is not reused as the new default."""
         d = asdict(self)
         d.pop("labels")
+        if d["eval_batch_size"] == 1:  # the one-env rollouts every earlier run was evaluated by
+            d.pop("eval_batch_size")
         d["defaults"] = asdict(HVDConfig())
         return _digest(d)
 
@@ -131,8 +135,10 @@ class Job:
 
         mine = {"policy": self.policy, "settings": effective(self.settings),
                 "data": asdict(self.data), "seed": self.seed, "eval_tasks": list(self.eval_tasks),
-                "eval_episodes": self.eval_episodes, "eval_max_steps": self.eval_max_steps}
+                "eval_episodes": self.eval_episodes, "eval_max_steps": self.eval_max_steps,
+                "eval_batch_size": self.eval_batch_size}
         theirs = {k: record.get(k) for k in mine}
+        theirs["eval_batch_size"] = record.get("eval_batch_size", 1)
         theirs["settings"] = effective(theirs["settings"] or {})
         return record.get("defaults") == _digest(defaults) and plain(mine) == plain(theirs)
 
@@ -170,6 +176,8 @@ class Job:
         ]
         if self.eval_max_steps:  # the quick preset's short rollouts
             evaluate += ["--max-steps", str(self.eval_max_steps)]
+        if self.eval_batch_size > 1:
+            evaluate += ["--batch-size", str(self.eval_batch_size)]
         q = " ".join
         esc = [_shell(c) for c in (train, evaluate)]
         out = run.parent / self.key
@@ -209,6 +217,7 @@ def job_result(job: Job, work: Path) -> dict | None:
         "eval_tasks": list(job.eval_tasks),
         "eval_episodes": job.eval_episodes,
         "eval_max_steps": job.eval_max_steps,
+        "eval_batch_size": job.eval_batch_size,
         "defaults": defaults_digest(),  # the fingerprint matched: these were the run's defaults
         "train_wall_s": round(times[1] - times[0], 1),
         "eval_wall_s": round(times[2] - times[1], 1),

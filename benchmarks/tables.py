@@ -97,12 +97,16 @@ PRESETS = {
     "evidence_ema_4k": {**EVIDENCE, "policy_steps": 4000,
                         "backbone_settings": {"dp": {"policy_options.preset": "cpu",
                                                      "policy_ema_decay": 0.9999}}},
+    "evidence_ema_8k": {**EVIDENCE, "policy_steps": 8000, "eval_batch_size": 30,
+                        "backbone_settings": {"dp": {"policy_options.preset": "cpu",
+                                                     "policy_ema_decay": 0.9999}}},
     # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
     evidence_cell.PRESET: {
         **EVIDENCE,
         "critic_steps": evidence_cell.BUDGET["critic_steps"],
         "policy_steps": evidence_cell.BUDGET["policy_steps"],
         "eval_episodes": evidence_cell.EVAL_EPISODES,
+        "eval_batch_size": evidence_cell.EVAL_BATCH_SIZE,
         "log_freq": evidence_cell.BUDGET["log_freq"],
         "backbone_settings": {"dp": evidence_cell.DP_SETTINGS},
     },
@@ -258,6 +262,7 @@ def _job(
         eval_episodes=preset["eval_episodes"],
         seed=seed,
         eval_max_steps=preset["eval_max_steps"],
+        eval_batch_size=preset.get("eval_batch_size", 1),
         labels={"method": method, "label": METHODS[method][0], **labels},
     )
 

@@ -29,6 +29,7 @@ from hvd_adapters.checkpoint import EVAL_REPORT_JSON
 from hvd_adapters.sim.evaluate import difference_draws, quantile_interval
 from hvd_adapters.sim.evidence_cell import (
     DATA_SEED,
+    EVAL_BATCH_SIZE,
     PERTURBATIONS,
     eval_seed,
     train_settings,
@@ -118,7 +119,8 @@ def commands(run: Path, data: Path, settings: dict, task: str, eval_episodes: in
         train += ["--set", f"{key}={json.dumps(value)}"]
     evaluate = ["eval", "--policy-checkpoint", str(run), "--tasks", task, "--episodes",
                 str(eval_episodes), "--perturbations", PERTURBATIONS, "--workers", "1",
-                "--seed", str(eval_seed(seed)), "--out", str(run / EVAL_REPORT_JSON)]
+                "--seed", str(eval_seed(seed)), "--out", str(run / EVAL_REPORT_JSON),
+                "--batch-size", str(EVAL_BATCH_SIZE)]
     return train, evaluate
 
 

@@ -24,6 +24,9 @@ PRESET = "evidence_demo_3k"  # its name in benchmarks/tables.py PRESETS
 DP_SETTINGS = {"policy_options.preset": "cpu"}
 BUDGET = {"critic_steps": 1000, "policy_steps": 3000, "log_freq": 200}
 EVAL_EPISODES = 30
+# the rollouts stepped together (hvd-wrap eval --batch-size): one U-Net call per replan for all
+# 30; on an evidence checkpoint 6.2x faster than one at a time, success level (docs/SIM.md)
+EVAL_BATCH_SIZE = 30
 PERTURBATIONS = "pose,object,distractor"
 # the methods the demo trains, with the settings that make each one (tables.METHODS' rows)
 METHODS = {"il_expert": {"method": "il_expert"}, "pct_bc": {"method": "pct_bc"},
