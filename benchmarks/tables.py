@@ -100,6 +100,15 @@ PRESETS = {
     "evidence_ema_8k": {**EVIDENCE, "policy_steps": 8000, "eval_batch_size": 30,
                         "backbone_settings": {"dp": {"policy_options.preset": "cpu",
                                                      "policy_ema_decay": 0.9999}}},
+    "evidence_unet2_10k": {**EVIDENCE, "policy_steps": 10000, "eval_batch_size": 30,
+                           "backbone_settings": {"dp": {
+                               "policy_options.preset": "cpu",
+                               "policy_options.diffusion": {"down_dims": [64, 128]}}}},
+    "evidence_unet2_ema_10k": {**EVIDENCE, "policy_steps": 10000, "eval_batch_size": 30,
+                               "backbone_settings": {"dp": {
+                                   "policy_options.preset": "cpu",
+                                   "policy_options.diffusion": {"down_dims": [64, 128]},
+                                   "policy_ema_decay": 0.9999}}},
     # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
     evidence_cell.PRESET: {
         **EVIDENCE,
