@@ -92,12 +92,30 @@ PRESETS = {
     # (stage score 0.00; its loss stays at 0.25 where cpu's reaches 0.05 by step 1,000)
     "evidence_small_8k": {**EVIDENCE, "policy_steps": 8000,
                           "backbone_settings": {"dp": {"policy_options.preset": "cpu_small"}}},
+    # evidence's U-Net at a quarter of its policy steps, evaluated on the weights' moving average
+    # (policy_ema_decay, as Diffusion Policy evaluates)
+    "evidence_ema_4k": {**EVIDENCE, "policy_steps": 4000,
+                        "backbone_settings": {"dp": {"policy_options.preset": "cpu",
+                                                     "policy_ema_decay": 0.9999}}},
+    "evidence_ema_8k": {**EVIDENCE, "policy_steps": 8000, "eval_batch_size": 30,
+                        "backbone_settings": {"dp": {"policy_options.preset": "cpu",
+                                                     "policy_ema_decay": 0.9999}}},
+    "evidence_unet2_10k": {**EVIDENCE, "policy_steps": 10000, "eval_batch_size": 30,
+                           "backbone_settings": {"dp": {
+                               "policy_options.preset": "cpu",
+                               "policy_options.diffusion": {"down_dims": [64, 128]}}}},
+    "evidence_unet2_ema_10k": {**EVIDENCE, "policy_steps": 10000, "eval_batch_size": 30,
+                               "backbone_settings": {"dp": {
+                                   "policy_options.preset": "cpu",
+                                   "policy_options.diffusion": {"down_dims": [64, 128]},
+                                   "policy_ema_decay": 0.9999}}},
     # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
     evidence_cell.PRESET: {
         **EVIDENCE,
         "critic_steps": evidence_cell.BUDGET["critic_steps"],
         "policy_steps": evidence_cell.BUDGET["policy_steps"],
         "eval_episodes": evidence_cell.EVAL_EPISODES,
+        "eval_batch_size": evidence_cell.EVAL_BATCH_SIZE,
         "log_freq": evidence_cell.BUDGET["log_freq"],
         "backbone_settings": {"dp": evidence_cell.DP_SETTINGS},
     },
@@ -253,6 +271,7 @@ def _job(
         eval_episodes=preset["eval_episodes"],
         seed=seed,
         eval_max_steps=preset["eval_max_steps"],
+        eval_batch_size=preset.get("eval_batch_size", 1),
         labels={"method": method, "label": METHODS[method][0], **labels},
     )
 
