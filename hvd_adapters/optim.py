@@ -62,7 +62,7 @@ class ParameterEMA:
     @torch.no_grad()
     def copy_to_params(self) -> None:
         """Put the average into the parameters (the end of the phase: the run's policy)."""
-        for param, average in zip(self.params, self.shadow):
+        for param, average in zip(self.params, self.shadow, strict=True):
             param.copy_(average)
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
