@@ -189,7 +189,43 @@ def section_evidence_others() -> str:
         data = load(name)
         parts.append(f"### {title}\n\n{preset_text(data)}, unless the row says otherwise.\n\n"
                      f"{provenance(name, data)}\n\n{evidence_tables(data)}")
-    return "\n\n".join(parts)
+    return "\n\n".join(parts + [section_cheaper_presets()])
+
+
+CHEAPER_PRESETS = ("evidence_plentiful_il_tuning.json", "evidence_ema_4k_tuning.json",
+                   "evidence_ema_8k_tuning.json", "evidence_unet2_10k_tuning.json",
+                   "evidence_unet2_ema_10k_tuning.json")
+
+
+def section_cheaper_presets() -> str:
+    """IL on plentiful Cup Upright's expert part, tuning seed, at the evidence preset and at
+    each cheaper variant tried: success and what the cell cost (one thread each)."""
+    body, base = [], None
+    for name in CHEAPER_PRESETS:
+        data = load(name)
+        run = data["runs"][0]
+        settings = run["settings"]
+        cost = run["train_wall_s"] + run["eval_wall_s"]
+        base = base or cost
+        unet = (settings.get("policy_options.diffusion") or {}).get("down_dims", [64, 128, 256])
+        lo, hi = data["cells"][0]["ci95"]
+        body.append([f"`{data['preset']}`", f"{settings['policy_steps']:,}",
+                     str(tuple(unet)), f"{settings.get('policy_ema_decay', 0.0):g}",
+                     str(run.get("eval_batch_size", 1)),
+                     f"{data['cells'][0]['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]",
+                     f"{data['cells'][0]['stage_score']:.2f}",
+                     f"{run['train_wall_s']:,.0f}", f"{run['eval_wall_s']:,.0f}",
+                     f"{cost / base:.2f}"])
+    files = ", ".join(f"`benchmarks/results/{n}`" for n in CHEAPER_PRESETS)
+    commands = "\n".join(f"- {provenance(n, load(n))}" for n in CHEAPER_PRESETS)
+    return ("### Tuning seed: cheaper presets, IL on plentiful Cup Upright's expert part\n\n"
+            "The evidence preset (first row) and each variant tried to cut its cost, on the "
+            "tuning seed's generator-2 data; one thread each, two runs at a time (wall seconds "
+            "of a shared machine: read the last column's ratios). None holds the evidence "
+            "preset's success, so none was adopted. " + files + ".\n\n" + commands + "\n\n"
+            + _md_table(["preset", "policy steps", "U-Net", "policy_ema_decay",
+                         "rollouts in batches of", "success [Wilson 95 %]", "stage score",
+                         "train s", "rollout s", "cell / evidence's"], body))
 
 
 # ---- what the critics and weights do ---------------------------------------------------------
@@ -353,7 +389,7 @@ SECTIONS = (
     Section("The settings behind the defaults",
             ("evidence_16k_tuning.json", "evidence_16k_report.json",
              "evidence_credit_tuning.json", "evidence_small_8k_tuning.json",
-             "evidence_generator2_tuning.json"),
+             "evidence_generator2_tuning.json", *CHEAPER_PRESETS),
             section_evidence_others),
     Section("What the weights do", ("weighting_cup.json",), section_weighting),
     Section("What the critics credit",

@@ -50,6 +50,14 @@ EVIDENCE = {
     "budget_min": None,
     "second_task": "PenInsert",
 }
+
+
+def _cheaper(policy_steps: int, dp_settings: dict, **preset) -> dict:
+    """EVIDENCE at `policy_steps` with the dp cpu U-Net's settings changed by `dp_settings`."""
+    return {**EVIDENCE, "policy_steps": policy_steps, **preset,
+            "backbone_settings": {"dp": {"policy_options.preset": "cpu", **dp_settings}}}
+
+
 PRESETS = {
     "quick": {
         "tasks": ("CupUpright",),
@@ -92,23 +100,18 @@ PRESETS = {
     # (stage score 0.00; its loss stays at 0.25 where cpu's reaches 0.05 by step 1,000)
     "evidence_small_8k": {**EVIDENCE, "policy_steps": 8000,
                           "backbone_settings": {"dp": {"policy_options.preset": "cpu_small"}}},
-    # evidence's U-Net at a quarter of its policy steps, evaluated on the weights' moving average
-    # (policy_ema_decay, as Diffusion Policy evaluates)
-    "evidence_ema_4k": {**EVIDENCE, "policy_steps": 4000,
-                        "backbone_settings": {"dp": {"policy_options.preset": "cpu",
-                                                     "policy_ema_decay": 0.9999}}},
-    "evidence_ema_8k": {**EVIDENCE, "policy_steps": 8000, "eval_batch_size": 30,
-                        "backbone_settings": {"dp": {"policy_options.preset": "cpu",
-                                                     "policy_ema_decay": 0.9999}}},
-    "evidence_unet2_10k": {**EVIDENCE, "policy_steps": 10000, "eval_batch_size": 30,
-                           "backbone_settings": {"dp": {
-                               "policy_options.preset": "cpu",
-                               "policy_options.diffusion": {"down_dims": [64, 128]}}}},
-    "evidence_unet2_ema_10k": {**EVIDENCE, "policy_steps": 10000, "eval_batch_size": 30,
-                               "backbone_settings": {"dp": {
-                                   "policy_options.preset": "cpu",
-                                   "policy_options.diffusion": {"down_dims": [64, 128]},
-                                   "policy_ema_decay": 0.9999}}},
+    # Variants of evidence tried for a cheaper cell (docs/EVIDENCE.md, "cheaper presets"): a
+    # quarter and half of its policy steps evaluated on the weights' moving average
+    # (policy_ema_decay, as Diffusion Policy evaluates), and a two-level U-Net (64, 128) at
+    # 2.2x the steps per second, raw and averaged. IL on plentiful Cup Upright's expert part,
+    # tuning seed: 0.07, 0.30, 0.20, 0.20 against evidence's 0.80; none adopted
+    "evidence_ema_4k": _cheaper(4000, {"policy_ema_decay": 0.9999}),
+    "evidence_ema_8k": _cheaper(8000, {"policy_ema_decay": 0.9999}, eval_batch_size=30),
+    "evidence_unet2_10k": _cheaper(10000, {"policy_options.diffusion": {"down_dims": [64, 128]}},
+                                   eval_batch_size=30),
+    "evidence_unet2_ema_10k": _cheaper(
+        10000, {"policy_options.diffusion": {"down_dims": [64, 128]}, "policy_ema_decay": 0.9999},
+        eval_batch_size=30),
     # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
     evidence_cell.PRESET: {
         **EVIDENCE,
