@@ -371,7 +371,50 @@ def section_cost() -> str:
                     f"{optimizer['median']['default'][step]:.1f}",
                     f"{optimizer['median']['fused'][step]:.1f}",
                     f"{ratio:.2f}"]
-                   for step, ratio in optimizer["ratio_default_over_fused"].items()])])
+                   for step, ratio in optimizer["ratio_default_over_fused"].items()]),
+        section_batched_rollouts()])
+
+
+def section_batched_rollouts() -> str:
+    import eval_batch
+
+    data = load("eval_batch_cpu.json")
+    return ("### Batched rollouts\n\n"
+            f"One checkpoint (`{data['checkpoint']}`, the evidence preset's IL on plentiful "
+            f"{data['task']}'s expert part, tuning seed) rolled out {data['episodes']} times "
+            "under the perturbations at each `hvd-wrap eval --batch-size`, one process at a "
+            "time, one thread. The episodes and seeds are the same at every batch size; the "
+            "sampling noise is drawn per batch, so success differs by sampling noise alone "
+            "(with a noiseless sampler every action is the same: "
+            "tests/sim/test_batched_eval.py).\n\n"
+            f"{provenance('eval_batch_cpu.json', data)}\n\n{eval_batch.markdown(data)}")
+
+
+def main_job_text() -> str:
+    """What the main job printed from a fresh clone (main_job_cpu.json), and where the same cell
+    stands at the evidence preset's budget."""
+    data = load("main_job_cpu.json")
+    demo = data["demo"]
+    task = demo["task"]
+
+    def at_16k(name: str, row: str) -> str:
+        c = cell_of(load(name), task, "scarce", row)
+        return f"{c['success_rate']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
+
+    load_before = data["load_average_before"][0]
+    return (f"From a fresh clone of commit `{data['commit'][:12]}` on this {data['cpus']}-core "
+            f"machine (load average {load_before:.1f} at the start), `bash scripts/run.sh` took "
+            f"{data['wall_s'] / 60:.1f} minutes, {data['install_s'] / 60:.1f} of them installing "
+            f"(`benchmarks/results/main_job_cpu.json`, `python benchmarks/main_job.py`). It "
+            f"printed:\n\n```text\n{data['table']}\n```\n\n"
+            "These are the cells of `python benchmarks/evidence.py --preset "
+            f"evidence_demo_3k --seeds tuning --tasks {task} --regimes scarce --rows "
+            "il_expert,pct_bc,hvd` (the demo runs the harness's commands). At 3,000 policy steps "
+            "the policies are undertrained: at the evidence preset's 16,000 the same task, "
+            "regime and tuning seed gave IL on the expert part "
+            f"{at_16k('evidence_generator2_tuning.json', 'il_expert')} and HVD "
+            f"{at_16k('evidence_credit_tuning.json', 'hvd')} (docs/EVIDENCE.md, \"The settings "
+            "behind the defaults\"): on this data HVD does not beat imitation at either budget.")
 
 
 # ---- the pages -------------------------------------------------------------------------------
@@ -404,8 +447,9 @@ SECTIONS = (
              "guidance_success_plentiful.json"), section_guidance),
     Section("Cost and scale",
             ("cost_dp.json", "cost_pi0.json", "cost_wbvima.json", "scale_cpu.json",
-             "optimizer_cpu.json"), section_cost),
+             "optimizer_cpu.json", "eval_batch_cpu.json"), section_cost),
     Section("Where an evidence cell's time goes", ("profile_cpu.json",), None, page=PERFORMANCE),
+    Section("The main job from a fresh clone", ("main_job_cpu.json",), main_job_text),
 )
 
 
@@ -440,7 +484,8 @@ def credit_page() -> str:
 
 def readme_blocks() -> dict[str, str]:
     rows = load("evidence_16k_rows.json")
-    return {"headline": headline(rows), "evidence": readme_table(rows)}
+    return {"headline": headline(rows), "evidence": readme_table(rows),
+            "main-job": main_job_text()}
 
 
 def with_blocks(text: str, blocks: dict[str, str]) -> str:

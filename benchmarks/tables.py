@@ -44,6 +44,10 @@ EVIDENCE = {
     "policy_steps": 16000,
     "eval_episodes": 30,
     "eval_max_steps": None,
+    # the 30 rollouts stepped together (hvd-wrap eval --batch-size): 5-6x less rollout time,
+    # the same episodes (docs/EVIDENCE.md, "Batched rollouts"); the runs of
+    # evidence_16k_*.json rolled out one at a time
+    "eval_batch_size": 30,
     "seeds": (1, 2, 3),
     "table14_total": 100,
     "log_freq": 200,
@@ -98,20 +102,18 @@ PRESETS = {
     # 2.0x the steps per CPU second, and a replan costs 69 ms of CPU against 237; but it learns
     # too little: IL on plentiful Cup Upright's expert part, tuning seed 0, 0.00 [0.00, 0.11]
     # (stage score 0.00; its loss stays at 0.25 where cpu's reaches 0.05 by step 1,000)
-    "evidence_small_8k": {**EVIDENCE, "policy_steps": 8000,
+    "evidence_small_8k": {**EVIDENCE, "policy_steps": 8000, "eval_batch_size": 1,
                           "backbone_settings": {"dp": {"policy_options.preset": "cpu_small"}}},
     # Variants of evidence tried for a cheaper cell (docs/EVIDENCE.md, "cheaper presets"): a
     # quarter and half of its policy steps evaluated on the weights' moving average
     # (policy_ema_decay, as Diffusion Policy evaluates), and a two-level U-Net (64, 128) at
     # 2.2x the steps per second, raw and averaged. IL on plentiful Cup Upright's expert part,
     # tuning seed: 0.07, 0.30, 0.20, 0.20 against evidence's 0.80; none adopted
-    "evidence_ema_4k": _cheaper(4000, {"policy_ema_decay": 0.9999}),
-    "evidence_ema_8k": _cheaper(8000, {"policy_ema_decay": 0.9999}, eval_batch_size=30),
-    "evidence_unet2_10k": _cheaper(10000, {"policy_options.diffusion": {"down_dims": [64, 128]}},
-                                   eval_batch_size=30),
+    "evidence_ema_4k": _cheaper(4000, {"policy_ema_decay": 0.9999}, eval_batch_size=1),
+    "evidence_ema_8k": _cheaper(8000, {"policy_ema_decay": 0.9999}),
+    "evidence_unet2_10k": _cheaper(10000, {"policy_options.diffusion": {"down_dims": [64, 128]}}),
     "evidence_unet2_ema_10k": _cheaper(
-        10000, {"policy_options.diffusion": {"down_dims": [64, 128]}, "policy_ema_decay": 0.9999},
-        eval_batch_size=30),
+        10000, {"policy_options.diffusion": {"down_dims": [64, 128]}, "policy_ema_decay": 0.9999}),
     # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
     evidence_cell.PRESET: {
         **EVIDENCE,

@@ -395,7 +395,7 @@ def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(t
               "settings": {**hvd_1.settings, "policy_sampling": "weighted"},
               "data": {**vars(hvd_1.data), "tasks": ["CupUpright"]}, "seed": 1,
               "eval_tasks": ["CupUpright"], "eval_episodes": 30, "eval_max_steps": None,
-              "defaults": defaults_digest(),
+              "eval_batch_size": hvd_1.eval_batch_size, "defaults": defaults_digest(),
               "tasks": {"CupUpright": {"success_rate": 0.2, "episodes": 30, "stage_score": 0.5}}}
     undigested = {**record, "key": "old", "seed": 2}
     undigested.pop("defaults")  # a run from before records held the defaults: never counted
@@ -407,6 +407,10 @@ def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(t
     assert included[hvd_1.key]["included_as"] == record["key"]
     assert not hvd_1.trains_as({**record, "settings": {**record["settings"], "policy_steps": 8}})
     assert not hvd_1.trains_as({**record, "defaults": "0" * 12})
+    # the preset rolls out in batches: a record of one-env rollouts (no eval_batch_size, as
+    # evidence_16k_*.json's) was evaluated otherwise
+    assert hvd_1.eval_batch_size == 30
+    assert not hvd_1.trains_as({k: v for k, v in record.items() if k != "eval_batch_size"})
     cell = next(c for c in evidence.pooled(jobs, included) if c["row"] == "hvd")
     assert cell["successes"] == 6 and cell["seeds"] == [1]
     assert "hvd-wrap train" in hvd_1.script(tmp_path)  # still a Job's method beside trains_as

@@ -155,15 +155,18 @@ def _child(cmd: list[str], log_path: Path, env: dict) -> None:
 
 def format_table(task: str, rows: dict, differences: dict) -> str:
     n = next(iter(rows.values()))["rollouts"]
+    names = [row["label"] for row in rows.values()]
+    names += ["HVD - " + rows[method]["label"] for method in differences]
+    w = max(len(name) for name in names) + 2  # the label column
     lines = [f"[demo] {task}, scarce data, {n} perturbed rollouts each:",
-             f"{'':28}{'success':>8}  {'95 % CI (Wilson)':>16}{'stage score':>13}"]
+             f"{'':{w}}{'success':>10}  {'95 % CI (Wilson)':>19}{'stage score':>13}"]
     for row in rows.values():
         lo, hi = row["ci95"]
-        lines.append(f"{row['label']:28}{row['success_rate']:>8.2f}  "
-                     f"{f'[{lo:.2f}, {hi:.2f}]':>16}{row['stage_score']:>13.2f}")
-    lines.append(f"{'':28}{'difference':>10}  {'95 % CI (bootstrap)':>19}")
+        lines.append(f"{row['label']:{w}}{row['success_rate']:>10.2f}  "
+                     f"{f'[{lo:.2f}, {hi:.2f}]':>19}{row['stage_score']:>13.2f}")
+    lines.append(f"{'':{w}}{'difference':>10}  {'95 % CI (bootstrap)':>19}")
     for method, d in differences.items():
         lo, hi = d["ci95_bootstrap"]
-        lines.append(f"{'HVD - ' + rows[method]['label']:28}{d['difference']:>+10.2f}  "
+        lines.append(f"{'HVD - ' + rows[method]['label']:{w}}{d['difference']:>+10.2f}  "
                      f"{f'[{lo:+.2f}, {hi:+.2f}]':>19}")
     return "\n".join(lines)
