@@ -106,9 +106,10 @@ PRESETS = {
                           "backbone_settings": {"dp": {"policy_options.preset": "cpu_small"}}},
     # Variants of evidence tried for a cheaper cell (docs/EVIDENCE.md, "cheaper presets"): a
     # quarter and half of its policy steps evaluated on the weights' moving average
-    # (policy_ema_decay, as Diffusion Policy evaluates), and a two-level U-Net (64, 128) at
-    # 2.2x the steps per second, raw and averaged. IL on plentiful Cup Upright's expert part,
-    # tuning seed: 0.07, 0.30, 0.20, 0.20 against evidence's 0.80; none adopted
+    # (policy_ema_decay, as Diffusion Policy evaluates), and a two-level U-Net (64, 128), raw
+    # and averaged (its 10,000 steps trained in 672 s beside evidence_ema_8k's 8,000 in 914 s:
+    # 1.7x the steps per second). IL on plentiful Cup Upright's expert part, tuning seed: 0.07,
+    # 0.30, 0.20, 0.20 against evidence's 0.80; none adopted
     "evidence_ema_4k": _cheaper(4000, {"policy_ema_decay": 0.9999}, eval_batch_size=1),
     "evidence_ema_8k": _cheaper(8000, {"policy_ema_decay": 0.9999}),
     "evidence_unet2_10k": _cheaper(10000, {"policy_options.diffusion": {"down_dims": [64, 128]}}),
