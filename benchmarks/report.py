@@ -222,7 +222,9 @@ def section_cheaper_presets() -> str:
             "The evidence preset (first row) and each variant tried to cut its cost, on the "
             "tuning seed's generator-2 data; one thread each, two runs at a time (wall seconds "
             "of a shared machine: read the last column's ratios). None holds the evidence "
-            "preset's success, so none was adopted. " + files + ".\n\n" + commands + "\n\n"
+            "preset's success, so none was adopted (the first row's checkpoint, rolled out again "
+            "in \"Batched rollouts\" below, shows how much 30 rollouts of one policy vary). "
+            + files + ".\n\n" + commands + "\n\n"
             + _md_table(["preset", "policy steps", "U-Net", "policy_ema_decay",
                          "rollouts in batches of", "success [Wilson 95 %]", "stage score",
                          "train s", "rollout s", "cell / evidence's"], body))
@@ -375,19 +377,24 @@ def section_cost() -> str:
         section_batched_rollouts()])
 
 
+BATCHED_ROLLOUTS = ("eval_batch_cpu.json", "eval_batch_cpu_60.json")
+
+
 def section_batched_rollouts() -> str:
     import eval_batch
 
-    data = load("eval_batch_cpu.json")
+    runs = [(name, load(name)) for name in BATCHED_ROLLOUTS]
+    first = runs[0][1]
+    tables = "\n\n".join(
+        f"{data['episodes']} episodes from evaluation seed {data['eval_seed']}: "
+        f"{provenance(name, data)}\n\n{eval_batch.markdown(data)}" for name, data in runs)
     return ("### Batched rollouts\n\n"
-            f"One checkpoint (`{data['checkpoint']}`, the evidence preset's IL on plentiful "
-            f"{data['task']}'s expert part, tuning seed) rolled out {data['episodes']} times "
-            "under the perturbations at each `hvd-wrap eval --batch-size`, one process at a "
-            "time, one thread. The episodes and seeds are the same at every batch size; the "
-            "sampling noise is drawn per batch, so success differs by sampling noise alone "
-            "(with a noiseless sampler every action is the same: "
-            "tests/sim/test_batched_eval.py).\n\n"
-            f"{provenance('eval_batch_cpu.json', data)}\n\n{eval_batch.markdown(data)}")
+            f"One checkpoint (`{first['checkpoint']}`, the evidence preset's IL on plentiful "
+            f"{first['task']}'s expert part, tuning seed) rolled out under the perturbations at "
+            "each `hvd-wrap eval --batch-size`, one process at a time, one thread. The episodes "
+            "and seeds are the same at every batch size; the sampling noise is drawn per batch, "
+            "so success differs between batch sizes by sampling noise alone (with a noiseless "
+            "sampler every action is the same: tests/sim/test_batched_eval.py).\n\n" + tables)
 
 
 def main_job_text() -> str:
@@ -414,7 +421,7 @@ def main_job_text() -> str:
             "regime and tuning seed gave IL on the expert part "
             f"{at_16k('evidence_generator2_tuning.json', 'il_expert')} and HVD "
             f"{at_16k('evidence_credit_tuning.json', 'hvd')} (docs/EVIDENCE.md, \"The settings "
-            "behind the defaults\"): on this data HVD does not beat imitation at either budget.")
+            "behind the defaults\").")
 
 
 # ---- the pages -------------------------------------------------------------------------------
@@ -447,7 +454,7 @@ SECTIONS = (
              "guidance_success_plentiful.json"), section_guidance),
     Section("Cost and scale",
             ("cost_dp.json", "cost_pi0.json", "cost_wbvima.json", "scale_cpu.json",
-             "optimizer_cpu.json", "eval_batch_cpu.json"), section_cost),
+             "optimizer_cpu.json", *BATCHED_ROLLOUTS), section_cost),
     Section("Where an evidence cell's time goes", ("profile_cpu.json",), None, page=PERFORMANCE),
     Section("The main job from a fresh clone", ("main_job_cpu.json",), main_job_text),
 )
