@@ -8,14 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_guidance import FAST, STATE  # dp tiny: n_action_steps 4, replans on 0, 4, 8, ...
 
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
-
-STATE = "observation.state"
-# dp tiny: n_action_steps 4, so an episode replans on steps 0, 4, 8, ...
-FAST = dict(critic="tiny", critic_steps=6, policy_steps=2, critic_chunk_size=6, log_freq=2,
-            critic_batch_size=16, policy_batch_size=8, policy_options={"preset": "tiny"},
-            progress=False)
 
 
 @pytest.fixture(scope="module")
