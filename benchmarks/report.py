@@ -185,7 +185,9 @@ def section_evidence_others() -> str:
             ("evidence_small_8k_tuning.json", "Tuning seed: a cheaper preset (U-Net "
              "(32, 64, 128), 8,000 policy steps, DDIM in 10 steps), not adopted"),
             ("evidence_generator2_tuning.json", "Tuning seed on generator-2 data: IL on the "
-             "expert part, and HVD with u_i credit and critics on every episode")):
+             "expert part, and HVD with u_i credit and critics on every episode"),
+            ("evidence_wipeboard_tuning.json", "Tuning seed on generator-2 data, WipeBoard: IL "
+             "on the expert part and HVD (the defaults), rollouts in batches of 30")):
         data = load(name)
         parts.append(f"### {title}\n\n{preset_text(data)}, unless the row says otherwise.\n\n"
                      f"{provenance(name, data)}\n\n{evidence_tables(data)}")
@@ -439,7 +441,8 @@ SECTIONS = (
     Section("The settings behind the defaults",
             ("evidence_16k_tuning.json", "evidence_16k_report.json",
              "evidence_credit_tuning.json", "evidence_small_8k_tuning.json",
-             "evidence_generator2_tuning.json", *CHEAPER_PRESETS),
+             "evidence_generator2_tuning.json", "evidence_wipeboard_tuning.json",
+             *CHEAPER_PRESETS),
             section_evidence_others),
     Section("What the weights do", ("weighting_cup.json",), section_weighting),
     Section("What the critics credit",
