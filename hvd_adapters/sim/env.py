@@ -185,6 +185,14 @@ class WBSimEnv(gym.Env):
         self.objects[name] = obj
         return obj
 
+    def place_support(self, name: str, xy, half, top: float) -> Support:
+        """Put the box body `name` (its box_body of xy half extents `half`) with its top at
+        `top` over `xy`, and register that top as a surface objects rest on."""
+        self.place_body(name, [xy[0], xy[1], top])
+        support = Support(name, np.array(xy), np.array(half), top)
+        self.supports.append(support)
+        return support
+
     def place_body(self, name: str, pos, quat=(1, 0, 0, 0)) -> None:
         mid = self.mocap_id(name)
         self.data.mocap_pos[mid] = pos

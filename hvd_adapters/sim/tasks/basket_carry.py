@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hvd_adapters.sim.scene import KObj, Support, mat_to_quat, yaw_quat
+from hvd_adapters.sim.scene import KObj, mat_to_quat, yaw_quat
 from hvd_adapters.sim.tasks.base import Region, Task, box_body, distractors_xml, lying_quat
 
 if TYPE_CHECKING:  # annotations only: env.py imports this package
@@ -49,6 +49,7 @@ class BasketCarry(Task):
     max_steps = 480
     HALF = np.array([0.14, 0.2, 0.13])
     TABLE_TOP = 0.70
+    TABLE_HALF = (0.35, 0.3)
     APPROACH = 0.55
     MARKER_HALF = 0.06
 
@@ -58,7 +59,7 @@ class BasketCarry(Task):
         col = 'rgba="0.75 0.55 0.3 1"'
         return "\n".join(
             [
-                box_body("table", (0.35, 0.3), self.TABLE_TOP),
+                box_body("table", self.TABLE_HALF, self.TABLE_TOP),
                 f"""<body name="basket" mocap="true">
   <geom type="box" size="{hx} {hy} {w}" pos="0 0 {w}" {col}/>
   <geom type="box" size="{w} {hy} {hz}" pos="{hx - w} 0 {hz}" {col}/>
@@ -80,9 +81,7 @@ class BasketCarry(Task):
         yaw = r.u(-0.15, 0.15, 0.15)
         env.add_object("basket", [bx, by, 0.0], yaw_quat(yaw), graspable=False)
         tx, ty = r.u(0.15, 0.25, 0.1), r.u(1.1, 1.2, 0.1)
-        env.place_body("table", [tx, ty, self.TABLE_TOP])
-        self.table = Support("table", np.array([tx, ty]), np.array([0.35, 0.3]), self.TABLE_TOP)
-        env.supports.append(self.table)
+        self.table = env.place_support("table", (tx, ty), self.TABLE_HALF, self.TABLE_TOP)
         self.place_spot = np.array([tx, ty - 0.05, self.TABLE_TOP])
         for side, sx in (("left", -0.29), ("right", 0.29)):
             env.add_object(

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hvd_adapters.sim.scene import KObj, Support, yaw_quat
+from hvd_adapters.sim.scene import KObj, yaw_quat
 from hvd_adapters.sim.tasks.base import Region, Task, axis_of, box_body, distractors_xml, lying_quat
 
 if TYPE_CHECKING:  # annotations only: env.py imports this package
@@ -32,11 +32,12 @@ class CupUpright(Task):
     CUP_HALF = 0.05
     COASTER_R = 0.06
     TABLE_TOP = 0.42
+    TABLE_HALF = (0.3, 0.4)
 
     def world_xml(self) -> str:
         return "\n".join(
             [
-                box_body("table", (0.3, 0.4), self.TABLE_TOP),
+                box_body("table", self.TABLE_HALF, self.TABLE_TOP),
                 f'<body name="cup" mocap="true"><geom type="cylinder" size="{self.CUP_R} {self.CUP_HALF}" rgba="0.95 0.6 0.1 1"/>'
                 f'<geom type="cylinder" size="{self.CUP_R * 0.8} 0.002" pos="0 0 {self.CUP_HALF}" rgba="0.2 0.1 0.0 1"/></body>',
                 f'<body name="coaster" mocap="true"><geom type="cylinder" size="{self.COASTER_R} 0.003" pos="0 0 0.003" rgba="0.2 0.6 0.3 1"/></body>',
@@ -47,10 +48,7 @@ class CupUpright(Task):
     def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
         r = Region(env, rng)
         tx, ty = r.u(1.35, 1.45, 0.15), r.u(0.45, 0.6, 0.15)
-        env.place_body("table", [tx, ty, self.TABLE_TOP])
-        env.supports.append(
-            Support("table", np.array([tx, ty]), np.array([0.3, 0.4]), self.TABLE_TOP)
-        )
+        env.place_support("table", (tx, ty), self.TABLE_HALF, self.TABLE_TOP)
         cx, cy = tx - 0.17 + r.u(-0.03, 0.05, 0.03), ty + r.u(0.0, 0.15, 0.05)
         yaw = r.u(-0.9, 0.9, 0.3)
         env.add_object(

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hvd_adapters.sim.scene import KObj, Support
+from hvd_adapters.sim.scene import KObj
 from hvd_adapters.sim.tasks.base import Region, Task, axis_of, box_body, distractors_xml, lying_quat
 
 if TYPE_CHECKING:  # annotations only: env.py imports this package
@@ -32,11 +32,12 @@ class PenInsert(Task):
     HOLDER_R = 0.04
     HOLDER_H = 0.10
     TABLE_TOP = 0.72
+    TABLE_HALF = (0.3, 0.55)
 
     def world_xml(self) -> str:
         return "\n".join(
             [
-                box_body("table", (0.3, 0.55), self.TABLE_TOP),
+                box_body("table", self.TABLE_HALF, self.TABLE_TOP),
                 f'<body name="pen" mocap="true"><geom type="capsule" size="{self.PEN_R} {self.PEN_HALF - self.PEN_R}" rgba="0.1 0.2 0.9 1"/>'
                 f'<geom type="cylinder" size="{self.PEN_R * 1.05} 0.015" pos="0 0 {self.PEN_HALF - 0.02}" rgba="0.9 0.9 0.9 1"/></body>',
                 f'<body name="holder" mocap="true"><geom type="cylinder" size="{self.HOLDER_R} {self.HOLDER_H / 2}" pos="0 0 {self.HOLDER_H / 2}" rgba="0.8 0.2 0.2 1"/>'
@@ -48,10 +49,7 @@ class PenInsert(Task):
     def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
         r = Region(env, rng)
         tx, ty = r.u(1.40, 1.50, 0.15), r.u(-0.05, 0.05, 0.15)
-        env.place_body("table", [tx, ty, self.TABLE_TOP])
-        env.supports.append(
-            Support("table", np.array([tx, ty]), np.array([0.3, 0.55]), self.TABLE_TOP)
-        )
+        env.place_support("table", (tx, ty), self.TABLE_HALF, self.TABLE_TOP)
         px, py = tx - 0.15 + r.u(-0.03, 0.05, 0.03), ty + r.u(-0.30, -0.12, 0.02)
         yaw = math.pi + r.u(-0.5, 0.5, 0.1)
         env.add_object(

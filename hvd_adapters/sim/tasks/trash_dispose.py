@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hvd_adapters.sim.scene import KObj, Support
+from hvd_adapters.sim.scene import KObj
 from hvd_adapters.sim.tasks.base import Region, Task, box_body, distractors_xml
 
 if TYPE_CHECKING:  # annotations only: env.py imports this package
@@ -43,6 +43,8 @@ class TrashDispose(Task):
     )
     max_steps = 420
     TABLE_TOP = 0.60
+    TABLE_HALF = (0.25, 0.3)
+    SEAT_HALF = (0.18, 0.18)
     BIN_R = 0.10
     BIN_H = 0.22
     SEAT_TOP = 0.45
@@ -52,8 +54,8 @@ class TrashDispose(Task):
     def world_xml(self) -> str:
         return "\n".join(
             [
-                box_body("table", (0.25, 0.3), self.TABLE_TOP),
-                box_body("chair", (0.18, 0.18), self.SEAT_TOP, rgba="0.3 0.35 0.6 1"),
+                box_body("table", self.TABLE_HALF, self.TABLE_TOP),
+                box_body("chair", self.SEAT_HALF, self.SEAT_TOP, rgba="0.3 0.35 0.6 1"),
                 f'<body name="bin" mocap="true"><geom type="cylinder" size="{self.BIN_R} {self.BIN_H / 2}" pos="0 0 {self.BIN_H / 2}" rgba="0.55 0.6 0.55 1"/>'
                 f'<geom type="cylinder" size="{self.BIN_R - 0.01} 0.002" pos="0 0 {self.BIN_H + 0.001}" rgba="0.05 0.05 0.05 1"/></body>',
                 f'<body name="lid" mocap="true"><geom type="cylinder" size="{self.BIN_R} 0.0075" rgba="0.3 0.45 0.3 1"/></body>',
@@ -65,20 +67,14 @@ class TrashDispose(Task):
     def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
         r = Region(env, rng)
         tx, ty = r.u(1.45, 1.55, 0.1), r.u(-0.05, 0.05, 0.1)
-        env.place_body("table", [tx, ty, self.TABLE_TOP])
-        env.supports.append(
-            Support("table", np.array([tx, ty]), np.array([0.25, 0.3]), self.TABLE_TOP)
-        )
+        env.place_support("table", (tx, ty), self.TABLE_HALF, self.TABLE_TOP)
         self.bin = np.array([tx - 0.07, ty + r.u(-0.05, 0.05, 0.05), self.TABLE_TOP])
         env.place_body("bin", self.bin)
         self.rim = self.TABLE_TOP + self.BIN_H
         self.hinge = np.array([self.bin[0] + self.BIN_R, self.bin[1], self.rim + 0.0075])
         self.base_goal = np.array([tx - 0.25 - 0.34, self.bin[1] + 0.18])
         cx, cy = self.base_goal[0] - 0.22, self.base_goal[1] - 0.56
-        env.place_body("chair", [cx, cy, self.SEAT_TOP])
-        env.supports.append(
-            Support("chair", np.array([cx, cy]), np.array([0.18, 0.18]), self.SEAT_TOP)
-        )
+        env.place_support("chair", (cx, cy), self.SEAT_HALF, self.SEAT_TOP)
         env.add_object(
             "towel",
             [
