@@ -536,7 +536,7 @@ def _write_policy(policy: HVDPolicy, directory: Path, where: dict | None = None,
             meta, tensors = optimizer_to_files(training.optimizer)
             save_tensors(folder.optimizer, tensors)
             state["optimizer"], state["scheduler"] = meta, training.scheduler.state_dict()
-            if getattr(training, "ema", None) is not None:
+            if training.ema is not None:
                 save_tensors(folder.policy_ema, training.ema.state_tensors())
                 state["policy_ema_steps"] = training.ema.steps
         write_json(folder.state_json, state)
