@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from hvd_adapters.config import HVDConfig
+from hvd_adapters.sim import evidence_cell
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / ".venv" / "bin"
-PERTURBED = "pose,object,distractor"
 
 
 def log(msg: str) -> None:
@@ -156,28 +156,9 @@ class Job:
         ]
         for k, v in {**self.settings, "seed": self.seed, "progress": False}.items():
             train += ["--set", f"{k}={json.dumps(v)}"]
-        evaluate = [
-            str(BIN / "hvd-wrap"),
-            "eval",
-            "--policy-checkpoint",
-            str(run),
-            "--tasks",
-            ",".join(self.eval_tasks),
-            "--episodes",
-            str(self.eval_episodes),
-            "--perturbations",
-            PERTURBED,
-            "--workers",
-            "1",
-            "--seed",
-            str(10_000 + self.seed),
-            "--out",
-            str(run.parent / f"{self.key}.eval.json.tmp"),
-        ]
-        if self.eval_max_steps:  # the quick preset's short rollouts
-            evaluate += ["--max-steps", str(self.eval_max_steps)]
-        if self.eval_batch_size > 1:
-            evaluate += ["--batch-size", str(self.eval_batch_size)]
+        evaluate = [str(BIN / "hvd-wrap")] + evidence_cell.eval_arguments(
+            run, ",".join(self.eval_tasks), self.eval_episodes, evidence_cell.eval_seed(self.seed),
+            run.parent / f"{self.key}.eval.json.tmp", self.eval_batch_size, self.eval_max_steps)
         q = " ".join
         esc = [_shell(c) for c in (train, evaluate)]
         out = run.parent / self.key

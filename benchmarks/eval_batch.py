@@ -27,15 +27,14 @@ from common import BIN, write_results
 from tables import RESULTS
 
 from hvd_adapters.sim.evaluate import wilson_interval
-from hvd_adapters.sim.evidence_cell import PERTURBATIONS
+from hvd_adapters.sim.evidence_cell import eval_arguments
 
 
 def rollout(checkpoint: Path, task: str, episodes: int, batch_size: int, seed: int,
             out: Path) -> dict:
     """One `hvd-wrap eval` call: its wall seconds and its task's figures."""
-    cmd = [str(BIN / "hvd-wrap"), "eval", "--policy-checkpoint", str(checkpoint), "--tasks",
-           task, "--episodes", str(episodes), "--perturbations", PERTURBATIONS, "--workers", "1",
-           "--seed", str(seed), "--batch-size", str(batch_size), "--out", str(out)]
+    cmd = [str(BIN / "hvd-wrap")] + eval_arguments(checkpoint, task, episodes, seed, out,
+                                                   batch_size)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     started = time.monotonic()
     subprocess.run(cmd, check=True, env=env, capture_output=True, text=True)

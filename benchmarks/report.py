@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -172,6 +173,44 @@ def section_evidence_rows() -> str:
             "`matched` counts only the seeds both rows ran. Runs of `evidence_16k_report.json` "
             f"are counted where they trained the same settings (`--include`).\n\n"
             f"{provenance('evidence_16k_rows.json', rows)}\n\n{evidence_tables(rows)}")
+
+
+def seeds_to_exclude_zero(d: dict) -> str:
+    """Whether a difference's bootstrap interval excludes 0, and if not, about how many seeds
+    per cell would at the measured spread (the interval's half-width shrinking as 1 / sqrt of
+    the seeds, the rollouts per seed held)."""
+    lo, hi = d["ci95_bootstrap"]
+    if lo > 0 or hi < 0:
+        return "excludes 0"
+    seeds = min(len(s) for s in d["seeds"] + d["minus_seeds"])
+    one_seed = (" (one seed: the interval holds only the rollouts' spread, not the seeds', so "
+                "this is a lower bound)" if seeds == 1 else "")
+    if d["difference"] == 0:
+        return "includes 0; no difference was measured, so no number of seeds excludes it"
+    need = math.ceil(seeds * ((hi - lo) / 2 / abs(d["difference"])) ** 2)
+    return f"includes 0; at this spread about {need} seeds would exclude it{one_seed}"
+
+
+SCARCE_REPORT = "evidence_scarce_report.json"
+
+
+def section_scarce_report() -> str:
+    """The reported seeds on WB-Sim's branching data (generator 2), scarce regime: IL on the
+    expert part, HVD and HVD with a flat critic, and how far each difference is from 0."""
+    from hvd_adapters.sim.dataset import GENERATOR_VERSION
+
+    data = load(SCARCE_REPORT)
+    lines = [f"- **{METHODS[d['row']][0]} - {METHODS[d['minus']][0]}**, {d['task']}, seeds "
+             f"{evidence.seeds_label(d)}: {signed(d['difference'], d['ci95_bootstrap'])}; "
+             f"{seeds_to_exclude_zero(d)}"
+             for d in evidence_differences(data)
+             if d["minus"] in ("il_expert", "hvd_flat") and not d["matched"]]
+    return (f"### Reported seeds on generator-{GENERATOR_VERSION} data, scarce regime\n\n"
+            f"{preset_text(data)}; WB-Sim data of generator version {GENERATOR_VERSION} (each "
+            "imperfect episode follows an expert one up to one part's mistake); the rows the "
+            "hierarchy is judged by: imitation of the expert part, HVD, and HVD with one flat "
+            f"critic.\n\n{provenance(SCARCE_REPORT, data)}\n\n{evidence_tables(data)}\n\n"
+            + "\n".join(lines))
 
 
 def section_evidence_others() -> str:
@@ -437,7 +476,8 @@ class Section:
 
 SECTIONS = (
     Section("HVD against imitation: success in simulation",
-            ("evidence_16k_rows.json",), section_evidence_rows),
+            ("evidence_16k_rows.json", SCARCE_REPORT),
+            lambda: section_evidence_rows() + "\n\n" + section_scarce_report()),
     Section("The settings behind the defaults",
             ("evidence_16k_tuning.json", "evidence_16k_report.json",
              "evidence_credit_tuning.json", "evidence_small_8k_tuning.json",

@@ -87,6 +87,19 @@ def test_a_results_file_no_section_reads_is_refused(tmp_path, monkeypatch):
         report.pages()
 
 
+def test_seeds_to_exclude_zero_scales_the_interval_by_one_over_root_seeds():
+    def diff(value, lo, hi, seeds=(1, 2)):
+        return {"difference": value, "ci95_bootstrap": [lo, hi], "seeds": [list(seeds)],
+                "minus_seeds": [list(seeds)]}
+    # half-width 0.2 over a difference of 0.1 at 2 seeds: 2 x (0.2 / 0.1)^2 = 8 seeds
+    assert "about 8 seeds" in report.seeds_to_exclude_zero(diff(0.1, -0.1, 0.3))
+    assert "about 8 seeds" in report.seeds_to_exclude_zero(diff(-0.1, -0.3, 0.1))
+    assert report.seeds_to_exclude_zero(diff(0.2, 0.05, 0.35)) == "excludes 0"
+    assert report.seeds_to_exclude_zero(diff(-0.2, -0.35, -0.05)) == "excludes 0"
+    assert "no difference" in report.seeds_to_exclude_zero(diff(0.0, -0.1, 0.1))
+    assert "lower bound" in report.seeds_to_exclude_zero(diff(0.1, -0.1, 0.3, seeds=(1,)))
+
+
 @pytest.mark.parametrize("path", sorted((REPO / "benchmarks" / "results").glob("*.json")),
                          ids=lambda p: p.name)
 def test_every_results_file_records_what_produced_it(path):

@@ -31,6 +31,7 @@ from hvd_adapters.sim.evidence_cell import (
     DATA_SEED,
     EVAL_BATCH_SIZE,
     PERTURBATIONS,
+    eval_arguments,
     eval_seed,
     train_settings,
 )
@@ -117,10 +118,8 @@ def commands(run: Path, data: Path, settings: dict, task: str, eval_episodes: in
     train = ["train", "--policy", "dp", "--dataset", str(data), "--out", str(run)]
     for key, value in settings.items():
         train += ["--set", f"{key}={json.dumps(value)}"]
-    evaluate = ["eval", "--policy-checkpoint", str(run), "--tasks", task, "--episodes",
-                str(eval_episodes), "--perturbations", PERTURBATIONS, "--workers", "1",
-                "--seed", str(eval_seed(seed)), "--out", str(run / EVAL_REPORT_JSON),
-                "--batch-size", str(EVAL_BATCH_SIZE)]
+    evaluate = eval_arguments(run, task, eval_episodes, eval_seed(seed), run / EVAL_REPORT_JSON,
+                              EVAL_BATCH_SIZE)
     return train, evaluate
 
 

@@ -38,6 +38,22 @@ def eval_seed(seed: int) -> int:
     return 10_000 + seed
 
 
+def eval_arguments(checkpoint, tasks: str, episodes: int, seed: int, out, batch_size: int = 1,
+                   max_steps: int | None = None) -> list[str]:
+    """The `hvd-wrap eval` arguments (after `hvd-wrap`) of an evidence rollout: `episodes` per
+    task of `tasks` (comma-separated) under PERTURBATIONS in one worker, evaluation seed `seed`,
+    the report to `out`; benchmarks/common.py Job.script, `hvd-wrap demo` and
+    benchmarks/eval_batch.py build theirs here, so that their rollouts are the same."""
+    args = ["eval", "--policy-checkpoint", str(checkpoint), "--tasks", tasks, "--episodes",
+            str(episodes), "--perturbations", PERTURBATIONS, "--workers", "1", "--seed",
+            str(seed), "--out", str(out)]
+    if max_steps:  # the quick preset's short rollouts
+        args += ["--max-steps", str(max_steps)]
+    if batch_size > 1:
+        args += ["--batch-size", str(batch_size)]
+    return args
+
+
 def train_settings(method: str, seed: int) -> dict:
     """The `hvd-wrap train --set` settings of the cell's `method` run at training seed `seed`."""
     return {**TRAIN_SETTINGS, **DP_SETTINGS, **BUDGET, **METHODS[method], "seed": seed,
