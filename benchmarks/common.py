@@ -30,6 +30,14 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / ".venv" / "bin"
 
 
+def data_version() -> int:
+    """The WB-Sim generator version the benchmark datasets are made by (DataSpec.ready
+    regenerates any other), part of every job's fingerprint."""
+    from hvd_adapters.sim.dataset import GENERATOR_VERSION
+
+    return GENERATOR_VERSION
+
+
 def log(msg: str) -> None:
     print(f"[bench {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
@@ -117,6 +125,7 @@ class Job:
         if d["eval_batch_size"] == 1:  # the one-env rollouts every earlier run was evaluated by
             d.pop("eval_batch_size")
         d["defaults"] = asdict(HVDConfig())
+        d["data_version"] = data_version()  # a run on another WB-Sim generator's data is stale
         return _digest(d)
 
     def trains_as(self, record: dict) -> bool:
@@ -136,8 +145,8 @@ class Job:
         mine = {"policy": self.policy, "settings": effective(self.settings),
                 "data": asdict(self.data), "seed": self.seed, "eval_tasks": list(self.eval_tasks),
                 "eval_episodes": self.eval_episodes, "eval_max_steps": self.eval_max_steps,
-                "eval_batch_size": self.eval_batch_size}
-        theirs = {k: record.get(k) for k in mine}
+                "eval_batch_size": self.eval_batch_size, "data_version": data_version()}
+        theirs = {k: record.get(k) for k in mine}  # a record without data_version: never
         theirs["eval_batch_size"] = record.get("eval_batch_size", 1)
         theirs["settings"] = effective(theirs["settings"] or {})
         return record.get("defaults") == _digest(defaults) and plain(mine) == plain(theirs)
@@ -200,6 +209,7 @@ def job_result(job: Job, work: Path) -> dict | None:
         "eval_max_steps": job.eval_max_steps,
         "eval_batch_size": job.eval_batch_size,
         "defaults": defaults_digest(),  # the fingerprint matched: these were the run's defaults
+        "data_version": data_version(),  # and its data's generator
         "train_wall_s": round(times[1] - times[0], 1),
         "eval_wall_s": round(times[2] - times[1], 1),
         "peak_rss_mb": summary.get("peak_rss_mb"),

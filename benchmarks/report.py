@@ -122,18 +122,36 @@ def headline(rows: dict) -> str:
         + data_version_text())
 
 
-def data_version_text() -> str:
-    """What the reported seeds' data were, and the tuning seed's cell on today's data
-    (evidence_credit_tuning.json), so the headline is read with both."""
-    from hvd_adapters.sim.dataset import GENERATOR_VERSION
+def scarce_pairs(data: dict) -> str:
+    """"TASK HVD x [lo, hi] against IL y [lo, hi]" for each task of `data` whose scarce cells
+    of both rows have rollouts, and the seeds they pooled."""
+    pairs = []
+    for task in data["config"]["tasks"]:
+        hvd, il = (cell_of(data, task, "scarce", r) for r in ("hvd", "il_expert"))
+        if hvd and il:
+            pairs.append(f"{task} HVD {fig(hvd['success_rate'], hvd['ci95'])} against IL "
+                         f"{fig(il['success_rate'], il['ci95'])}")
+    seeds = sorted({s for c in data["cells"] if c["rollouts"] for s in c["seeds"]})
+    return f"seed{'s' if len(seeds) > 1 else ''} {seeds_text(seeds)}: " + "; ".join(pairs)
 
-    rows, now = load("evidence_16k_rows.json"), load("evidence_credit_tuning.json")
-    hvd = cell_of(now, "CupUpright", "scarce", "hvd")
+
+def data_version_text() -> str:
+    """What the reported seeds' data were, and where the scarce regime stands on the later
+    generators' data (SCARCE_REPORT on version 2's, GENERATOR3_TUNING on version 3's), so the
+    headline is read with both."""
+    rows = load("evidence_16k_rows.json")
     return (f"Those runs trained at commit `{rows['commit'][:12]}` on WB-Sim data of generator "
-            f"version 1; on version {GENERATOR_VERSION}'s data, whose imperfect episodes branch "
-            f"from expert ones with one part's mistake, the tuning seed's scarce Cup Upright HVD "
-            f"succeeds {fig(hvd['success_rate'], hvd['ci95'])} (seed {seeds_text(hvd['seeds'])}, "
-            "`evidence_credit_tuning.json`); its reported seeds are not yet measured.")
+            "version 1. Version 2's data, in which every imperfect episode branched from one of "
+            "a task's expert episodes (10 scenes per task in the scarce regime), floored both "
+            f"methods: scarce regime, reported {scarce_pairs(load(SCARCE_REPORT))} "
+            f"(`{SCARCE_REPORT}`). On version 3's data (one branching episode per expert episode "
+            "and source, the others in scenes of their own: 60 scenes) the tuning "
+            f"{scarce_pairs(load(GENERATOR3_TUNING))} (`{GENERATOR3_TUNING}`); its reported "
+            "seeds are not yet measured.")
+
+
+SCARCE_REPORT = "evidence_scarce_report.json"  # generator-2 data
+GENERATOR3_TUNING = "evidence_generator3_tuning.json"
 
 
 README_ROWS = ("il_expert", "il_all", "pct_bc", "hvd_paper", "hvd_flat", "hvd")
@@ -191,26 +209,24 @@ def seeds_to_exclude_zero(d: dict) -> str:
     return f"includes 0; at this spread about {need} seeds would exclude it{one_seed}"
 
 
-SCARCE_REPORT = "evidence_scarce_report.json"
-
-
 def section_scarce_report() -> str:
-    """The reported seeds on WB-Sim's branching data (generator 2), scarce regime: IL on the
-    expert part, HVD and HVD with a flat critic, and how far each difference is from 0."""
-    from hvd_adapters.sim.dataset import GENERATOR_VERSION
-
+    """The reported seeds on WB-Sim's generator-2 data (every imperfect episode branching from
+    an expert one), scarce regime: IL on the expert part, HVD and HVD with a flat critic, and
+    how far each difference is from 0."""
     data = load(SCARCE_REPORT)
     lines = [f"- **{METHODS[d['row']][0]} - {METHODS[d['minus']][0]}**, {d['task']}, seeds "
              f"{evidence.seeds_label(d)}: {signed(d['difference'], d['ci95_bootstrap'])}; "
              f"{seeds_to_exclude_zero(d)}"
              for d in evidence_differences(data)
              if d["minus"] in ("il_expert", "hvd_flat") and not d["matched"]]
-    return (f"### Reported seeds on generator-{GENERATOR_VERSION} data, scarce regime\n\n"
-            f"{preset_text(data)}; WB-Sim data of generator version {GENERATOR_VERSION} (each "
-            "imperfect episode follows an expert one up to one part's mistake); the rows the "
-            "hierarchy is judged by: imitation of the expert part, HVD, and HVD with one flat "
-            f"critic.\n\n{provenance(SCARCE_REPORT, data)}\n\n{evidence_tables(data)}\n\n"
-            + "\n".join(lines))
+    return ("### Reported seeds on generator-2 data, scarce regime\n\n"
+            f"{preset_text(data)}; WB-Sim data of generator version 2, in which every "
+            "imperfect episode follows one of the task's 10 expert episodes up to one part's "
+            "mistake, so the 80 episodes of a task hold 10 scenes; the rows the hierarchy is "
+            "judged by: imitation of the expert part, HVD, and HVD with one flat critic. The "
+            "seed's remaining cells were stopped when version 3's data replaced these."
+            f"\n\n{provenance(SCARCE_REPORT, data)}\n\n{evidence_tables(data)}"
+            + ("\n\n" + "\n".join(lines) if lines else ""))
 
 
 def section_evidence_others() -> str:
@@ -226,7 +242,9 @@ def section_evidence_others() -> str:
             ("evidence_generator2_tuning.json", "Tuning seed on generator-2 data: IL on the "
              "expert part, and HVD with u_i credit and critics on every episode"),
             ("evidence_wipeboard_tuning.json", "Tuning seed on generator-2 data, WipeBoard: IL "
-             "on the expert part and HVD (the defaults), rollouts in batches of 30")):
+             "on the expert part and HVD (the defaults), rollouts in batches of 30"),
+            (GENERATOR3_TUNING, "Tuning seed on generator-3 data (one branching episode per "
+             "expert episode and source, the others in scenes of their own)")):
         data = load(name)
         parts.append(f"### {title}\n\n{preset_text(data)}, unless the row says otherwise.\n\n"
                      f"{provenance(name, data)}\n\n{evidence_tables(data)}")
@@ -482,6 +500,7 @@ SECTIONS = (
             ("evidence_16k_tuning.json", "evidence_16k_report.json",
              "evidence_credit_tuning.json", "evidence_small_8k_tuning.json",
              "evidence_generator2_tuning.json", "evidence_wipeboard_tuning.json",
+             GENERATOR3_TUNING,
              *CHEAPER_PRESETS),
             section_evidence_others),
     Section("What the weights do", ("weighting_cup.json",), section_weighting),

@@ -39,6 +39,15 @@ def test_tables_share_runs_and_differ_in_settings():
     }
 
 
+def test_a_run_on_another_generators_data_is_not_reused(monkeypatch):
+    from hvd_adapters.sim import dataset
+
+    job = tables.table1_jobs("quick", ("dp",), ("hvd",))[0]
+    now = job.fingerprint()
+    monkeypatch.setattr(dataset, "GENERATOR_VERSION", dataset.GENERATOR_VERSION + 1)
+    assert job.fingerprint() != now
+
+
 def test_job_script_quotes_paths_and_reuse_needs_the_same_settings(tmp_path):
     work = tmp_path / "work dir"
     job = tables.table1_jobs("quick", ("dp",), ("hvd",))[0]
@@ -386,7 +395,7 @@ def test_evidence_refuses_grid_options_beside_cells(monkeypatch, capsys):
 
 def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(tmp_path):
     import evidence
-    from common import defaults_digest
+    from common import data_version, defaults_digest
 
     jobs = evidence.jobs_for(["CupUpright"], ["scarce"], ("hvd", "hvd_uniform"), (1, 2))
     hvd_1 = next(j for j in jobs if j.labels["method"] == "hvd" and j.seed == 1)
@@ -396,6 +405,7 @@ def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(t
               "data": {**vars(hvd_1.data), "tasks": ["CupUpright"]}, "seed": 1,
               "eval_tasks": ["CupUpright"], "eval_episodes": 30, "eval_max_steps": None,
               "eval_batch_size": hvd_1.eval_batch_size, "defaults": defaults_digest(),
+              "data_version": data_version(),
               "tasks": {"CupUpright": {"success_rate": 0.2, "episodes": 30, "stage_score": 0.5}}}
     undigested = {**record, "key": "old", "seed": 2}
     undigested.pop("defaults")  # a run from before records held the defaults: never counted
@@ -407,6 +417,9 @@ def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(t
     assert included[hvd_1.key]["included_as"] == record["key"]
     assert not hvd_1.trains_as({**record, "settings": {**record["settings"], "policy_steps": 8}})
     assert not hvd_1.trains_as({**record, "defaults": "0" * 12})
+    # a run on another generator's data, or one from before records named it
+    assert not hvd_1.trains_as({**record, "data_version": data_version() - 1})
+    assert not hvd_1.trains_as({k: v for k, v in record.items() if k != "data_version"})
     # the preset rolls out in batches: a record of one-env rollouts (no eval_batch_size, as
     # evidence_16k_*.json's) was evaluated otherwise
     assert hvd_1.eval_batch_size == 30

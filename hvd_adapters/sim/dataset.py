@@ -39,8 +39,16 @@ SIZES = {"tiny": 1, "small": 30, "full": 100}
 EPISODES_FILE = "meta/wbsim_episodes.json"
 # The dataset's format and content: a copy written by another version is regenerated, not
 # reused (resolve_sim_dataset). 2: sources branch from expert episodes; error_corrected column;
-# per-episode branch_of / branch_frame / mistake ranges.
-GENERATOR_VERSION = 2
+# per-episode branch_of / branch_frame / mistake ranges. 3: one episode per expert episode and
+# source branches from it, the others start in scenes of their own (BRANCHES_PER_EXPERT).
+GENERATOR_VERSION = 3
+# How many episodes of each imperfect source branch from one expert episode. A branching
+# episode repeats its expert's scene, so it adds a contrast at one state (the expert's action
+# against a mistaken one: what per-part credit is measured on) but no new scene; the others
+# start in scenes of their own. With every episode branching, the scarce regime's 80 episodes
+# of a task held 10 scenes, and imitation and HVD alike succeeded 0.00-0.03 on Cup Upright's
+# perturbed rollouts (benchmarks/results/evidence_scarce_report.json).
+BRANCHES_PER_EXPERT = 1
 
 
 def _names(prefix: str, n: int) -> list[str]:
@@ -249,12 +257,13 @@ def collect(
     episodes_per_source: dict[int, int] | None = None,
 ) -> list[dict]:
     """Generate episodes with the WB-50 composition; ``sink(ep)`` receives each episode (the
-    writer), the summaries are returned. Episode k of the imperfect or rollout source branches
-    from expert episode k mod (the task's expert episodes): it resets the env with that
-    episode's seed and follows it up to its first mistake; without expert episodes of the task
-    it takes the seed expert episode k would have had. Policy seeds (source s, task t, episode
-    k) are distinct, so a dataset with fewer episodes of a source holds the first ones of a
-    larger one (branching from the same experts).
+    writer), the summaries are returned. Episode k < BRANCHES_PER_EXPERT x (the task's expert
+    episodes) of the imperfect or rollout source branches from expert episode k mod (the
+    task's expert episodes): it resets the env with that episode's seed and follows it up to
+    its first mistake; a later episode (or any, without expert episodes of the task) resets
+    the env with its own policy seed, a scene no other episode has. Policy seeds (source s,
+    task t, episode k) are distinct, so a dataset with fewer episodes of a source holds the
+    first ones of a larger one (branching from the same experts).
 
     ``episodes_per_source`` {source: count} replaces the composition by fixed episode counts per
     task (the expert-fraction study of Table 14); ``size`` is then ignored."""
@@ -306,10 +315,10 @@ def collect(
                 policy_seed = _episode_seed(seed, ti, src, k)
                 if src == 0:
                     env_seed, branch_of, trace = policy_seed, None, None
-                elif experts:
+                elif k < BRANCHES_PER_EXPERT * len(experts):
                     env_seed, branch_of, trace = experts[k % len(experts)]
-                else:
-                    env_seed, branch_of, trace = _episode_seed(seed, ti, 0, k), None, None
+                else:  # a scene of its own, the expert script run there up to its mistake
+                    env_seed, branch_of, trace = policy_seed, None, None
                 policy = SOURCES[src](policy_seed, expert=trace)
                 ep = rollout_episode(env, policy, env_seed, source=src)
                 ep.update(policy_seed=policy_seed, branch_of=branch_of)

@@ -31,11 +31,26 @@ PART_DIMS = {
 
 @pytest.fixture(scope="module")
 def branched():
-    """Cup Upright: 2 expert episodes, 4 teleop and 4 rollout episodes branching from them."""
+    """Cup Upright: 2 expert episodes, 4 teleop and 4 rollout episodes, the first 2 of each
+    source branching from the experts, the others in scenes of their own."""
     episodes = []
     summaries = D.collect(["CupUpright"], episodes_per_source={0: 2, 1: 4, 2: 4},
                           sink=episodes.append, log=lambda *_: None)
     return summaries, episodes
+
+
+def test_one_episode_per_expert_and_source_branches_the_others_have_scenes_of_their_own(
+        branched):
+    summaries, _ = branched
+    experts = [s for s in summaries if s["source"] == 0]
+    for source in (1, 2):
+        mine = [s for s in summaries if s["source"] == source]
+        branching = [s for s in mine if s["branch_of"] is not None]
+        assert [s["branch_of"] for s in branching] == [
+            e["episode_index"] for e in experts] * D.BRANCHES_PER_EXPERT
+        assert mine[:len(branching)] == branching  # the first ones branch
+    scenes = [s["seed"] for s in summaries if s["branch_of"] is None]
+    assert len(set(scenes)) == len(scenes) == len(summaries) - 2 * 2 * D.BRANCHES_PER_EXPERT
 
 
 def _frames(root) -> pd.DataFrame:
@@ -47,6 +62,8 @@ def test_branching_episodes_repeat_their_expert_up_to_the_first_mistake(branched
     for s, ep in zip(summaries, episodes, strict=True):
         if s["source"] == 0:
             assert s["branch_of"] is None and s["branch_frame"] is None and not s["mistakes"]
+            continue
+        if s["branch_of"] is None:  # a scene of its own
             continue
         expert = episodes[s["branch_of"]]
         assert summaries[s["branch_of"]]["source"] == 0 and s["seed"] == expert["seed"]
@@ -64,7 +81,7 @@ def test_at_its_branch_frame_only_the_erring_part_acts_differently(branched):
     """The state is the expert's there, so every other part's action is the expert's too."""
     summaries, episodes = branched
     for s, ep in zip(summaries, episodes, strict=True):
-        if s["source"] == 0:
+        if s["branch_of"] is None:
             continue
         b, part = s["branch_frame"], s["mistakes"][0]["part"]
         others = [d for p, dims in PART_DIMS.items() if p != part for d in dims]
@@ -107,6 +124,9 @@ def test_ground_truth_columns_match_the_mistake_ranges(tiny):
         np.testing.assert_array_equal(corrected, expected_corrected)
         if e["source"] == 0:
             assert e["branch_of"] is None and not e["mistakes"]
+            continue
+        if e["branch_of"] is None:  # a scene of its own: no expert frames to repeat
+            assert e["seed"] not in {x["seed"] for x in meta["episodes"] if x is not e}
             continue
         expert = by_index[e["branch_of"]]
         assert expert["source"] == 0 and expert["task"] == e["task"]
