@@ -146,7 +146,8 @@ class Job:
                 "data": asdict(self.data), "seed": self.seed, "eval_tasks": list(self.eval_tasks),
                 "eval_episodes": self.eval_episodes, "eval_max_steps": self.eval_max_steps,
                 "eval_batch_size": self.eval_batch_size, "data_version": data_version()}
-        theirs = {k: record.get(k) for k in mine}  # a record without data_version: never
+        # a record without data_version (written before records named it) never matches
+        theirs = {k: record.get(k) for k in mine}
         theirs["eval_batch_size"] = record.get("eval_batch_size", 1)
         theirs["settings"] = effective(theirs["settings"] or {})
         return record.get("defaults") == _digest(defaults) and plain(mine) == plain(theirs)
