@@ -103,8 +103,10 @@ def preset_text(data: dict) -> str:
             f"{c['policy_steps']:,} policy steps, {c['eval_episodes']} perturbed rollouts per run")
 
 
-def headline(rows: dict) -> str:
-    """README's sentence of the current figures (evidence_16k_rows.json)."""
+def headline(rows: dict, data_versions: str) -> str:
+    """The sentence of the current figures (evidence_16k_rows.json), then `data_versions`: what
+    the later WB-Sim generators' data gave (data_version_text on docs/EVIDENCE.md, its pointer
+    data_version_pointer in the README)."""
     hvd, il = (cell_of(rows, "CupUpright", "scarce", r) for r in ("hvd", "il_expert"))
     scarce = difference_of(rows, "CupUpright", "scarce", "il_expert")
     plentiful = difference_of(rows, "mean", "plentiful", "il_expert")
@@ -119,7 +121,16 @@ def headline(rows: dict) -> str:
         f"{' and '.join(plentiful['tasks'])}: "
         f"{signed(plentiful['difference'], plentiful['ci95_bootstrap'])}) and ahead of "
         f"imitation of all the data ({signed(il_all['difference'], il_all['ci95_bootstrap'])}). "
-        + data_version_text())
+        + data_versions)
+
+
+def data_version_pointer() -> str:
+    """The README's short form of data_version_text: a user's page points to the figures."""
+    from hvd_adapters.sim.dataset import GENERATOR_VERSION
+
+    return ("Those runs trained on WB-Sim data of generator version 1; on today's data "
+            f"(version {GENERATOR_VERSION}) only the tuning seed is measured so far "
+            "([docs/EVIDENCE.md](docs/EVIDENCE.md)).")
 
 
 def scarce_pairs(data: dict) -> str:
@@ -528,7 +539,7 @@ def evidence_page() -> str:
              "edit by hand. Each table names the results file, command and commit it comes "
              "from ([benchmarks/results/INDEX.md](../benchmarks/results/INDEX.md) lists them). "
              "Speed profile: [PERFORMANCE.md](PERFORMANCE.md).\n\n"
-             f"{headline(rows)}\n\n{readme_table(rows)}"]
+             f"{headline(rows, data_version_text())}\n\n{readme_table(rows)}"]
     parts += [f"## {s.title}\n\n{s.write()}" for s in SECTIONS if s.write is not None]
     return "\n\n".join(parts) + "\n"
 
@@ -553,7 +564,7 @@ def credit_page() -> str:
 
 def readme_blocks() -> dict[str, str]:
     rows = load("evidence_16k_rows.json")
-    return {"headline": headline(rows), "evidence": readme_table(rows),
+    return {"headline": headline(rows, data_version_pointer()), "evidence": readme_table(rows),
             "main-job": main_job_text()}
 
 
