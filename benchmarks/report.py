@@ -125,12 +125,13 @@ def headline(rows: dict, data_versions: str) -> str:
 
 
 def data_version_pointer() -> str:
-    """The README's short form of data_version_text: a user's page points to the figures."""
+    """The README's short form of data_version_text: today's data's reported scarce figures,
+    and a pointer to the page with the rest."""
     from hvd_adapters.sim.dataset import GENERATOR_VERSION
 
     return ("Those runs trained on WB-Sim data of generator version 1; on today's data "
-            f"(version {GENERATOR_VERSION}) only the tuning seed is measured so far "
-            "([docs/EVIDENCE.md](docs/EVIDENCE.md)).")
+            f"(version {GENERATOR_VERSION}), scarce regime, reported "
+            f"{scarce_pairs(load(GENERATOR3_REPORT))} ([docs/EVIDENCE.md](docs/EVIDENCE.md)).")
 
 
 def scarce_pairs(data: dict) -> str:
@@ -148,21 +149,22 @@ def scarce_pairs(data: dict) -> str:
 
 def data_version_text() -> str:
     """What the reported seeds' data were, and where the scarce regime stands on the later
-    generators' data (SCARCE_REPORT on version 2's, GENERATOR3_TUNING on version 3's), so the
-    headline is read with both."""
+    generators' data (SCARCE_REPORT on version 2's; GENERATOR3_TUNING and GENERATOR3_REPORT on
+    version 3's), so the headline is read with both."""
     rows = load("evidence_16k_rows.json")
     return (f"Those runs trained at commit `{rows['commit'][:12]}` on WB-Sim data of generator "
             "version 1. Version 2's data, in which every imperfect episode branched from one of "
             "a task's expert episodes (10 scenes per task in the scarce regime), floored both "
             f"methods: scarce regime, reported {scarce_pairs(load(SCARCE_REPORT))} "
             f"(`{SCARCE_REPORT}`). On version 3's data (one branching episode per expert episode "
-            "and source, the others in scenes of their own: 60 scenes) the tuning "
-            f"{scarce_pairs(load(GENERATOR3_TUNING))} (`{GENERATOR3_TUNING}`); its reported "
-            "seeds are not yet measured.")
+            "and source, the others in scenes of their own: 60 scenes), scarce regime, the "
+            f"tuning {scarce_pairs(load(GENERATOR3_TUNING))} (`{GENERATOR3_TUNING}`); reported "
+            f"{scarce_pairs(load(GENERATOR3_REPORT))} (`{GENERATOR3_REPORT}`).")
 
 
 SCARCE_REPORT = "evidence_scarce_report.json"  # generator-2 data
 GENERATOR3_TUNING = "evidence_generator3_tuning.json"
+GENERATOR3_REPORT = "evidence_generator3_report.json"
 
 
 README_ROWS = ("il_expert", "il_all", "pct_bc", "hvd_paper", "hvd_flat", "hvd")
@@ -220,24 +222,35 @@ def seeds_to_exclude_zero(d: dict) -> str:
     return f"includes 0; at this spread about {need} seeds would exclude it{one_seed}"
 
 
-def section_scarce_report() -> str:
-    """The reported seeds on WB-Sim's generator-2 data (every imperfect episode branching from
-    an expert one), scarce regime: IL on the expert part, HVD and HVD with a flat critic, and
-    how far each difference is from 0."""
-    data = load(SCARCE_REPORT)
+def section_reported(name: str, title: str, about: str) -> str:
+    """A results file of reported seeds, scarce regime (`about`: what its data were): IL on the
+    expert part, HVD and HVD with a flat critic, and how far each difference is from 0."""
+    data = load(name)
     lines = [f"- **{METHODS[d['row']][0]} - {METHODS[d['minus']][0]}**, {d['task']}, seeds "
              f"{evidence.seeds_label(d)}: {signed(d['difference'], d['ci95_bootstrap'])}; "
              f"{seeds_to_exclude_zero(d)}"
              for d in evidence_differences(data)
              if d["minus"] in ("il_expert", "hvd_flat") and not d["matched"]]
-    return ("### Reported seeds on generator-2 data, scarce regime\n\n"
-            f"{preset_text(data)}; WB-Sim data of generator version 2, in which every "
-            "imperfect episode follows one of the task's 10 expert episodes up to one part's "
-            "mistake, so the 80 episodes of a task hold 10 scenes; the rows the hierarchy is "
-            "judged by: imitation of the expert part, HVD, and HVD with one flat critic. The "
-            "seed's remaining cells were stopped when version 3's data replaced these."
-            f"\n\n{provenance(SCARCE_REPORT, data)}\n\n{evidence_tables(data)}"
+    return (f"### {title}\n\n{preset_text(data)}; {about} The rows the hierarchy is judged "
+            "by: imitation of the expert part, HVD, and HVD with one flat critic."
+            f"\n\n{provenance(name, data)}\n\n{evidence_tables(data)}"
             + ("\n\n" + "\n".join(lines) if lines else ""))
+
+
+def section_scarce_reports() -> str:
+    """The reported seeds of the scarce regime on WB-Sim's generator-3 data (one branching
+    episode per expert episode and source) and on generator 2's (every imperfect episode
+    branching from an expert one)."""
+    return section_reported(
+        GENERATOR3_REPORT, "Reported seeds on generator-3 data, scarce regime",
+        "WB-Sim data of generator version 3: per task and imperfect source, one episode "
+        "follows each expert episode up to one part's mistake and the others start in scenes "
+        "of their own, so the 80 episodes of a task hold 60 scenes.") + "\n\n" + section_reported(
+        SCARCE_REPORT, "Reported seeds on generator-2 data, scarce regime",
+        "WB-Sim data of generator version 2, in which every imperfect episode follows one of "
+        "the task's 10 expert episodes up to one part's mistake, so the 80 episodes of a task "
+        "hold 10 scenes. The seed's remaining cells were stopped when version 3's data "
+        "replaced these.")
 
 
 def section_evidence_others() -> str:
@@ -505,8 +518,8 @@ class Section:
 
 SECTIONS = (
     Section("HVD against imitation: success in simulation",
-            ("evidence_16k_rows.json", SCARCE_REPORT),
-            lambda: section_evidence_rows() + "\n\n" + section_scarce_report()),
+            ("evidence_16k_rows.json", GENERATOR3_REPORT, SCARCE_REPORT),
+            lambda: section_evidence_rows() + "\n\n" + section_scarce_reports()),
     Section("The settings behind the defaults",
             ("evidence_16k_tuning.json", "evidence_16k_report.json",
              "evidence_credit_tuning.json", "evidence_small_8k_tuning.json",
