@@ -40,7 +40,7 @@ README = "README.md"
 COMMAND = "python benchmarks/report.py"
 CRITIC_SWEEPS = ("critic_sweep_default.json", "critic_sweep_steps1000.json",
                  "critic_sweep_gamma099.json", "critic_sweep_reg.json",
-                 "critic_sweep_generator3.json")
+                 "critic_sweep_generator3.json", "critic_sweep_generator3_steps1000.json")
 
 
 def load(name: str) -> dict:
@@ -138,12 +138,16 @@ def data_version_pointer() -> str:
 def scarce_pairs(data: dict) -> str:
     """"TASK HVD x [lo, hi] against IL y [lo, hi]" for each task of `data` whose scarce cells
     of both rows have rollouts, and the seeds they pooled."""
+    def of(c: dict, others: list[int]) -> str:  # a cell of other seeds than its pair names them
+        seeds = "" if c["seeds"] == others else f" (seed{'s' if len(c['seeds']) > 1 else ''} " \
+            f"{seeds_text(c['seeds'])})"
+        return fig(c["success_rate"], c["ci95"]) + seeds
+
     pairs = []
     for task in data["config"]["tasks"]:
         hvd, il = (cell_of(data, task, "scarce", r) for r in ("hvd", "il_expert"))
         if hvd and il:
-            pairs.append(f"{task} HVD {fig(hvd['success_rate'], hvd['ci95'])} against IL "
-                         f"{fig(il['success_rate'], il['ci95'])}")
+            pairs.append(f"{task} HVD {of(hvd, il['seeds'])} against IL {of(il, hvd['seeds'])}")
     seeds = sorted({s for c in data["cells"] if c["rollouts"] for s in c["seeds"]})
     return f"seed{'s' if len(seeds) > 1 else ''} {seeds_text(seeds)}: " + "; ".join(pairs)
 
