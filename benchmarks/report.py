@@ -137,7 +137,8 @@ def data_version_pointer() -> str:
 
 def scarce_pairs(data: dict) -> str:
     """"TASK HVD x [lo, hi] against IL y [lo, hi]" for each task of `data` whose scarce cells
-    of both rows have rollouts, and the seeds they pooled."""
+    of both rows have rollouts, and the seeds they pooled (a cell whose seeds are not its
+    pair's names its own)."""
     def of(c: dict, others: list[int]) -> str:  # a cell of other seeds than its pair names them
         seeds = "" if c["seeds"] == others else f" (seed{'s' if len(c['seeds']) > 1 else ''} " \
             f"{seeds_text(c['seeds'])})"
