@@ -97,6 +97,11 @@ def seeds_text(seeds: list[int]) -> str:
     return f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else str(seeds[0])
 
 
+def seeds_phrase(seeds: list[int]) -> str:
+    """"seed 1" or "seeds 1-3"."""
+    return f"seed{'s' if len(seeds) > 1 else ''} {seeds_text(seeds)}"
+
+
 def preset_text(data: dict) -> str:
     c = data["config"]
     dp_preset = c.get("backbone_settings", {}).get("dp", {}).get("policy_options.preset", "cpu")
@@ -140,8 +145,7 @@ def scarce_pairs(data: dict) -> str:
     of both rows have rollouts, and the seeds they pooled (a cell whose seeds are not its
     pair's names its own)."""
     def of(c: dict, others: list[int]) -> str:  # a cell of other seeds than its pair names them
-        seeds = "" if c["seeds"] == others else f" (seed{'s' if len(c['seeds']) > 1 else ''} " \
-            f"{seeds_text(c['seeds'])})"
+        seeds = "" if c["seeds"] == others else f" ({seeds_phrase(c['seeds'])})"
         return fig(c["success_rate"], c["ci95"]) + seeds
 
     pairs = []
@@ -150,7 +154,7 @@ def scarce_pairs(data: dict) -> str:
         if hvd and il:
             pairs.append(f"{task} HVD {of(hvd, il['seeds'])} against IL {of(il, hvd['seeds'])}")
     seeds = sorted({s for c in data["cells"] if c["rollouts"] for s in c["seeds"]})
-    return f"seed{'s' if len(seeds) > 1 else ''} {seeds_text(seeds)}: " + "; ".join(pairs)
+    return f"{seeds_phrase(seeds)}: " + "; ".join(pairs)
 
 
 def data_version_text() -> str:
