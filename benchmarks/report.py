@@ -135,9 +135,15 @@ def data_version_pointer() -> str:
     and a pointer to the page with the rest."""
     from hvd_adapters.sim.dataset import GENERATOR_VERSION
 
+    data = load(GENERATOR3_REPORT)
+    versions = {r["data_version"] for r in data["runs"] if r.get("data_version")}
+    if versions != {GENERATOR_VERSION}:  # the sentence calls these figures today's data's
+        raise SystemExit(f"{GENERATOR3_REPORT} holds runs on WB-Sim data of generator version(s) "
+                         f"{sorted(versions)}, not today's {GENERATOR_VERSION}: point "
+                         "data_version_pointer at a results file of today's data")
     return ("Those runs trained on WB-Sim data of generator version 1; on today's data "
-            f"(version {GENERATOR_VERSION}), scarce regime, reported "
-            f"{scarce_pairs(load(GENERATOR3_REPORT))} ([docs/EVIDENCE.md](docs/EVIDENCE.md)).")
+            f"(version {GENERATOR_VERSION}), scarce regime, reported {scarce_pairs(data)} "
+            "([docs/EVIDENCE.md](docs/EVIDENCE.md)).")
 
 
 def scarce_pairs(data: dict) -> str:

@@ -87,6 +87,19 @@ def test_a_results_file_no_section_reads_is_refused(tmp_path, monkeypatch):
         report.pages()
 
 
+def test_the_readme_calls_only_todays_generator_figures_todays(tmp_path, monkeypatch):
+    results = tmp_path / "results"
+    shutil.copytree(report.RESULTS, results)
+    path = results / report.GENERATOR3_REPORT
+    data = json.loads(path.read_text())
+    for run in data["runs"]:
+        run["data_version"] = 2
+    path.write_text(json.dumps(data))
+    monkeypatch.setattr(report, "RESULTS", results)
+    with pytest.raises(SystemExit, match="generator version"):
+        report.data_version_pointer()
+
+
 def test_seeds_to_exclude_zero_scales_the_interval_by_one_over_root_seeds():
     def diff(value, lo, hi, seeds=(1, 2)):
         return {"difference": value, "ci95_bootstrap": [lo, hi], "seeds": [list(seeds)],
