@@ -497,30 +497,33 @@ def section_batched_rollouts() -> str:
 
 
 def main_job_text() -> str:
-    """What the main job printed from a fresh clone (main_job_cpu.json), and where the same cell
-    stands at the evidence preset's budget."""
+    """What the main job printed from a fresh clone (main_job_cpu.json): the README's block."""
     data = load("main_job_cpu.json")
-    demo = data["demo"]
-    task = demo["task"]
-
-    def at_16k(name: str, row: str) -> str:
-        c = cell_of(load(name), task, "scarce", row)
-        return f"{c['success_rate']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
-
     load_before = data["load_average_before"][0]
     return (f"From a fresh clone of commit `{data['commit'][:12]}` on this {data['cpus']}-core "
             f"machine (load average {load_before:.1f} at the start), `bash scripts/run.sh` took "
             f"{data['wall_s'] / 60:.1f} minutes, {data['install_s'] / 60:.1f} of them installing "
             f"(`benchmarks/results/main_job_cpu.json`, `python benchmarks/main_job.py`). It "
-            f"printed:\n\n```text\n{data['table']}\n```\n\n"
-            "These are the cells of `python benchmarks/evidence.py --preset "
+            f"printed:\n\n```text\n{data['table']}\n```")
+
+
+def main_job_context() -> str:
+    """Which evidence cells the main job ran, and where the same cell stands at the evidence
+    preset's budget (docs/EVIDENCE.md, after main_job_text)."""
+    task = load("main_job_cpu.json")["demo"]["task"]
+
+    def at_16k(name: str, row: str) -> str:
+        c = cell_of(load(name), task, "scarce", row)
+        return fig(c["success_rate"], c["ci95"])
+
+    return ("These are the cells of `python benchmarks/evidence.py --preset "
             f"evidence_demo_3k --seeds tuning --tasks {task} --regimes scarce --rows "
             "il_expert,pct_bc,hvd` (the demo runs the harness's commands). At 3,000 policy steps "
             "the policies are undertrained: at the evidence preset's 16,000 the same task, "
             "regime and tuning seed gave IL on the expert part "
             f"{at_16k('evidence_generator2_tuning.json', 'il_expert')} and HVD "
-            f"{at_16k('evidence_credit_tuning.json', 'hvd')} (docs/EVIDENCE.md, \"The settings "
-            "behind the defaults\").")
+            f"{at_16k('evidence_credit_tuning.json', 'hvd')} (\"The settings behind the "
+            "defaults\").")
 
 
 # ---- the pages -------------------------------------------------------------------------------
@@ -558,7 +561,8 @@ SECTIONS = (
             ("cost_dp.json", "cost_pi0.json", "cost_wbvima.json", "scale_cpu.json",
              "optimizer_cpu.json", *BATCHED_ROLLOUTS), section_cost),
     Section("Where an evidence cell's time goes", ("profile_cpu.json",), None, page=PERFORMANCE),
-    Section("The main job from a fresh clone", ("main_job_cpu.json",), main_job_text),
+    Section("The main job from a fresh clone", ("main_job_cpu.json",),
+            lambda: main_job_text() + "\n\n" + main_job_context()),
 )
 
 
