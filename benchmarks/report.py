@@ -85,12 +85,14 @@ def cell_of(data: dict, task: str, regime: str, row: str) -> dict | None:
                  == (task, regime, row) and c["rollouts"]), None)
 
 
-def difference_of(data: dict, task: str, regime: str, minus: str, row: str = "hvd") -> dict:
-    """One unmatched difference of `row` minus `minus`; task "mean" for the mean over tasks."""
-    return next(d for d in evidence_differences(data)
-                if d["row"] == row and d["minus"] == minus and d["regime"] == regime
-                and not d["matched"] and (len(d["tasks"]) > 1) == (task == "mean")
-                and (task == "mean" or d["task"] == task))
+def difference_of(data: dict, task: str, regime: str, minus: str, row: str = "hvd"
+                  ) -> dict | None:
+    """One unmatched difference of `row` minus `minus`, None where the file has none; task
+    "mean" for the mean over tasks."""
+    return next((d for d in evidence_differences(data)
+                 if d["row"] == row and d["minus"] == minus and d["regime"] == regime
+                 and not d["matched"] and (len(d["tasks"]) > 1) == (task == "mean")
+                 and (task == "mean" or d["task"] == task)), None)
 
 
 def seeds_text(seeds: list[int]) -> str:
@@ -109,41 +111,62 @@ def preset_text(data: dict) -> str:
             f"{c['policy_steps']:,} policy steps, {c['eval_episodes']} perturbed rollouts per run")
 
 
-def headline(rows: dict, data_versions: str) -> str:
-    """The sentence of the current figures (evidence_16k_rows.json), then `data_versions`: what
-    the later WB-Sim generators' data gave (data_version_text on docs/EVIDENCE.md, its pointer
-    data_version_pointer in the README)."""
+def generator1_text(rows: dict) -> str:
+    """What generator 1's reported seeds gave (evidence_16k_rows.json), scarce and plentiful."""
     hvd, il = (cell_of(rows, "CupUpright", "scarce", r) for r in ("hvd", "il_expert"))
     scarce = difference_of(rows, "CupUpright", "scarce", "il_expert")
     plentiful = difference_of(rows, "mean", "plentiful", "il_expert")
     il_all = difference_of(rows, "mean", "plentiful", "il_all")
     return (
-        f"In simulation (WB-Sim, {preset_text(rows)}, seeds {seeds_text(hvd['seeds'])}), with "
-        f"{evidence.REGIMES['scarce'][0][1]} expert episodes of Cup Upright HVD succeeds "
-        f"{fig(hvd['success_rate'], hvd['ci95'])} "
-        f"against {fig(il['success_rate'], il['ci95'])} for imitation of the expert part "
-        f"(difference {signed(scarce['difference'], scarce['ci95_bootstrap'])}); with experts "
-        f"plentiful it is level with that imitation (mean over "
-        f"{' and '.join(plentiful['tasks'])}: "
+        f"On WB-Sim data of generator version 1 ({preset_text(rows)}, seeds "
+        f"{seeds_text(hvd['seeds'])}), with {evidence.REGIMES['scarce'][0][1]} expert episodes "
+        f"of Cup Upright HVD succeeded {fig(hvd['success_rate'], hvd['ci95'])} against "
+        f"{fig(il['success_rate'], il['ci95'])} for imitation of the expert part (difference "
+        f"{signed(scarce['difference'], scarce['ci95_bootstrap'])}); with experts plentiful it "
+        f"was level with that imitation (mean over {' and '.join(plentiful['tasks'])}: "
         f"{signed(plentiful['difference'], plentiful['ci95_bootstrap'])}) and ahead of "
-        f"imitation of all the data ({signed(il_all['difference'], il_all['ci95_bootstrap'])}). "
-        + data_versions)
+        f"imitation of all the data ({signed(il_all['difference'], il_all['ci95_bootstrap'])}).")
 
 
-def data_version_pointer() -> str:
-    """The README's short form of data_version_text: today's data's reported scarce figures,
-    and a pointer to the page with the rest."""
+def todays_report() -> dict:
+    """GENERATOR3_REPORT, refused unless its runs trained on today's generator's data (the
+    headline calls its figures today's)."""
     from hvd_adapters.sim.dataset import GENERATOR_VERSION
 
     data = load(GENERATOR3_REPORT)
     versions = {r["data_version"] for r in data["runs"] if r.get("data_version")}
-    if versions != {GENERATOR_VERSION}:  # the sentence calls these figures today's data's
+    if versions != {GENERATOR_VERSION}:
         raise SystemExit(f"{GENERATOR3_REPORT} holds runs on WB-Sim data of generator version(s) "
                          f"{sorted(versions)}, not today's {GENERATOR_VERSION}: point "
-                         "data_version_pointer at a results file of today's data")
-    return ("Those runs trained on WB-Sim data of generator version 1; on today's data "
-            f"(version {GENERATOR_VERSION}), scarce regime, reported {scarce_pairs(data)} "
-            "([docs/EVIDENCE.md](docs/EVIDENCE.md)).")
+                         "todays_report at a results file of today's data")
+    return data
+
+
+def headline(link: str) -> str:
+    """The README's and docs/EVIDENCE.md's first paragraph: today's data's reported scarce
+    figures (todays_report), the two differences the hierarchy is judged by, and a pointer to
+    generator 1's figures (`link`: the page that holds them)."""
+    from hvd_adapters.sim.dataset import GENERATOR_VERSION
+
+    data = todays_report()
+    rows = load("evidence_16k_rows.json")
+    old = difference_of(rows, "CupUpright", "scarce", "il_expert")
+
+    def mean(minus: str) -> str:
+        d = difference_of(data, "mean", "scarce", minus)
+        if d is None:
+            return "not run"
+        label = evidence.seeds_label(d)
+        return (f"{signed(d['difference'], d['ci95_bootstrap'])} "
+                f"(seed{'' if label.isdigit() else 's'} {label})")
+
+    return (
+        f"In simulation (WB-Sim data of generator version {GENERATOR_VERSION}, {preset_text(data)}"
+        f", {evidence.REGIMES['scarce'][0][1]} expert episodes per task among 80), success of "
+        f"HVD and of imitation of the expert part (IL), reported {scarce_pairs(data)}. Mean over "
+        f"the two tasks, HVD - IL: {mean('il_expert')}; HVD's hierarchical critic against one "
+        f"flat critic: {mean('hvd_flat')}. On generator-1 data HVD led IL on Cup Upright with "
+        f"10 expert episodes by {signed(old['difference'], old['ci95_bootstrap'])} ({link}).")
 
 
 def scarce_pairs(data: dict) -> str:
@@ -164,12 +187,12 @@ def scarce_pairs(data: dict) -> str:
 
 
 def data_version_text() -> str:
-    """What the reported seeds' data were, and where the scarce regime stands on the later
+    """Generator 1's reported figures, then where the scarce regime stands on the later
     generators' data (SCARCE_REPORT on version 2's; GENERATOR3_TUNING and GENERATOR3_REPORT on
-    version 3's), so the headline is read with both."""
+    version 3's)."""
     rows = load("evidence_16k_rows.json")
-    return (f"Those runs trained at commit `{rows['commit'][:12]}` on WB-Sim data of generator "
-            "version 1. Version 2's data, in which every imperfect episode branched from one of "
+    return (f"{generator1_text(rows)} Those runs trained at commit `{rows['commit'][:12]}`. "
+            "Version 2's data, in which every imperfect episode branched from one of "
             "a task's expert episodes (10 scenes per task in the scarce regime), floored both "
             f"methods: scarce regime, reported {scarce_pairs(load(SCARCE_REPORT))} "
             f"(`{SCARCE_REPORT}`). On version 3's data (one branching episode per expert episode "
@@ -186,35 +209,42 @@ GENERATOR3_REPORT = "evidence_generator3_report.json"
 README_ROWS = ("il_expert", "il_all", "pct_bc", "hvd_paper", "hvd_flat", "hvd")
 
 
-def readme_table(rows: dict) -> str:
-    """README's table: success [Wilson 95 %] per task and regime for the main rows, and HVD's
-    difference from IL on the expert part."""
-    regimes = [(t, r) for r in ("scarce", "plentiful") for t in rows["config"]["tasks"]]
-    seeds = sorted({s for c in rows["cells"] for s in c["seeds"]})
+def readme_table(data: dict, name: str) -> str:
+    """The README's table from results file `name`: success [Wilson 95 %] per task and regime
+    that it ran, for the main rows, and HVD's difference from IL on the expert part and from
+    one flat critic."""
+    regimes = [(t, r) for r in ("scarce", "plentiful") for t in data["config"]["tasks"]
+               if any(cell_of(data, t, r, row) for row in README_ROWS)]
+    seeds = sorted({s for c in data["cells"] if c["rollouts"] for s in c["seeds"]})
 
     def text(c: dict | None) -> str:  # a cell of fewer seeds names them
         if c is None:
             return "-"
-        fewer = "" if c["seeds"] == seeds else f" (seed {seeds_text(c['seeds'])})"
+        fewer = "" if c["seeds"] == seeds else f" ({seeds_phrase(c['seeds'])})"
         return fig(c["success_rate"], c["ci95"]) + fewer
 
     body = []
     for row in README_ROWS:
-        cells = [cell_of(rows, t, r, row) for t, r in regimes]
+        cells = [cell_of(data, t, r, row) for t, r in regimes]
         if any(cells):
             body.append([METHODS[row][0]] + [text(c) for c in cells])
-    diffs = [difference_of(rows, t, r, "il_expert") for t, r in regimes]
-    body.append(["**HVD - IL (expert part)**, bootstrap 95 %"]
-                + [signed(d["difference"], d["ci95_bootstrap"]) for d in diffs])
-    return (f"Success [Wilson 95 %], WB-Sim, {preset_text(rows)}, seeds {seeds_text(seeds)} "
-            f"pooled unless a cell names its seed; -: not run "
-            f"(`benchmarks/results/evidence_16k_rows.json`):\n\n"
-            + _md_table(["row"] + [f"{t}, {r}" for t, r in regimes], body))
+    for minus, label in (("il_expert", "HVD - IL (expert part)"),
+                         ("hvd_flat", "HVD - its flat-critic variant")):
+        diffs = [difference_of(data, t, r, minus) for t, r in regimes]
+        if any(diffs):
+            body.append([f"**{label}**, bootstrap 95 %"]
+                        + [signed(d["difference"], d["ci95_bootstrap"]) if d else "-"
+                           for d in diffs])
+    return (f"Success [Wilson 95 %], WB-Sim, {preset_text(data)}, {seeds_phrase(seeds)} "
+            f"pooled unless a cell names its seeds; -: not run (`benchmarks/results/{name}`):"
+            "\n\n" + _md_table(["row"] + [f"{t}, {r}" for t, r in regimes], body))
 
 
 def section_evidence_rows() -> str:
     rows = load("evidence_16k_rows.json")
-    return (f"### Every row, reported seeds\n\n{preset_text(rows)}; reported seeds; success is "
+    return (f"{data_version_text()}\n\n"
+            f"### Every row, reported seeds, generator-1 data\n\n{preset_text(rows)}; reported "
+            "seeds; success is "
             "pooled over seeds x rollouts (Wilson 95 %), the bootstrap interval resamples "
             "seeds, then rollouts. Differences: the two cells bootstrapped independently; "
             "`matched` counts only the seeds both rows ran. Runs of `evidence_16k_report.json` "
@@ -567,12 +597,11 @@ SECTIONS = (
 
 
 def evidence_page() -> str:
-    rows = load("evidence_16k_rows.json")
     parts = [f"# Evidence\n\nGenerated by `{COMMAND}` from `benchmarks/results/*.json`; do not "
              "edit by hand. Each table names the results file, command and commit it comes "
              "from ([benchmarks/results/INDEX.md](../benchmarks/results/INDEX.md) lists them). "
              "Speed profile: [PERFORMANCE.md](PERFORMANCE.md).\n\n"
-             f"{headline(rows, data_version_text())}\n\n{readme_table(rows)}"]
+             f"{headline('below')}\n\n{readme_table(todays_report(), GENERATOR3_REPORT)}"]
     parts += [f"## {s.title}\n\n{s.write()}" for s in SECTIONS if s.write is not None]
     return "\n\n".join(parts) + "\n"
 
@@ -596,8 +625,8 @@ def credit_page() -> str:
 
 
 def readme_blocks() -> dict[str, str]:
-    rows = load("evidence_16k_rows.json")
-    return {"headline": headline(rows, data_version_pointer()), "evidence": readme_table(rows),
+    return {"headline": headline("[docs/EVIDENCE.md](docs/EVIDENCE.md)"),
+            "evidence": readme_table(todays_report(), GENERATOR3_REPORT),
             "main-job": main_job_text()}
 
 

@@ -97,7 +97,7 @@ def test_the_readme_calls_only_todays_generator_figures_todays(tmp_path, monkeyp
     path.write_text(json.dumps(data))
     monkeypatch.setattr(report, "RESULTS", results)
     with pytest.raises(SystemExit, match="generator version"):
-        report.data_version_pointer()
+        report.todays_report()
 
 
 def test_seeds_to_exclude_zero_scales_the_interval_by_one_over_root_seeds():
