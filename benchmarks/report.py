@@ -28,6 +28,7 @@ from pathlib import Path
 import credit_report
 import evidence
 import profile_cell
+from credit_report import _f
 from tables import METHODS, _md_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -238,6 +239,42 @@ def readme_table(data: dict, name: str) -> str:
     return (f"Success [Wilson 95 %], WB-Sim, {preset_text(data)}, {seeds_phrase(seeds)} "
             f"pooled unless a cell names its seeds; -: not run (`benchmarks/results/{name}`):"
             "\n\n" + _md_table(["row"] + [f"{t}, {r}" for t, r in regimes], body))
+
+
+CREDIT_README = "critic_sweep_generator3.json"  # the tuning seed's phase 1 on today's data
+
+
+def credit_sentence() -> str:
+    """The README's paragraph on what the critic credits (CREDIT_README's cells, one per task):
+    each level's paired AUC on its own part's mistakes under `increment`, the highest on other
+    parts' under both credits, and the success AUC of the whole-body advantage alone."""
+    d = load(CREDIT_README)
+    runs = {Path(r["run"]).name.split("_")[1]: r for r in d["runs"]}  # NAME_TASK_REGIME_sSEED
+
+    def per_task(value) -> str:
+        return " / ".join(_f(value(r)) for r in runs.values())
+
+    def other(r: dict, mode: str) -> float:
+        return max(v for n, row in r["paired"][mode].items() for p, v in row.items()
+                   if p != n and v is not None)
+
+    own = {n: per_task(lambda r, n=n: r["paired"]["increment"][n][n]) for n in credit_report.PARTS}
+    unpaired = [n for n, text in own.items() if set(text.split(" / ")) == {"-"}]
+    return (
+        f"What the critic credits, phase 1 on the tuning seed's scarce data "
+        f"({' / '.join(runs)}; `benchmarks/results/{CREDIT_README}`): with `level_credit: "
+        "increment` (the default) a level ranks a chunk that holds its own part's uncorrected "
+        "mistake below its twin from the same state at paired AUC "
+        + ", ".join(f"{n} {own[n]}" for n in credit_report.PARTS if n not in unpaired)
+        + (f" ({', '.join(unpaired)}: no such pairs in these data)" if unpaired else "")
+        + f", and another part's at most {per_task(lambda r: other(r, 'increment'))}; with "
+        f"`paper` (u_i = Q_i - V) every level is blamed for an earlier level's mistake (up to "
+        f"{per_task(lambda r: other(r, 'paper'))}). The whole-body advantage alone ranks a "
+        "successful episode's chunks over a failed one's at AUC "
+        f"{per_task(lambda r: r['outcome']['auc_whole_body_advantage'])} only; the run's "
+        "weight, which also reads V(s), at "
+        f"{per_task(lambda r: max(r['outcome']['auc_weight_run'].values()))} "
+        "([docs/EVIDENCE_CREDIT.md](docs/EVIDENCE_CREDIT.md)).")
 
 
 def section_evidence_rows() -> str:
@@ -626,7 +663,8 @@ def credit_page() -> str:
 
 def readme_blocks() -> dict[str, str]:
     return {"headline": headline("[docs/EVIDENCE.md](docs/EVIDENCE.md)"),
-            "evidence": readme_table(todays_report(), GENERATOR3_REPORT),
+            "evidence": readme_table(todays_report(), GENERATOR3_REPORT) + "\n\n"
+            + credit_sentence(),
             "main-job": main_job_text()}
 
 
