@@ -161,13 +161,15 @@ def headline(link: str) -> str:
         return (f"{signed(d['difference'], d['ci95_bootstrap'])} "
                 f"(seed{'' if label.isdigit() else 's'} {label})")
 
+    scarce = dict(evidence.REGIMES["scarce"])  # episodes per source (0: expert) and task
     return (
         f"In simulation (WB-Sim data of generator version {GENERATOR_VERSION}, {preset_text(data)}"
-        f", {evidence.REGIMES['scarce'][0][1]} expert episodes per task among 80), success of "
+        f", {scarce[0]} expert episodes per task among {sum(scarce.values())}), success of "
         f"HVD and of imitation of the expert part (IL), reported {scarce_pairs(data)}. Mean over "
         f"the two tasks, HVD - IL: {mean('il_expert')}; HVD's hierarchical critic against one "
         f"flat critic: {mean('hvd_flat')}. On generator-1 data HVD led IL on Cup Upright with "
-        f"10 expert episodes by {signed(old['difference'], old['ci95_bootstrap'])} ({link}).")
+        f"{scarce[0]} expert episodes by {signed(old['difference'], old['ci95_bootstrap'])} "
+        f"({link}).")
 
 
 def scarce_pairs(data: dict) -> str:
