@@ -173,20 +173,29 @@ def headline(link: str) -> str:
 
 
 def scarce_pairs(data: dict) -> str:
-    """"TASK HVD x [lo, hi] against IL y [lo, hi]" for each task of `data` whose scarce cells
-    of both rows have rollouts, and the seeds they pooled (a cell whose seeds are not its
-    pair's names its own)."""
-    def of(c: dict, others: list[int]) -> str:  # a cell of other seeds than its pair names them
-        seeds = "" if c["seeds"] == others else f" ({seeds_phrase(c['seeds'])})"
-        return fig(c["success_rate"], c["ci95"]) + seeds
-
+    """"seeds 1-3: TASK HVD x [lo, hi] against IL y [lo, hi]; ..." for each task of `data` whose
+    scarce cells of both rows have rollouts, led by the seeds they pooled (a cell that lacks
+    some of them names its own)."""
+    seeds = pooled_seeds(data)
     pairs = []
     for task in data["config"]["tasks"]:
         hvd, il = (cell_of(data, task, "scarce", r) for r in ("hvd", "il_expert"))
         if hvd and il:
-            pairs.append(f"{task} HVD {of(hvd, il['seeds'])} against IL {of(il, hvd['seeds'])}")
-    seeds = sorted({s for c in data["cells"] if c["rollouts"] for s in c["seeds"]})
+            pairs.append(f"{task} HVD {cell_text(hvd, seeds)} against IL {cell_text(il, seeds)}")
     return f"{seeds_phrase(seeds)}: " + "; ".join(pairs)
+
+
+def pooled_seeds(data: dict) -> list[int]:
+    """The seeds of every cell of `data` that has rollouts."""
+    return sorted({s for c in data["cells"] if c["rollouts"] for s in c["seeds"]})
+
+
+def cell_text(c: dict | None, seeds: list[int]) -> str:
+    """"x [lo, hi]", naming the cell's seeds where they are not all of `seeds`; "-" for None."""
+    if c is None:
+        return "-"
+    return fig(c["success_rate"], c["ci95"]) + (
+        "" if c["seeds"] == seeds else f" ({seeds_phrase(c['seeds'])})")
 
 
 def data_version_text() -> str:
@@ -218,19 +227,12 @@ def readme_table(data: dict, name: str) -> str:
     one flat critic."""
     regimes = [(t, r) for r in ("scarce", "plentiful") for t in data["config"]["tasks"]
                if any(cell_of(data, t, r, row) for row in README_ROWS)]
-    seeds = sorted({s for c in data["cells"] if c["rollouts"] for s in c["seeds"]})
-
-    def text(c: dict | None) -> str:  # a cell of fewer seeds names them
-        if c is None:
-            return "-"
-        fewer = "" if c["seeds"] == seeds else f" ({seeds_phrase(c['seeds'])})"
-        return fig(c["success_rate"], c["ci95"]) + fewer
-
+    seeds = pooled_seeds(data)
     body = []
     for row in README_ROWS:
         cells = [cell_of(data, t, r, row) for t, r in regimes]
         if any(cells):
-            body.append([METHODS[row][0]] + [text(c) for c in cells])
+            body.append([METHODS[row][0]] + [cell_text(c, seeds) for c in cells])
     for minus, label in (("il_expert", "HVD - IL (expert part)"),
                          ("hvd_flat", "HVD - its flat-critic variant")):
         diffs = [difference_of(data, t, r, minus) for t, r in regimes]
