@@ -41,7 +41,8 @@ README = "README.md"
 COMMAND = "python benchmarks/report.py"
 CRITIC_SWEEPS = ("critic_sweep_default.json", "critic_sweep_steps1000.json",
                  "critic_sweep_gamma099.json", "critic_sweep_reg.json",
-                 "critic_sweep_generator3.json", "critic_sweep_generator3_steps1000.json")
+                 "critic_sweep_generator3.json", "critic_sweep_generator3_steps1000.json",
+                 "critic_sweep_generator3_reg1500.json")
 
 
 def load(name: str) -> dict:
