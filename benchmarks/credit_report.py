@@ -38,11 +38,15 @@ def _f(x) -> str:
     return "-" if x is None else f"{x:.2f}"
 
 
+def paired_other_max(block: dict) -> float | None:
+    """The highest paired AUC of a level on another part's mistakes ({level: {part: AUC}})."""
+    return max((v for n, row in block.items() for p, v in row.items()
+                if p != n and v is not None), default=None)
+
+
 def _levels_text(block: dict, levels: list[str]) -> tuple[str, str]:
     own = " / ".join(_f(block[n].get(n)) for n in levels if n in PARTS)
-    other = max((block[n][p] for n in levels for p in PARTS
-                 if p != n and block[n].get(p) is not None), default=None)
-    return own, _f(other)
+    return own, _f(paired_other_max(block))
 
 
 def section(path: Path) -> str:
@@ -77,8 +81,7 @@ def section(path: Path) -> str:
     for mode in ("paper", "increment"):
         own = {n: [r["paired"][mode][n][n] for r in d["runs"] if r.get("paired")
                    and r["paired"][mode].get(n, {}).get(n) is not None] for n in PARTS}
-        other = [max(v for n, row in r["paired"][mode].items() for p, v in row.items()
-                     if p != n and v is not None) for r in d["runs"] if r.get("paired")]
+        other = [paired_other_max(r["paired"][mode]) for r in d["runs"] if r.get("paired")]
         ratio = [r["critic_diagnostics"]["held_out_over_train_td_loss"] for r in d["runs"]
                  if (r.get("critic_diagnostics") or {}).get("held_out_over_train_td_loss")]
         lines.append(f"| {mode} | " + " | ".join(_spread(own[n]) for n in PARTS)
