@@ -94,7 +94,7 @@ def episode_success(data) -> np.ndarray | None:
     return per_episode[data.episode.numpy()]
 
 
-def _read_run(run_dir: Path):
+def read_run(run_dir: Path):
     """The run and its frames, with whichever ground-truth columns the dataset has (data
     without `error_corrected` has `error_part` alone)."""
     try:
@@ -117,6 +117,22 @@ def _previous_frame(flags: np.ndarray, data) -> np.ndarray:
     return out
 
 
+def mistake_chunks(data, chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """From WB-Sim's ground truth (read_run's columns), per chunk: `holds` [N, P], a frame of
+    the chunk is in an uncorrected mistake of part p; `onset` [N, P], such a mistake's first
+    frame is in the chunk; `clean` [N], no frame of the chunk errs (a corrected mistake makes a
+    chunk neither clean nor erring: its true advantage is about 0)."""
+    error_part = data.columns["error_part"].numpy()
+    corrected = data.columns.get("error_corrected")
+    per_part = np.stack([error_part == p for p in PARTS], axis=1)
+    uncorrected = per_part & ((corrected.numpy() == 0)[:, None] if corrected is not None
+                              else True)
+    holds = chunk_holds(uncorrected, data, chunk)
+    onset = chunk_holds(uncorrected & ~_previous_frame(uncorrected, data), data, chunk)
+    clean = ~chunk_holds(per_part, data, chunk).any(1)
+    return holds, onset, clean
+
+
 def own_parts(level: str, parts_in_level: list[int]) -> list[int]:
     """The parts a level is credited for: the part it is named after, else every part whose
     dims it holds (a flat critic: all three)."""
@@ -125,23 +141,16 @@ def own_parts(level: str, parts_in_level: list[int]) -> list[int]:
 
 
 def analyse(run_dir: Path) -> dict:
-    policy, data = _read_run(run_dir)
+    policy, data = read_run(run_dir)
     cfg, chunk = policy.config, policy.config.critic_chunk_size
-    error_part = data.columns["error_part"].numpy()
-    corrected = data.columns.get("error_corrected")
-    corrected = corrected.numpy() if corrected is not None else None
-    per_part = np.stack([error_part == p for p in PARTS], axis=1)
-    uncorrected = per_part & ((corrected == 0)[:, None] if corrected is not None else True)
-    holds = chunk_holds(uncorrected, data, chunk)
-    onset = chunk_holds(uncorrected & ~_previous_frame(uncorrected, data), data, chunk)
-    clean = ~chunk_holds(per_part, data, chunk).any(1)
+    holds, onset, clean = mistake_chunks(data, chunk)
     source = data.source.numpy()
     levels = list(policy.hierarchy.names)
     level_parts = _parts_of_levels(policy.hierarchy)
     out = {"run": str(run_dir), "levels": levels, "hierarchy": cfg.hierarchy,
            "level_credit": cfg.weighting_settings()["level_credit"],
            "residual": bool(cfg.critic.get("residual")), "frames": int(data.num_frames),
-           "ground_truth": "error_part + error_corrected" if corrected is not None
+           "ground_truth": "error_part + error_corrected" if "error_corrected" in data.columns
            else "error_part only (every mistake counted as uncorrected)",
            "chunks_clean": int(clean.sum()),
            "chunks_with_uncorrected_error": {PARTS[p]: int(holds[:, p].sum()) for p in PARTS},

@@ -6,8 +6,9 @@ trained critics, what each weighting setting makes of them, with no policy train
 RUN: HVD run folders (phase 1 finished) trained on WB-Sim data. For every setting in SETTINGS,
 per hierarchy level: the mean weight of expert, imperfect-teleop and rollout chunks, the
 expert / rollout ratio, the effective sample size (ESS / N), the clipped share and, from
-WB-Sim's `error_part` ground truth, the mean weight of imperfect chunks where the level's own
-part errs divided by that of clean imperfect chunks ("err/clean"). The targets: expert /
+WB-Sim's ground truth (credit.mistake_chunks), the mean weight of imperfect chunks that hold an
+uncorrected mistake of the level's own part divided by that of clean imperfect chunks
+("err/clean"; a corrected mistake's chunk is neither). The targets: expert /
 rollout >= 1.5 and err/clean <= 0.5 on every level. The critic never reads `source`: the
 weights separate sources only as far as its advantages do.
 """
@@ -22,9 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from common import write_results
-from credit import PARTS, chunk_holds
+from credit import mistake_chunks, read_run
 
-from hvd_adapters.explain import run_frames
 from hvd_adapters.weights import advantage_weights, effective_sample_size
 
 SETTINGS: dict[str, dict] = {
@@ -53,18 +53,21 @@ SETTINGS: dict[str, dict] = {
     "filtered BC (u > 0)": {"method": "filtered_bc"},
     "filtered BC, baseline 0.5": {"method": "filtered_bc", "state_value_share": 0.5},
 }
+# The two rows that say whether V(s) in the baseline is still needed (report.weighting_finding):
+# the default weighting (config.WEIGHTING_PRESETS["normalized"]) and the same on the advantage
+# alone.
+DEFAULT_ROW = "normalized, baseline 0.5, ESS 0.5, increment"
+ADVANTAGE_ALONE_ROW = "normalized, ESS 0.5, increment"
 # Which part a level answers for, by name (WB-Sim's error_part: 0 base, 1 torso, 2 arms).
 LEVEL_PART = {"base": 0, "torso": 1, "arms": 2}
 
 
 def sweep(run_dir: Path) -> dict:
-    policy, data = run_frames(run_dir, columns=("error_part",))
-    error_part = data.columns["error_part"].numpy()
-    errors = chunk_holds(np.stack([error_part == p for p in PARTS], axis=1), data,
-                         policy.config.critic_chunk_size)
+    policy, data = read_run(run_dir)
+    errors, _, clean = mistake_chunks(data, policy.config.critic_chunk_size)
     source = data.source.numpy()
     imperfect = source == 1
-    clean = imperfect & ~errors.any(1)
+    clean = imperfect & clean
     levels = list(policy.hierarchy.names)
     rows = []
     for label, overrides in SETTINGS.items():
@@ -104,9 +107,10 @@ def table(result: dict) -> str:
             lv = row["levels"][n]
             b = lv["by_source"]
             ratio = lv["expert_over_rollout"]
+            err = lv.get("err_over_clean")  # none where no imperfect chunk holds the part's
             cells.append(f"{b.get('expert', np.nan):.2f}/{b.get('imperfect', np.nan):.2f}/"
                          f"{b.get('rollout', np.nan):.2f} ({ratio:.2f}), "
-                         f"{lv.get('err_over_clean', np.nan):.2f}, {lv['ess']:.2f}")
+                         f"{'-' if err is None else f'{err:.2f}'}, {lv['ess']:.2f}")
         lines.append(f"| {row['setting']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -157,6 +157,28 @@ def test_chunk_holds_reads_a_chunk_of_frames_within_its_episode():
     assert held.tolist() == [False, True, True, False, True, False, False, False]
 
 
+def test_mistake_chunks_count_a_corrected_mistake_as_neither_clean_nor_erring():
+    """credit.mistake_chunks, which credit.py and weighting.py both read: a chunk that holds a
+    corrected mistake is neither clean nor erring; an uncorrected one errs from its onset on."""
+    import credit
+    import numpy as np
+
+    class Episodes:  # one episode of 8 frames: arms err at 1 (corrected), base errs from 5 on
+        num_episodes = 1
+        episode_start = np.array([0])
+        episode_end = np.array([8])
+        columns = {"error_part": torch.tensor([-1, 2, -1, -1, -1, 0, 0, 0]),
+                   "error_corrected": torch.tensor([-1, 1, -1, -1, -1, 0, 0, 0])}
+
+    holds, onset, clean = credit.mistake_chunks(Episodes, chunk=2)
+    assert clean.tolist() == [False, False, True, True, False, False, False, False]
+    assert holds[:, 0].tolist() == [False] * 4 + [True] * 4
+    assert not holds[:, 1:].any()  # the corrected arms mistake is not counted
+    assert onset[:, 0].tolist() == [False, False, False, False, True, True, False, False]
+    del Episodes.columns["error_corrected"]  # older data: every mistake counts as uncorrected
+    assert credit.mistake_chunks(Episodes, chunk=2)[0][:, 2].tolist() == [True, True] + [False] * 6
+
+
 def test_critic_probe_scores_alternatives_at_the_same_states(tmp_path):
     """benchmarks/critic_probe.py: every alternative is scored at its own state; noise on one
     level's dims leaves every earlier level's Q exactly as it was (Q_j reads a_<=j only)."""
