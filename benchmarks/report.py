@@ -402,16 +402,51 @@ def section_cheaper_presets() -> str:
 
 
 # ---- what the critics and weights do ---------------------------------------------------------
+WEIGHTING_TODAY = "weighting_generator3.json"
+
+
+def weighting_finding(data: dict) -> str:
+    """Whether V(s) in the baseline is still needed, per task: expert / rollout and err/clean
+    (the range over levels) of the default weighting against the same on the advantage alone."""
+    import weighting
+
+    def span(run: dict, setting: str, key: str) -> str:
+        row = next(r for r in run["rows"] if r["setting"] == setting)
+        values = [lv[key] for lv in row["levels"].values() if lv.get(key) is not None]
+        low, high = min(values), max(values)
+        return f"{low:.2f}" if f"{low:.2f}" == f"{high:.2f}" else f"{low:.2f}-{high:.2f}"
+
+    def per_task(setting: str, key: str) -> str:
+        return " / ".join(span(run, setting, key) for run in data["runs"])
+
+    tasks = " / ".join(Path(run["dataset"]).name.split("_")[0] for run in data["runs"])
+    return (f"On today's data ({tasks}, scarce, tuning seed 0), the default weighting "
+            f"(`{weighting.DEFAULT_ROW}`) weights expert chunks over rollout chunks "
+            f"{per_task(weighting.DEFAULT_ROW, 'expert_over_rollout')}x, and imperfect chunks "
+            f"holding their level's part's uncorrected mistake over clean ones "
+            f"{per_task(weighting.DEFAULT_ROW, 'err_over_clean')}x (range over levels). On the "
+            f"advantage alone (`{weighting.ADVANTAGE_ALONE_ROW}`: state_value_share 1) those are "
+            f"{per_task(weighting.ADVANTAGE_ALONE_ROW, 'expert_over_rollout')}x and "
+            f"{per_task(weighting.ADVANTAGE_ALONE_ROW, 'err_over_clean')}x: with the critic's "
+            "episode ends fixed, what separates good data from bad in the weights is still V(s) "
+            "in the baseline, so the default keeps state_value_share 0.5.")
+
+
 def section_weighting() -> str:
     import weighting
 
-    data = load("weighting_cup.json")
-    tables = "\n\n".join(weighting.table(run) for run in data["runs"])
+    today, older = load(WEIGHTING_TODAY), load("weighting_cup.json")
     return ("### Weighting sweep: each preset's weights by source and by erring part\n\n"
-            "Per level: mean weight of expert over rollout chunks, of imperfect chunks where "
-            "that level's part errs over clean ones, and the weights' effective sample size, on "
-            "the cached advantages of two phase-1 runs (Cup Upright, plentiful and scarce).\n\n"
-            f"{provenance('weighting_cup.json', data)}\n\n{tables}")
+            "Per level: mean weight of expert over rollout chunks, of imperfect chunks that hold "
+            "an uncorrected mistake of that level's part over clean ones (a dash: the data has "
+            "none), and the weights' effective sample size, on the cached advantages of phase-1 "
+            f"runs.\n\n{weighting_finding(today)}\n\n"
+            f"{provenance(WEIGHTING_TODAY, today)}\n\n"
+            + "\n\n".join(weighting.table(run) for run in today["runs"])
+            + "\n\nOn generator-1 data (Cup Upright, plentiful and scarce; every mistake counted "
+            "as erring, corrected or not, since that data has no `error_corrected`):\n\n"
+            f"{provenance('weighting_cup.json', older)}\n\n"
+            + "\n\n".join(weighting.table(run) for run in older["runs"]))
 
 
 RUNS_AT_COMMIT = ("The runs named are the evidence preset's runs as trained at the commit given "
@@ -618,7 +653,7 @@ SECTIONS = (
              GENERATOR3_TUNING,
              *CHEAPER_PRESETS),
             section_evidence_others),
-    Section("What the weights do", ("weighting_cup.json",), section_weighting),
+    Section("What the weights do", (WEIGHTING_TODAY, "weighting_cup.json"), section_weighting),
     Section("What the critics credit",
             ("credit_cup.json", "credit_cpu.json", "credit_outcome_scarce.json",
              "credit_outcome_plentiful.json", "critic_probe_cup.json"),
