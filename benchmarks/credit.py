@@ -181,7 +181,7 @@ def analyse(run_dir: Path) -> dict:
                 **{f"{PARTS[p]} errs": _mean(run_weights[holds[:, p], i]) for p in PARTS}}
         out["credit"][mode] = entry
     out["paired"] = _paired(policy, data, chunk, levels)
-    out["outcome"] = _outcome(policy, data, source)
+    out["outcome"] = _outcome(policy, data, source, holds, onset)
     out["critic_diagnostics"] = policy.critic_stats
     return out
 
@@ -235,9 +235,16 @@ def _paired(policy, data, chunk: int, levels: list[str]) -> dict | None:
     return out
 
 
-def _outcome(policy, data, source: np.ndarray) -> dict | None:
+def _outcome(policy, data, source: np.ndarray, holds: np.ndarray,
+             onset: np.ndarray) -> dict | None:
     """By episode outcome over the non-expert sources: success-over-failure AUCs, and V on the
-    failed episodes' last frames against their last reward."""
+    failed episodes' last frames against their last reward.
+
+    `auc_ground_truth` is what a credit that knew WB-Sim's ground truth would reach: -1 on the
+    chunks that hold an uncorrected mistake (`holds`, mistake_chunks), 0 elsewhere; and the same
+    on the onset chunks alone, the only ones whose first state the data also holds the expert's
+    chunk from. Most later chunks of a mistake start at states only that mistake reached, where
+    the data has no other action to compare with."""
     succeeded = episode_success(data)
     if succeeded is None:
         return None
@@ -261,6 +268,11 @@ def _outcome(policy, data, source: np.ndarray) -> dict | None:
                                        for i, n in enumerate(levels)},
         "auc_weight_run": {n: _round(auc(own[won, i].numpy(), own[lost, i].numpy()))
                            for i, n in enumerate(levels)},
+        "auc_ground_truth": {
+            "every_mistake_chunk": _round(auc(-holds[won].any(1).astype(float),
+                                              -holds[lost].any(1).astype(float))),
+            "onset_chunks": _round(auc(-onset[won].any(1).astype(float),
+                                       -onset[lost].any(1).astype(float)))},
         "failed_last_frame": {"episodes": int(len(failed_last)),
                               "v_minus_reward_abs_mean": _mean(gap),
                               "share_within_0.1": _mean((gap <= 0.1).astype(float))},
@@ -309,6 +321,11 @@ def table(results: list[dict]) -> str:
                              f"{n} {_fmt(v)}" for n, v in o["auc_weight_advantage_alone"].items())
                          + "; by the run's weight " + ", ".join(
                              f"{n} {_fmt(v)}" for n, v in o["auc_weight_run"].items()))
+            if "auc_ground_truth" in o:
+                g = o["auc_ground_truth"]
+                lines.append(f"  a ground-truth credit (-1 on chunks holding an uncorrected "
+                             f"mistake) would reach {_fmt(g['every_mistake_chunk'])}; on the "
+                             f"onset chunks alone {_fmt(g['onset_chunks'])}")
             f = o["failed_last_frame"]
             lines.append(f"  failed episodes' last frame: |V - r| mean "
                          f"{_fmt(f['v_minus_reward_abs_mean'])} over {f['episodes']} episodes, "

@@ -29,6 +29,9 @@ training seed). The measures are `benchmarks/credit.py`'s:
   chunks of the level's own part's mistakes over that of clean chunks;
 - *success AUC*: a successful non-expert episode's chunks over a failed one's, by the
   whole-body advantage Q_L - V alone, and by the run's weight (state_value_share reads V(s));
+  in brackets, where measured, what a credit that knew the ground truth would reach: -1 on
+  every chunk holding an uncorrected mistake / on the mistakes' onset chunks alone (the only
+  ones whose state the data also holds the expert's chunk from);
 - *|V - r|*: V on failed episodes' last frames against their last reward (the time-out's score);
 - *held-out / train*: the TD loss on the held-out episodes over that on the train ones.
 """
@@ -70,8 +73,11 @@ def section(path: Path) -> str:
             ratio = run["credit"][mode]["err_over_clean_weight_onset"]
             ratio_own = " / ".join(_f(ratio.get(n)) for n in levels)
             run_weight = o.get("auc_weight_run", {})
+            truth = o.get("auc_ground_truth")
             success = (f"{_f(o.get('auc_whole_body_advantage'))}, "
-                       f"{_f(max(run_weight.values(), default=None))}") if o else "-"
+                       f"{_f(max(run_weight.values(), default=None))}"
+                       + (f" ({_f(truth['every_mistake_chunk'])} / {_f(truth['onset_chunks'])})"
+                          if truth else "")) if o else "-"
             gap = _f((o.get("failed_last_frame") or {}).get("v_minus_reward_abs_mean"))
             lines.append(f"| {cell} | {mode} | {own} | {other} | {onset_own} | {ratio_own} | "
                          f"{success} | {gap} | {_f(diag.get('held_out_over_train_td_loss'))} |")

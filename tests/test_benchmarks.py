@@ -134,6 +134,13 @@ def test_credit_assignment_report_on_a_tiny_run(tmp_path):
     outcome = out["outcome"]
     assert sum(outcome["episodes"].values()) == 3  # the non-expert episodes
     assert set(outcome["auc_weight_run"]) == set(out["levels"])
+    # the ground-truth credit's AUC is the one of -1 on chunks holding an uncorrected mistake
+    holds, _, _ = credit.mistake_chunks(credit.read_run(run)[1], chunk=4)
+    won = (frames.source.numpy() != 0) & succeeded
+    lost = (frames.source.numpy() != 0) & ~succeeded
+    expected = credit.auc(-holds[won].any(1).astype(float), -holds[lost].any(1).astype(float))
+    assert outcome["auc_ground_truth"]["every_mistake_chunk"] == credit._round(expected)
+    assert "ground-truth credit" in credit.table([out])
     assert "AUC" in credit.table([out])
     (data / "meta" / "wbsim_episodes.json").unlink()
     assert credit.episode_success(credit.run_frames(run)[1]) is None
