@@ -278,8 +278,13 @@ def credit_sentence() -> str:
         "successful episode's chunks over a failed one's at AUC "
         f"{per_task(lambda r: r['outcome']['auc_whole_body_advantage'])} only; the run's "
         "weight, which also reads V(s), at "
-        f"{per_task(lambda r: max(r['outcome']['auc_weight_run'].values()))} "
-        "([docs/EVIDENCE_CREDIT.md](docs/EVIDENCE_CREDIT.md)).")
+        f"{per_task(lambda r: max(r['outcome']['auc_weight_run'].values()))}. A credit that "
+        "knew WB-Sim's ground truth would rank them at "
+        f"{per_task(lambda r: r['outcome']['auc_ground_truth']['every_mistake_chunk'])} if it "
+        "marked every chunk that holds an uncorrected mistake, but at "
+        f"{per_task(lambda r: r['outcome']['auc_ground_truth']['onset_chunks'])} if it marked "
+        "only the mistakes' onset chunks, the only ones where the data also holds the expert's "
+        "action from the same state ([docs/EVIDENCE_CREDIT.md](docs/EVIDENCE_CREDIT.md)).")
 
 
 def section_evidence_rows() -> str:
