@@ -424,17 +424,29 @@ def weighting_finding(data: dict) -> str:
     def per_task(setting: str, key: str) -> str:
         return " / ".join(span(run, setting, key) for run in data["runs"])
 
-    tasks = " / ".join(Path(run["dataset"]).name.split("_")[0] for run in data["runs"])
-    return (f"On today's data ({tasks}, scarce, tuning seed 0), the default weighting "
+    def ratios(setting: str) -> list[float]:
+        return [lv["expert_over_rollout"] for run in data["runs"] for r in run["rows"]
+                if r["setting"] == setting for lv in r["levels"].values()]
+
+    cells = [Path(run["dataset"]).name.split("_") + [Path(run["run"]).name.rsplit("_s", 1)[1]]
+             for run in data["runs"]]  # TASK_REGIME, and the run folder's _sSEED
+    tasks = " / ".join(task for task, *_ in cells)
+    regimes, seeds = ({c[i] for c in cells} for i in (1, 2))
+    needed = min(ratios(weighting.DEFAULT_ROW)) > max(ratios(weighting.ADVANTAGE_ALONE_ROW))
+    return (f"On today's data ({tasks}, {', '.join(sorted(regimes))}, training seed "
+            f"{', '.join(sorted(seeds))}), the default weighting "
             f"(`{weighting.DEFAULT_ROW}`) weights expert chunks over rollout chunks "
             f"{per_task(weighting.DEFAULT_ROW, 'expert_over_rollout')}x, and imperfect chunks "
             f"holding their level's part's uncorrected mistake over clean ones "
             f"{per_task(weighting.DEFAULT_ROW, 'err_over_clean')}x (range over levels). On the "
             f"advantage alone (`{weighting.ADVANTAGE_ALONE_ROW}`: state_value_share 1) those are "
             f"{per_task(weighting.ADVANTAGE_ALONE_ROW, 'expert_over_rollout')}x and "
-            f"{per_task(weighting.ADVANTAGE_ALONE_ROW, 'err_over_clean')}x: with the critic's "
-            "episode ends fixed, what separates good data from bad in the weights is still V(s) "
-            "in the baseline, so the default keeps state_value_share 0.5.")
+            f"{per_task(weighting.ADVANTAGE_ALONE_ROW, 'err_over_clean')}x: "
+            + ("with the critic's episode ends fixed, what separates expert from rollout data in "
+               "the weights is still V(s) in the baseline, so the default keeps "
+               "state_value_share 0.5." if needed else
+               "the advantage alone separates expert from rollout data as well as the default on "
+               "some level, so state_value_share 0.5 is worth measuring again."))
 
 
 def section_weighting() -> str:

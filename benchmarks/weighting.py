@@ -107,7 +107,7 @@ def table(result: dict) -> str:
             lv = row["levels"][n]
             b = lv["by_source"]
             ratio = lv["expert_over_rollout"]
-            err = lv.get("err_over_clean")  # none where no imperfect chunk holds the part's
+            err = lv.get("err_over_clean")  # None: no imperfect chunk holds such a mistake
             cells.append(f"{b.get('expert', np.nan):.2f}/{b.get('imperfect', np.nan):.2f}/"
                          f"{b.get('rollout', np.nan):.2f} ({ratio:.2f}), "
                          f"{'-' if err is None else f'{err:.2f}'}, {lv['ess']:.2f}")
