@@ -269,10 +269,8 @@ def _outcome(policy, data, source: np.ndarray, holds: np.ndarray,
         "auc_weight_run": {n: _round(auc(own[won, i].numpy(), own[lost, i].numpy()))
                            for i, n in enumerate(levels)},
         "auc_ground_truth": {
-            "every_mistake_chunk": _round(auc(-holds[won].any(1).astype(float),
-                                              -holds[lost].any(1).astype(float))),
-            "onset_chunks": _round(auc(-onset[won].any(1).astype(float),
-                                       -onset[lost].any(1).astype(float)))},
+            name: _round(auc(-marked[won].any(1).astype(float), -marked[lost].any(1).astype(float)))
+            for name, marked in (("every_mistake_chunk", holds), ("onset_chunks", onset))},
         "failed_last_frame": {"episodes": int(len(failed_last)),
                               "v_minus_reward_abs_mean": _mean(gap),
                               "share_within_0.1": _mean((gap <= 0.1).astype(float))},

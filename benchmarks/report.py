@@ -415,18 +415,19 @@ def weighting_finding(data: dict) -> str:
     (the range over levels) of the default weighting against the same on the advantage alone."""
     import weighting
 
-    def span(run: dict, setting: str, key: str) -> str:
+    def values(run: dict, setting: str, key: str) -> list[float]:  # one per level that has it
         row = next(r for r in run["rows"] if r["setting"] == setting)
-        values = [lv[key] for lv in row["levels"].values() if lv.get(key) is not None]
-        low, high = min(values), max(values)
+        return [lv[key] for lv in row["levels"].values() if lv.get(key) is not None]
+
+    def span(run: dict, setting: str, key: str) -> str:
+        low, high = min(values(run, setting, key)), max(values(run, setting, key))
         return f"{low:.2f}" if f"{low:.2f}" == f"{high:.2f}" else f"{low:.2f}-{high:.2f}"
 
     def per_task(setting: str, key: str) -> str:
         return " / ".join(span(run, setting, key) for run in data["runs"])
 
     def ratios(setting: str) -> list[float]:
-        return [lv["expert_over_rollout"] for run in data["runs"] for r in run["rows"]
-                if r["setting"] == setting for lv in r["levels"].values()]
+        return [v for run in data["runs"] for v in values(run, setting, "expert_over_rollout")]
 
     cells = [Path(run["dataset"]).name.split("_") + [Path(run["run"]).name.rsplit("_s", 1)[1]]
              for run in data["runs"]]  # TASK_REGIME, and the run folder's _sSEED
