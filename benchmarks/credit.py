@@ -57,7 +57,7 @@ from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.explain import run_frames
 from hvd_adapters.objectives import level_credit
 from hvd_adapters.sim.dataset import EPISODES_FILE
-from hvd_adapters.weights import advantage_weights
+from hvd_adapters.weights import level_weights
 
 PARTS = {0: "base", 1: "torso", 2: "arms"}
 SOURCES = {0: "expert", 1: "imperfect", 2: "rollout"}
@@ -158,7 +158,7 @@ def analyse(run_dir: Path) -> dict:
            "credit": {}}
     for mode in MODES:
         credit = level_credit(policy.advantages, mode).numpy()
-        run_weights, _ = advantage_weights(
+        run_weights, _ = level_weights(
             policy.advantages, dataclasses.replace(cfg, level_credit=mode), policy.values)
         run_weights = run_weights.numpy()
         entry = {"auc": {}, "auc_onset": {}, "err_over_clean_weight": {},
@@ -250,9 +250,9 @@ def _outcome(policy, data, source: np.ndarray, holds: np.ndarray,
         return None
     cfg, levels = policy.config, list(policy.hierarchy.names)
     whole = policy.advantages[:, -1].numpy()
-    alone, _ = advantage_weights(policy.advantages, dataclasses.replace(cfg, state_value_share=1.0),
+    alone, _ = level_weights(policy.advantages, dataclasses.replace(cfg, state_value_share=1.0),
                                  policy.values)
-    own, _ = advantage_weights(policy.advantages, cfg, policy.values)
+    own, _ = level_weights(policy.advantages, cfg, policy.values)
     rows = source != 0
     won, lost = rows & succeeded, rows & ~succeeded
     episode = data.episode.numpy()

@@ -25,7 +25,7 @@ import torch
 from common import write_results
 from credit import mistake_chunks, read_run
 
-from hvd_adapters.weights import advantage_weights, effective_sample_size
+from hvd_adapters.weights import effective_sample_size, level_weights
 
 SETTINGS: dict[str, dict] = {
     "paper (Eq. 7, alpha 1)": {"weighting": "paper"},
@@ -73,7 +73,7 @@ def sweep(run_dir: Path) -> dict:
     for label, overrides in SETTINGS.items():
         # a row without level_credit reads the paper's u_i, whatever the run used
         config = policy.config.reweighted(**{"level_credit": "paper", **overrides})
-        weights, stats = advantage_weights(policy.advantages, config, policy.values)
+        weights, stats = level_weights(policy.advantages, config, policy.values)
         w = weights.numpy()
         ess = effective_sample_size(weights).tolist()
         row = {"setting": label, "overrides": overrides, "levels": {}}

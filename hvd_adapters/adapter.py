@@ -14,8 +14,15 @@ statistics the core computed, see hvd_adapters/data/normalize.py):
 - "action": float [B, horizon, action_dim], steps h + action_offset ... h + action_offset +
   horizon - 1 (padded past the episode end by repeating its last action)
 - "action_is_pad": bool [B, horizon]
+- "condition": float [B, features.condition_dim], only where the adapter was built with
+  `features.condition_dim > 0` (advantage-conditioned extraction, hvd_adapters/extraction/
+  conditioned.py): one advantage indicator per entry, +1 positive, -1 not positive, 0 dropped
+  (the unconditional input of classifier-free guidance)
 `sample_actions(obs)` gets the same keys without "action"/"action_is_pad" and returns the
 normalised actions for steps h .. h + n_action_steps - 1: float [B, n_action_steps, action_dim].
+A conditioned adapter gets "condition" at inference too (every entry +1: the policy of the
+chunks its critic rated positive); `guided_sample_actions(obs, weight)` samples with
+classifier-free guidance, v = (1 - w) v(condition 0) + w v(condition), w = 1 meaning none.
 """
 
 from __future__ import annotations
@@ -50,6 +57,9 @@ class DatasetFeatures:
     point_cloud_shape: tuple[int, int] | None = None  # N, 6
     tasks: list[str] = field(default_factory=list)
     fps: float = 10.0
+    # conditioning inputs the core adds to every batch as "condition" (module docstring): the
+    # advantage indicators of advantage-conditioned extraction; 0 for every other method
+    condition_dim: int = 0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -106,6 +116,14 @@ class BackboneAdapter(torch.nn.Module, ABC):
     """
 
     name: ClassVar[str] = ""
+    # Whether the backbone decodes its action part by part, each part its own conditional
+    # factor p(a_i | s, a_<i) with its own noise and loss (WB-VIMA), rather than one joint
+    # denoiser over every dim (DP, pi0's action expert, most LeRobot policies). Per-part
+    # weights (paper Eq. 8) weight one factor each only on such a policy; on a joint one each
+    # dim would denoise a differently reweighted data set (docs/TRAINING.md, "Extraction").
+    factorises_by_part: ClassVar[bool] = False
+    # Whether guided_sample_actions implements classifier-free guidance over "condition"
+    supports_condition_guidance: ClassVar[bool] = False
 
     def __init__(self, spec: AdapterSpec, features: DatasetFeatures, options: dict[str, Any]):
         super().__init__()
@@ -137,6 +155,16 @@ class BackboneAdapter(torch.nn.Module, ABC):
     @abstractmethod
     def sample_actions(self, obs: dict[str, Any]) -> torch.Tensor:
         """The backbone's own inference: float [B, n_action_steps, action_dim], normalised."""
+
+    def guided_sample_actions(self, obs: dict[str, Any], weight: float) -> torch.Tensor:
+        """`sample_actions` with classifier-free guidance over obs["condition"]: each
+        denoising (or flow) step's prediction is (1 - weight) * pred(condition 0) + weight *
+        pred(condition). weight 1 is the conditioned sample itself (no guidance)."""
+        if weight == 1.0:
+            return self.sample_actions(obs)
+        raise AdapterError(
+            f"the {self.name!r} policy has no classifier-free guidance (condition_guidance "
+            f"{weight}); set condition_guidance=1 to sample with the indicators alone")
 
     def trainable_parameters(self) -> Iterable[torch.nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
@@ -300,6 +328,9 @@ def example_batch(
         batch["observation.point_cloud"] = torch.randn(
             b, n, *features.point_cloud_shape, generator=gen
         )
+    if features.condition_dim:
+        batch["condition"] = torch.randint(-1, 2, (b, features.condition_dim),
+                                           generator=gen).float()
     if with_actions:
         batch["action"] = torch.rand(b, spec.horizon, spec.action_dim, generator=gen) * 2 - 1
         is_pad = torch.zeros(b, spec.horizon, dtype=torch.bool)

@@ -34,7 +34,6 @@ import torch
 from hvd_adapters.adapter import AdapterError, registered_adapters
 from hvd_adapters.checkpoint import CheckpointError, RunFolder
 from hvd_adapters.config import (
-    CRITIC_METHODS,
     ConfigError,
     HVDConfig,
     HVDTrainConfig,
@@ -48,6 +47,7 @@ from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.data.toy import make_toy_dataset
 from hvd_adapters.distributed import init as init_distributed
 from hvd_adapters.explain import explain
+from hvd_adapters.extraction import trains_critics
 from hvd_adapters.hierarchy import DEFAULT_PRESET, HierarchyError, example_hierarchy
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
 from hvd_adapters.recipes import (
@@ -335,7 +335,7 @@ def run_training(args) -> int:
 
 def _check_steps(config, phases: tuple[str, ...]) -> None:
     """A phase the command runs with 0 steps would save an untrained model as if trained."""
-    if config.method in CRITIC_METHODS and config.critic_steps < 1:
+    if trains_critics(config.method) and config.critic_steps < 1:
         raise ConfigError(f"critic_steps must be >= 1 for method {config.method!r} (its "
                           f"weights come from the critics), got {config.critic_steps}")
     if "policy" in phases and config.policy_steps < 1:

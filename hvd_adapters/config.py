@@ -24,10 +24,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
-Method = Literal["hvd", "il_expert", "il_all", "pct_bc", "filtered_bc"]
-METHODS = get_args(Method)
-# Methods that train critics (phase 1); the others are IL baselines with weights 1.
-CRITIC_METHODS = ("hvd", "filtered_bc")
+# How HVD's AWR weights reach the policy (hvd_adapters/extraction/hvd.py): per part (Eq. 8), one
+# whole-body weight per sample (Q_L - V), or "auto": per part where the backbone factorises its
+# action by part (WB-VIMA), whole-body on a joint denoiser (DP, pi0, most LeRobot policies)
+AwrWeights = Literal["auto", "per_part", "whole_body"]
+# Advantage-conditioned extraction's indicators (hvd_adapters/extraction/conditioned.py): one
+# per level from its own credit, or one from the whole-body credit (RECAP on this critic)
+ConditionLevels = Literal["per_part", "flat"]
 AdvantageNormalization = Literal["none", "std", "standardize"]
 ADVANTAGE_NORMALIZATION = get_args(AdvantageNormalization)
 WeightFunction = Literal["eq7", "exp", "filter"]
@@ -81,11 +84,26 @@ class ConfigError(ValueError):
 class HVDSettings:
     """The algorithm's settings, shared by HVDConfig and HVDTrainConfig."""
 
-    # --- method (docs/ARCHITECTURE.md "The method, precisely"; variants: item 7) ---
-    # hvd | il_expert (weights 1, expert data only) | il_all (weights 1, all data) | pct_bc
-    # (weights 1 on the top pct_bc_fraction of episodes by return, per task) | filtered_bc
-    # (critics, then weight 1 where a level's advantage is > 0, else 0)
-    method: Method = "hvd"
+    # --- method: the policy extraction, one file of hvd_adapters/extraction/ each ---
+    # hvd (AWR + BC, Eq. 8-10) | conditioned (advantage-conditioned BC) | il_expert (weights 1,
+    # expert data only) | il_all (weights 1, all data) | pct_bc (weights 1 on the top
+    # pct_bc_fraction of episodes by return, per task) | filtered_bc (critics, then weight 1
+    # where a level's advantage is > 0, else 0)
+    method: str = "hvd"
+    # hvd: per_part (Eq. 8) | whole_body (one weight per sample from Q_L - V) | auto (per_part
+    # where the policy factorises by part, e.g. wbvima; whole_body on a joint one, e.g. dp)
+    awr_weights: AwrWeights = "auto"
+    # conditioned: per_part (one indicator per level, from its credit) | flat (one, from Q_L - V)
+    condition_levels: ConditionLevels = "per_part"
+    # conditioned: the share of each task's chunks whose indicator is positive (RECAP: ~0.3)
+    condition_positive_share: float = 0.3
+    # conditioned: the probability that a sample's indicators are dropped together (RECAP: 0.3)
+    condition_dropout: float = 0.3
+    # conditioned: expert frames are positive on every indicator
+    condition_expert_positive: bool = True
+    # conditioned, at inference: classifier-free guidance weight w of
+    # (1 - w) pred(no indicator) + w pred(all positive); 1: none (dp, wbvima, pi0 guide)
+    condition_guidance: float = 1.0
     pct_bc_fraction: float = 0.25  # %BC: share of each task's episodes kept, best return first
     # a preset (r1_21dof, behavior_r1_23), "flat" (one level), {level: dims} or {levels: [...]}
     hierarchy: str | dict = "r1_21dof"
@@ -171,9 +189,22 @@ class HVDConfig(HVDSettings):
 
     def validate(self) -> HVDConfig:
         _check_types(self)
-        for name, allowed in (("method", METHODS), ("weighting", tuple(WEIGHTING_PRESETS))):
+        from hvd_adapters.extraction import method_names
+
+        for name, allowed in (("method", method_names()),
+                              ("weighting", tuple(WEIGHTING_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} {getattr(self, name)!r} is not one of {allowed}")
+        if not 0 < self.condition_positive_share < 1:
+            raise ConfigError(f"condition_positive_share must be in (0, 1) (the share of each "
+                              f"task's chunks marked positive; RECAP: 0.3), got "
+                              f"{self.condition_positive_share}")
+        if not 0 <= self.condition_dropout < 1:
+            raise ConfigError(f"condition_dropout must be in [0, 1) (RECAP: 0.3), got "
+                              f"{self.condition_dropout}")
+        if not (math.isfinite(self.condition_guidance) and self.condition_guidance >= 0):
+            raise ConfigError(f"condition_guidance must be >= 0 (1: no guidance), got "
+                              f"{self.condition_guidance}")
         if self.state_value_share is not None and not 0 <= self.state_value_share <= 1:
             raise ConfigError(f"state_value_share must be in [0, 1], got {self.state_value_share}")
         if self.weight_temperature is not None and self.weight_temperature <= 0:
@@ -251,12 +282,15 @@ class HVDConfig(HVDSettings):
         if not self.guidance_temperature > 0:
             raise ConfigError(f"guidance_temperature must be > 0, got "
                               f"{self.guidance_temperature}")
-        if (self.guidance_samples > 1 and self.method not in CRITIC_METHODS
+        from hvd_adapters.extraction import method_names, trains_critics
+
+        if (self.guidance_samples > 1 and not trains_critics(self.method)
                 and self.guidance_critics is None):
+            with_critics = [m for m in method_names() if trains_critics(m)]
             raise ConfigError(
                 f"guidance_samples={self.guidance_samples} needs critics to score the "
                 f"candidates, but method {self.method!r} trains none; guide a run of method "
-                f"{' or '.join(CRITIC_METHODS)}, name the critics of one trained on the same "
+                f"{' or '.join(with_critics)}, name the critics of one trained on the same "
                 "data with guidance_critics=RUN (eval: --guidance-critics RUN), or set "
                 "guidance_samples=1")
 
@@ -268,14 +302,15 @@ class HVDConfig(HVDSettings):
                                             **changes}).validate()
 
     def weighting_settings(self) -> dict:
-        """The weighting settings this run uses: the preset's, overridden by explicit ones.
-        filtered_bc is its own weighting: 1 where u > 0, scaled to mean 1 (BC on the kept)."""
-        if self.method == "filtered_bc":
-            baseline = self.state_value_share if self.state_value_share is not None else 1.0
-            return {"state_value_share": baseline, "advantage_normalization": "none",
-                    "weight_function": "filter",
-                    "weight_temperature": None, "target_ess": None, "weight_normalization": "mean",
-                    "level_credit": self.level_credit or "paper"}
+        """The weighting settings this run uses: its extraction method's (a method may have
+        its own weighting, as filtered_bc: ExtractionMethod.weighting_settings), by default
+        `preset_weighting_settings`."""
+        from hvd_adapters.extraction import get_method
+
+        return get_method(self.method).weighting_settings(self)
+
+    def preset_weighting_settings(self) -> dict:
+        """The weighting preset's settings, overridden by the explicit ones."""
         preset = WEIGHTING_PRESETS[self.weighting]
         out = {k: (getattr(self, k) if getattr(self, k) is not None else v)
                for k, v in preset.items()}
@@ -300,11 +335,14 @@ class HVDConfig(HVDSettings):
     def from_checkpoint(cls, data: Mapping, where: str) -> HVDConfig:
         """A checkpoint's saved settings (hvd.json's "config", every field written), under
         their present names (saved_settings). One saved before the level credit was a setting
-        weighted each level by u_i = Q_i - V: it is read back as level_credit "paper", so its
-        phase 2 goes on with the weights it began."""
+        weighted each level by u_i = Q_i - V: it is read back as level_credit "paper"; one
+        saved before awr_weights was a setting weighted every backbone per part: it is read
+        back as awr_weights "per_part"; so its phase 2 goes on with the weights it began."""
         data = saved_settings(data)
         if "level_credit" not in data:
             data = {**data, "level_credit": "paper"}
+        if "awr_weights" not in data:
+            data = {**data, "awr_weights": "per_part"}
         return cls.from_dict(data, where)
 
     @classmethod
@@ -697,8 +735,13 @@ def setting_rows() -> list[tuple[str, str, str, str]]:
             text = doc.comment_inline or " ".join(
                 line.strip() for line in doc.comment_above.splitlines()
                 if line.strip() and not line.strip().startswith("---"))
-            rows.append((f"{prefix}{f.name}", type_text(hints[f.name]),
-                         repr(getattr(defaults, f.name)), text.strip()))
+            type_name = type_text(hints[f.name])
+            if f"{prefix}{f.name}" == "method":  # a name of the extraction registry
+                from hvd_adapters.extraction import method_names
+
+                type_name = "{" + ",".join(method_names()) + "}"
+            rows.append((f"{prefix}{f.name}", type_name, repr(getattr(defaults, f.name)),
+                         text.strip()))
 
     describe(HVDTrainConfig, "", HVDTrainConfig())
     describe(CriticConfig, "critic.", CriticConfig())

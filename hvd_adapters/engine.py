@@ -12,7 +12,9 @@ samples, the loss of a shard, clipping, the EMA of the target Q) is the Phase's;
 
     phase 1 (critic_phase): L_Q (Eq. 5) + L_V (Eq. 6), then the target Q's EMA; afterwards every
         sample's advantages are computed once and cached (weights.compute_advantages)
-    phase 2 (policy_phase): L = L_RL + beta L_BC (Eq. 8-10) with the cached weights (Eq. 7)
+    phase 2 (policy_phase): L = L_RL + beta L_BC (Eq. 8-10) with the cached weights (Eq. 7),
+        or the backbone's own loss given advantage indicators: what phase 2 trains on is the
+        run's extraction method's (hvd_adapters/extraction/, PolicyTargets)
 """
 
 from __future__ import annotations
@@ -31,12 +33,11 @@ from tqdm.auto import tqdm
 
 from hvd_adapters import checkpoint as ckpt
 from hvd_adapters import objectives
-from hvd_adapters.config import CRITIC_METHODS, HVDConfig
+from hvd_adapters.config import HVDConfig
 from hvd_adapters.critic_diagnostics import critic_diagnostics, holdout_episodes
 from hvd_adapters.critics.build import build_critics
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork
 from hvd_adapters.data.offline import OfflineData, load_lerobot_dataset
-from hvd_adapters.data.select import top_return_frames
 from hvd_adapters.data.windows import BatchMaker, build_chunk_windows
 from hvd_adapters.distributed import (
     all_reduce_sum,
@@ -45,14 +46,16 @@ from hvd_adapters.distributed import (
     shard,
     wrap_module,
 )
-from hvd_adapters.objectives import per_element_weights, sample_weights
+from hvd_adapters.extraction import ExtractionContext, PolicyTargets, get_method
+from hvd_adapters.extraction.conditioned import indicator_diagnostics, sample_indicators
+from hvd_adapters.objectives import per_element_weights
 from hvd_adapters.optim import ParameterEMA, cosine_schedule, make_optimizer
 from hvd_adapters.sampling import sample_indices, stream_seed
 from hvd_adapters.stopping import Interrupted, NonFiniteLoss, stop_after_step, stop_requested
 from hvd_adapters.weights import (
-    advantage_weights,
     compute_advantages,
     critic_losses,
+    sample_weights,
     weight_diagnostics,
 )
 
@@ -305,10 +308,14 @@ def critic_phase(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: Val
 def policy_phase(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights_of,
                  is_expert: torch.Tensor, cfg: HVDConfig, beta: float,
                  pool_probabilities: torch.Tensor | None = None,
-                 ema: ParameterEMA | None = None) -> Phase:
+                 ema: ParameterEMA | None = None,
+                 condition: torch.Tensor | None = None, condition_dropout: float = 0.0) -> Phase:
     """Phase 2: L = L_RL + beta L_BC (Eq. 8-10) over the samples in `pool`, drawn in shuffled
     epochs or, with `pool_probabilities`, in proportion to them; `ema` (the policy's weight
-    average) is updated after every step.
+    average) is updated after every step. `condition` [N, C]: each sample's advantage
+    indicators, fed as the batch's "condition", all of a sample's set to 0 (dropped) with
+    probability `condition_dropout` (drawn from torch's RNG, which checkpoints save: a resumed
+    run drops what the uninterrupted one dropped).
 
     `element_weights_of(idx)` gives W [B, T, D] for samples idx (cached Eq. 7 weights, or ones
     for the IL baselines); `is_expert` [N] bool marks D^E. Under several ranks both means of
@@ -320,6 +327,9 @@ def policy_phase(adapter, batches: BatchMaker, pool: torch.Tensor, element_weigh
 
     def loss(idx: torch.Tensor) -> tuple[torch.Tensor, dict]:
         batch = batches.policy_batch(idx)
+        if condition is not None:
+            kept = (torch.rand(len(idx)) >= condition_dropout).to(condition.dtype)
+            batch["condition"] = (condition[idx] * kept.unsqueeze(1)).to(cfg.device)
         elements = model(batch)
         mask = adapter.loss_mask(batch)
         expert = is_expert[idx].to(elements.device)
@@ -357,10 +367,11 @@ def fit_policy(adapter, batches: BatchMaker, pool: torch.Tensor, element_weights
                cfg: HVDConfig, beta: float, log: RunLog, optimizer, scheduler,
                start_step: int = 0, on_save=None,
                pool_probabilities: torch.Tensor | None = None,
-               ema: ParameterEMA | None = None) -> None:
+               ema: ParameterEMA | None = None, condition: torch.Tensor | None = None,
+               condition_dropout: float = 0.0) -> None:
     """Phase 2 with a given optimiser and schedule (run_phase over policy_phase)."""
     run_phase(policy_phase(adapter, batches, pool, element_weights_of, is_expert, cfg, beta,
-                           pool_probabilities, ema),
+                           pool_probabilities, ema, condition, condition_dropout),
               cfg, log, optimizer, scheduler, start_step, on_save)
 
 
@@ -438,7 +449,8 @@ class Trainer:
     # ---- phase 1 -------------------------------------------------------------------------
     def fit_critics(self, resume: dict | None = None) -> None:
         policy, cfg, data = self.policy, self.cfg, self.data
-        if cfg.method not in CRITIC_METHODS:
+        method = get_method(cfg.method)
+        if not method.trains_critics:
             return  # the IL baselines have no critics
         if resume is not None and (resume["phase"] != "critics" or resume["complete"]):
             return  # phase 1 finished before the checkpoint
@@ -456,9 +468,15 @@ class Trainer:
         policy.critic_stats = critic_diagnostics(
             policy.advantages, policy.values, batches.windows, data, held_out,
             policy.hierarchy.names, cfg.critic_chunk_size)
-        weights, clip_stats = advantage_weights(policy.advantages, cfg, policy.values)
-        policy.weight_stats = weight_diagnostics(
-            policy.advantages, weights, data.source, policy.hierarchy.names, clip_stats)
+        if method.condition_dim(cfg, policy.hierarchy.num_levels):
+            indicators = sample_indicators(cfg, policy.advantages, data, batches.critic_rows)
+            policy.weight_stats = {"indicators": indicator_diagnostics(
+                indicators, data.source, method.indicator_names(cfg, policy.hierarchy.names))}
+        else:
+            weights, clip_stats = method.level_weights(cfg, policy.advantages, policy.values,
+                                                       policy.adapter.factorises_by_part)
+            policy.weight_stats = weight_diagnostics(
+                policy.advantages, weights, data.source, policy.hierarchy.names, clip_stats)
         self.log.log({"phase": "weights", "step": cfg.critic_steps,
                       **_flatten("w", policy.weight_stats)})
         if self.run is not None:
@@ -471,18 +489,20 @@ class Trainer:
             return  # the run had finished
         if resume is not None and resume["phase"] == "critics" and not resume["complete"]:
             raise RuntimeError("fit_critics must finish the checkpoint's phase 1 first")
-        if resume is not None and cfg.method in CRITIC_METHODS and resume["phase"] == "policy" \
+        method = get_method(cfg.method)
+        if resume is not None and method.trains_critics and resume["phase"] == "policy" \
                 and policy.advantages is None:
             missing = ckpt.CheckpointFolder(resume["checkpoint"]).advantages
             raise ckpt.CheckpointError(f"{resume['checkpoint']}: phase-2 checkpoint without "
                                        f"{missing}; it is damaged")
         batches = self.batches
-        pool, weights, beta = self._policy_samples(batches)
+        targets = self._policy_targets(batches)
+        pool, weights, beta = targets.pool, targets.level_weights, targets.beta
         spec = policy.adapter.spec
         level_of_dim = policy.hierarchy.level_of_dim(spec.action_dim)
 
         probabilities = None
-        if cfg.policy_sampling == "weighted" and cfg.method in CRITIC_METHODS:
+        if cfg.policy_sampling == "weighted" and targets.weighted_draw:
             # draw by each sample's Eq. 10 weight, its elements weighted by c / s_b: the same
             # objective in expectation, with the batch spent on the samples that count
             probabilities, bc_term = sample_weights(weights, level_of_dim, data.is_expert, beta)
@@ -512,36 +532,21 @@ class Trainer:
         fit_policy(policy.adapter, batches, pool, element_weights_of, data.is_expert, cfg, beta,
                    self.log, optimizer, scheduler, start,
                    self._saver(TrainingState(optimizer, scheduler, ema)),
-                   None if probabilities is None else probabilities[pool], ema)
+                   None if probabilities is None else probabilities[pool], ema,
+                   targets.condition, targets.condition_dropout)
         if ema is not None:  # the run's policy is the average (mid-phase checkpoints: the raw)
             ema.copy_to_params()
         if self.run is not None:
             ckpt.save_checkpoint(policy, self.run, "policy", cfg.policy_steps, complete=True)
 
-    def _policy_samples(self, batches: BatchMaker) -> tuple[torch.Tensor, torch.Tensor, float]:
-        """Phase 2's pool of samples, their per-level weights [N, L] and beta, by method."""
-        policy, cfg, data = self.policy, self.cfg, self.data
-        if cfg.method in CRITIC_METHODS:
-            if policy.advantages is None:
-                raise RuntimeError(f"fit_critics must run before fit_policy for method "
-                                   f"{cfg.method!r}")
-            if policy.advantages.shape[0] != data.num_frames:
-                raise ValueError("fit_policy got another dataset than the critics were fitted on")
-            critic_weights, _ = advantage_weights(policy.advantages, cfg, policy.values)
-            # policy sample h trains the window from h + action_offset: the critic chunk there
-            weights = critic_weights[batches.critic_rows]
-            beta = cfg.beta if cfg.method == "hvd" else 0.0  # filtered BC: the kept ones only
-            return torch.arange(data.num_frames), weights, beta
-        weights = torch.ones(data.num_frames, policy.hierarchy.num_levels)
-        if cfg.method == "il_expert":
-            pool = data.is_expert.nonzero().squeeze(1)
-        elif cfg.method == "pct_bc":
-            pool = top_return_frames(data, cfg.pct_bc_fraction).nonzero().squeeze(1)
-        else:
-            pool = torch.arange(data.num_frames)
-        if len(pool) == 0:
-            raise ValueError("method il_expert needs expert episodes (source 0); none found")
-        return pool, weights, 0.0  # plain IL: the mean loss over the pool
+    def _policy_targets(self, batches: BatchMaker) -> PolicyTargets:
+        """What phase 2 trains on: the run's extraction method's targets."""
+        policy = self.policy
+        return get_method(self.cfg.method).targets(ExtractionContext(
+            cfg=self.cfg, data=self.data, num_levels=policy.hierarchy.num_levels,
+            factorises_by_part=policy.adapter.factorises_by_part,
+            critic_rows=batches.critic_rows, advantages=policy.advantages,
+            values=policy.values))
 
     # ---- checkpoints and resume ----------------------------------------------------------
     def _saver(self, training: TrainingState):

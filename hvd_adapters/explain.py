@@ -19,9 +19,9 @@ from pathlib import Path
 import torch
 
 from hvd_adapters.data.offline import DatasetError, OfflineData
+from hvd_adapters.extraction import run_level_weights
 from hvd_adapters.frames import training_frames
 from hvd_adapters.objectives import level_credit
-from hvd_adapters.weights import advantage_weights
 from hvd_adapters.wrap import HVDPolicy
 
 
@@ -50,7 +50,8 @@ def run_credit(run_dir: Path
     """run_weights, and both level credits [N, L] by name ("paper": u_i = Q_i - V,
     "increment": Q_i - Q_{i-1})."""
     policy, data = run_frames(run_dir)
-    weights, _ = advantage_weights(policy.advantages, policy.config, policy.values)
+    weights, _ = run_level_weights(policy.config, policy.advantages, policy.values,
+                                   policy.adapter.factorises_by_part)
     credit = {mode: level_credit(policy.advantages, mode) for mode in ("paper", "increment")}
     return data, weights, policy.hierarchy.names, credit
 

@@ -65,10 +65,10 @@ from hvd_adapters.config import HVDConfig
 from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.data.windows import critic_rows_for_policy
+from hvd_adapters.extraction import get_method, run_level_weights
 from hvd_adapters.frames import training_frames
 from hvd_adapters.hierarchy import ActionHierarchy
-from hvd_adapters.objectives import sample_weights
-from hvd_adapters.weights import advantage_weights
+from hvd_adapters.weights import sample_weights
 
 PRETRAINED, ALGORITHM, EXPORT_INFO = ckpt.PRETRAINED, ckpt.ALGORITHM, ckpt.EXPORT_INFO
 WEIGHTS_FILE = "hvd_weights.safetensors"
@@ -154,6 +154,10 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
         raise ExportError(f"{source} was trained without critics (method "
                           f"{meta['config'].get('method')!r}): it has no HVD weights")
     config = HVDConfig.from_checkpoint(meta["config"], where=str(source))
+    if get_method(config.method).condition_dim(config, len(meta["hierarchy"]["levels"])):
+        raise ExportError(f"{source} was trained by advantage conditioning (method "
+                          f"{config.method!r}): its policy takes indicators, not sample "
+                          "weights; export it without --weights")
     hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
     cached = ckpt.load_tensors(ckpt.CheckpointFolder(source).advantages)
     advantages, values = cached["advantages"], cached.get("values")
@@ -164,8 +168,11 @@ def export_sample_weights(run_or_checkpoint_dir: str | Path, out_file: str | Pat
     except DatasetError as err:
         raise ExportError(str(err)) from err
     index, data, is_expert = frames.index, frames.data, frames.is_expert
-    level_weights, _ = advantage_weights(advantages, config, values)  # [N, L], per critic chunk
-    spec = read_adapter_config(source / PRETRAINED)["spec"]
+    adapter_config = read_adapter_config(source / PRETRAINED)
+    spec = adapter_config["spec"]
+    factorises = get_adapter_class(adapter_config["adapter"]).factorises_by_part
+    # [N, L], per critic chunk, as the run's phase 2 used them (per part or whole body)
+    level_weights, _ = run_level_weights(config, advantages, values, factorises)
     # frame h's sample trains the window from h + action_offset: the critic chunk there
     level_weights = level_weights[critic_rows_for_policy(data, spec.get("action_offset", 0))]
     weight, _ = sample_weights(level_weights, hierarchy.level_of_dim(spec["action_dim"]),

@@ -88,7 +88,7 @@ def level_credit(advantage: torch.Tensor, mode: str = "paper") -> torch.Tensor:
     raise ValueError(f"level_credit {mode!r} is not one of ('paper', 'increment')")
 
 
-def advantage_weights(
+def eq7_weights(
     advantage: torch.Tensor, alpha: float | torch.Tensor = 1.0, weight_clip: float = 100.0
 ) -> torch.Tensor:
     """Per-level advantage weights (Eq. 7): w_i = alpha |exp(alpha u_i) - 1| / |u_i|, clipped at
@@ -138,23 +138,6 @@ def per_element_weights(
     ignored = (level_of_dim < 0).unsqueeze(0)
     gathered = torch.where(ignored, torch.ones_like(gathered), gathered)
     return gathered.unsqueeze(1).expand(-1, horizon, -1)
-
-
-def sample_weights(level_weights: torch.Tensor, level_of_dim: torch.Tensor,
-                   is_expert: torch.Tensor, beta: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """One weight per sample whose draws reproduce Eq. 10 in expectation.
-
-    Over a batch drawn uniformly, Eq. 10 is in expectation (1/N) sum_b mean_{t,d} c[b, t, d] l,
-    with c = W + beta 1[b in D^E] / p_E (Eq. 8's weights plus the BC term; p_E the expert share
-    of the samples). Drawing b with probability s_b / sum(s), s_b = mean_d c[b, d] scaled to
-    mean 1, and weighting its elements by c / s_b (beta 0 in `policy_loss`) gives the same
-    expectation. level_weights [N, L]; level_of_dim [D]; is_expert [N] bool. Returns (s [N],
-    the BC term beta 1[b in D^E] / p_E [N] that c adds to W)."""
-    per_dim = per_element_weights(level_weights, level_of_dim, 1)[:, 0]  # [N, D]
-    expert = is_expert.to(per_dim.dtype)
-    bc_term = beta * expert / expert.mean().clamp(min=1e-12)
-    s = per_dim.mean(1) + bc_term
-    return s / s.mean().clamp(min=1e-12), bc_term
 
 
 def policy_loss(

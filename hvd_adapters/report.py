@@ -7,8 +7,8 @@ import resource
 from pathlib import Path
 
 from hvd_adapters.checkpoint import RunFolder
-from hvd_adapters.config import CRITIC_METHODS
 from hvd_adapters.critic_diagnostics import diagnostic_lines
+from hvd_adapters.extraction import get_method
 
 
 def write_summary(out: Path, policy, data, policy_name: str, root: Path | None,
@@ -21,21 +21,24 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path | None,
     last = {}
     for record in records:
         last[record["phase"]] = record
+    method = get_method(policy.config.method)
     summary = {
         "policy": policy_name, "dataset": str(root) if root is not None else None,
         "method": policy.config.method,
+        # how the critics' values train the policy, and why (hvd_adapters/extraction/)
+        "extraction": method.describe(policy.config, policy.adapter.factorises_by_part),
         # how HVD's per-level weights reach the loss: per element, or per sample (generic
         # LeRobot policies whose loss is only per sample; docs/PLUGINS.md)
         "loss_mode": getattr(policy.adapter, "loss_mode", "element"),
         "hierarchy": policy.hierarchy.to_dict(),
         "frames": data.num_frames, "episodes": data.num_episodes,
         "composition": data.composition(),
-        "critic_steps": (policy.config.critic_steps if policy.config.method in CRITIC_METHODS
-                         else 0),
+        "critic_steps": policy.config.critic_steps if method.trains_critics else 0,
         "policy_steps": policy.config.policy_steps,
         # how phase 2 drew its batch (the IL baselines' weights are 1: always uniform)
         "policy_sampling": (policy.config.policy_sampling
-                            if policy.config.method in CRITIC_METHODS else "uniform"),
+                            if method.trains_critics and not method.condition_dim(
+                                policy.config, policy.hierarchy.num_levels) else "uniform"),
         "last_critic_log": last.get("critics"), "last_policy_log": last.get("policy"),
         "weights": _in_hierarchy_order(policy.weight_stats, policy.hierarchy),
         "critic_diagnostics": getattr(policy, "critic_stats", {}),
@@ -83,6 +86,7 @@ def summary_text(s: dict) -> str:
                      "bootstrap from V of their last state. If their task was over (a failure, "
                      "a time-out), mark their last frame done (`hvd-wrap label` does)")
     lines.append("- settings: config.json (every resolved setting of the run)")
+    lines.extend(extraction_lines(s.get("extraction")))
     lines.append(f"- steps: critics {s['critic_steps']}, policy {s['policy_steps']} "
                  f"(weights applied per {s['loss_mode']})")
     if s["last_critic_log"]:
@@ -90,7 +94,9 @@ def summary_text(s: dict) -> str:
         lines.append(f"- critics: L_Q {c['loss_q']:.4f}, L_V {c['loss_v']:.4f}, "
                      f"{c['samples_per_s']:.0f} samples/s")
     lines.extend(diagnostic_lines(s.get("critic_diagnostics") or {}))
-    if s["weights"]:
+    if s["weights"].get("indicators"):
+        lines.extend(indicator_lines(s["weights"]["indicators"]))
+    elif s["weights"]:
         lines.extend(weight_lines(s["weights"]))
         c = s.get("chunks")
         if c and c["critic_chunk"] != c["policy_window"]:
@@ -116,6 +122,38 @@ def summary_text(s: dict) -> str:
     return "\n".join(lines)
 
 
+
+
+def extraction_lines(extraction: dict | None) -> list[str]:
+    """The summary's extraction line: the method, how it reaches the policy and why."""
+    if not extraction:  # a summary written before it said so
+        return []
+    how = ""
+    if "awr_weights" in extraction:
+        how = f", {extraction['awr_weights'].replace('_', '-')} weights"
+    elif "condition_levels" in extraction:
+        how = (f", {extraction['condition_levels'].replace('_', '-')} indicators "
+               f"({extraction['condition_positive_share']:.0%} positive per task, dropped "
+               f"{extraction['condition_dropout']:.0%}, guidance w = "
+               f"{extraction['condition_guidance']:g})")
+    line = f"- extraction: {extraction['method']}{how}"
+    if extraction.get("why"):
+        line += f": {extraction['why']}"
+    return [line]
+
+
+def indicator_lines(indicators: dict) -> list[str]:
+    """The summary's advantage-indicator diagnostics (conditioned extraction): per indicator
+    the positive share by source, and how often every one is positive outside the experts."""
+    lines = ["- advantage indicators (positive share):"]
+    for name, level in indicators["levels"].items():
+        by = ", ".join(f"{k} {v:.2f}" for k, v in level["positive_share_by_source"].items())
+        lines.append(f"  - {name}: {level['positive_share']:.2f} (by source: {by})")
+    outside = indicators.get("all_positive_share_outside_expert")
+    if outside is not None:
+        lines.append(f"  - every indicator positive: {indicators['all_positive_share']:.2f} of "
+                     f"the samples, {outside:.2f} outside the expert frames")
+    return lines
 
 
 def weight_lines(weights: dict) -> list[str]:

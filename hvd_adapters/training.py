@@ -28,7 +28,6 @@ import torch
 
 from hvd_adapters import checkpoint as ckpt
 from hvd_adapters.config import (
-    CRITIC_METHODS,
     ConfigError,
     DatasetConfig,
     HVDConfig,
@@ -38,6 +37,7 @@ from hvd_adapters.data.offline import DatasetError, OfflineData
 from hvd_adapters.data.select import frames_fingerprint, training_data
 from hvd_adapters.distributed import dist_info, is_main_process
 from hvd_adapters.engine import Trainer
+from hvd_adapters.extraction import trains_critics
 from hvd_adapters.folders import BOOKKEEPING, MARKER, FolderLockedError, holds_files, run_lock
 from hvd_adapters.report import write_summary
 from hvd_adapters.stopping import Interrupted, stop_on_signals
@@ -137,7 +137,7 @@ def note_untrained(config: HVDConfig, phases: tuple[str, ...]) -> None:
     """Say so when a phase asked for has 0 steps: its model stays as initialised (the command
     line refuses this; from Python it measures costs or checks the plumbing)."""
     zero = [name for name, phase, needed in (
-        ("critic_steps", "critics", config.method in CRITIC_METHODS),
+        ("critic_steps", "critics", trains_critics(config.method)),
         ("policy_steps", "policy", True)) if phase in phases and needed
         and getattr(config, name) == 0]
     if zero:

@@ -1,6 +1,9 @@
-"""From the critics to phase 2's weights: the critic losses of phase 1 (Eq. 4-6), every sample's
-advantages once the critics are trained, and the per-level weights (Eq. 7, by the run's
-weighting settings), with their diagnostics (effective sample size, clipped share, by source).
+"""From the critics to phase 2's weights, the one place of the weighting maths: the critic
+losses of phase 1 (Eq. 4-6), every sample's advantages once the critics are trained, the
+per-level weights (Eq. 7, by the run's weighting settings: presets, normalisation, clipping) or
+one whole-body weight per sample, the weighted drawing of phase 2's batch with Eq. 10's BC term,
+and the weights' diagnostics (effective sample size, clipped share, by source). Which of them a
+run uses is its extraction method's choice (hvd_adapters/extraction/).
 """
 
 from __future__ import annotations
@@ -69,15 +72,38 @@ def compute_advantages(q_target: HierarchicalQNetwork, v: ValueNetwork, batches:
     return advantages * batches.windows.has_target.unsqueeze(1), values
 
 
-def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
-                      values: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
-    """Per-level weights [N, L] of every sample, once (critics are frozen in phase 2), by the
-    run's weighting settings (HVDConfig.weighting_settings), + their stats.
+def level_weights(advantages: torch.Tensor, cfg: HVDConfig,
+                  values: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    """Per-level weights [N, L] of every sample (paper Eq. 8's W per part), once (critics are
+    frozen in phase 2), by the run's weighting settings (HVDConfig.weighting_settings), + their
+    stats: `credit_weights` of each level's credit (step 0 below)."""
+    settings = cfg.weighting_settings()
+    u = objectives.level_credit(advantages.float(), settings["level_credit"])
+    return credit_weights(u, cfg, values, settings)
 
-    0. each level's credit by `level_credit` (objectives.level_credit): u_i = Q_i - V as
-       cached, or the increments Q_i - Q_{i-1}; then, with state_value_share kappa < 1,
-       + (1 - kappa) (V(s) - mean V) on every level (`values`: V(s), [N]), i.e. Q_i (or the
-       increment) compared with kappa V(s) + (1 - kappa) mean V;
+
+def whole_body_weights(advantages: torch.Tensor, cfg: HVDConfig,
+                       values: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    """One weight per sample, on every level [N, L]: `credit_weights` of the hierarchical
+    critic's whole-body credit u_L = Q_L - V(s) (the sum of the increments), i.e. the flat
+    formula on the top level's credit; the stats' per-level lists repeat its one column."""
+    levels = advantages.shape[1]
+    w, stats = credit_weights(advantages[:, -1:].float(), cfg, values, cfg.weighting_settings())
+    for key in ("fraction_clipped_by_level", "weight_alpha_by_level"):
+        stats[key] = stats[key] * levels
+    return w.expand(-1, levels).contiguous(), stats
+
+
+def credit_weights(u: torch.Tensor, cfg: HVDConfig, values: torch.Tensor | None,
+                   settings: dict) -> tuple[torch.Tensor, dict]:
+    """Weights [N, C] of credits u [N, C] (one column per level, or one for the whole body) by
+    the weighting `settings`, + their stats.
+
+    0. the credits: each level's by `level_credit` (objectives.level_credit: u_i = Q_i - V as
+       cached, or the increments Q_i - Q_{i-1}; level_weights), or the whole body's u_L
+       (whole_body_weights); then, with state_value_share kappa < 1, + (1 - kappa)
+       (V(s) - mean V) on every column (`values`: V(s), [N]), i.e. Q_i (or the increment)
+       compared with kappa V(s) + (1 - kappa) mean V;
     1. advantages u [N, L]: as they are, divided by each level's std ("std"), or centred and
        divided ("standardize");
     2. a weight function of alpha_w * u: Eq. 7 ("eq7"), AWR's exp ("exp") or the filter
@@ -86,8 +112,6 @@ def advantage_weights(advantages: torch.Tensor, cfg: HVDConfig,
     3. clipped at weight_clip; with weight_normalization "mean", each level scaled to mean 1 with no
        weight above weight_clip times the mean.
     """
-    settings = cfg.weighting_settings()
-    u = objectives.level_credit(advantages.float(), settings["level_credit"])
     if settings["state_value_share"] < 1:
         if values is None:
             raise ValueError("state_value_share < 1 needs the values V(s) cached with the "
@@ -160,7 +184,24 @@ def _weight_function(u: torch.Tensor, function: str, alpha: torch.Tensor, weight
         return objectives.filter_weights(u)
     if function == "exp":
         return objectives.exp_advantage_weights(u, alpha, weight_clip)
-    return objectives.advantage_weights(u, alpha, weight_clip)
+    return objectives.eq7_weights(u, alpha, weight_clip)
+
+
+def sample_weights(level_weights: torch.Tensor, level_of_dim: torch.Tensor,
+                   is_expert: torch.Tensor, beta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """One weight per sample whose draws reproduce Eq. 10 in expectation.
+
+    Over a batch drawn uniformly, Eq. 10 is in expectation (1/N) sum_b mean_{t,d} c[b, t, d] l,
+    with c = W + beta 1[b in D^E] / p_E (Eq. 8's weights plus the BC term; p_E the expert share
+    of the samples). Drawing b with probability s_b / sum(s), s_b = mean_d c[b, d] scaled to
+    mean 1, and weighting its elements by c / s_b (beta 0 in `policy_loss`) gives the same
+    expectation. level_weights [N, L]; level_of_dim [D]; is_expert [N] bool. Returns (s [N],
+    the BC term beta 1[b in D^E] / p_E [N] that c adds to W)."""
+    per_dim = objectives.per_element_weights(level_weights, level_of_dim, 1)[:, 0]  # [N, D]
+    expert = is_expert.to(per_dim.dtype)
+    bc_term = beta * expert / expert.mean().clamp(min=1e-12)
+    s = per_dim.mean(1) + bc_term
+    return s / s.mean().clamp(min=1e-12), bc_term
 
 
 def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:

@@ -27,6 +27,7 @@ from hvd_adapters.data.offline import (
     OfflineData,
     no_expert_frames_message,
 )
+from hvd_adapters.extraction import get_method
 from hvd_adapters.guided import CriticScorer, choose_chunk, compose, repeat_batch, seeded_rng
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
 from hvd_adapters.training import train
@@ -90,9 +91,24 @@ class HVDPolicy:
         Idempotent; nothing is written."""
         features = data.features()
         cfg = self.config
+        if self.hierarchy is None:
+            hierarchy = resolve_hierarchy(cfg.hierarchy, features.action_dim)
+            if cfg.level_order:
+                hierarchy = hierarchy.reordered(cfg.level_order)
+            self.hierarchy = hierarchy
+        # a conditioned method's advantage indicators are an input the adapter is built with
+        features.condition_dim = get_method(cfg.method).condition_dim(
+            cfg, self.hierarchy.num_levels)
         if self.adapter is None:
             torch.manual_seed(cfg.seed)
             self.adapter = build_adapter(self.adapter_name, features, cfg.policy_options)
+        if self.adapter.features.condition_dim != features.condition_dim:
+            raise AdapterError(
+                f"method {cfg.method!r} conditions the policy on {features.condition_dim} "
+                f"advantage indicator(s), but the given {self.adapter_name!r} adapter was built "
+                f"with condition_dim {self.adapter.features.condition_dim}; pass the policy by "
+                "name (wrap_policy('dp', ...)) so it is built for the method, or build it with "
+                f"DatasetFeatures(..., condition_dim={features.condition_dim})")
         spec = self.adapter.spec
         if spec.action_dim != features.action_dim or spec.state_dim != features.state_dim:
             raise AdapterError(
@@ -102,11 +118,6 @@ class HVDPolicy:
                 "'observation.state'); use a policy built for this robot, or a checkpoint "
                 "trained on this dataset"
             )
-        if self.hierarchy is None:
-            hierarchy = resolve_hierarchy(cfg.hierarchy, features.action_dim)
-            if cfg.level_order:
-                hierarchy = hierarchy.reordered(cfg.level_order)
-            self.hierarchy = hierarchy
         if self.normalizer is None:
             rows = data.is_expert if cfg.stats_from == "expert" else torch.ones_like(data.is_expert)
             if not rows.any():
@@ -185,9 +196,20 @@ class HVDPolicy:
                                    for history, obs, gen in zip(histories, observations,
                                                                 generators, strict=True)])
         else:
-            actions = self.adapter.sample_actions(self._history_batch(histories))
+            actions = self._sample(self._history_batch(histories))
         actions = self.normalizer.unnormalize("action", actions.float().cpu())
         return actions.numpy().astype(np.float32)
+
+    def _sample(self, batch: dict[str, Any]) -> torch.Tensor:
+        """The backbone's own sample of `batch`; a policy conditioned on advantage indicators
+        is given every indicator positive, with classifier-free guidance where
+        condition_guidance is not 1 (hvd_adapters/extraction/conditioned.py)."""
+        width = self.adapter.features.condition_dim
+        if not width:
+            return self.adapter.sample_actions(batch)
+        rows = len(batch["task"])
+        batch = {**batch, "condition": torch.ones(rows, width, device=self.config.device)}
+        return self.adapter.guided_sample_actions(batch, self.config.condition_guidance)
 
     def _history_batch(self, histories: list[deque] | None = None) -> dict[str, Any]:
         """Observation histories (default: the one-env path's) as the adapter's batch, one row
@@ -320,7 +342,7 @@ class HVDPolicy:
             generator = self._guidance_generator
         critic_obs = scorer.env_observation(obs)  # a missing camera is named before sampling
         with seeded_rng(generator, cfg.device):
-            chunks = self.adapter.sample_actions(repeat_batch(batch, cfg.guidance_samples))
+            chunks = self._sample(repeat_batch(batch, cfg.guidance_samples))
         choice = choose_chunk(scorer.q, critic_obs,
                               scorer.actions_from(chunks.float(), self.normalizer),
                               cfg.guidance_rule, cfg.guidance_temperature, cfg.guidance_level,

@@ -44,7 +44,7 @@ def _config(argv: list[str]) -> HVDTrainConfig:
     (["--set", "weighting=papr"], ["weighting 'papr' is not one of ('normalized', 'paper')"]),
     (["--set", "hierarchy=r2"],
      ["unknown hierarchy preset 'r2'; known: ['behavior_r1_23', 'r1_21dof'] or 'flat'"]),
-    (["--set", "method=hvdd"], ["method 'hvdd' is not one of ('hvd', "]),
+    (["--set", "method=hvdd"], ["method 'hvdd' is not one of (", "'hvd'"]),
     (["--set", "level_order=arms"], ["level_order must be list[str] | None, got 'arms' (str)"]),
     (["--set", "level_order=[arms, base]"], ["level_order ['arms', 'base'] must name each "
                                              "level of the hierarchy 'r1_21dof' once"]),
@@ -210,7 +210,8 @@ def test_train_help_lists_every_setting_with_type_and_default(capsys):
     assert lines["--critic.width"].startswith("  --critic.width int (default: 256)")
     assert "--critic.value_mlp tuple[int, ...] (default: (128, 256, 64))" in text
     assert lines["--level_order"].startswith("  --level_order list[str] | None (default: None)")
-    assert "--method {hvd,il_expert,il_all,pct_bc,filtered_bc} (default: 'hvd')" in text
+    assert ("--method {conditioned,filtered_bc,hvd,il_all,il_expert,pct_bc} (default: 'hvd')"
+            in text)
 
 
 def test_help_comes_from_the_main_form_too(capsys):

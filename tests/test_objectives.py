@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hvd_adapters import objectives as obj
+from hvd_adapters.weights import sample_weights
 
 
 def test_chunk_td_target_hand_computed():
@@ -45,18 +46,18 @@ def test_weights_hand_computed():
     u = torch.tensor([1.0, -1.0, 0.3])
     alpha = 1.5
     expect = [alpha * abs(math.exp(alpha * x) - 1) / abs(x) for x in u.tolist()]
-    assert obj.advantage_weights(u, alpha).tolist() == pytest.approx(expect, rel=1e-5)
+    assert obj.eq7_weights(u, alpha).tolist() == pytest.approx(expect, rel=1e-5)
 
 
 def test_weights_limit_at_zero_advantage():
     for alpha in (0.5, 1.0, 3.0):
-        w = obj.advantage_weights(torch.tensor([0.0, 1e-9, -1e-9, 1e-6]), alpha)
+        w = obj.eq7_weights(torch.tensor([0.0, 1e-9, -1e-9, 1e-6]), alpha)
         assert w.tolist() == pytest.approx([alpha**2] * 4, rel=1e-5)
 
 
 def test_weights_are_continuous_across_the_small_branch():
     x = torch.tensor([obj.SMALL_X * 0.999, obj.SMALL_X * 1.001], dtype=torch.float64)
-    w = obj.advantage_weights(x, 1.0)
+    w = obj.eq7_weights(x, 1.0)
     assert abs(w[0] - w[1]).item() < 1e-6
 
 
@@ -64,7 +65,7 @@ def test_weights_are_continuous_across_the_small_branch():
 @given(st.floats(min_value=-1e4, max_value=1e4, allow_nan=False),
        st.floats(min_value=0.05, max_value=5.0))
 def test_weights_finite_and_clipped_for_large_advantages(u, alpha):
-    w = obj.advantage_weights(torch.tensor([u], dtype=torch.float32), alpha, weight_clip=50.0)
+    w = obj.eq7_weights(torch.tensor([u], dtype=torch.float32), alpha, weight_clip=50.0)
     assert torch.isfinite(w).all()
     assert 0 <= w.item() <= 50.0
 
@@ -77,7 +78,7 @@ def test_value_loss_finite_everywhere(u):
 
 
 def test_weights_grow_with_advantage():
-    w = obj.advantage_weights(torch.linspace(-3, 3, 13), 1.0)
+    w = obj.eq7_weights(torch.linspace(-3, 3, 13), 1.0)
     assert (w[1:] > w[:-1]).all()
 
 
@@ -126,7 +127,7 @@ def test_sample_weights_reproduce_eq10_in_expectation():
     loss = torch.rand(n, t, d, generator=gen)
     w = obj.per_element_weights(level_weights, level_of_dim, t)
     eq10, _, _ = obj.policy_loss(loss, w, is_expert, beta)  # a batch of every sample
-    s, bc_term = obj.sample_weights(level_weights, level_of_dim, is_expert, beta)
+    s, bc_term = sample_weights(level_weights, level_of_dim, is_expert, beta)
     assert torch.isclose(s.mean(), torch.tensor(1.0))
     assert torch.equal(bc_term, beta * is_expert.float() / (4 / 12))
     c = (w + bc_term.view(-1, 1, 1)) / s.view(-1, 1, 1)

@@ -14,7 +14,7 @@ from hvd_adapters.config import ConfigError, HVDConfig
 from hvd_adapters.data.offline import OfflineData
 from hvd_adapters.data.select import top_return_frames
 from hvd_adapters.data.windows import build_chunk_windows
-from hvd_adapters.weights import advantage_weights, effective_sample_size, weight_diagnostics
+from hvd_adapters.weights import effective_sample_size, level_weights, weight_diagnostics
 
 
 def _episodes(rewards: list[list[float]], terminal: list[bool], tasks=None) -> OfflineData:
@@ -126,23 +126,23 @@ def test_the_default_weighting_is_normalized_and_paper_is_eq7_exactly():
         "weight_normalization": "mean", "level_credit": "increment"}
     assert HVDConfig(weighting="paper").weighting_settings()["level_credit"] == "paper"
     u = torch.randn(50, 3) * 0.3
-    w, stats = advantage_weights(u, _cfg(weighting="paper", alpha=2.0, weight_clip=1e9))
-    assert torch.allclose(w, objectives.advantage_weights(u, 2.0, 1e9))
+    w, stats = level_weights(u, _cfg(weighting="paper", alpha=2.0, weight_clip=1e9))
+    assert torch.allclose(w, objectives.eq7_weights(u, 2.0, 1e9))
     assert stats["weight_function"] == "eq7"
 
 
 def test_separate_weight_temperature():
     u = torch.randn(50, 2)
-    w, _ = advantage_weights(u, _cfg(weighting="paper", alpha=1.0, weight_temperature=3.0,
+    w, _ = level_weights(u, _cfg(weighting="paper", alpha=1.0, weight_temperature=3.0,
                                      weight_clip=1e9))
-    assert torch.allclose(w, objectives.advantage_weights(u, 3.0, 1e9))
+    assert torch.allclose(w, objectives.eq7_weights(u, 3.0, 1e9))
 
 
 def test_normalized_weighting_reaches_the_target_ess_with_mean_one():
     gen = torch.Generator().manual_seed(0)
     u = torch.randn(4000, 3, generator=gen) * torch.tensor([0.01, 0.1, 1.0]) + 5.0
     for target in (0.3, 0.7):
-        w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=target,
+        w, stats = level_weights(u, _cfg(weighting="normalized", target_ess=target,
                                              state_value_share=1.0))
         assert torch.allclose(w.mean(0), torch.ones(3), atol=1e-5)
         # standardised: the level's scale does not matter, every level reaches the target
@@ -158,7 +158,7 @@ def test_a_sharp_target_ess_is_reached_when_one_mode_has_high_advantages():
                    0.1 * torch.randn(2800, 1, generator=gen)])
     for target in (0.2, 0.1):
         for function in ("exp", "eq7"):
-            w, stats = advantage_weights(u, _cfg(target_ess=target, state_value_share=1.0,
+            w, stats = level_weights(u, _cfg(target_ess=target, state_value_share=1.0,
                                                  weight_function=function))
             assert effective_sample_size(w).item() == pytest.approx(target, abs=0.01)
             assert w.mean().item() == pytest.approx(1.0, abs=1e-5)
@@ -167,7 +167,7 @@ def test_a_sharp_target_ess_is_reached_when_one_mode_has_high_advantages():
 
 def test_with_mean_normalization_weight_clip_bounds_a_weight_over_the_mean_weight():
     u = torch.tensor([[0.0]] * 9 + [[10.0]])
-    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_temperature=1.0,
+    w, stats = level_weights(u, _cfg(weight_function="exp", weight_temperature=1.0,
                                          weight_clip=5.0, state_value_share=1.0,
                                          advantage_normalization="none", target_ess=None))
     assert w.max().item() == pytest.approx(5.0) and w.mean().item() == pytest.approx(1.0)
@@ -178,18 +178,18 @@ def test_with_mean_normalization_weight_clip_bounds_a_weight_over_the_mean_weigh
 def test_weights_rank_by_advantage_under_every_function():
     u = torch.linspace(-1, 1, 11).unsqueeze(1)
     for function in ("eq7", "exp"):
-        w, _ = advantage_weights(u, _cfg(weight_function=function, weight_temperature=2.0,
+        w, _ = level_weights(u, _cfg(weight_function=function, weight_temperature=2.0,
                                          state_value_share=1.0))
         assert (w[1:] > w[:-1]).all()
 
 
 def test_standardize_centres_and_std_does_not():
     u = torch.tensor([[1.0], [1.1], [1.2]])
-    centred, _ = advantage_weights(u, _cfg(advantage_normalization="standardize",
+    centred, _ = level_weights(u, _cfg(advantage_normalization="standardize",
                                            weight_function="exp", weight_temperature=1.0,
                                            state_value_share=1.0, weight_normalization="none"))
     assert centred[1].item() == pytest.approx(1.0)  # the mean advantage gets weight exp(0)
-    divided, _ = advantage_weights(u, _cfg(advantage_normalization="std", weight_clip=1e9,
+    divided, _ = level_weights(u, _cfg(advantage_normalization="std", weight_clip=1e9,
                                            weight_function="exp", weight_temperature=1.0,
                                            state_value_share=1.0, weight_normalization="none"))
     assert divided[1].item() == pytest.approx(torch.exp(torch.tensor(11.0)).item(), rel=1e-4)
@@ -197,7 +197,7 @@ def test_standardize_centres_and_std_does_not():
 
 def test_clipping_counts_the_clipped_share():
     u = torch.tensor([[0.0], [10.0]])
-    w, stats = advantage_weights(u, _cfg(weight_function="exp", weight_temperature=1.0,
+    w, stats = level_weights(u, _cfg(weight_function="exp", weight_temperature=1.0,
                                          weight_clip=5.0, state_value_share=1.0,
                                          weight_normalization="none",
                                          advantage_normalization="none"))
@@ -206,17 +206,17 @@ def test_clipping_counts_the_clipped_share():
 
 def test_filtered_bc_keeps_positive_advantages_per_level():
     u = torch.tensor([[0.5, -0.1], [-0.2, 0.3], [0.1, 0.2], [-0.4, -0.1]])
-    w, _ = advantage_weights(u, _cfg(method="filtered_bc"))
+    w, _ = level_weights(u, _cfg(method="filtered_bc"))
     kept = (u > 0).float()
     assert torch.allclose(w, kept / kept.mean(0))
     # a level without a positive advantage keeps no sample (weights 0, not NaN)
-    w, stats = advantage_weights(torch.tensor([[0.5, -0.1], [-0.2, -0.3]]),
+    w, stats = level_weights(torch.tensor([[0.5, -0.1], [-0.2, -0.3]]),
                                  _cfg(method="filtered_bc", advantage_normalization="none"))
     assert w[:, 1].tolist() == [0.0, 0.0] and w[:, 0].tolist() == [2.0, 0.0]
     assert stats["fraction_clipped"] == 0.0
     # fewer kept samples than N / weight_clip: no cap can hold, the kept ones keep 1 / share each
     u = torch.tensor([[1.0]] + [[-1.0]] * 199)
-    w, stats = advantage_weights(u, _cfg(method="filtered_bc", advantage_normalization="none"))
+    w, stats = level_weights(u, _cfg(method="filtered_bc", advantage_normalization="none"))
     assert w[0, 0].item() == pytest.approx(200.0) and w[1:].abs().max().item() == 0.0
     assert stats["fraction_clipped"] == 0.0
 
@@ -233,11 +233,11 @@ def test_weighting_settings_are_validated():
 def test_diagnostics_report_ess_and_flat_weights():
     u = torch.randn(100, 2) * 0.01
     source = torch.tensor([0, 1, 2, 0] * 25)
-    w, stats = advantage_weights(u, _cfg(weighting="paper"))
+    w, stats = level_weights(u, _cfg(weighting="paper"))
     diag = weight_diagnostics(u, w, source, ("base", "arms"), stats)
     assert diag["nearly_flat"]
     assert diag["levels"]["base"]["ess"] == pytest.approx(1.0, abs=1e-3)
-    w, stats = advantage_weights(u, _cfg(weighting="normalized", target_ess=0.5,
+    w, stats = level_weights(u, _cfg(weighting="normalized", target_ess=0.5,
                                          state_value_share=1.0))
     diag = weight_diagnostics(u, w, source, ("base", "arms"), stats)
     assert not diag["nearly_flat"]
@@ -271,12 +271,12 @@ def test_value_baseline_compares_q_with_the_mean_value():
     values = torch.tensor([1.0, 2.0, 3.0])
     cfg = _cfg(weight_function="exp", weight_temperature=1.0, state_value_share=0.0,
                weight_normalization="none", advantage_normalization="none")
-    w, _ = advantage_weights(u, cfg, values)
+    w, _ = level_weights(u, cfg, values)
     assert w[:, 0].tolist() == pytest.approx(torch.exp(torch.tensor([-1.0, 0.0, 1.0])).tolist())
-    half, _ = advantage_weights(u, dataclasses.replace(cfg, state_value_share=0.5), values)
+    half, _ = level_weights(u, dataclasses.replace(cfg, state_value_share=0.5), values)
     assert half[2, 0].item() == pytest.approx(torch.exp(torch.tensor(0.5)).item())
     with pytest.raises(ValueError, match="cached"):
-        advantage_weights(u, cfg)
+        level_weights(u, cfg)
 
 
 def test_reweighted_resets_every_weighting_setting_then_applies_the_changes():
@@ -303,11 +303,11 @@ def test_increments_sum_to_the_whole_body_advantage_and_credit_each_level_alone(
 
 def test_level_advantage_setting_chooses_what_the_weights_read():
     u = torch.tensor([[-0.5, -0.5, -0.2], [0.1, 0.3, 0.6]])
-    paper, _ = advantage_weights(u, _cfg(weighting="paper", weight_clip=1e9))
-    inc, stats = advantage_weights(u, _cfg(weighting="paper", weight_clip=1e9,
+    paper, _ = level_weights(u, _cfg(weighting="paper", weight_clip=1e9))
+    inc, stats = level_weights(u, _cfg(weighting="paper", weight_clip=1e9,
                                            level_credit="increment"))
-    assert torch.allclose(paper, objectives.advantage_weights(u, 1.0, 1e9))
-    assert torch.allclose(inc, objectives.advantage_weights(
+    assert torch.allclose(paper, objectives.eq7_weights(u, 1.0, 1e9))
+    assert torch.allclose(inc, objectives.eq7_weights(
         objectives.level_credit(u, "increment"), 1.0, 1e9))
     assert stats["level_credit"] == "increment"
     # the torso's weight under a base mistake: below 1 by the paper's u, exactly alpha^2 = 1

@@ -9,6 +9,16 @@ state-only DP is declared with a zero-width environment state (that module's doc
 LeRobot's DP reads `observation.state` alone; DPs saved before that (no option `env_state`)
 fed the state twice, as `observation.environment_state` too, and still load so
 (`env_state: "state"`).
+
+A conditioned DP (`features.condition_dim` C > 0: advantage-conditioned extraction, the batch
+convention of hvd_adapters/adapter.py) declares an environment state of width C and is fed
+`batch["condition"]` there, the same at every observation step: LeRobot's own global
+conditioning (the state, the image features, then the environment state, FiLM in every U-Net
+block) reads it, and the folder stays a LeRobot checkpoint. The condition is not normalised
+(spec and LeRobot config: identity). `guided_sample_actions` runs LeRobot's reverse process
+with classifier-free guidance: at each step the U-Net's output is (1 - w) out(condition 0) +
+w out(condition) (Ho & Salimans 2022), the unconditional one read with the condition's columns
+of the global conditioning zeroed.
 """
 
 from __future__ import annotations
@@ -20,6 +30,9 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy, _make_noise_scheduler
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.policies.utils import get_device_from_parameters, get_dtype_from_parameters
+from lerobot.utils.constants import OBS_IMAGES
 from safetensors.torch import load_file
 
 from hvd_adapters.adapter import (
@@ -83,6 +96,7 @@ def use_sampler(policy: DiffusionPolicy, inference: dict[str, Any]) -> None:
 
 class DiffusionPolicyAdapter(BackboneAdapter):
     name = "dp"
+    supports_condition_guidance = True  # over features.condition_dim > 0 (module docstring)
 
     def __init__(self, policy: DiffusionPolicy, spec: AdapterSpec, features: DatasetFeatures,
                  options: dict[str, Any]):
@@ -118,7 +132,20 @@ class DiffusionPolicyAdapter(BackboneAdapter):
             )
         if image_keys and not {"crop_shape", "resize_shape"} & set(fields):
             fields["crop_shape"] = default_crop_shape(features.image_shapes[image_keys[0]])
-        if not image_keys:
+        condition_dim = features.condition_dim
+        if not isinstance(condition_dim, int) or isinstance(condition_dim, bool) \
+                or condition_dim < 0:
+            raise AdapterError(f"dp: condition_dim={condition_dim!r}; a non-negative integer")
+        if condition_dim and env_state == "state":
+            raise AdapterError(
+                "dp option env_state='state' (the state doubled as the environment state, DPs "
+                f"saved before the zero-width one) cannot take a condition (condition_dim "
+                f"{condition_dim}): a conditioned DP feeds the condition as its environment "
+                "state; build it with env_state 'empty' (the default)")
+        if condition_dim:
+            # the condition as the environment state (the module docstring), images or not
+            input_features[ENV_STATE] = PolicyFeature(FeatureType.ENV, (condition_dim,))
+        elif not image_keys:
             # LeRobot's DP wants an image or an environment state: a zero-width one (the module
             # docstring), or, for a DP saved before, the state doubled
             input_features[ENV_STATE] = (empty_env_state_feature() if env_state == "empty" else
@@ -133,6 +160,8 @@ class DiffusionPolicyAdapter(BackboneAdapter):
         policy = DiffusionPolicy(config)
         use_sampler(policy, inference)
         normalization = {STATE: "mean_std", "action": "min_max"}
+        if condition_dim:
+            normalization[ENV_STATE] = "identity"  # the condition's +1 / -1 / 0 as they are
         align_normalization(config, normalization)
         spec = AdapterSpec(
             action_dim=features.action_dim,
@@ -155,7 +184,9 @@ class DiffusionPolicyAdapter(BackboneAdapter):
         out = {STATE: batch[STATE]}
         for key in self.spec.image_keys:
             out[key] = batch[key]
-        if not self.spec.image_keys:
+        if self.features.condition_dim:
+            out[ENV_STATE] = self._condition(batch)
+        elif not self.spec.image_keys:
             state = batch[STATE]
             out[ENV_STATE] = state.new_zeros((*state.shape[:-1], 0)) \
                 if self.options["env_state"] == "empty" else state
@@ -163,6 +194,23 @@ class DiffusionPolicyAdapter(BackboneAdapter):
             out["action"] = batch["action"]
             out["action_is_pad"] = batch["action_is_pad"]
         return out
+
+    def _condition(self, batch: dict[str, Any]) -> torch.Tensor:
+        """batch["condition"] [B, C] as the environment state, [B, n_obs_steps, C]: the same
+        at every observation step."""
+        width = self.features.condition_dim
+        condition = batch.get("condition")
+        state = batch[STATE]
+        if condition is None:
+            raise AdapterError(f"this dp was built with condition_dim {width}: every batch and "
+                               "observation needs 'condition', float [B, "
+                               f"{width}] (+1 positive, -1 not positive, 0 unconditional)")
+        condition = torch.as_tensor(condition)
+        if tuple(condition.shape) != (state.shape[0], width):
+            raise AdapterError(f"dp: 'condition' has shape {tuple(condition.shape)}; this dp "
+                               f"wants [B, condition_dim] = [{state.shape[0]}, {width}]")
+        condition = condition.to(device=state.device, dtype=state.dtype)
+        return condition.unsqueeze(1).expand(-1, state.shape[1], -1)
 
     def per_element_loss(self, batch: dict[str, Any]) -> torch.Tensor:
         return ELEMENT_LOSSES["diffusion"].compute(self.policy, self._lerobot_batch(batch))
@@ -179,6 +227,58 @@ class DiffusionPolicyAdapter(BackboneAdapter):
         self.policy.reset()  # empty queues: LeRobot then uses the batch's own history
         return self.policy.predict_action_chunk(self._lerobot_batch(obs))
 
+    @torch.no_grad()
+    def guided_sample_actions(self, obs: dict[str, Any], weight: float) -> torch.Tensor:
+        """`sample_actions` with classifier-free guidance (the module docstring): LeRobot's
+        `predict_action_chunk` -> `generate_actions` -> `conditional_sample` with the U-Net's
+        output (1 - weight) out(condition 0) + weight out(obs["condition"]) at every reverse step
+        of the adapter's sampler (`use_sampler`). The same draws as `sample_actions`: weight 1
+        is it, exactly."""
+        width = self.features.condition_dim
+        weight = float(weight)
+        if not width:
+            if weight == 1.0:
+                return self.sample_actions(obs)
+            raise AdapterError(f"this dp was built without a condition (condition_dim 0): no "
+                               f"classifier-free guidance (condition_guidance {weight}); set "
+                               "condition_guidance=1")
+        policy, model = self.policy, self.policy.diffusion
+        config = policy.config
+        policy.reset()  # as sample_actions: the batch's own history
+        batch = self._lerobot_batch(obs)
+        if config.image_features:  # predict_action_chunk's offline path
+            batch = dict(batch)
+            for key in config.image_features:
+                if batch[key].ndim == 4:
+                    batch[key] = batch[key].unsqueeze(1)
+            batch[OBS_IMAGES] = torch.stack([batch[key] for key in config.image_features], dim=-4)
+        batch_size, n_obs_steps = batch[STATE].shape[:2]
+        if n_obs_steps != config.n_obs_steps:
+            raise AdapterError(f"dp: the observation has {n_obs_steps} steps of history; this "
+                               f"dp takes n_obs_steps {config.n_obs_steps}")
+        # generate_actions: the global conditioning, per observation step [state, images, env
+        # state]; the unconditional one zeroes the condition's columns (no second image pass:
+        # a training-mode random crop draws nothing more than sample_actions does)
+        cond = model._prepare_global_conditioning(batch)  # (B, n_obs_steps * F)
+        per_step = cond.view(batch_size, n_obs_steps, -1)
+        uncond = torch.cat([per_step[..., :-width], per_step.new_zeros(
+            (batch_size, n_obs_steps, width))], dim=-1).flatten(start_dim=1)
+        # conditional_sample, the U-Net's output guided
+        sample = torch.randn(size=(batch_size, config.horizon, config.action_feature.shape[0]),
+                             dtype=get_dtype_from_parameters(model),
+                             device=get_device_from_parameters(model))
+        scheduler = model.noise_scheduler
+        scheduler.set_timesteps(model.num_inference_steps)
+        for t in scheduler.timesteps:
+            timesteps = torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device)
+            output = model.unet(sample, timesteps, global_cond=cond)
+            if weight != 1.0:  # (1 - 1) out(0) + 1 out(c) is out(c): no second pass
+                output = (1.0 - weight) * model.unet(sample, timesteps, global_cond=uncond) \
+                    + weight * output
+            sample = scheduler.step(output, t, sample).prev_sample
+        start = n_obs_steps - 1  # generate_actions: n_action_steps from the current observation
+        return sample[:, start:start + config.n_action_steps]
+
     def trainable_parameters(self):
         return [p for p in self.policy.get_optim_params() if p.requires_grad]
 
@@ -193,6 +293,12 @@ class DiffusionPolicyAdapter(BackboneAdapter):
         save_lerobot_checkpoint(self, self.policy, Path(directory))
 
     def lerobot_processors(self, dataset_stats):
+        if self.features.condition_dim:
+            # the environment state is the condition, fed as it is (identity): nothing derives
+            # it from the state (as default_processors would for an env state of the state's
+            # width), and no statistics of it
+            stats = {k: v for k, v in dataset_stats.items() if k != ENV_STATE}
+            return make_pre_post_processors(self.policy.config, dataset_stats=stats)
         return default_processors(self.policy.config, dataset_stats)
 
     @classmethod

@@ -27,6 +27,16 @@ Two loss modes, reported as `adapter.loss_mode`:
 
 A policy with neither is refused, naming the method it lacks.
 
+Conditioning (advantage-conditioned extraction, `features.condition_dim` = C > 0): the batch's
+"condition" [B, C] (+1 / -1 / 0 per entry, hvd_adapters/adapter.py) joins the state as C extra
+dims after it: the policy's `observation.state` is declared with state_dim + C dims and
+`_lerobot_batch` appends the indicators (broadcast over the observation steps) to the state the
+core has already normalised, so every LeRobot policy that reads the state reads them. LeRobot's
+saved processors normalise those C dims as the identity (`condition_stats`), so a LeRobot user
+feeds `observation.state` = [the robot's raw state, the C indicators] (+1 each: the policy of the
+chunks the critic rated positive). A checkpoint given by "path" must already have those C dims in
+its state input. Classifier-free guidance is not offered (the base class's default).
+
 Persistence: the adapter's folder is the LeRobot checkpoint itself (the policy's own
 `save_pretrained`, LeRobot's processors with HVD's statistics, hvd_adapter.json beside them:
 policies/lerobot_generic/checkpoint.py); folders saved before hold it in `lerobot/` and still load.
@@ -60,6 +70,7 @@ from hvd_adapters.adapter import (
     DatasetFeatures,
     read_adapter_config,
 )
+from hvd_adapters.data.normalize import EPS as NORMALIZER_EPS
 from policies.lerobot_generic.checkpoint import (
     default_processors,
     derived_env_state_width,
@@ -80,6 +91,7 @@ from policies.lerobot_generic.recorders import ELEMENT_LOSSES, element_loss_for
 STATE = "observation.state"
 ENV_STATE = "observation.environment_state"
 HERE = "."  # the saved option path of a folder that is the LeRobot checkpoint itself
+CONDITION = "condition"
 NORMALIZATION = {"MEAN_STD": "mean_std", "MIN_MAX": "min_max", "IDENTITY": "identity"}
 
 
@@ -247,7 +259,8 @@ class LeRobotAdapter(BackboneAdapter):
         def obs(x: torch.Tensor) -> torch.Tensor:
             return (x[:, -1] if config.n_obs_steps == 1 else x).to(device)
 
-        out: dict[str, Any] = {STATE: obs(batch[STATE]), "task": list(batch["task"])}
+        state = append_condition(obs(batch[STATE]), batch, self.features.condition_dim)
+        out: dict[str, Any] = {STATE: state, "task": list(batch["task"])}
         if config.env_state_feature is not None:  # built state-only: derived from the state
             out[ENV_STATE] = out[STATE][..., : self._env_state_width]
         for key in self.spec.image_keys:
@@ -323,7 +336,8 @@ class LeRobotAdapter(BackboneAdapter):
                                 options={**self.options, "path": HERE})
 
     def lerobot_processors(self, dataset_stats):
-        return default_processors(self.policy.config, dataset_stats)
+        stats = condition_stats(dataset_stats, self.features.condition_dim)
+        return default_processors(self.policy.config, stats)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path) -> LeRobotAdapter:
@@ -397,7 +411,8 @@ def _fresh_policy(policy_type: str, policy_cls: type, fields: dict[str, Any],
     alone ("at least one image or the environment state", as ACT and DP say) gets an environment
     state derived from it (checkpoint.py's docstring): zero-width for the types of
     `ZERO_WIDTH_ENV_STATE`, the state itself otherwise."""
-    inputs = {STATE: PolicyFeature(FeatureType.STATE, (features.state_dim,))}
+    state_width = features.state_dim + features.condition_dim  # the indicators join the state
+    inputs = {STATE: PolicyFeature(FeatureType.STATE, (state_width,))}
     for key in image_keys:
         inputs[key] = PolicyFeature(FeatureType.VISUAL, tuple(features.image_shapes[key]))
     outputs = {"action": PolicyFeature(FeatureType.ACTION, (features.action_dim,))}
@@ -419,7 +434,7 @@ def _fresh_policy(policy_type: str, policy_cls: type, fields: dict[str, Any],
         if "environment state" not in str(err) or image_keys:
             raise AdapterError(f"lerobot:{policy_type}: {err}") from err
         env = empty_env_state_feature() if policy_type in ZERO_WIDTH_ENV_STATE else \
-            PolicyFeature(FeatureType.ENV, (features.state_dim,))
+            PolicyFeature(FeatureType.ENV, (state_width,))
         return make({**inputs, ENV_STATE: env})
 
 
@@ -455,10 +470,21 @@ def _replace(config: PreTrainedConfig, fields: dict[str, Any], policy_type: str)
 def _check_checkpoint_fits(config: PreTrainedConfig, features: DatasetFeatures,
                            image_keys: tuple[str, ...], path: Path) -> None:
     state, action = config.robot_state_feature, config.action_feature
+    width = features.state_dim + features.condition_dim
+    if features.condition_dim and state is not None and \
+            tuple(state.shape) == (features.state_dim,):
+        raise AdapterError(
+            f"lerobot: advantage conditioning feeds the policy {features.condition_dim} indicator "
+            f"dims after the state (observation.state of {width} dims), but the checkpoint "
+            f"{path} reads a state of {features.state_dim} dims with no room for them; "
+            "conditioning needs a policy trained from scratch (--policy lerobot:<type>) or a "
+            "checkpoint whose state input already holds the indicators (one an advantage-"
+            "conditioned run saved)")
     problems = []
-    if state is None or tuple(state.shape) != (features.state_dim,):
+    if state is None or tuple(state.shape) != (width,):
+        extra = f" + {features.condition_dim} condition dims" if features.condition_dim else ""
         problems.append(f"state {state.shape if state else None} vs the dataset's "
-                        f"({features.state_dim},)")
+                        f"({features.state_dim},){extra}")
     if action is None or tuple(action.shape) != (features.action_dim,):
         problems.append(f"action {action.shape if action else None} vs the dataset's "
                         f"({features.action_dim},)")
@@ -497,6 +523,53 @@ def _language_steps(config: PreTrainedConfig) -> PolicyProcessorPipeline | None:
     if not any(isinstance(s, TokenizerProcessorStep) for s in steps):
         return None
     return PolicyProcessorPipeline(steps=steps, name="hvd_language")
+
+
+# ---- conditioning (the module docstring) --------------------------------------------------
+def append_condition(state: torch.Tensor, batch: dict[str, Any],
+                     condition_dim: int) -> torch.Tensor:
+    """`state` ([B, S] or [B, n_obs, S], already normalised) with the batch's "condition"
+    ([B, C]) appended as C more dims, broadcast over the observation steps; `state` itself
+    where the adapter is not conditioned (condition_dim 0)."""
+    if not condition_dim:
+        return state
+    if CONDITION not in batch:
+        raise AdapterError(
+            f"this policy was built advantage-conditioned (condition_dim {condition_dim}): every "
+            f"batch and observation must carry {CONDITION!r}, float [B, {condition_dim}] of "
+            "+1 / -1 / 0 indicators (+1 each to act as the positive policy)")
+    condition = torch.as_tensor(batch[CONDITION]).to(device=state.device, dtype=state.dtype)
+    if tuple(condition.shape) != (state.shape[0], condition_dim):
+        raise AdapterError(
+            f"{CONDITION!r} has shape {tuple(condition.shape)}; this policy takes "
+            f"[B={state.shape[0]}, {condition_dim}]")
+    if state.ndim == 3:
+        condition = condition.unsqueeze(1).expand(-1, state.shape[1], -1)
+    return torch.cat([state, condition], dim=-1)
+
+
+# the statistics under which LeRobot's normalisers leave a value as it is: mean_std's
+# (x - mean) / (std + eps) with hvd-adapters' eps (hvd_adapters/checkpoint.py sets it on the saved
+# steps) divides by exactly 1 in float32; min_max's 2 (x - min) / (max - min) - 1 is x itself
+_IDENTITY_STATS = {"mean": 0.0, "std": 1.0 - NORMALIZER_EPS, "min": -1.0, "max": 1.0}
+
+
+def condition_stats(stats: dict[str, dict[str, torch.Tensor]],
+                    condition_dim: int) -> dict[str, dict[str, torch.Tensor]]:
+    """HVD's statistics (LeRobot's form) with the state's extended over the C condition dims
+    by the identity (`_IDENTITY_STATS`), so LeRobot's processors pass the indicators as they
+    come; `stats` itself where the adapter is not conditioned."""
+    if not condition_dim or STATE not in stats:
+        return stats
+    state = {}
+    for name, value in stats[STATE].items():
+        value = torch.as_tensor(value)
+        if name not in _IDENTITY_STATS or value.ndim != 1:
+            state[name] = value  # no per-dim statistic HVD computes
+            continue
+        pad = torch.full((condition_dim,), _IDENTITY_STATS[name], dtype=value.dtype)
+        state[name] = torch.cat([value, pad])
+    return {**stats, STATE: state}
 
 
 def _jsonable(fields: dict[str, Any]) -> dict[str, Any]:

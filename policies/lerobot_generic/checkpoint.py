@@ -83,11 +83,14 @@ class EnvironmentStateFromState(ObservationProcessorStep):
 def align_normalization(config, normalization: dict[str, str]) -> None:
     """The config normalises as HVD trains: images as they come, in [0, 1] (VISUAL: IDENTITY),
     the state (and the environment state it doubles as) and the action in the adapter spec's
-    modes. Only the processors read the mapping (LeRobot 0.6 policies normalise nothing inside)."""
+    modes; an environment state the spec names itself (a conditioned DP's condition: identity)
+    in that mode. Only the processors read the mapping (LeRobot 0.6 policies normalise nothing
+    inside)."""
     mapping = dict(config.normalization_mapping)
     mapping["VISUAL"] = NormalizationMode.IDENTITY
     mapping["STATE"] = MODES[normalization.get(STATE, "identity")]
-    mapping["ENV"] = mapping["STATE"]
+    mapping["ENV"] = MODES[normalization[ENV_STATE]] if ENV_STATE in normalization \
+        else mapping["STATE"]
     mapping["ACTION"] = MODES[normalization.get("action", "identity")]
     config.normalization_mapping = mapping
 

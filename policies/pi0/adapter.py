@@ -14,6 +14,16 @@ appended, padded right to `tokenizer_max_length`) with the tokenizer from a loca
 "observation.language.attention_mask" already. The tiny preset builds a character-level tokenizer
 in-process when none is given.
 
+Conditioning (advantage-conditioned extraction, `features.condition_dim` = C > 0): the batch's
+"condition" [B, C] (+1 / -1 / 0, hvd_adapters/adapter.py) occupies C state dims after the real
+state (the config's `observation.state` has state_dim + C dims; pi0 pads the rest to
+`max_state_dim` with zeros, so a dropped entry, 0, reads as padding). The state enters pi0 in the
+suffix only (`embed_suffix`'s `state_proj`), so the prefix (images, language) does not depend on
+it: `guided_sample_actions` runs LeRobot's `predict_action_chunk` with its `denoise_step`
+evaluated twice per Euler step on the one prefix KV cache, v = (1 - w) v(condition 0) + w
+v(condition). LeRobot's saved processors pass the C dims as they come (identity statistics), so
+a LeRobot user feeds `observation.state` = [the robot's raw state, the C indicators].
+
 Persistence: the adapter's folder is a LeRobot checkpoint, laid out as LeRobot's own trainer
 writes one (`lerobot/common/train_utils.py`'s `save_checkpoint`). With a base from a
 "checkpoint": LeRobot's PEFT layout, peft's adapter_model.safetensors + adapter_config.json (whose
@@ -52,6 +62,7 @@ from hvd_adapters.adapter import (
     DatasetFeatures,
     read_adapter_config,
 )
+from policies.lerobot_generic.adapter import append_condition, condition_stats
 from policies.lerobot_generic.checkpoint import save_lerobot_checkpoint
 from policies.lerobot_generic.recorders import ELEMENT_LOSSES
 from policies.pi0.config import (
@@ -97,6 +108,7 @@ class _ConfigOnly:
 
 class Pi0Adapter(BackboneAdapter):
     name = "pi0"
+    supports_condition_guidance = True  # over features.condition_dim > 0 (module docstring)
 
     def __init__(self, net: PeftModel, tokenizer: Any, spec: AdapterSpec,
                  features: DatasetFeatures, options: dict[str, Any], owns_base: bool):
@@ -147,7 +159,9 @@ class Pi0Adapter(BackboneAdapter):
             vocab = max(SizedPI0Config.vocab_size, len(tokenizer))
             overrides["vocab_size"] = max(overrides.get("vocab_size", vocab), vocab)
 
-        input_features = {STATE: PolicyFeature(FeatureType.STATE, (features.state_dim,))}
+        # the condition's indicators join the state (the module docstring)
+        state_width = features.state_dim + features.condition_dim
+        input_features = {STATE: PolicyFeature(FeatureType.STATE, (state_width,))}
         for key in image_keys:
             input_features[key] = PolicyFeature(FeatureType.VISUAL,
                                                 tuple(features.image_shapes[key]))
@@ -234,7 +248,8 @@ class Pi0Adapter(BackboneAdapter):
     def _lerobot_batch(self, batch: dict[str, Any]) -> dict[str, Any]:
         """Our convention ([B, n_obs, ...] observations) -> PI0Policy's ([B, ...], tokens)."""
         device = next(self.policy.parameters()).device
-        out: dict[str, Any] = {STATE: _last_step(batch[STATE], 3).to(device)}
+        state = _last_step(batch[STATE], 3).to(device)
+        out: dict[str, Any] = {STATE: append_condition(state, batch, self.features.condition_dim)}
         for key in self.spec.image_keys:
             if key in batch:  # pi0 pads a missing camera with a masked -1 image
                 out[key] = _last_step(batch[key], 5).to(device)
@@ -283,6 +298,38 @@ class Pi0Adapter(BackboneAdapter):
         finally:
             policy.train(was_training)  # predict_action_chunk switches to eval mode
         return actions[:, : self.spec.n_action_steps].float()
+
+    @torch.no_grad()
+    def guided_sample_actions(self, obs: dict[str, Any], weight: float) -> torch.Tensor:
+        """`sample_actions` with classifier-free guidance over obs["condition"] (the module
+        docstring): LeRobot's `predict_action_chunk` as it is, its model's `denoise_step`
+        returning (1 - weight) v(condition 0) + weight v(condition) at every Euler step, both
+        from the same prefix KV cache (`denoise_step` clones it per call). The noise is drawn as
+        in `sample_actions`; weight 1 is `sample_actions` itself."""
+        weight = float(weight)
+        if weight == 1.0:
+            return self.sample_actions(obs)
+        width = self.features.condition_dim
+        if not width:
+            raise AdapterError(
+                f"this pi0 was built without a condition (condition_dim 0): no classifier-free "
+                f"guidance (condition_guidance {weight}); set condition_guidance=1")
+        model = self.policy.model
+        conditioned = model.denoise_step  # the bound method (LeRobot's, or a subclass's)
+        first = self.features.state_dim  # the condition's dims of the padded state
+
+        def guided(state, prefix_pad_masks, past_key_values, x_t, timestep):
+            unconditioned = state.clone()
+            unconditioned[:, first: first + width] = 0
+            v_cond = conditioned(state, prefix_pad_masks, past_key_values, x_t, timestep)
+            v_uncond = conditioned(unconditioned, prefix_pad_masks, past_key_values, x_t, timestep)
+            return (1.0 - weight) * v_uncond + weight * v_cond
+
+        model.denoise_step = guided  # the instance's, for this call (sample_actions' lambda)
+        try:
+            return self.sample_actions(obs)
+        finally:
+            del model.denoise_step  # back to the class's method
 
     def trainable_parameters(self) -> list[torch.nn.Parameter]:
         """The LoRA matrices and the modules named in lora.modules_to_save, nothing else."""
@@ -341,7 +388,8 @@ class Pi0Adapter(BackboneAdapter):
     def lerobot_processors(self, dataset_stats):
         """LeRobot's pi0 processors with this adapter's tokenizer: the sized model's by object
         (a LeRobot user passes it back), the released one's by the name LeRobot's pi0 gives."""
-        processors = pi0_processors(self.policy.config, dataset_stats, self.tokenizer)
+        stats = condition_stats(dataset_stats, self.features.condition_dim)
+        processors = pi0_processors(self.policy.config, stats, self.tokenizer)
         if not isinstance(self.policy.config, SizedPI0Config):
             for step in processors[0].steps:
                 if isinstance(step, TokenizerProcessorStep):
@@ -438,12 +486,17 @@ def _make_config(base: type[PI0Config] | PI0Config, fields: dict[str, Any]) -> P
 
 
 def _check_fits(config: PI0Config, features: DatasetFeatures) -> None:
-    for what, dim, cap in (("state", features.state_dim, config.max_state_dim),
+    """The state (with the condition's dims after it, the module docstring) and the action fit
+    pi0's padded widths."""
+    state = features.state_dim + features.condition_dim
+    for what, dim, cap in (("state", state, config.max_state_dim),
                            ("action", features.action_dim, config.max_action_dim)):
         if dim > cap:
+            has = f"{dim} dims" if what == "action" or not features.condition_dim else \
+                f"{features.state_dim} dims + {features.condition_dim} condition dims = {dim}"
             raise AdapterError(
-                f"pi0 pads the {what} to max_{what}_dim={cap}, but the dataset's {what} has {dim} "
-                f"dims; a checkpoint fixes this size (its {what} projection), a fresh model takes "
+                f"pi0 pads the {what} to max_{what}_dim={cap}, but the dataset's {what} has {has}; "
+                f"a checkpoint fixes this size (its {what} projection), a fresh model takes "
                 f"pi0={{'max_{what}_dim': {dim}}}"
             )
 

@@ -9,6 +9,13 @@
     part 2 (torso):      eps_2(a_2^t, t, c, a_1)            a_j: ground truth in training,
     part 3 (arms):       eps_3(a_3^t, t, c, a_1, a_2)       the part's own DDIM sample at inference
 
+Built with `condition_dim` C > 0 (advantage-conditioned extraction), the heads read
+c + W z instead of c, z [B, C] the advantage indicators (+1 / -1, 0 = dropped) and W a bias-free
+linear embedding, so z = 0 is exactly the unconditional feature c. `sample(..., guidance=w)`
+applies classifier-free guidance at every DDIM step of every part,
+eps = (1 - w) eps(c) + w eps(c + W z), each later part conditioned on the guided samples of the
+earlier ones in both branches.
+
 The decoding order and each part's action dims come from the ActionHierarchy the adapter passes
 in (`parts`); nothing here names a body part. Each part draws its own noise and diffusion step,
 as WB-VIMA trains, and the loss is the epsilon-MSE of every part's head.
@@ -185,6 +192,7 @@ class WBVIMA(nn.Module):
     """Observation encoder + transformer + one diffusion head per part, in decoding order.
 
     parts: (name, action dims) in decoding order, covering every action dim exactly once.
+    condition_dim: size of the conditioning input z (0: none, no extra parameters).
     """
 
     def __init__(
@@ -193,6 +201,7 @@ class WBVIMA(nn.Module):
         state_dim: int,
         parts: Sequence[tuple[str, Sequence[int]]],
         use_point_cloud: bool,
+        condition_dim: int = 0,
     ):
         super().__init__()
         self.config = config
@@ -243,6 +252,12 @@ class WBVIMA(nn.Module):
         }
         self.train_scheduler = DDPMScheduler(**schedule)
         self.sample_scheduler = DDIMScheduler(**schedule, set_alpha_to_one=True, steps_offset=0)
+        # Built last, and only when asked for, so that an unconditioned WB-VIMA keeps its
+        # parameters, state_dict keys and initialisation draws. No bias: z = 0 adds nothing.
+        if condition_dim < 0:
+            raise ValueError(f"condition_dim={condition_dim} must be >= 0")
+        self.condition_dim = condition_dim
+        self.condition_embed = nn.Linear(condition_dim, e, bias=False) if condition_dim else None
 
     # ---- observation -> feature -----------------------------------------------------------
     def encode(self, state: torch.Tensor, point_cloud: torch.Tensor | None) -> torch.Tensor:
@@ -266,14 +281,41 @@ class WBVIMA(nn.Module):
         out = self.transformer(seq, self.position_ids, self.allowed)
         return out[:, -1]  # the last token is the newest step's readout
 
+    def condition_feature(
+        self, feature: torch.Tensor, condition: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The feature the heads read: obs feature [B, E] + embedding of condition [B, C]
+        (the obs feature itself on an unconditioned WB-VIMA, whose condition must be None)."""
+        if self.condition_embed is None:
+            if condition is not None:
+                raise ValueError("this WB-VIMA was built without a condition input "
+                                 "(condition_dim 0) but was given one")
+            return feature
+        if condition is None:
+            raise ValueError(
+                f"this WB-VIMA is conditioned (condition_dim {self.condition_dim}); "
+                "the batch has no 'condition'"
+            )
+        if tuple(condition.shape) != (feature.shape[0], self.condition_dim):
+            raise ValueError(
+                f"condition must be [B={feature.shape[0]}, condition_dim={self.condition_dim}], "
+                f"got {list(condition.shape)}"
+            )
+        return feature + self.condition_embed(
+            condition.to(device=feature.device, dtype=feature.dtype)
+        )
+
     def _condition(self, feature: torch.Tensor, earlier: Sequence[torch.Tensor]) -> torch.Tensor:
         """[obs feature, earlier parts' chunks flattened] -> [B, E + T * D_earlier]."""
         return torch.cat([feature, *(a.flatten(1) for a in earlier)], dim=-1)
 
     # ---- training ---------------------------------------------------------------------------
-    def part_errors(self, feature: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    def part_errors(
+        self, feature: torch.Tensor, action: torch.Tensor, condition: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
         """Squared epsilon errors per part, {name: [B, T, D_part]}; earlier parts condition
-        later heads with their ground-truth actions."""
+        later heads with their ground-truth actions. condition [B, C]: a conditioned model's z."""
+        feature = self.condition_feature(feature, condition)
         errors, earlier = {}, []
         for name, dims in self.parts:
             target = action[..., dims]
@@ -301,13 +343,15 @@ class WBVIMA(nn.Module):
         point_cloud: torch.Tensor | None,
         action: torch.Tensor,
         valid: torch.Tensor | None = None,
+        condition: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """WB-VIMA's training loss: every head's epsilon-MSE over its own dims, the parts
         combined by their share of the dims (= the mean over all elements).
 
-        valid [B, T] (1 = a step inside the episode) drops padded steps when given.
+        valid [B, T] (1 = a step inside the episode) drops padded steps when given;
+        condition [B, C] is a conditioned model's z.
         """
-        errors = self.part_errors(self.encode(state, point_cloud), action)
+        errors = self.part_errors(self.encode(state, point_cloud), action, condition)
         if valid is None:
             valid = action.new_ones(action.shape[:2])
         valid = valid.to(action.dtype).unsqueeze(-1)
@@ -316,22 +360,44 @@ class WBVIMA(nn.Module):
 
     # ---- inference ----------------------------------------------------------------------------
     @torch.no_grad()
-    def sample(self, feature: torch.Tensor) -> torch.Tensor:
-        """DDIM, part by part in decoding order: [B, E] -> actions [B, T, action_dim]."""
+    def sample(
+        self,
+        feature: torch.Tensor,
+        condition: torch.Tensor | None = None,
+        guidance: float = 1.0,
+    ) -> torch.Tensor:
+        """DDIM, part by part in decoding order: obs feature [B, E] -> actions [B, T, action_dim].
+
+        condition [B, C]: a conditioned model's z. guidance w != 1 samples with classifier-free
+        guidance, eps = (1 - w) eps(z = 0) + w eps(z) at every step of every part, the guided
+        samples of earlier parts conditioning later ones in both branches; w = 1 evaluates only
+        the conditioned branch (the plain conditioned sample, bit for bit).
+        """
+        guided = guidance != 1.0
+        if guided and condition is None:
+            raise ValueError("classifier-free guidance needs a conditioned WB-VIMA and a condition")
+        conditioned = self.condition_feature(feature, condition)
+        if guided:
+            unconditioned = self.condition_feature(feature, torch.zeros_like(condition))
         scheduler = self.sample_scheduler
         scheduler.set_timesteps(self.config.num_inference_steps)
+        b = feature.shape[0]
         decoded: dict[str, torch.Tensor] = {}
         for name, dims in self.parts:
-            cond = self._condition(feature, list(decoded.values()))
+            head, earlier = self.heads[name], list(decoded.values())
+            cond = self._condition(conditioned, earlier)
+            if guided:  # both branches in one batch: [unconditional; conditional]
+                both = torch.cat([self._condition(unconditioned, earlier), cond])
             x = torch.randn(
-                feature.shape[0],
-                self.config.horizon,
-                len(dims),
-                device=feature.device,
-                dtype=feature.dtype,
+                b, self.config.horizon, len(dims), device=feature.device, dtype=feature.dtype
             )
             for t in scheduler.timesteps:
-                eps = self.heads[name](x, t.expand(feature.shape[0]).to(feature.device), cond)
+                if guided:
+                    step = t.expand(2 * b).to(feature.device)
+                    eps_u, eps_c = head(torch.cat([x, x]), step, both).chunk(2)
+                    eps = (1 - guidance) * eps_u + guidance * eps_c
+                else:
+                    eps = head(x, t.expand(b).to(feature.device), cond)
                 x = scheduler.step(eps, t, x).prev_sample
             decoded[name] = x
         return self.assemble(decoded)

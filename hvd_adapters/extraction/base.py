@@ -1,0 +1,102 @@
+"""What an extraction method is: the inputs phase 2 gives it and the targets it returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import torch
+
+if TYPE_CHECKING:
+    from hvd_adapters.config import HVDConfig
+    from hvd_adapters.data.offline import OfflineData
+
+
+@dataclass
+class ExtractionContext:
+    """What phase 2 knows when it asks a method for its targets.
+
+    `advantages` [N, L] and `values` [N] are the critics' cached u_i = Q_i - V(s) and V(s) per
+    critic chunk (None for a method without critics); `critic_rows` [N] maps policy sample h to
+    the critic chunk of the actions it trains (BatchMaker.critic_rows); `factorises_by_part`
+    is the backbone's (BackboneAdapter.factorises_by_part)."""
+
+    cfg: HVDConfig
+    data: OfflineData
+    num_levels: int
+    factorises_by_part: bool
+    critic_rows: torch.Tensor
+    advantages: torch.Tensor | None = None
+    values: torch.Tensor | None = None
+
+
+@dataclass
+class PolicyTargets:
+    """What phase 2 trains on (L = L_RL + beta L_BC, Eq. 8-10):
+
+    `pool` the policy samples it draws from; `level_weights` [N, L] each sample's per-level
+    weight (ones for IL); `beta` the BC term's weight; `weighted_draw` whether
+    policy_sampling "weighted" may draw the batch in proportion to the weights (the same
+    objective in expectation); `condition` [N, C] each sample's advantage indicators (+1 / -1)
+    for a conditioned method, dropped (set to 0) together with probability
+    `condition_dropout` at every step."""
+
+    pool: torch.Tensor
+    level_weights: torch.Tensor
+    beta: float
+    weighted_draw: bool = False
+    condition: torch.Tensor | None = None
+    condition_dropout: float = 0.0
+
+
+class ExtractionMethod:
+    """One way of training the policy from the data (and the critics' values).
+
+    Subclasses set `name` (their module's name), `trains_critics`, `summary` (the method in
+    one line, with its equation) and implement `targets`."""
+
+    name: ClassVar[str] = ""
+    trains_critics: ClassVar[bool] = False
+    summary: ClassVar[str] = ""
+
+    def check(self, cfg: HVDConfig) -> None:
+        """Refuse settings this method cannot run with (ConfigError), before a run starts."""
+
+    def weighting_settings(self, cfg: HVDConfig) -> dict:
+        """The weighting settings its weights use: the run's preset, overridden by explicit
+        settings (HVDConfig.preset_weighting_settings)."""
+        return cfg.preset_weighting_settings()
+
+    def condition_dim(self, cfg: HVDConfig, num_levels: int) -> int:
+        """How many advantage indicators the policy is conditioned on (0: none)."""
+        return 0
+
+    def level_weights(self, cfg: HVDConfig, advantages: torch.Tensor,
+                      values: torch.Tensor | None, factorises_by_part: bool
+                      ) -> tuple[torch.Tensor, dict]:
+        """Per-level weights [N, L] of every critic chunk, and their statistics; only for a
+        method whose weights come from the critics."""
+        raise ValueError(f"method {self.name!r} has no critic weights")
+
+    def targets(self, ctx: ExtractionContext) -> PolicyTargets:
+        raise NotImplementedError
+
+    def describe(self, cfg: HVDConfig, factorises_by_part: bool) -> dict[str, Any]:
+        """What the run summary says of the extraction: the method, and how its weights or
+        indicators reach the policy and why."""
+        return {"method": self.name, "summary": self.summary}
+
+
+def unit_weights(num_frames: int, num_levels: int) -> torch.Tensor:
+    """Weights 1 for every sample and level (the IL baselines, conditioned BC)."""
+    return torch.ones(num_frames, num_levels)
+
+
+def require_critics(ctx: ExtractionContext, name: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The cached advantages and values, refused when phase 1 has not run or ran on another
+    dataset."""
+    if ctx.advantages is None:
+        raise RuntimeError(f"fit_critics must run before fit_policy for method {name!r}")
+    if ctx.advantages.shape[0] != ctx.data.num_frames:
+        raise ValueError("fit_policy got another dataset than the critics were fitted on")
+    return ctx.advantages, ctx.values

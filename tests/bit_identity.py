@@ -1,0 +1,86 @@
+"""Hashes of what a tiny run of every earlier extraction method trains: the cached advantages,
+phase 2's per-level weights and the final policy's parameters (sha256 of their bytes).
+
+tests/test_extraction.py compares them with tests/fixtures/bit_identity.json, written by
+`python tests/bit_identity.py --write` from the code the evidence was measured with: a change
+of the training code that keeps these hashes keeps every earlier run's training, and so the
+evidence measured with it."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "bit_identity.json"
+# the earlier methods, each with the settings that made it (every backbone was weighted per
+# part before awr_weights followed the backbone's factorisation); one tiny DP run per entry
+RUNS = {
+    "il_expert": {"method": "il_expert"},
+    "il_all": {"method": "il_all"},
+    "pct_bc": {"method": "pct_bc"},
+    "filtered_bc": {"method": "filtered_bc"},
+    "hvd": {"method": "hvd", "awr_weights": "per_part"},
+    "hvd_paper": {"method": "hvd", "weighting": "paper", "awr_weights": "per_part"},
+    "hvd_uniform": {"method": "hvd", "policy_sampling": "uniform", "awr_weights": "per_part"},
+    "hvd_flat": {"method": "hvd", "hierarchy": "flat"},
+}
+TINY = {"hierarchy": "r1_21dof", "critic": "tiny", "critic_steps": 20,
+        "policy_steps": 12, "critic_batch_size": 16, "policy_batch_size": 8,
+        "policy_options": {"preset": "tiny"}, "progress": False, "seed": 3}
+
+
+def digest(tensors) -> str:
+    h = hashlib.sha256()
+    for t in tensors:
+        h.update(t.detach().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def run_hashes(data, name: str, extra: dict | None = None) -> dict:
+    """One tiny run of RUNS[name] (+ `extra` settings) on `data`: its hashes."""
+    from hvd_adapters.wrap import wrap_policy
+    from hvd_adapters.extraction import run_level_weights
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread: the same sums in the same order on any machine
+    try:
+        settings = {**TINY, **RUNS[name], **(extra or {})}
+        hierarchy = settings.pop("hierarchy")
+        critic = settings.pop("critic")
+        policy = wrap_policy("dp", hierarchy=hierarchy, critic=critic, **settings)
+        policy.fit(data)
+        out = {"policy": digest(p for p in policy.adapter.state_dict().values())}
+        if policy.advantages is not None:
+            out["advantages"] = digest([policy.advantages])
+            out["weights"] = digest([run_level_weights(
+                policy.config, policy.advantages, policy.values,
+                policy.adapter.factorises_by_part)[0]])
+        return out
+    finally:
+        torch.set_num_threads(threads)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--write", action="store_true", help=f"write {FIXTURE}")
+    args = parser.parse_args()
+    import tempfile
+
+    from hvd_adapters.data.offline import load_lerobot_dataset
+    from hvd_adapters.data.toy import make_toy_dataset
+    with tempfile.TemporaryDirectory() as tmp:
+        root = make_toy_dataset(Path(tmp) / "toy", episodes=(6, 3, 6), seed=0)
+        data = load_lerobot_dataset(root)
+        hashes = {name: run_hashes(data, name) for name in RUNS}
+    print(json.dumps(hashes, indent=2))
+    if args.write:
+        FIXTURE.write_text(json.dumps(hashes, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
