@@ -122,6 +122,9 @@ class BackboneAdapter(torch.nn.Module, ABC):
     # weights (paper Eq. 8) weight one factor each only on such a policy; on a joint one each
     # dim would denoise a differently reweighted data set (docs/TRAINING.md, "Extraction").
     factorises_by_part: ClassVar[bool] = False
+    # Whether the adapter reads "condition" when built with features.condition_dim > 0 (the
+    # advantage indicators of method conditioned); the contract suite then checks it does
+    accepts_condition: ClassVar[bool] = False
     # Whether guided_sample_actions implements classifier-free guidance over "condition"
     supports_condition_guidance: ClassVar[bool] = False
 

@@ -9,7 +9,7 @@ needed):
     class TestMlpChunk(AdapterContract):
         adapter = "mlp_chunk"  # the name it registers under `hvd_adapters.backbones`
 
-`pytest tests/` then runs the seven checks over that adapter, built from the options
+`pytest tests/` then runs the eight checks over that adapter, built from the options
 {"preset": "tiny"} (the class attribute `options` to change them). An adapter declares
 `contract_features()` (a classmethod returning DatasetFeatures) when it needs inputs other than
 the default state-only 21-dof robot (e.g. images for pi0). This repository's
@@ -20,6 +20,7 @@ tests/contract/test_adapter_contract.py runs the same class over every registere
 
 from __future__ import annotations
 
+import dataclasses
 from importlib.metadata import entry_points
 from typing import Any, ClassVar
 
@@ -161,6 +162,51 @@ class AdapterContract:
             f"parameters outside trainable_parameters() got gradients: {frozen_with_grad[:3]}"
         )
         adapter.zero_grad(set_to_none=True)
+
+    @pytest.fixture(scope="class")
+    def conditioned(self, adapter_name):
+        """The adapter built to take 3 advantage indicators (method conditioned)."""
+        cls = get_adapter_class(adapter_name)
+        if not cls.accepts_condition:
+            pytest.skip(f"{adapter_name} takes no advantage indicators (accepts_condition); "
+                        "method conditioned refuses it")
+        features = (cls.contract_features() if hasattr(cls, "contract_features")
+                    else default_features())
+        features = dataclasses.replace(features, condition_dim=3)
+        torch.manual_seed(0)
+        return cls.build(features, dict(self.options)), features
+
+    def test_condition_reaches_the_policy_and_guidance_at_1_is_the_conditioned_sample(
+            self, conditioned, tmp_path):
+        adapter, features = conditioned
+        batch = _batch(adapter, features)
+        loss = adapter.per_element_loss(batch)
+        assert loss.shape == (4, adapter.spec.horizon, adapter.spec.action_dim)
+        assert torch.isfinite(loss).all()
+        adapter.eval()
+        obs = _batch(adapter, features, b=2, with_actions=False, seed=3)
+        positive = {**obs, "condition": torch.ones(2, 3)}
+        negative = {**obs, "condition": -torch.ones(2, 3)}
+        samples = {}
+        for name, given in (("positive", positive), ("negative", negative)):
+            torch.manual_seed(5)
+            samples[name] = adapter.sample_actions(given)
+        assert torch.isfinite(samples["positive"]).all()
+        assert not torch.equal(samples["positive"], samples["negative"])
+        torch.manual_seed(5)
+        assert torch.equal(adapter.guided_sample_actions(positive, 1.0), samples["positive"])
+        if adapter.supports_condition_guidance:
+            torch.manual_seed(5)
+            guided = adapter.guided_sample_actions(positive, 2.0)
+            assert torch.isfinite(guided).all()
+            assert not torch.equal(guided, samples["positive"])
+        adapter.save_pretrained(tmp_path / "ckpt")
+        restored = type(adapter).from_pretrained(tmp_path / "ckpt")
+        restored.eval()
+        assert restored.features.condition_dim == 3
+        torch.manual_seed(5)
+        assert torch.equal(restored.sample_actions(positive), samples["positive"])
+        adapter.train()
 
     def test_critic_chunk_is_the_window_the_sample_trains(self, built):
         """Method item 1 (docs/ARCHITECTURE.md): a policy sample's weight is the advantage of

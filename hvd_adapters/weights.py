@@ -85,13 +85,12 @@ def level_weights(advantages: torch.Tensor, cfg: HVDConfig,
 def whole_body_weights(advantages: torch.Tensor, cfg: HVDConfig,
                        values: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """One weight per sample, on every level [N, L]: `credit_weights` of the hierarchical
-    critic's whole-body credit u_L = Q_L - V(s) (the sum of the increments), i.e. the flat
-    formula on the top level's credit; the stats' per-level lists repeat its one column."""
-    levels = advantages.shape[1]
-    w, stats = credit_weights(advantages[:, -1:].float(), cfg, values, cfg.weighting_settings())
-    for key in ("fraction_clipped_by_level", "weight_alpha_by_level"):
-        stats[key] = stats[key] * levels
-    return w.expand(-1, levels).contiguous(), stats
+    critic's whole-body credit u_L = Q_L - V(s) (the sum of the increments) on every level,
+    i.e. the flat formula on the top level's credit. Computed on the credit repeated per level
+    (not on one column, broadcast), so that where every level's own credit equals u_L the
+    per-part weights are these, bit for bit (a column's sums run in the same order)."""
+    whole = advantages[:, -1:].float().expand(-1, advantages.shape[1]).contiguous()
+    return credit_weights(whole, cfg, values, cfg.weighting_settings())
 
 
 def credit_weights(u: torch.Tensor, cfg: HVDConfig, values: torch.Tensor | None,

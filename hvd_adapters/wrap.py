@@ -99,6 +99,11 @@ class HVDPolicy:
         # a conditioned method's advantage indicators are an input the adapter is built with
         features.condition_dim = get_method(cfg.method).condition_dim(
             cfg, self.hierarchy.num_levels)
+        if features.condition_dim and not get_adapter_class(self.adapter_name).accepts_condition:
+            raise AdapterError(
+                f"method {cfg.method!r} conditions the policy on advantage indicators, but the "
+                f"{self.adapter_name!r} adapter takes none (BackboneAdapter.accepts_condition); "
+                "use method hvd, or give the adapter a condition input (docs/PLUGINS.md)")
         if self.adapter is None:
             torch.manual_seed(cfg.seed)
             self.adapter = build_adapter(self.adapter_name, features, cfg.policy_options)

@@ -96,6 +96,7 @@ def use_sampler(policy: DiffusionPolicy, inference: dict[str, Any]) -> None:
 
 class DiffusionPolicyAdapter(BackboneAdapter):
     name = "dp"
+    accepts_condition = True
     supports_condition_guidance = True  # over features.condition_dim > 0 (module docstring)
 
     def __init__(self, policy: DiffusionPolicy, spec: AdapterSpec, features: DatasetFeatures,

@@ -139,6 +139,7 @@ class LeRobotAdapter(BackboneAdapter):
     """
 
     name = "lerobot"
+    accepts_condition = True  # as extra state dims (append_condition)
     policy_type: ClassVar[str | None] = None  # bound by `bind`
     bound_path: ClassVar[str | None] = None
     _bound: ClassVar[dict[str, type[LeRobotAdapter]]] = {}

@@ -108,6 +108,7 @@ class _ConfigOnly:
 
 class Pi0Adapter(BackboneAdapter):
     name = "pi0"
+    accepts_condition = True
     supports_condition_guidance = True  # over features.condition_dim > 0 (module docstring)
 
     def __init__(self, net: PeftModel, tokenizer: Any, spec: AdapterSpec,

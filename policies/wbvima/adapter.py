@@ -42,6 +42,7 @@ class WBVIMAAdapter(BackboneAdapter):
     name = "wbvima"
     # one diffusion head per part, each its own conditional factor p(a_i | s, a_<i)
     factorises_by_part = True
+    accepts_condition = True
     supports_condition_guidance = True
 
     def __init__(
