@@ -4,9 +4,11 @@
 
 W is per part or per sample (`awr_weights`):
 - per_part (Eq. 8): each action dim weighted by its level's weight w_i (Eq. 7 on level i's
-  credit). Right for a policy that factorises by part, p(a | s) = prod_i p(a_i | s, a_<i), each
-  factor with its own loss (WB-VIMA): w_i then weights factor i alone, and with increment credit
-  and exponential weights prod_i exp(alpha delta_i) = exp(alpha (Q_L - V)): whole-body AWR.
+  credit). Coherent for a policy that factorises by part, p(a | s) = prod_i p(a_i | s, a_<i),
+  each factor with its own loss (WB-VIMA): w_i then reweights factor i alone, so each factor
+  follows its own part's credit given the parts decoded before it. (That is not whole-body
+  AWR: weighting each factor's loss by its own weight is not weighting the joint likelihood by
+  the product of the weights; benchmarks/extraction_toy.py measures the difference.)
 - whole_body: one weight per sample, from the hierarchical critic's whole-body credit
   u_L = Q_L - V (the sum of the increments), on every dim. Right for a joint denoiser (DP,
   pi0's action expert, most LeRobot policies): a weight per dim would make each dim denoise a
