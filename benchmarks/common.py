@@ -18,7 +18,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -152,7 +152,11 @@ class Job:
         theirs["settings"] = effective(theirs["settings"] or {})
         return record.get("defaults") == _digest(defaults) and plain(mine) == plain(theirs)
 
-    def script(self, work: Path) -> str:
+    def script(self, work: Path, evaluate_only: bool = False) -> str:
+        """The job's shell script: train (its wall times to KEY.trained), roll out, then
+        KEY.times ("t0 t1 t2": training's start and end, the rollouts' end) and KEY.eval.json.
+        `evaluate_only`: roll out the run folder's checkpoint again (trained_checkpoint), the
+        training's times kept and the rollouts' start appended ("t0 t1 t2 s")."""
         run = work / "runs" / self.key
         train = [
             str(BIN / "hvd-wrap"),
@@ -172,11 +176,21 @@ class Job:
         q = " ".join
         esc = [_shell(c) for c in (train, evaluate)]
         out = run.parent / self.key
+        finish = f"mv {out}.eval.json.tmp {out}.eval.json"
+        trained_path, times_path = (out.with_name(f"{self.key}{s}") for s in (".trained", ".times"))
+        trained, times = _shell([str(trained_path), str(times_path)])
+        if evaluate_only:  # the training's times: KEY.trained, or an older run's KEY.times
+            source = trained if trained_path.is_file() else times
+            return (
+                f"set -e; read t0 t1 _ < {source}; s=$(date +%s.%N); {q(esc[1])} > "
+                f'{out}.eval.log 2>&1; t2=$(date +%s.%N); echo "$t0 $t1 $t2 $s" > {times}; '
+                + finish
+            )
         return (
-            f"set -e; rm -rf {_shell([str(run)])[0]}; t0=$(date +%s.%N); {q(esc[0])} "
-            f"> {out}.train.log 2>&1; t1=$(date +%s.%N); {q(esc[1])} > {out}.eval.log 2>&1; "
-            f't2=$(date +%s.%N); echo "$t0 $t1 $t2" > {out}.times; '
-            f"mv {out}.eval.json.tmp {out}.eval.json"
+            f"set -e; rm -rf {_shell([str(run)])[0]} {trained} {times}; t0=$(date +%s.%N); "
+            f"{q(esc[0])} > {out}.train.log 2>&1; t1=$(date +%s.%N); "
+            f'echo "$t0 $t1" > {trained}; {q(esc[1])} > {out}.eval.log 2>&1; '
+            f't2=$(date +%s.%N); echo "$t0 $t1 $t2" > {times}; ' + finish
         )
 
 
@@ -184,6 +198,30 @@ def _shell(cmd: list[str]) -> list[str]:
     import shlex
 
     return [shlex.quote(c) for c in cmd]
+
+
+def trained_checkpoint(job: Job, work: Path) -> bool:
+    """Whether `job`'s run folder holds a finished training of exactly what `job` trains, only
+    its rollouts differing (more scenes, another batch size): the run's job.json fingerprint is
+    `job`'s with the run's evaluation settings, its `last` checkpoint and training times are
+    there. Such a run is rolled out again (Job.script(evaluate_only=True)), not trained again;
+    a change of the package's defaults (the fingerprint holds them) still retrains."""
+    runs = work / "runs"
+    meta = runs / f"{job.key}.job.json"
+    if not meta.is_file() or not (runs / job.key / "checkpoints" / "last").exists():
+        return False
+    if not any((runs / f"{job.key}{suffix}").is_file() for suffix in (".trained", ".times")):
+        return False
+    stored = json.loads(meta.read_text())
+    ran = stored.get("job") or {}
+    try:
+        as_trained = replace(job, eval_tasks=tuple(ran["eval_tasks"]),
+                             eval_episodes=ran["eval_episodes"],
+                             eval_max_steps=ran["eval_max_steps"],
+                             eval_batch_size=ran.get("eval_batch_size", 1))
+    except KeyError:  # a job.json of another layout: its training is unknown
+        return False
+    return stored.get("fingerprint") == as_trained.fingerprint()
 
 
 def job_result(job: Job, work: Path) -> dict | None:
@@ -195,7 +233,10 @@ def job_result(job: Job, work: Path) -> dict | None:
     if json.loads(meta.read_text()).get("fingerprint") != job.fingerprint():
         return None
     report = json.loads(ev.read_text())
+    # "t0 t1 t2": trained from t0 to t1, rolled out until t2; a fourth, "s": rolled out again
+    # from s (Job.script(evaluate_only=True))
     times = [float(x) for x in (runs / f"{job.key}.times").read_text().split()]
+    rollouts_from = times[3] if len(times) > 3 else times[1]
     summary_path = runs / job.key / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     out = {
@@ -212,7 +253,8 @@ def job_result(job: Job, work: Path) -> dict | None:
         "defaults": defaults_digest(),  # the fingerprint matched: these were the run's defaults
         "data_version": data_version(),  # and its data's generator
         "train_wall_s": round(times[1] - times[0], 1),
-        "eval_wall_s": round(times[2] - times[1], 1),
+        "eval_wall_s": round(times[2] - rollouts_from, 1),
+        "reevaluated": len(times) > 3,  # this checkpoint was trained for an earlier evaluation
         "peak_rss_mb": summary.get("peak_rss_mb"),
         "weights": _weights(summary),
         "tasks": {},
@@ -229,6 +271,10 @@ def job_result(job: Job, work: Path) -> dict | None:
             "stage_means": r["stage_means"],
             "stage_names": r.get("stage_names"),
             "failures": _count(e.get("failure") for e in r["episodes"]),
+            # every episode, by its scene's seed: two rows' episodes of one training seed pair
+            # by it (hvd_adapters/sim/evaluate.py paired_scenes)
+            "episode_records": [{k: e[k] for k in ("seed", "success", "score", "stage_scores")
+                                 if k in e} for e in r["episodes"]],
         }
     return out
 
@@ -331,6 +377,7 @@ def run_jobs(
                         " would pass the budget)"
                     )
                     continue
+                again = trained_checkpoint(job, work)  # before job.json is rewritten
                 (work / "runs" / f"{job.key}.eval.json").unlink(missing_ok=True)
                 (work / "runs" / f"{job.key}.job.json").write_text(
                     json.dumps(
@@ -339,9 +386,11 @@ def run_jobs(
                         default=str,
                     )
                 )
-                proc = subprocess.Popen(["bash", "-c", job.script(work)], cwd=ROOT, env=env)
+                proc = subprocess.Popen(["bash", "-c", job.script(work, evaluate_only=again)],
+                                        cwd=ROOT, env=env)
                 running.append((proc, job.key, time.time(), job))
-                log(f"{job.key}: started ({job.policy}, {job.labels})")
+                log(f"{job.key}: started ({job.policy}, {job.labels})"
+                    + ("; its trained checkpoint rolled out again" if again else ""))
             elif needed:
                 data = needed[0]
                 generating.add(data.name)
@@ -379,7 +428,7 @@ def run_jobs(
                         }
                 continue
             res = job_result(obj, work) if proc.returncode == 0 else None
-            if res is not None:  # what a finished run of this backbone takes, for the budget
+            if res is not None and not res["reevaluated"]:  # a run's time, for the budget
                 durations.setdefault(obj.policy, []).append(spent)
             if res is None:
                 res = {

@@ -1,13 +1,14 @@
 """Evidence that can tell methods apart: WB-Sim tasks in two regimes, every row a user would try,
-success rates with 95 % intervals over training seeds x rollouts.
+success and stage score with 95 % intervals over training seeds x paired scenes.
 
-    python benchmarks/evidence.py [--preset evidence|evidence_small_8k|evidence_demo_3k]
+    python benchmarks/evidence.py [--preset evidence|evidence_small_8k|...]
                                   [--seeds tuning|report|1,2] [--rows core|all|ROW,ROW]
                                   [--tasks CupUpright,WipeBoard] [--regimes scarce,plentiful]
                                   [--jobs 2] [--work runs/bench] [--out RESULTS.json]
     python benchmarks/evidence.py --cells WipeBoard:plentiful:hvd:1,CupUpright:scarce:hvd:2
     python benchmarks/evidence.py --seeds report --report-only \
         --include benchmarks/results/evidence_16k_report.json   # count committed runs too
+    python benchmarks/evidence.py --grid dp|wbvima|all [--seeds 1] [--rows ROW,ROW] --jobs 2
 
 Regimes (same seeds): plentiful = 40 expert episodes per task with WB-50's shares of imperfect
 teleoperation and rollouts (~44 % expert frames); scarce = 10 expert + 30 imperfect + 40
@@ -17,15 +18,25 @@ product's default weighting, HVD with a flat critic, HVD with the batch drawn un
 default before weighted sampling), and the Table 15 order / Table 16 residual
 ablations with the default weighting. Seeds 0 are for tuning (the weighting sweep); the reported
 seeds are 1-3. Every run is rolled out with the paper's perturbations (pose, object,
-distractor); success is pooled over seeds x rollouts with a Wilson 95 % interval.
+distractor) on the scenes of its training seed's evaluation seed (evidence_cell.eval_seed), the
+same for every row, so rows pair scene by scene; success is pooled over seeds x rollouts with
+a Wilson 95 % interval.
+
+The extraction grid (`--grid`, GRID): scarce regime, DP's rows (IL, HVD per part, whole-body
+weights, the flat critic, per-part and flat advantage conditioning, u_i credit) on Cup Upright
+and WipeBoard, then WB-VIMA on the state on Cup Upright, the most telling cells first
+(grid_jobs); per task and row, success and stage score with hierarchical bootstrap intervals
+(training seeds, then scenes) and the paired differences from IL and from the flat critic
+(hvd_adapters/sim/evaluate.py). A run folder that holds a finished training of a cell, rolled
+out on fewer scenes, is rolled out again rather than retrained (common.trained_checkpoint).
 
 Budget (--preset): evidence, the DP cpu U-Net at 16,000 policy steps (IL on plentiful Cup
-Upright's expert part: 0.20-0.27 success at 8,000 steps, 0.43-0.83 at 16,000), 30 rollouts per
-run; evidence_small_8k, the cpu_small U-Net (half the channels, DDIM in 10 steps at inference)
-at 8,000 policy steps; evidence_demo_3k, the cell `hvd-wrap demo` runs
-(hvd_adapters/sim/evidence_cell.py). Writes
-benchmarks/results/<preset>_<seeds>.{json,md}, rewritten as each run finishes; finished runs
-are reused by a later call with the same settings.
+Upright's expert part: 0.20-0.27 success at 8,000 steps, 0.43-0.83 at 16,000), 100 rollouts per
+run (the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py); the cheaper variants
+tried (tables.PRESETS, each commented there); evidence_demo_3k, the 3,000-step cell of
+main_job_cpu.json.
+Writes benchmarks/results/<preset>_<seeds>.{json,md} (the grid: <preset>_grid_<seeds>), rewritten
+as each run finishes; finished runs are reused by a later call with the same settings.
 """
 
 from __future__ import annotations
@@ -33,6 +44,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,9 +60,12 @@ from tables import METHODS, PRESETS, RESULTS, _job, _md_table, preset_for
 
 from hvd_adapters.sim import evidence_cell
 from hvd_adapters.sim.evaluate import (
+    MEASURES,
     bootstrap_rates,
     difference_draws,
+    paired_differences,
     quantile_interval,
+    row_statistics,
 )
 from hvd_adapters.sim.evaluate import wilson_interval as wilson
 
@@ -90,7 +105,9 @@ def seed_range(seeds: tuple[int, ...]) -> str:
     return next(name for name, allowed in SEEDS.items() if set(seeds) <= set(allowed))
 
 
-def jobs_for(tasks, regimes, rows, seeds, preset_name: str = "evidence") -> list:
+def jobs_for(tasks, regimes, rows, seeds, preset_name: str = "evidence",
+             backbone: str = "dp") -> list:
+    """The runs of tasks x regimes x seeds x rows on `backbone` (tables.BACKBONES)."""
     jobs = []
     for task in tasks:
         preset = preset_for(preset_name, task)
@@ -102,8 +119,9 @@ def jobs_for(tasks, regimes, rows, seeds, preset_name: str = "evidence") -> list
                 data = DataSpec(name=f"{task}_scarce", tasks=(task,), episodes_per_source=mix)
             for s in seeds:
                 for i, row in enumerate(rows):
-                    jobs.append(_job(preset_name, preset, "dp", row, data, s,
+                    jobs.append(_job(preset_name, preset, backbone, row, data, s,
                                      {"table": "evidence", "task": task, "regime": regime,
+                                      "backbone": backbone,
                                       "priority": i if row in CORE else 10 + i}))
     return jobs
 
@@ -304,13 +322,227 @@ def table(cells: list[dict]) -> str:
                    if missing else "")
 
 
+
+# ---- the extraction grid ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class GridBackbone:
+    """One backbone's part of the grid: its label, tasks and rows. The rows come in tiers, the
+    most telling first; grid_jobs runs a tier seed by seed, task by task, row by row before the
+    next tier, so that a grid cut short leaves whole paired comparisons of the first rows."""
+
+    label: str
+    tasks: tuple[str, ...]
+    tiers: tuple[tuple[str, ...], ...]
+
+    @property
+    def rows(self) -> tuple[str, ...]:
+        return tuple(row for tier in self.tiers for row in tier)
+
+
+# The scarce regime at the evidence preset, on 100 paired scenes per run (evidence_cell),
+# reported seeds. DP is a joint denoiser, WB-VIMA decodes part by part (on the state alone)
+GRID = {
+    "dp": GridBackbone("DP (a joint denoiser)", ("CupUpright", "WipeBoard"),
+                       (("il_expert", "hvd", "hvd_whole", "hvd_flat", "cond_part"),
+                        ("hvd_u_credit", "cond_flat"))),
+    "wbvima_state": GridBackbone("WB-VIMA, state input (decodes part by part)",
+                                 ("CupUpright",),
+                                 (("il_expert", "hvd", "hvd_flat", "cond_part"),)),
+}
+GRID_GROUPS = {"all": ("dp", "wbvima_state"), "dp": ("dp",), "wbvima": ("wbvima_state",)}
+GRID_REGIME = "scarce"
+# every grid row's paired differences are against these rows (named so in the grid's table)
+GRID_MINUS = {"il_expert": "IL", "hvd_flat": "flat critic"}
+
+
+def grid_jobs(group: str = "all", seeds=SEEDS["report"], tasks=None, rows=None,
+              preset_name: str = "evidence") -> list:
+    """The grid's runs of GRID_GROUPS[group] in the order they run (GridBackbone): `tasks`
+    (default: each backbone's) and `rows` (default: all) narrow or widen it."""
+    jobs = []
+    for backbone in GRID_GROUPS[group]:
+        spec = GRID[backbone]
+        for tier in spec.tiers:
+            for seed in seeds:
+                for task in tasks or spec.tasks:
+                    jobs += jobs_for([task], [GRID_REGIME], [r for r in tier
+                                                             if not rows or r in rows],
+                                     (seed,), preset_name, backbone)
+    return jobs
+
+
+def grid_cells(jobs, results, reps: int = 4000) -> list[dict]:
+    """One cell per (backbone, task, row) of `jobs`: every finished run's episodes by training
+    seed (their scene's seed, success and stage score), which seeds were trained for it and
+    which earlier checkpoints rolled out again (common.trained_checkpoint), and the row's
+    statistics (evaluate.row_statistics: success and stage score with hierarchical bootstrap
+    intervals); "statistics" None: not run."""
+    cells: dict[tuple, dict] = {}
+    for j in jobs:
+        backbone, task, row = j.labels["backbone"], j.labels["task"], j.labels["method"]
+        cell = cells.setdefault((backbone, task, row), {
+            "backbone": backbone, "task": task, "regime": j.labels["regime"], "row": row,
+            "label": METHODS[row][0], "seeds_trained": [], "seeds_reevaluated": [],
+            "episodes": {}})
+        res = results.get(j.key) or {}
+        t = (res.get("tasks") or {}).get(task) or {}
+        if t.get("episode_records"):  # what pairs them and what they measure
+            cell["episodes"][j.seed] = [{k: e[k] for k in ("seed", *MEASURES)}
+                                        for e in t["episode_records"]]
+            cell["seeds_reevaluated" if res.get("reevaluated") else "seeds_trained"].append(
+                j.seed)
+    for cell in cells.values():
+        cell["statistics"] = row_statistics([cell["episodes"]], reps) if cell["episodes"] else None
+    return list(cells.values())
+
+
+def _grid_tasks(cells: list[dict], backbone: str) -> list[str]:
+    return list(dict.fromkeys(c["task"] for c in cells if c["backbone"] == backbone))
+
+
+def grid_means(cells: list[dict], reps: int = 4000) -> list[dict]:
+    """Per backbone and row run on every task of its cells: the mean over the tasks of success
+    and stage score (row_statistics, the tasks bootstrapped independently)."""
+    by = {(c["backbone"], c["task"], c["row"]): c for c in cells if c["episodes"]}
+    out = []
+    for backbone in dict.fromkeys(c["backbone"] for c in cells):
+        tasks = _grid_tasks(cells, backbone)
+        rows = dict.fromkeys(c["row"] for c in cells if c["backbone"] == backbone)
+        for row in rows:
+            found = [by.get((backbone, t, row)) for t in tasks]
+            if len(tasks) > 1 and all(found):
+                out.append({"backbone": backbone, "tasks": tasks, "row": row,
+                            **row_statistics([c["episodes"] for c in found], reps)})
+    return out
+
+
+def grid_differences(cells: list[dict], reps: int = 4000) -> list[dict]:
+    """Every row minus each of GRID_MINUS on the same backbone, paired by training seed and
+    scene (evaluate.paired_differences): per task, and the mean over the tasks where every
+    task has both rows ("task": "mean")."""
+    by = {(c["backbone"], c["task"], c["row"]): c for c in cells if c["episodes"]}
+    out = []
+    for backbone in dict.fromkeys(c["backbone"] for c in cells):
+        tasks = _grid_tasks(cells, backbone)
+        rows = dict.fromkeys(c["row"] for c in cells if c["backbone"] == backbone)
+        for minus in GRID_MINUS:
+            for row in rows:
+                if row == minus:
+                    continue
+                pairs = [(by.get((backbone, t, row)), by.get((backbone, t, minus)))
+                         for t in tasks]
+                groups = [([t], [pair]) for t, pair in zip(tasks, pairs, strict=True)]
+                if len(tasks) > 1:
+                    groups.append((tasks, pairs))
+                for group_tasks, group in groups:
+                    if not all(a and b for a, b in group):
+                        continue
+                    d = paired_differences([(a["episodes"], b["episodes"]) for a, b in group],
+                                           reps)
+                    if d:
+                        out.append({"backbone": backbone,
+                                    "task": group_tasks[0] if len(group_tasks) == 1 else "mean",
+                                    "tasks": group_tasks, "row": row, "minus": minus, **d})
+    return out
+
+
+def grid_layout(jobs) -> dict:
+    """{backbone: {"label", "tasks", "rows"}} of `jobs`, in their order: what the grid's table
+    lays out, a cell not run included."""
+    out: dict[str, dict] = {}
+    for j in jobs:
+        b = j.labels["backbone"]
+        entry = out.setdefault(b, {"label": GRID[b].label, "tasks": [], "rows": []})
+        for key, value in (("tasks", j.labels["task"]), ("rows", j.labels["method"])):
+            if value not in entry[key]:
+                entry[key].append(value)
+    for entry in out.values():  # rows in the grid's order, not the tiers' run order
+        entry["rows"].sort(key=list(METHODS).index)
+    return out
+
+
+def grid_payload(jobs, results, preset_name: str, seeds: tuple[int, ...],
+                 reps: int = 4000) -> dict:
+    """The grid's results file: its layout, cells (with every episode), mean rows,
+    differences and runs (without their episodes, which the cells hold)."""
+    cells = grid_cells(jobs, results, reps)
+    runs = []
+    for j in jobs:
+        res = results.get(j.key)
+        if res and res.get("tasks"):
+            res = {**res, "tasks": {t: {k: v for k, v in r.items() if k != "episode_records"}
+                                    for t, r in res["tasks"].items()}}
+        if res:
+            runs.append(res)
+    return {"benchmark": "evidence_grid", "seeds": seed_range(seeds), "seed_list": list(seeds),
+            "preset": preset_name, "config": PRESETS[preset_name], "regime": GRID_REGIME,
+            "grid": grid_layout(jobs), "minus": list(GRID_MINUS), "cells": cells,
+            "means": grid_means(cells, reps), "differences": grid_differences(cells, reps),
+            "runs": runs}
+
+
+def _with_interval(value: float, interval, sign: bool = False) -> str:
+    form = "{:+.2f}" if sign else "{:.2f}"
+    return (f"{form.format(value)} [{form.format(interval[0])}, "
+            f"{form.format(interval[1])}]")
+
+
+def _seeds_note(seeds: list[int], full: list[int]) -> str:
+    return "" if seeds == full else f" (seed{'s' if len(seeds) > 1 else ''} " + ",".join(
+        map(str, seeds)) + ")"
+
+
+def grid_table(data: dict) -> str:
+    """The grid's tables from its results file (grid_payload), one per backbone: per task
+    (and the mean over the tasks) and row, stage score and success with their 95 % intervals,
+    seeds x scenes, and the paired differences from IL on the expert part and from the flat
+    critic; -: not run (or no pair of scenes)."""
+    full = data["seed_list"]
+    cells = {(c["backbone"], c["task"], c["row"]): c["statistics"] for c in data["cells"]}
+    means = {(m["backbone"], m["row"]): m for m in data["means"]}
+    diffs = {(d["backbone"], d["task"], d["row"], d["minus"]): d for d in data["differences"]}
+    minus = data["minus"]
+    header = ["task", "row", "stage score", "success", "seeds x scenes"] + [
+        f"{measure} - {GRID_MINUS.get(m, m)}" for m in minus for measure in ("stage", "success")]
+    parts = []
+    for backbone, layout in data["grid"].items():
+        tasks = layout["tasks"] + (["mean"] if len(layout["tasks"]) > 1 else [])
+        body = []
+        for task in tasks:
+            for row in layout["rows"]:
+                stats = (means.get((backbone, row)) if task == "mean"
+                         else cells.get((backbone, task, row)))
+                line = [task if task != "mean" else "mean of " + ", ".join(layout["tasks"]),
+                        METHODS[row][0]]
+                if stats:
+                    seeds = stats["seeds"]
+                    line += [_with_interval(stats["stage_score"], stats["stage_score_ci95"]),
+                             _with_interval(stats["success_rate"], stats["success_rate_ci95"]),
+                             " / ".join(f"{len(s)} x {n // len(s)}"
+                                        for s, n in zip(seeds, stats["scenes"], strict=True))
+                             + (_seeds_note(seeds[0], full) if len(seeds) == 1 else "")]
+                else:
+                    line += ["-", "-", "-"]
+                for m in minus:
+                    d = diffs.get((backbone, task, row, m))
+                    if d is None:
+                        line += ["-", "-"]
+                        continue
+                    note = _seeds_note(d["seeds"][0], full)
+                    line += [_with_interval(d["stage_score_difference"],
+                                            d["stage_score_difference_ci95"], sign=True) + note,
+                             _with_interval(d["success_difference"],
+                                            d["success_difference_ci95"], sign=True) + note]
+                body.append(line)
+        parts.append(f"{layout['label']}\n\n" + _md_table(header, body))
+    return "\n\n".join(parts)
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=EVIDENCE_PRESETS, default="evidence",
                    help="the budget (tables.PRESETS): evidence (16,000 policy steps, the dp cpu "
-                   f"U-Net), a cheaper variant of it, or {evidence_cell.PRESET} (`hvd-wrap "
-                   "demo`'s cell)")
+                   "U-Net, 100 rollouts: `hvd-wrap demo`'s cell) or a cheaper variant of it")
     p.add_argument("--seeds", type=parse_seeds,
                    help="tuning (seed 0), report (seeds 1-3), or some seeds of one range, "
                    "e.g. 1,2 (default report)")
@@ -321,9 +553,17 @@ def main() -> int:
     p.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--budget-min", type=float, help="skip runs that would end after this")
     p.add_argument("--work", default="runs/bench", help="datasets and run folders")
-    p.add_argument("--order", choices=("row", "seed"), default="row",
-                   help="row: every seed of a row before the next row; seed: every row of a "
-                   "seed before the next seed (a cut-short call then leaves whole comparisons)")
+    p.add_argument("--order", choices=("row", "seed"),
+                   help="row (default): every seed of a row before the next row; seed: every "
+                   "row of a seed before the next seed (a cut-short call then leaves whole "
+                   "comparisons)")
+    p.add_argument("--grid", choices=sorted(GRID_GROUPS),
+                   help="the extraction grid (GRID), its most telling cells first: dp (Cup "
+                   "Upright and WipeBoard, 7 rows), wbvima (WB-VIMA on the state, Cup Upright, "
+                   "4 rows) or all (dp, then wbvima); scarce regime; --seeds, --tasks and "
+                   "--rows narrow it. Writes benchmarks/results/<preset>_grid_<seeds>.json "
+                   "(+ .md): every cell of the grid, those already finished in --work "
+                   "included, - for the rest")
     p.add_argument("--cells", type=parse_cells,
                    help="TASK:REGIME:ROW:SEED,...: run exactly these cells, in this order, "
                    "in place of --tasks x --regimes x --rows x --seeds")
@@ -336,6 +576,9 @@ def main() -> int:
     p.add_argument("--report-only", action="store_true",
                    help="write the report from the finished runs; start none")
     args = p.parse_args()
+    if args.grid:
+        return run_grid(p, args)
+    args.order = args.order or "row"
     grid = {"--seeds": args.seeds, "--rows": args.rows, "--tasks": args.tasks,
             "--regimes": args.regimes}
     if args.cells and any(v is not None for v in grid.values()):
@@ -395,6 +638,59 @@ def main() -> int:
     else:
         results = run_jobs([j for j in jobs if j.key not in included], work, parallel=args.jobs,
                            deadline=parse_deadline(args.budget_min), on_result=write)
+    print(write(results))
+    return 0
+
+
+def run_grid(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """`--grid GROUP`: run the group's cells (grid_jobs), `--jobs` at a time, and rewrite the
+    grid's results file as each finishes, over the whole grid of the seed range: a cell not run
+    here counts where --work holds its finished run."""
+    given = {"--cells": args.cells, "--regimes": args.regimes, "--order": args.order,
+             "--include": args.include or None}
+    if any(v is not None for v in given.values()):
+        p.error(f"--grid runs its cells in its own order, {GRID_REGIME} regime; drop "
+                f"{', '.join(k for k, v in given.items() if v is not None)}")
+    seeds = args.seeds or SEEDS["report"]
+    rows = tuple(args.rows.split(",")) if args.rows else None
+    unknown = [r for r in rows or () if r not in METHODS]
+    if unknown:
+        p.error(f"unknown rows {unknown}; the grid's are "
+                + "; ".join(f"{b}: {', '.join(g.rows)}" for b, g in GRID.items()))
+    tasks = args.tasks.split(",") if args.tasks else None
+    chosen = grid_jobs(args.grid, seeds, tasks, rows, args.preset)
+    seeds_name = seed_range(seeds)
+    full = SEEDS[seeds_name]
+    work = (Path(args.work) / "evidence").resolve()
+    # the file's cells: the whole grid, these, and any finished run of a backbone's rows on
+    # another grid task (e.g. `--grid wbvima --tasks WipeBoard` of an earlier call)
+    every_task = tuple(dict.fromkeys(t for g in GRID.values() for t in g.tasks))
+    wider = [j for j in grid_jobs("all", full, every_task, preset_name=args.preset)
+             if job_result(j, work) is not None]
+    covered = list({j.key: j for j in grid_jobs("all", full, preset_name=args.preset)
+                    + chosen + wider}.values())
+    out = Path(args.out) if args.out else RESULTS / f"{args.preset}_grid_{seeds_name}.json"
+    earlier = {j.key: r for j in covered if (r := job_result(j, work)) is not None}
+    preset = PRESETS[args.preset]
+
+    def write(results):
+        data = grid_payload(covered, {**earlier, **results}, args.preset, full)
+        write_results(out, {**data, "command": command_line()})
+        text = grid_table(data)
+        out.with_suffix(".md").write_text(
+            f"extraction grid ({seeds_name} seeds {list(full)}, {args.preset} preset, "
+            f"{GRID_REGIME} regime, {preset['policy_steps']} policy steps, "
+            f"{preset['eval_episodes']} paired scenes per run; stage score and success with "
+            "95 % hierarchical bootstrap intervals (training seeds, then scenes); differences "
+            "paired by training seed and scene; -: not run)\n\n" + text + "\n")
+        return text
+
+    if args.report_only:
+        results = {}
+    else:
+        results = run_jobs([j for j in chosen if j.key not in earlier], work,
+                           parallel=args.jobs, deadline=parse_deadline(args.budget_min),
+                           on_result=write)
     print(write(results))
     return 0
 

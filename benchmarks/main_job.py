@@ -49,7 +49,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="hvd-main-job-") as tmp:
         clone = Path(tmp) / "hvd-adapters"
         subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
-        env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
+        env = {k: v for k, v in os.environ.items()  # the full job, as a user's first run
+               if k not in ("VIRTUAL_ENV", "PYTHONPATH", "HVD_DEMO_QUICK")}
         started = time.monotonic()
         demo_started = None
         lines = []

@@ -621,6 +621,83 @@ def section_batched_rollouts() -> str:
             "sampler every action is the same: tests/sim/test_batched_eval.py).\n\n" + tables)
 
 
+# ---- the extraction grid (evidence.py --grid) ------------------------------------------------
+GRID_REPORT = "evidence_grid_report.json"
+# results files still being measured, whose section is not generated yet: neither refused by
+# unread_results nor indexed (a Section's files, once its text is in a page)
+PENDING = (GRID_REPORT,)
+GRID_COMMAND = "python benchmarks/evidence.py --grid all --jobs 2"
+
+
+def grid_budget_text(data: dict) -> str:
+    c = data["config"]
+    return (f"{data['regime']} regime, {c['critic_steps']:,} critic + {c['policy_steps']:,} "
+            f"policy steps, {c['eval_episodes']} perturbed scenes per run, the same for every "
+            "row of a task and training seed")
+
+
+def grid_missing(data: dict) -> list[str]:
+    """"backbone task row (seeds ...)" for each grid cell short of its seed range's seeds."""
+    full = data["seed_list"]
+    out = []
+    for c in data["cells"]:
+        ran = (c["statistics"] or {}).get("seeds", [[]])[0]
+        missing = [s for s in full if s not in ran]
+        if missing:
+            out.append(f"{c['backbone']} {c['task']} {c['row']} "
+                       f"({seeds_phrase(missing)})")
+    return out
+
+
+def grid_section(data: dict, name: str = GRID_REPORT) -> str:
+    """The extraction grid's section: evidence.grid_table over the grid's results file (stage
+    score and success with intervals; paired differences from IL and from the flat critic;
+    "-": not run), the cells still missing and the command that runs them."""
+    missing = grid_missing(data)
+    again = sorted({f"{c['backbone']} {c['task']} {c['row']}" for c in data["cells"]
+                    if c["seeds_reevaluated"]})
+    return (f"### The extraction grid\n\n{grid_budget_text(data)}. Intervals: 95 % "
+            "hierarchical bootstrap, training seeds then scenes within each; differences "
+            "paired by training seed and scene. "
+            + (f"Rolled out again from an earlier training (the rest trained for the "
+               f"grid): {'; '.join(again)}. " if again else "")
+            + (f"Not run yet: {'; '.join(missing)} (`{GRID_COMMAND}` runs them; finished "
+               "cells are reused). " if missing else "")
+            + f"\n\n{provenance(name, data)}\n\n{evidence.grid_table(data)}")
+
+
+def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
+    """The README's table for one backbone's default extraction `row`: per task (and the mean
+    over the tasks), stage score and success [95 %] of IL on the expert part, the default and
+    the flat critic, and the default's paired differences from the other two; "-": not run."""
+    layout = data["grid"][backbone]
+    tasks = layout["tasks"] + (["mean"] if len(layout["tasks"]) > 1 else [])
+    cells = {(c["task"], c["row"]): c["statistics"] for c in data["cells"]
+             if c["backbone"] == backbone}
+    means = {m["row"]: m for m in data["means"] if m["backbone"] == backbone}
+    diffs = {(d["task"], d["minus"]): d for d in data["differences"]
+             if d["backbone"] == backbone and d["row"] == row}
+
+    def stats(task: str, r: str) -> dict | None:
+        return means.get(r) if task == "mean" else cells.get((task, r))
+
+    body = []
+    for r in ("il_expert", row, "hvd_flat"):
+        for measure, key in (("stage score", "stage_score"), ("success", "success_rate")):
+            body.append([f"{METHODS[r][0]}: {measure}"] + [
+                fig(st[key], st[f"{key}_ci95"]) if (st := stats(t, r)) else "-" for t in tasks])
+    for minus in ("il_expert", "hvd_flat"):
+        for measure, key in (("stage score", "stage_score"), ("success", "success")):
+            body.append([f"**{METHODS[row][0]} - {METHODS[minus][0]}**, {measure}, paired"] + [
+                signed(d[f"{key}_difference"], d[f"{key}_difference_ci95"])
+                if (d := diffs.get((t, minus))) else "-" for t in tasks])
+    header = ["row"] + [t if t != "mean" else "mean of " + ", ".join(layout["tasks"])
+                        for t in tasks]
+    return (f"{layout['label']}, WB-Sim, {grid_budget_text(data)}, "
+            f"{seeds_phrase(data['seed_list'])}; [95 %] hierarchical bootstrap (training seeds, "
+            f"then scenes); -: not run (`benchmarks/results/{GRID_REPORT}`):\n\n"
+            + _md_table(header, body))
+
 def main_job_text() -> str:
     """What the main job printed from a fresh clone (main_job_cpu.json): the README's block."""
     data = load("main_job_cpu.json")
@@ -649,6 +726,36 @@ def main_job_context() -> str:
             f"{at_16k('evidence_generator2_tuning.json', 'il_expert')} and HVD "
             f"{at_16k('evidence_credit_tuning.json', 'hvd')} (\"The settings behind the "
             "defaults\").")
+
+
+EXTRACTION_TOY = ("extraction_toy.json", "extraction_toy_seed1.json", "extraction_toy_seed2.json")
+TOY_ROWS = (("uniform", "uniform weights (BC)"), ("whole_body", "whole-body weight"),
+            ("per_dim", "per-dim weights, joint denoiser"),
+            ("factorised", "per-factor weights, factorised model"),
+            ("cond_both_good", "per-part conditioning, sampled \"both good\""),
+            ("cond_both_good_cfg2", "the same, classifier-free guidance w = 2"),
+            ("cond_part1_good", "per-part conditioning, \"part 1 good\""))
+
+
+def section_extraction_toy() -> str:
+    """benchmarks/extraction_toy.py over its seeds: each method's share of samples on a data
+    mode, parts joined that never went together, and part 1's mean."""
+    runs = [load(name) for name in EXTRACTION_TOY]
+    seeds = " / ".join(str(r["config"]["seed"]) for r in runs)
+    rows = []
+    for key, label in TOY_ROWS:
+        cells = [r["methods"][key] for r in runs]
+        rows.append([label, " / ".join(f"{c['on_support']:.3f}" for c in cells),
+                     " / ".join(f"{c['joined']:.3f}" for c in cells),
+                     " / ".join(f"{c['mean'][0]:+.2f}" for c in cells)])
+    return (f"`{runs[0]['command']}` (and `--seed 1`, `--seed 2`; {', '.join(EXTRACTION_TOY)}): "
+            "a 2-part action from two modes (+1, +1) and (-1, -1), part 1 good only in the "
+            "first and part 2 only in the second, a small MLP denoiser "
+            f"({runs[0]['config']['diffusion_steps']} diffusion steps, "
+            f"{runs[0]['config']['steps']} training steps), weights exp(1.5 delta); seeds "
+            f"{seeds}, {runs[0]['config']['samples']} samples each (docs/TRAINING.md, "
+            '"Extraction", reads them).\n\n'
+            + _md_table(["method", "on a mode", "joined parts", "mean part 1"], rows))
 
 
 # ---- the pages -------------------------------------------------------------------------------
@@ -686,6 +793,7 @@ SECTIONS = (
             ("cost_dp.json", "cost_pi0.json", "cost_wbvima.json", "scale_cpu.json",
              "optimizer_cpu.json", *BATCHED_ROLLOUTS), section_cost),
     Section("Where an evidence cell's time goes", ("profile_cpu.json",), None, page=PERFORMANCE),
+    Section("What each extraction converges to: a toy", EXTRACTION_TOY, section_extraction_toy),
     Section("The main job from a fresh clone", ("main_job_cpu.json",),
             lambda: main_job_text() + "\n\n" + main_job_context()),
 )
@@ -743,7 +851,7 @@ def with_blocks(text: str, blocks: dict[str, str]) -> str:
 
 
 def unread_results() -> list[str]:
-    read = {n for s in SECTIONS for n in s.files}
+    read = {n for s in SECTIONS for n in s.files} | set(PENDING)
     return sorted(p.name for p in RESULTS.glob("*.json") if p.name not in read)
 
 

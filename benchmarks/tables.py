@@ -28,7 +28,7 @@ from common import (
     write_results,
 )
 
-from hvd_adapters.config import CRITIC_METHODS
+from hvd_adapters.extraction import trains_critics
 from hvd_adapters.sim import evidence_cell
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -36,21 +36,24 @@ RESULTS = Path(__file__).resolve().parent / "results"
 # Budgets. cpu: what fits this 2-core machine (the whole suite within 90 minutes, two one-thread
 # jobs at a time); quick: a smoke test of the machinery; paper: the paper's scale, for a GPU.
 ALL_TASKS = ("PenInsert", "CupUpright", "WipeBoard", "BasketCarry", "TrashDispose")
-# the evidence preset, which the cheaper presets below vary
+# the evidence preset, which the cheaper presets below vary: its cell's training and rollouts
+# are hvd_adapters/sim/evidence_cell.py's, which `hvd-wrap demo` runs too
 EVIDENCE = {
     "tasks": ("CupUpright", "WipeBoard"),
     "expert_episodes": 40,
-    "critic_steps": 2000,
-    "policy_steps": 16000,
-    "eval_episodes": 30,
+    "critic_steps": evidence_cell.BUDGET["critic_steps"],
+    "policy_steps": evidence_cell.BUDGET["policy_steps"],
+    # 100 paired scenes per checkpoint (evidence_cell.eval_seed: the same for every method of a
+    # task and training seed); a results file's runs say in their eval_episodes how many they had
+    "eval_episodes": evidence_cell.EVAL_EPISODES,
     "eval_max_steps": None,
-    # the 30 rollouts stepped together (hvd-wrap eval --batch-size): 5-6x less rollout time,
-    # the same episodes (docs/EVIDENCE.md, "Batched rollouts"); the runs of
-    # evidence_16k_*.json rolled out one at a time
-    "eval_batch_size": 30,
+    # stepped together (hvd-wrap eval --batch-size): 5-6x less rollout time, the same episodes
+    # (docs/EVIDENCE.md, "Batched rollouts"); the runs of evidence_16k_*.json rolled out one at
+    # a time
+    "eval_batch_size": evidence_cell.EVAL_BATCH_SIZE,
     "seeds": (1, 2, 3),
     "table14_total": 100,
-    "log_freq": 200,
+    "log_freq": evidence_cell.BUDGET["log_freq"],
     "budget_min": None,
     "second_task": "PenInsert",
 }
@@ -115,16 +118,10 @@ PRESETS = {
     "evidence_unet2_10k": _cheaper(10000, {"policy_options.diffusion": {"down_dims": [64, 128]}}),
     "evidence_unet2_ema_10k": _cheaper(
         10000, {"policy_options.diffusion": {"down_dims": [64, 128]}, "policy_ema_decay": 0.9999}),
-    # the cell `hvd-wrap demo` runs: hvd_adapters/sim/evidence_cell.py's settings
-    evidence_cell.PRESET: {
-        **EVIDENCE,
-        "critic_steps": evidence_cell.BUDGET["critic_steps"],
-        "policy_steps": evidence_cell.BUDGET["policy_steps"],
-        "eval_episodes": evidence_cell.EVAL_EPISODES,
-        "eval_batch_size": evidence_cell.EVAL_BATCH_SIZE,
-        "log_freq": evidence_cell.BUDGET["log_freq"],
-        "backbone_settings": {"dp": evidence_cell.DP_SETTINGS},
-    },
+    # the 3,000-step cell of main_job_cpu.json: 1,000 critic + 3,000
+    # policy steps, 30 rollouts in one batch; undertrained (every method near the floor)
+    "evidence_demo_3k": {**EVIDENCE, "critic_steps": 1000, "policy_steps": 3000,
+                         "eval_episodes": 30, "eval_batch_size": 30},
     "paper": {
         "tasks": ALL_TASKS,
         "expert_episodes": 100,
@@ -146,11 +143,20 @@ PRESETS = {
 # and in this suite a PointNet critic ran at 28 samples/s against 550 for the state-only one (a
 # wbvima HVD run's phase 1 would have taken 38 of the 90 minutes).
 STATE_CRITIC = {"critic.use_point_cloud": False, "critic.image_keys": []}
+# An entry's "policy" is the `hvd-wrap train --policy` it trains (default: its own name).
 BACKBONES = {
     "dp": {"modality": {}, "settings": {"policy_options.preset": "cpu"}},
     "wbvima": {
         "modality": {"point_cloud": True},
         "settings": {"policy_options.preset": "cpu"},
+        "critic_settings": STATE_CRITIC,
+    },
+    # WB-VIMA on the state alone (the extraction grid's: a policy that decodes part by part,
+    # on DP's datasets): no point cloud in the data, none read
+    "wbvima_state": {
+        "policy": "wbvima",
+        "modality": {},
+        "settings": {"policy_options.preset": "cpu", "policy_options.use_point_cloud": False},
         "critic_settings": STATE_CRITIC,
     },
     "pi0": {
@@ -168,7 +174,14 @@ METHODS = {
     "il_expert_16k": ("IL (expert part), 16,000 policy steps", {"method": "il_expert",
                                                                 "policy_steps": 16000}),
     "il_all": ("IL (all, unweighted)", {"method": "il_all"}),
-    "hvd": ("HVD, default weighting (normalized)", {"method": "hvd"}),
+    # per-part weights (paper Eq. 8) with `increment` credit, pinned whatever `method: hvd`
+    # defaults to (awr_weights auto: per part on a policy that factorises by part, whole-body on
+    # a joint one such as DP); a run whose config has no awr_weights was weighted per part
+    "hvd": ("HVD, default weighting (normalized)", {"method": "hvd", "awr_weights": "per_part"}),
+    # one whole-body weight per chunk from the hierarchical critic's last level (what auto
+    # trains on DP: `hvd-wrap demo`'s HVD)
+    "hvd_whole": ("HVD, whole-body weights (Q_L - V)", {"method": "hvd",
+                                                        "awr_weights": "whole_body"}),
     # the batch drawn uniformly (policy_sampling uniform), at 16,000 policy steps
     "hvd_16k": ("HVD, default weighting, uniform draw, 16,000 policy steps",
                 {"method": "hvd", "policy_steps": 16000, "policy_sampling": "uniform"}),
@@ -186,7 +199,7 @@ METHODS = {
                                                             "weighting": "paper"}),
     # the default weighting with Eq. 7's level credit u_i = Q_i - V in place of its increments
     "hvd_u_credit": ("HVD, default weighting, level credit u_i = Q_i - V",
-                     {"method": "hvd", "level_credit": "paper"}),
+                     {"method": "hvd", "level_credit": "paper", "awr_weights": "per_part"}),
     # u_i credit with phase 1 on every episode (critic_holdout 0): the default weighting's
     # settings as they stood for the generator-1 evidence, on today's data
     "hvd_u_credit_all_episodes": ("HVD, default weighting, u_i credit, critics on every episode",
@@ -209,6 +222,13 @@ METHODS = {
     "pct_bc_80": ("%BC (top 80 % by return)", {"method": "pct_bc", "pct_bc_fraction": 0.8}),
     "filtered_bc": ("advantage-filtered BC", {"method": "filtered_bc"}),
     "hvd_flat": ("HVD, flat critic (all)", {"method": "hvd", "hierarchy": "flat"}),
+    # advantage-conditioned extraction (hvd_adapters/extraction/): the policy learns every
+    # chunk with its critic's advantage indicators as input and is sampled on "positive"; one
+    # indicator per part, or one for the whole body (RECAP's, on this critic)
+    "cond_part": ("advantage-conditioned, per part", {"method": "conditioned",
+                                                      "condition_levels": "per_part"}),
+    "cond_flat": ("advantage-conditioned, flat (RECAP on our critic)",
+                  {"method": "conditioned", "condition_levels": "flat"}),
     "hvd_std": (
         "HVD, std-normalised advantages",
         {"method": "hvd", "advantage_normalization": "std"},
@@ -251,26 +271,28 @@ def _data(preset: dict, policy: str, tasks=None, mix=None, name=None) -> DataSpe
 def _job(
     preset_name: str,
     preset: dict,
-    policy: str,
+    backbone: str,
     method: str,
     data: DataSpec,
     seed: int,
     labels: dict,
 ) -> Job:
+    """The run of `method` on BACKBONES[backbone] at the preset's budget (the run folder named
+    by backbone, so that wbvima_state's runs are not wbvima's)."""
     settings = {
         **COMMON,
-        **BACKBONES[policy]["settings"],
-        **preset.get("backbone_settings", {}).get(policy, {}),
+        **BACKBONES[backbone]["settings"],
+        **preset.get("backbone_settings", {}).get(backbone, {}),
         "critic_steps": preset["critic_steps"],
         "policy_steps": preset["policy_steps"],
         "log_freq": preset["log_freq"],
         **METHODS[method][1],
     }
-    if settings["method"] in CRITIC_METHODS:  # the IL baselines train no critic
-        settings.update(BACKBONES[policy].get("critic_settings", {}))
+    if trains_critics(settings["method"]):  # the IL baselines train no critic
+        settings.update(BACKBONES[backbone].get("critic_settings", {}))
     return Job(
-        key=f"{preset_name}_{data.name}_{policy}_{method}_s{seed}",
-        policy=policy,
+        key=f"{preset_name}_{data.name}_{backbone}_{method}_s{seed}",
+        policy=BACKBONES[backbone].get("policy", backbone),
         data=data,
         settings=settings,
         eval_tasks=(preset["task"],),

@@ -43,8 +43,8 @@ def digest(tensors) -> str:
 
 def run_hashes(data, name: str, extra: dict | None = None) -> dict:
     """One tiny run of RUNS[name] (+ `extra` settings) on `data`: its hashes."""
-    from hvd_adapters.wrap import wrap_policy
     from hvd_adapters.extraction import run_level_weights
+    from hvd_adapters.wrap import wrap_policy
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread: the same sums in the same order on any machine

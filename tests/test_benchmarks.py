@@ -315,9 +315,10 @@ def test_evidence_compares_rows_that_ran_different_seeds_on_the_seeds_both_ran()
 
 
 def test_the_main_job_runs_the_evidence_benchmarks_scarce_cell(tmp_path):
-    """`hvd-wrap demo` trains and rolls out exactly what benchmarks/evidence.py's
-    evidence_cell.PRESET does for the scarce regime: the same data, the same `hvd-wrap train`
-    and `hvd-wrap eval` arguments (but where the eval report is written)."""
+    """`hvd-wrap demo` trains and rolls out exactly what benchmarks/evidence.py's evidence
+    preset does for the scarce regime: the same data, the same `hvd-wrap train` and `hvd-wrap
+    eval` arguments (but where the eval report is written), save that the grid's HVD row pins
+    the per-part weights the demo leaves to `method: hvd`'s default."""
     import shlex
 
     import evidence
@@ -325,8 +326,14 @@ def test_the_main_job_runs_the_evidence_benchmarks_scarce_cell(tmp_path):
 
     from hvd_adapters.sim import demo, evidence_cell
 
+    assert evidence_cell.PRESET == "evidence" and set(demo.METHODS) == {"hvd", "il_expert"}
+    preset = tables.PRESETS[evidence_cell.PRESET]
+    assert (preset["critic_steps"], preset["policy_steps"]) == (2000, 16000)
+    assert preset["eval_episodes"] == 100 and preset["eval_batch_size"] == 50
     work = tmp_path / "evidence"
     for method in demo.METHODS:
+        pinned = set(tables.METHODS[method][1]) - set(evidence_cell.METHODS[method])
+        assert pinned <= {"awr_weights"}
         for seed in (0, 2):
             job = evidence.jobs_for(["CupUpright"], ["scarce"], (method,), (seed,),
                                     evidence_cell.PRESET)[0]
@@ -336,6 +343,9 @@ def test_the_main_job_runs_the_evidence_benchmarks_scarce_cell(tmp_path):
             tokens = shlex.split(job.script(work))
             starts = [i for i, t in enumerate(tokens) if t == str(BIN / "hvd-wrap")]
             train, evaluate = (tokens[i + 1:tokens.index(">", i)] for i in starts)
+            drop = {i for i, t in enumerate(train)
+                    if t.split("=")[0] in pinned and train[i - 1] == "--set"}
+            train = [t for i, t in enumerate(train) if i not in drop | {i - 1 for i in drop}]
             mine = demo.commands(work / "runs" / job.key, job.data.root(work),
                                  evidence_cell.train_settings(method, seed), "CupUpright",
                                  evidence_cell.EVAL_EPISODES, seed)
@@ -344,30 +354,188 @@ def test_the_main_job_runs_the_evidence_benchmarks_scarce_cell(tmp_path):
             assert mine[1][:out] + mine[1][out + 1:] == evaluate[:out] + evaluate[out + 1:]
 
 
-def test_the_main_job_prints_hvds_difference_as_the_evidence_table_does():
+def _episodes(seed: int, successes, scores) -> list[dict]:
+    """Episode records of the scenes of training seed `seed` (one per value)."""
+    return [{"seed": 7_000_000 + seed * 10_000 + k, "success": bool(won), "score": score,
+             "stage_scores": [score]}
+            for k, (won, score) in enumerate(zip(successes, scores, strict=True))]
+
+
+def _grid_results(jobs, records) -> dict:
+    """Finished results of `jobs` (common.job_result's shape): records[(row, task, seed)]."""
+    out = {}
+    for j in jobs:
+        eps = records.get((j.labels["method"], j.labels["task"], j.seed))
+        if eps is not None:
+            out[j.key] = {"key": j.key, "reevaluated": j.seed == 3, "tasks": {j.labels["task"]: {
+                "episodes": len(eps), "episode_records": eps,
+                "success_rate": sum(e["success"] for e in eps) / len(eps),
+                "stage_score": sum(e["score"] for e in eps) / len(eps)}}}
+    return out
+
+
+def test_the_main_job_prints_the_grids_paired_figures():
+    """The demo's rows and HVD - IL are the grid's for the same episodes: one implementation
+    of the statistics (hvd_adapters/sim/evaluate.py)."""
+    import evidence
+    import numpy as np
+
+    from hvd_adapters.sim import demo
+
+    rng = np.random.default_rng(0)
+    episodes = {"hvd": {0: _episodes(0, rng.random(100) < 0.1, rng.random(100) * 0.6)},
+                "il_expert": {0: _episodes(0, rng.random(100) < 0.05, rng.random(100) * 0.3)}}
+    mine = demo.hvd_differences(episodes)
+    jobs = evidence.grid_jobs("dp", seeds=(0,), tasks=["CupUpright"], rows=("il_expert", "hvd"))
+    results = _grid_results(jobs, {(m, "CupUpright", 0): e[0] for m, e in episodes.items()})
+    data = evidence.grid_payload(jobs, results, "evidence", (0,))
+    grid = next(d for d in data["differences"] if d["row"] == "hvd" and d["minus"] == "il_expert")
+    assert set(mine) == {"il_expert"}
+    for key in ("stage_score_difference", "success_difference"):
+        assert mine["il_expert"][key] == pytest.approx(grid[key])
+        assert mine["il_expert"][f"{key}_ci95"] == pytest.approx(grid[f"{key}_ci95"])
+    rows = {m: {"label": label, **next(c["statistics"] for c in data["cells"] if c["row"] == m),
+                "rollouts": 100, "settings": {"critic_steps": 3, "policy_steps": 3}}
+            for m, label in demo.METHODS.items()}
+    text = demo.format_table("CupUpright", rows, mine)
+    d = mine["il_expert"]
+    assert "HVD - IL (expert part), paired" in text and "100 perturbed scenes" in text
+    assert f"{d['stage_score_difference']:+.2f} [{d['stage_score_difference_ci95'][0]:+.2f}" in text
+    assert "SMOKE RUN" not in text
+    assert "SMOKE RUN" in demo.format_table("CupUpright", rows, mine, smoke=True)
+    assert demo.too_short(2000, 15999, 100) and not demo.too_short(2000, 16000, 100)
+
+
+def test_the_grid_runs_its_most_telling_cells_first():
     import evidence
 
-    from hvd_adapters.sim import demo, evidence_cell
+    jobs = evidence.grid_jobs("all")
+    assert len(jobs) == 2 * 3 * 7 + 3 * 4 and len({j.key for j in jobs}) == len(jobs)
+    cells = [(j.labels["backbone"], j.labels["task"], j.labels["method"], j.seed) for j in jobs]
+    first = ("il_expert", "hvd", "hvd_whole", "hvd_flat", "cond_part")
+    assert cells[:10] == ([("dp", "CupUpright", r, 1) for r in first]
+                          + [("dp", "WipeBoard", r, 1) for r in first])
+    assert cells[10][3] == 2 and cells[29] == ("dp", "WipeBoard", "cond_part", 3)
+    assert cells[30:34] == [("dp", "CupUpright", "hvd_u_credit", 1),
+                            ("dp", "CupUpright", "cond_flat", 1),
+                            ("dp", "WipeBoard", "hvd_u_credit", 1),
+                            ("dp", "WipeBoard", "cond_flat", 1)]
+    assert cells[42:] == [("wbvima_state", "CupUpright", r, s) for s in (1, 2, 3)
+                          for r in ("il_expert", "hvd", "hvd_flat", "cond_part")]
+    assert all(j.labels["regime"] == "scarce" and j.eval_episodes == 100 for j in jobs)
+    by = {(b, r): j for j, (b, t, r, _) in zip(jobs, cells, strict=True) if t == "CupUpright"}
+    assert by["dp", "hvd"].settings["awr_weights"] == "per_part"
+    assert by["dp", "hvd_u_credit"].settings["awr_weights"] == "per_part"
+    assert by["dp", "hvd_whole"].settings["awr_weights"] == "whole_body"
+    assert by["dp", "cond_part"].settings["condition_levels"] == "per_part"
+    assert by["dp", "cond_flat"].settings == {**by["dp", "cond_part"].settings,
+                                              "condition_levels": "flat"}
+    assert "awr_weights" not in by["dp", "hvd_flat"].settings
+    # WB-VIMA on the state: DP's dataset, no point cloud read; its critics train on the state
+    wbvima = by["wbvima_state", "cond_part"]
+    assert wbvima.policy == "wbvima" and wbvima.data == by["dp", "hvd"].data
+    assert wbvima.settings["policy_options.use_point_cloud"] is False
+    assert wbvima.settings["critic.use_point_cloud"] is False
+    assert "critic.use_point_cloud" not in by["wbvima_state", "il_expert"].settings
+    assert "_wbvima_state_" in wbvima.key
+    # narrowed by seed and row, in the same order
+    one = evidence.grid_jobs("dp", seeds=(2,), rows=("hvd", "cond_flat"))
+    assert [(j.labels["task"], j.labels["method"]) for j in one] == [
+        ("CupUpright", "hvd"), ("WipeBoard", "hvd"), ("CupUpright", "cond_flat"),
+        ("WipeBoard", "cond_flat")]
 
-    counts = {"hvd": 9, "il_expert": 3, "pct_bc": 12}
-    rows = {m: {"label": label, "success_rate": counts[m] / 30, "successes": counts[m],
-                "rollouts": 30, "ci95": list(evidence.wilson(counts[m], 30)), "stage_score": 0.5}
-            for m, label in demo.METHODS.items()}
-    mine = demo.hvd_differences(rows)
-    jobs = evidence.jobs_for(["CupUpright"], ["scarce"], tuple(demo.METHODS), (0,),
-                             evidence_cell.PRESET)
-    results = {j.key: {"tasks": {"CupUpright": {
-        "success_rate": counts[j.labels["method"]] / 30, "episodes": 30, "stage_score": 0.5}}}
-        for j in jobs}
-    table = {d["minus"]: d for d in evidence.differences(evidence.pooled(jobs, results),
-                                                         preset_name=evidence_cell.PRESET)
-             if d["row"] == "hvd" and not d["task"].startswith("mean")}
-    assert set(mine) == {"il_expert", "pct_bc"}
-    for other, d in mine.items():
-        assert d["difference"] == pytest.approx(table[other]["difference"])
-        assert d["ci95_bootstrap"] == pytest.approx(table[other]["ci95_bootstrap"])
-    text = demo.format_table("CupUpright", rows, mine)
-    assert "HVD - IL (expert part)" in text and "+0.20" in text and "-0.10" in text
+
+def test_the_grid_report_pairs_scenes_and_marks_cells_not_run():
+    import evidence
+
+    jobs = evidence.grid_jobs("all")
+    scores = [0.1 * (k % 5) for k in range(100)]
+    won = [k % 10 == 0 for k in range(100)]
+    records = {}
+    for task in ("CupUpright", "WipeBoard"):
+        for s in (1, 2, 3):
+            records["il_expert", task, s] = _episodes(s, won, scores)
+            records["hvd", task, s] = _episodes(s, won, [x + 0.1 for x in scores])
+            records["hvd_flat", task, s] = _episodes(s, won, scores)
+    del records["hvd_flat", "WipeBoard", 3]
+    data = evidence.grid_payload(jobs, _grid_results(jobs, records), "evidence", (1, 2, 3))
+    diffs = {(d["task"], d["row"], d["minus"]): d for d in data["differences"]}
+    d = diffs["CupUpright", "hvd", "il_expert"]
+    assert d["stage_score_difference"] == pytest.approx(0.1)
+    assert d["stage_score_difference_ci95"] == pytest.approx([0.1, 0.1])
+    assert d["success_difference"] == 0 and d["success_difference_ci95"] == [0.0, 0.0]
+    assert d["seeds"] == [[1, 2, 3]] and d["pairs"] == [300]
+    mean = diffs["mean", "hvd", "il_expert"]
+    assert mean["tasks"] == ["CupUpright", "WipeBoard"]
+    assert mean["stage_score_difference"] == pytest.approx(0.1)
+    # the flat critic lacks WipeBoard's seed 3: its pairs there count seeds 1-2 only
+    assert diffs["WipeBoard", "hvd", "hvd_flat"]["seeds"] == [[1, 2]]
+    cells = {(c["backbone"], c["task"], c["row"]): c for c in data["cells"]}
+    il = cells["dp", "CupUpright", "il_expert"]
+    assert il["seeds_trained"] == [1, 2] and il["seeds_reevaluated"] == [3]
+    assert il["statistics"]["stage_score"] == pytest.approx(0.2)
+    assert cells["dp", "CupUpright", "cond_part"]["statistics"] is None
+    assert all("episode_records" not in t for r in data["runs"] for t in r["tasks"].values())
+    text = evidence.grid_table(data)
+    assert "WB-VIMA, state input" in text and "DP (a joint denoiser)" in text
+    assert "| CupUpright | advantage-conditioned, per part | - | - | - | - | - | - | - |" in text
+    assert "| 3 x 100 | +0.10 [+0.10, +0.10] | +0.00 [+0.00, +0.00] |" in text
+    assert "2 x 100 (seeds 1,2)" in text and "| mean of CupUpright, WipeBoard |" in text
+    assert "stage - flat critic" in text
+
+
+def test_the_grid_writes_every_cell_and_takes_no_grid_option_it_would_ignore(
+        tmp_path, monkeypatch, capsys):
+    import evidence
+
+    out = tmp_path / "grid.json"
+    monkeypatch.setattr(sys, "argv", ["evidence.py", "--grid", "dp", "--report-only",
+                                      "--work", str(tmp_path / "work"), "--out", str(out)])
+    assert evidence.main() == 0
+    data = json.loads(out.read_text())
+    assert set(data["grid"]) == {"dp", "wbvima_state"}  # the whole grid, run or not
+    assert data["seed_list"] == [1, 2, 3] and len(data["cells"]) == 2 * 7 + 4
+    assert all(c["statistics"] is None for c in data["cells"])
+    assert "| WipeBoard | IL (expert part) | - |" in out.with_suffix(".md").read_text()
+    monkeypatch.setattr(sys, "argv", ["evidence.py", "--grid", "dp", "--regimes", "plentiful"])
+    with pytest.raises(SystemExit):
+        evidence.main()
+    assert "drop --regimes" in capsys.readouterr().err
+
+
+def test_a_trained_checkpoint_is_rolled_out_again_not_retrained(tmp_path):
+    """A run trained for the 30-rollout evaluation is rolled out on the preset's 100 scenes
+    from its checkpoint; one of other training settings is trained again."""
+    from dataclasses import asdict, replace
+
+    import evidence
+
+    work = tmp_path / "work"
+    job = evidence.jobs_for(["CupUpright"], ["scarce"], ("il_expert",), (1,))[0]
+    earlier = replace(job, eval_episodes=30, eval_batch_size=30)
+    runs = work / "runs"
+    (runs / job.key / "checkpoints" / "last").mkdir(parents=True)
+    (runs / f"{job.key}.job.json").write_text(json.dumps(
+        {"fingerprint": earlier.fingerprint(), "job": asdict(earlier)}, default=str))
+    assert not common.trained_checkpoint(job, work)  # no training times: not known finished
+    (runs / f"{job.key}.times").write_text("100 900 960\n")
+    assert common.trained_checkpoint(job, work)
+    script = job.script(work, evaluate_only=True)
+    assert " train " not in script and "rm -rf" not in script and "--episodes 100" in script
+    assert f"read t0 t1 _ < {runs / job.key}.times" in script
+    other = evidence.jobs_for(["CupUpright"], ["scarce"], ("il_all",), (1,))[0]
+    assert not common.trained_checkpoint(replace(other, key=job.key), work)
+    # the rolled-out-again result: training's wall time kept, the rollouts' from their start
+    (runs / f"{job.key}.job.json").write_text(json.dumps({"fingerprint": job.fingerprint()}))
+    (runs / f"{job.key}.times").write_text("100 900 5040 5000\n")
+    (runs / f"{job.key}.eval.json").write_text(json.dumps({"tasks": {"CupUpright": {
+        "success_rate": 0.0, "stage_score": 0.25, "stage_means": [0.25],
+        "episodes": _episodes(1, [False, False], [0.2, 0.3])}}}))
+    res = common.job_result(job, work)
+    assert res["train_wall_s"] == 800 and res["eval_wall_s"] == 40 and res["reevaluated"]
+    assert [e["seed"] for e in res["tasks"]["CupUpright"]["episode_records"]] == [
+        7_010_000, 7_010_001]
+    assert "echo \"$t0 $t1\" >" in job.script(work)  # a fresh training records its times
 
 
 def test_the_scale_benchmark_generates_a_dataset_in_parts_and_merges_them(tmp_path, monkeypatch):
@@ -432,7 +600,8 @@ def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(t
     record = {"key": "evidence_CupUpright_scarce_dp_hvd_16k_weighted_s1", "policy": "dp",
               "settings": {**hvd_1.settings, "policy_sampling": "weighted"},
               "data": {**vars(hvd_1.data), "tasks": ["CupUpright"]}, "seed": 1,
-              "eval_tasks": ["CupUpright"], "eval_episodes": 30, "eval_max_steps": None,
+              "eval_tasks": ["CupUpright"], "eval_episodes": hvd_1.eval_episodes,
+              "eval_max_steps": None,
               "eval_batch_size": hvd_1.eval_batch_size, "defaults": defaults_digest(),
               "data_version": data_version(),
               "tasks": {"CupUpright": {"success_rate": 0.2, "episodes": 30, "stage_score": 0.5}}}
@@ -451,7 +620,7 @@ def test_evidence_counts_an_earlier_run_of_the_same_settings_under_another_row(t
     assert not hvd_1.trains_as({k: v for k, v in record.items() if k != "data_version"})
     # the preset rolls out in batches: a record of one-env rollouts (no eval_batch_size, as
     # evidence_16k_*.json's) was evaluated otherwise
-    assert hvd_1.eval_batch_size == 30
+    assert hvd_1.eval_batch_size == 50
     assert not hvd_1.trains_as({k: v for k, v in record.items() if k != "eval_batch_size"})
     cell = next(c for c in evidence.pooled(jobs, included) if c["row"] == "hvd")
     assert cell["successes"] == 6 and cell["seeds"] == [1]

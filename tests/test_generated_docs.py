@@ -136,3 +136,43 @@ def test_write_results_records_commit_command_and_defaults_digest(tmp_path, monk
         assert data["commit"].split("+")[0] == head.stdout.strip()
     common.write_results(out, {"command": "python given.py"})  # the payload's own wins
     assert json.loads(out.read_text())["command"] == "python given.py"
+
+
+def _partial_grid() -> dict:
+    """The grid's results file (evidence.grid_payload) with DP's Cup Upright IL, HVD and flat
+    critic measured on seeds 1-2 only: HVD's stage score +0.1 on every scene."""
+    import evidence
+
+    jobs = evidence.grid_jobs("all")
+    results = {}
+    for j in jobs:
+        row, task = j.labels["method"], j.labels["task"]
+        if task != "CupUpright" or j.labels["backbone"] != "dp" or j.seed == 3 or row not in (
+                "il_expert", "hvd", "hvd_flat"):
+            continue
+        eps = [{"seed": k, "success": k % 4 == 0, "score": 0.2 + 0.1 * (row == "hvd")}
+               for k in range(100)]
+        results[j.key] = {"key": j.key, "tasks": {task: {"episodes": 100,
+                                                         "episode_records": eps}}}
+    return {**common.provenance(), **evidence.grid_payload(jobs, results, "evidence", (1, 2, 3))}
+
+
+def test_the_grid_renders_with_cells_not_run_and_is_not_yet_a_page(tmp_path, monkeypatch):
+    data = _partial_grid()
+    section = report.grid_section(data)
+    assert "### The extraction grid" in section and report.GRID_COMMAND in section
+    assert "dp CupUpright il_expert (seed 3)" in section  # named as not run yet
+    assert "dp WipeBoard hvd (seeds 1-3)" in section
+    assert "| CupUpright | advantage-conditioned, per part | - | - | - |" in section
+    table = report.grid_default_table(data, "dp")
+    assert "| **HVD, default weighting (normalized) - IL (expert part)**, stage score, paired " \
+           "| +0.10 [+0.10, +0.10] | - | - |" in table
+    assert "| mean of CupUpright, WipeBoard |" in table
+    assert "WB-VIMA" in report.grid_default_table(data, "wbvima_state")
+    # a grid results file being written is read by no page yet, and refused by none
+    results = tmp_path / "results"
+    shutil.copytree(report.RESULTS, results)
+    (results / report.GRID_REPORT).write_text(json.dumps(data, default=str))
+    monkeypatch.setattr(report, "RESULTS", results)
+    assert report.GRID_REPORT not in report.unread_results()
+    assert report.GRID_REPORT not in report.index_page()

@@ -1,18 +1,22 @@
-"""The README's main job (`hvd-wrap demo`, run by scripts/run.sh): the situation HVD is for, at a
-size this CPU finishes in minutes.
+"""The README's main job (`hvd-wrap demo`, run by scripts/run.sh): the situation HVD is for,
+at the budget of the evidence that measures it.
 
 One cell of the evidence benchmark, exactly (hvd_adapters/sim/evidence_cell.py, the settings
-benchmarks/evidence.py's evidence_demo_3k preset reads): one WB-Sim task in the scarce regime
-(few expert demonstrations, many imperfect teleoperation runs and policy rollouts), Diffusion
-Policy trained three ways on it: by imitation on the expert part, by %BC (imitation on the best
-episodes by return) and with HVD on all of it. Each is rolled out under the paper's
-perturbations; the table gives success with a 95 % Wilson interval and HVD's difference from
-each of the others with the evidence table's 95 % bootstrap interval, so a user sees how far
-apart the methods are and how sure the figures are, whichever way they fall.
+benchmarks/evidence.py's evidence preset reads): one WB-Sim task in the scarce regime (few
+expert demonstrations, many imperfect teleoperation runs and policy rollouts), Diffusion Policy
+trained two ways on it, side by side: by imitation on the expert part, and with HVD (as
+`method: hvd` defaults it) on all of it. Each is rolled out on the same 100 perturbed scenes;
+the table gives each one's stage score and success with 95 % bootstrap intervals and HVD's
+paired difference from imitation (scene by scene), with hvd_adapters/sim/evaluate.py's
+statistics, the evidence table's.
+
+Smaller step or scene counts (`--critic-steps`, `--policy-steps`, `--eval-episodes`; scripts/
+run.sh with HVD_DEMO_QUICK=1) make a smoke run of the path, labelled as too short to tell the
+methods apart.
 
 The runs are ordinary `hvd-wrap train` / `hvd-wrap eval` processes (their folders are normal
 runs: `hvd-wrap explain`, `export`, LeRobot's `from_pretrained` all work on them), `workers` at a
-time with one thread each, the longest first, so two cores finish three runs in the time of two.
+time with one thread each, the longest first.
 """
 
 from __future__ import annotations
@@ -26,10 +30,12 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from hvd_adapters.checkpoint import EVAL_REPORT_JSON
-from hvd_adapters.sim.evaluate import difference_draws, quantile_interval
+from hvd_adapters.sim.evaluate import paired_differences, row_statistics
 from hvd_adapters.sim.evidence_cell import (
+    BUDGET,
     DATA_SEED,
     EVAL_BATCH_SIZE,
+    EVAL_EPISODES,
     PERTURBATIONS,
     eval_arguments,
     eval_seed,
@@ -37,21 +43,31 @@ from hvd_adapters.sim.evidence_cell import (
 )
 
 # the rows, the longest run first (HVD trains critics too): name -> label (tables.METHODS')
-METHODS = {"hvd": "HVD (all data)", "il_expert": "IL (expert part)",
-           "pct_bc": "%BC (top 25 % by return)"}
+METHODS = {"hvd": "HVD (all data)", "il_expert": "IL (expert part)"}
+BASELINE = "il_expert"  # HVD's paired difference is from this row
+
+
+def too_short(critic_steps: int, policy_steps: int, eval_episodes: int) -> bool:
+    """Whether a demo of these counts is below the evidence cell's (evidence_cell BUDGET,
+    EVAL_EPISODES): a smoke run of the path, whose figures cannot tell the methods apart."""
+    return (critic_steps < BUDGET["critic_steps"] or policy_steps < BUDGET["policy_steps"]
+            or eval_episodes < EVAL_EPISODES)
 
 
 def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_steps: int,
              policy_steps: int, eval_episodes: int, workers: int, seed: int,
              log=print) -> dict:
-    """Generate the data, train and roll out every method, print and return the table's rows
-    and HVD's differences from the others; `seed` is the training seed (the data's is the
-    evidence benchmark's, DATA_SEED)."""
+    """Generate the data, train and roll out both methods, print and return the table's rows
+    and HVD's paired differences; `seed` is the training seed (the data's is the evidence
+    benchmark's, DATA_SEED)."""
     from hvd_adapters.sim.dataset import make_dataset
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} is not empty; choose another --out")
+    smoke = too_short(critic_steps, policy_steps, eval_episodes)
+    if smoke:
+        log(smoke_label(critic_steps, policy_steps, eval_episodes))
     n = [episodes_per_source.get(source, 0) for source in range(3)]
     log(f"[demo] generating wb50-sim {task}: {n[0]} expert, {n[1]} imperfect-teleop, {n[2]} "
         "rollout episodes ...")
@@ -61,7 +77,7 @@ def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_s
                         episodes_per_source=episodes_per_source)
     log(f"[demo] dataset ready in {time.monotonic() - t0:.0f} s; training {len(METHODS)} runs, "
         f"{workers} at a time ({critic_steps} critic + {policy_steps} policy steps, "
-        f"{eval_episodes} perturbed rollouts each)")
+        f"{eval_episodes} perturbed scenes each, the same for both)")
     steps = {"critic_steps": critic_steps, "policy_steps": policy_steps}
 
     def one(method: str) -> dict:
@@ -76,39 +92,30 @@ def run_demo(out: Path, task: str, episodes_per_source: dict[int, int], critic_s
         except RuntimeError:
             pool.shutdown(cancel_futures=True)  # runs not started yet: do not start them
             raise
+    episodes = {method: {seed: reports[method]["tasks"][task]["episodes"]} for method in METHODS}
     rows = {}
     for method, label in METHODS.items():
-        r = reports[method]["tasks"][task]
-        rows[method] = {"label": label, "success_rate": r["success_rate"],
-                        "ci95": r["success_ci95"],  # the eval report's Wilson interval
-                        "successes": sum(e["success"] for e in r["episodes"]),
-                        "rollouts": len(r["episodes"]), "stage_score": r["stage_score"],
-                        "train_s": reports[method]["train_s"],
+        eps = episodes[method][seed]
+        rows[method] = {"label": label, **row_statistics([episodes[method]]),
+                        "successes": sum(bool(e["success"]) for e in eps),
+                        "rollouts": len(eps), "train_s": reports[method]["train_s"],
                         "settings": {**train_settings(method, seed), **steps}}
-    differences = hvd_differences(rows)
+    differences = hvd_differences(episodes)
     (out / "demo.json").write_text(json.dumps(
         {"task": task, "episodes_per_source": episodes_per_source, "seed": seed,
          "data_seed": DATA_SEED, "eval_episodes": eval_episodes, "eval_seed": eval_seed(seed),
-         "perturbations": PERTURBATIONS, "rows": rows, "differences": differences},
-        indent=2))
-    log(format_table(task, rows, differences))
+         "perturbations": PERTURBATIONS, "too_short": smoke, "rows": rows,
+         "differences": differences}, indent=2))
+    log(format_table(task, rows, differences, smoke))
     return rows
 
 
-def hvd_differences(rows: dict) -> dict:
-    """{other row: HVD's success rate minus its, with the 95 % bootstrap interval of
-    benchmarks/evidence.py's difference table (one training seed: each row's rollouts drawn at
-    its own rate, hvd_adapters/sim/evaluate.py difference_draws)}."""
-    hvd = rows["hvd"]
-    out = {}
-    for method, row in rows.items():
-        if method == "hvd":
-            continue
-        draws = difference_draws([([(hvd["successes"], hvd["rollouts"])],
-                                   [(row["successes"], row["rollouts"])])])
-        out[method] = {"difference": hvd["success_rate"] - row["success_rate"],
-                       "ci95_bootstrap": list(quantile_interval(draws))}
-    return out
+def hvd_differences(episodes: dict[str, dict[int, list[dict]]]) -> dict:
+    """{other row: HVD minus it, paired scene by scene (hvd_adapters/sim/evaluate.py
+    paired_differences: success and stage score with 95 % bootstrap intervals)} from
+    {row: {training seed: its episodes}}."""
+    return {row: paired_differences([(episodes["hvd"], by_seed)])
+            for row, by_seed in episodes.items() if row != "hvd"}
 
 
 def commands(run: Path, data: Path, settings: dict, task: str, eval_episodes: int,
@@ -139,7 +146,9 @@ def _train_and_evaluate(run: Path, data: Path, method: str, settings: dict, task
     log(f"[demo] {method}: trained in {train_s:.0f} s; rolling out ...")
     _child(evaluate, run.parent / f"{method}.eval.log", env)
     report = json.loads(report_path.read_text())
-    log(f"[demo] {method}: done, success {report['tasks'][task]['success_rate']:.2f}")
+    r = report["tasks"][task]
+    log(f"[demo] {method}: done, stage score {r['stage_score']:.2f}, success "
+        f"{r['success_rate']:.2f}")
     return {**report, "train_s": train_s}
 
 
@@ -152,20 +161,40 @@ def _child(cmd: list[str], log_path: Path, env: dict) -> None:
                            + "\n".join(tail))
 
 
-def format_table(task: str, rows: dict, differences: dict) -> str:
-    n = next(iter(rows.values()))["rollouts"]
+def smoke_label(critic_steps: int, policy_steps: int, eval_episodes: int) -> str:
+    return (f"[demo] SMOKE RUN, too short to tell the methods apart: {critic_steps:,} critic + "
+            f"{policy_steps:,} policy steps and {eval_episodes} scenes, where the evidence cell "
+            f"trains {BUDGET['critic_steps']:,} + {BUDGET['policy_steps']:,} and rolls out "
+            f"{EVAL_EPISODES}; these figures say only that the path runs")
+
+
+def _interval(value: float, interval, sign: str = "") -> str:
+    return f"{value:{sign}.2f} [{interval[0]:{sign}.2f}, {interval[1]:{sign}.2f}]"
+
+
+def format_table(task: str, rows: dict, differences: dict, smoke: bool = False) -> str:
+    """The demo's table: each row's stage score and success with their 95 % intervals, then
+    HVD's paired differences (a smoke run's last line says it is one)."""
+    first = next(iter(rows.values()))
+    n, seeds = first["rollouts"], first["seeds"][0]
     names = [row["label"] for row in rows.values()]
-    names += ["HVD - " + rows[method]["label"] for method in differences]
+    names += [f"HVD - {rows[m]['label']}, paired" for m in differences]
     w = max(len(name) for name in names) + 2  # the label column
-    lines = [f"[demo] {task}, scarce data, {n} perturbed rollouts each:",
-             f"{'':{w}}{'success':>10}  {'95 % CI (Wilson)':>19}{'stage score':>13}"]
+    lines = [f"[demo] {task}, scarce data, {n} perturbed scenes, the same for each row "
+             f"(training seed {', '.join(map(str, seeds))}):",
+             f"{'':{w}}{'stage score [95 % CI]':>24}{'success [95 % CI]':>24}"]
     for row in rows.values():
-        lo, hi = row["ci95"]
-        lines.append(f"{row['label']:{w}}{row['success_rate']:>10.2f}  "
-                     f"{f'[{lo:.2f}, {hi:.2f}]':>19}{row['stage_score']:>13.2f}")
-    lines.append(f"{'':{w}}{'difference':>10}  {'95 % CI (bootstrap)':>19}")
+        lines.append(f"{row['label']:{w}}"
+                     f"{_interval(row['stage_score'], row['stage_score_ci95']):>24}"
+                     f"{_interval(row['success_rate'], row['success_rate_ci95']):>24}")
     for method, d in differences.items():
-        lo, hi = d["ci95_bootstrap"]
-        lines.append(f"{'HVD - ' + rows[method]['label']:{w}}{d['difference']:>+10.2f}  "
-                     f"{f'[{lo:+.2f}, {hi:+.2f}]':>19}")
+        stage, success = (_interval(d[f"{m}_difference"], d[f"{m}_difference_ci95"], "+")
+                          for m in ("stage_score", "success"))
+        name = f"HVD - {rows[method]['label']}, paired"
+        lines.append(f"{name:{w}}{stage:>24}{success:>24}")
+    lines.append("Intervals: 95 % bootstrap over the scenes (one training seed: the spread "
+                 "between training seeds is not in them; the evidence table's rows hold it).")
+    if smoke:
+        settings = first["settings"]
+        lines.append(smoke_label(settings["critic_steps"], settings["policy_steps"], n))
     return "\n".join(lines)

@@ -1,5 +1,11 @@
 """Evaluation harness: roll a policy out N episodes per task under the perturbations, in parallel
 processes, and report success rate and normalised stage score per task, on average and per stage.
+
+And the statistics every comparison of rollouts reads (benchmarks/evidence.py, `hvd-wrap demo`):
+a row's success and stage score with 95 % hierarchical bootstrap intervals (training seeds, then
+scenes within each: row_statistics), and two rows' differences paired by training seed and
+scene (paired_differences); the older per-seed success counts' bootstrap (bootstrap_rates,
+difference_draws) for the results files written before episodes were kept.
 """
 
 from __future__ import annotations
@@ -8,7 +14,7 @@ import inspect
 import json
 import math
 import multiprocessing as mp
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -55,6 +61,114 @@ def difference_draws(pairs: Sequence[tuple[Sequence[tuple[int, int]], Sequence[t
 def quantile_interval(draws: np.ndarray) -> tuple[float, float]:
     """The 95 % interval of bootstrap draws."""
     return float(np.quantile(draws, 0.025)), float(np.quantile(draws, 0.975))
+
+
+# ---- paired statistics over (training seed, scene) -----------------------------------------
+# An evaluation report's episodes, grouped by the training seed of the checkpoint rolled out:
+# {training seed: [episode record (_episode_record), ...]}. Two rows of one task rolled out
+# with the same evaluation seed (evidence_cell.eval_seed of the training seed) met the same
+# scenes: their episodes pair by (training seed, episode seed).
+EpisodesBySeed = Mapping[int, Sequence[Mapping[str, Any]]]
+MEASURES = ("success", "score")  # an episode's success (0 / 1) and normalised stage score
+
+
+def hierarchical_means(per_seed: Sequence[np.ndarray], rng: np.random.Generator,
+                       reps: int = 4000) -> np.ndarray:
+    """[reps, M] bootstrap draws of the mean over scenes of per_seed's values ([scenes, M]
+    per training seed): each draw resamples the training seeds with replacement, then the
+    scenes of each drawn seed with replacement, and weighs every drawn scene alike. The
+    spread between training seeds and between scenes both count."""
+    per_seed = [np.asarray(v, float) for v in per_seed if len(v)]
+    if not per_seed:
+        raise ValueError("hierarchical_means needs at least one training seed with scenes")
+    n_seeds, width = len(per_seed), per_seed[0].shape[1]
+    pick = rng.integers(0, n_seeds, (reps, n_seeds))
+    total, count = np.zeros((reps, width)), np.zeros(reps)
+    for slot in range(n_seeds):  # each draw's slot-th seed, resampled scene by scene
+        for s, values in enumerate(per_seed):
+            drawn = pick[:, slot] == s
+            if drawn.any():
+                scenes = rng.integers(0, len(values), (int(drawn.sum()), len(values)))
+                total[drawn] += values[scenes].sum(axis=1)
+                count[drawn] += len(values)
+    return total / count[:, None]
+
+
+def _values(episodes: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    """[episodes, 2]: each episode's MEASURES."""
+    return np.array([[float(e[m]) for m in MEASURES] for e in episodes]).reshape(-1, len(MEASURES))
+
+
+def _summary(per_task: Sequence[Sequence[np.ndarray]], reps: int, seed: int,
+             names: tuple[str, str]) -> dict:
+    """Point estimates (the mean over tasks of each task's mean over every scene) and 95 %
+    intervals (each task bootstrapped by hierarchical_means, one generator running on across
+    the tasks so that their draws are independent, the draws averaged over tasks)."""
+    rng = np.random.default_rng(seed)
+    point = np.mean([np.concatenate(task).mean(axis=0) for task in per_task], axis=0)
+    draws = np.mean([hierarchical_means(task, rng, reps) for task in per_task], axis=0)
+    out: dict[str, Any] = {}
+    for k, name in enumerate(names):
+        out[name] = float(point[k])
+        out[f"{name}_ci95"] = list(quantile_interval(draws[:, k]))
+    return out
+
+
+def row_statistics(per_task: Sequence[EpisodesBySeed], reps: int = 4000, seed: int = 0
+                   ) -> dict | None:
+    """A row's success rate and mean stage score, each with a 95 % hierarchical bootstrap
+    interval (training seeds, then scenes within each), over `per_task` (one
+    {training seed: episodes} per task; several tasks: the mean over them, the tasks
+    bootstrapped independently). None where no task has an episode.
+
+    Returns {"success_rate", "success_rate_ci95", "stage_score", "stage_score_ci95",
+    "seeds": [per task], "scenes": [per task], and, for one task, "success_ci95_wilson"
+    (the pooled Wilson interval, which stays wide of 0 at 0 successes where the bootstrap
+    cannot)}."""
+    tasks = [{s: eps for s, eps in by_seed.items() if eps} for by_seed in per_task]
+    if not tasks or not all(tasks):
+        return None
+    out = _summary([[_values(eps) for eps in by_seed.values()] for by_seed in tasks], reps,
+                   seed, ("success_rate", "stage_score"))
+    out["seeds"] = [sorted(by_seed) for by_seed in tasks]
+    out["scenes"] = [sum(len(eps) for eps in by_seed.values()) for by_seed in tasks]
+    if len(tasks) == 1:
+        won = sum(bool(e["success"]) for eps in tasks[0].values() for e in eps)
+        out["success_ci95_wilson"] = list(wilson_interval(won, out["scenes"][0]))
+    return out
+
+
+def paired_scenes(a: EpisodesBySeed, b: EpisodesBySeed) -> dict[int, np.ndarray]:
+    """{training seed: [scenes, 2] differences a - b of success and stage score}, over the
+    training seeds both rows ran and, within each, the scenes (episode seeds) both met;
+    a training seed they share no scene of is left out."""
+    out = {}
+    for s in sorted(set(a) & set(b)):
+        theirs = {int(e["seed"]): e for e in b[s]}
+        pairs = [(e, theirs[int(e["seed"])]) for e in a[s] if int(e["seed"]) in theirs]
+        if pairs:
+            out[s] = _values([x for x, _ in pairs]) - _values([y for _, y in pairs])
+    return out
+
+
+def paired_differences(pairs: Sequence[tuple[EpisodesBySeed, EpisodesBySeed]],
+                       reps: int = 4000, seed: int = 0) -> dict | None:
+    """Row a minus row b, paired: per task of `pairs` ((a's, b's) {training seed: episodes}),
+    the differences of the scenes both met with the same training seed (paired_scenes), their
+    mean with a 95 % hierarchical bootstrap interval (training seeds, then scenes within each,
+    of the per-scene differences); several tasks: the mean over them, bootstrapped
+    independently. None where some task has no pair.
+
+    Returns {"success_difference", "success_difference_ci95", "stage_score_difference",
+    "stage_score_difference_ci95", "seeds": [per task], "pairs": [scenes paired, per task]}."""
+    per_task = [paired_scenes(a, b) for a, b in pairs]
+    if not per_task or not all(per_task):
+        return None
+    out = _summary([list(task.values()) for task in per_task], reps, seed,
+                   ("success_difference", "stage_score_difference"))
+    out["seeds"] = [sorted(task) for task in per_task]
+    out["pairs"] = [sum(len(v) for v in task.values()) for task in per_task]
+    return out
 
 
 class ScriptedPolicyFactory:
@@ -146,6 +260,8 @@ def _run_batch(policy, envs: Sequence[Any], task: str, seeds: list[int]) -> list
 
 
 def _episode_record(task: str, seed: int, env, info: dict) -> dict:
+    """One episode: `seed` is its scene's (env.reset's), so two policies' records of one task
+    rolled out with the same evaluation seed pair by it (paired_scenes)."""
     return {
         "task": task,
         "seed": seed,

@@ -1,7 +1,6 @@
-"""One cell of the evidence benchmark at the demo's budget, in the one place both of its users
-read: benchmarks/tables.py (preset PRESET, run by `benchmarks/evidence.py --preset PRESET`) and
-`hvd-wrap demo` (hvd_adapters/sim/demo.py), so that the demo's figures are that cell of the
-evidence table.
+"""One cell of the evidence benchmark, in the one place both of its users read:
+benchmarks/tables.py (preset PRESET, run by `benchmarks/evidence.py`) and `hvd-wrap demo`
+(hvd_adapters/sim/demo.py), so that the demo's figures are that cell of the evidence table.
 
 A cell: one WB-Sim task's dataset (generated with DATA_SEED whatever the training seed), DP
 trained with TRAIN_SETTINGS + DP_SETTINGS + BUDGET's steps and one method's settings, then
@@ -17,20 +16,23 @@ DATA_SEED = 0
 # every backbone's training settings in the benchmarks (tables.COMMON)
 TRAIN_SETTINGS = {"critic_preset": "cpu", "critic_chunk_size": 16, "critic_lr": 0.0003,
                   "critic_batch_size": 64, "policy_batch_size": 32, "policy_lr": 0.001}
-PRESET = "evidence_demo_3k"  # its name in benchmarks/tables.py PRESETS
-# the dp U-Net of the evidence preset (policies/dp/config.py cpu), at 3,000 policy steps so that
-# the demo's three runs end within 20 minutes on two cores: undertrained (the evidence preset
-# trains 16,000)
+PRESET = "evidence"  # its name in benchmarks/tables.py PRESETS (tables.EVIDENCE reads these)
+# the dp U-Net of the evidence preset (policies/dp/config.py cpu) at the evidence preset's budget:
+# IL on plentiful Cup Upright's expert part succeeded 0.43-0.83 at 16,000 policy steps (0.20-0.27
+# at 8,000), and a cell takes about 25-30 minutes of one core (docs/EVIDENCE.md)
 DP_SETTINGS = {"policy_options.preset": "cpu"}
-BUDGET = {"critic_steps": 1000, "policy_steps": 3000, "log_freq": 200}
-EVAL_EPISODES = 30
-# the rollouts stepped together (hvd-wrap eval --batch-size): one U-Net call per replan for all
-# 30; on an evidence checkpoint 6.2x faster than one at a time, success level (docs/SIM.md)
-EVAL_BATCH_SIZE = 30
+BUDGET = {"critic_steps": 2000, "policy_steps": 16000, "log_freq": 200}
+# 100 scenes per checkpoint, the same for every method of a task and training seed (eval_seed):
+# differences pair by scene, and the stage score and success are read on them together
+EVAL_EPISODES = 100
+# the rollouts stepped together (hvd-wrap eval --batch-size): one U-Net call per replan for 50;
+# 4.8-7.6x faster than one at a time at 30 (docs/EVIDENCE.md, "Batched rollouts")
+EVAL_BATCH_SIZE = 50
 PERTURBATIONS = "pose,object,distractor"
-# the methods the demo trains, with the settings that make each one (tables.METHODS' rows)
-METHODS = {"il_expert": {"method": "il_expert"}, "pct_bc": {"method": "pct_bc"},
-           "hvd": {"method": "hvd"}}
+# the methods the demo trains, with the settings that make each one (tables.METHODS' rows):
+# imitation of the expert part, and HVD as `method: hvd` defaults it (tables pins the grid's
+# rows; the demo shows the product's default)
+METHODS = {"il_expert": {"method": "il_expert"}, "hvd": {"method": "hvd"}}
 
 
 def eval_seed(seed: int) -> int:
