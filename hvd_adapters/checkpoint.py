@@ -442,11 +442,25 @@ def resolve(run_or_checkpoint: Path) -> Path:
     return path
 
 
+def remove_partial_checkpoints(run_dir: Path) -> list[Path]:
+    """Delete the half-written checkpoint folders (atomic_dir's `.<name>.tmp.*`) a killed
+    writer left in the run folder; for pi0 each can be gigabytes. Call it only while holding
+    the run's lock (no other writer is mid-write). Returns the deleted folders."""
+    checkpoints = RunFolder(run_dir).checkpoints
+    partial = [p for p in checkpoints.glob(".*.tmp.*") if p.is_dir() and not p.is_symlink()]
+    for path in partial:
+        shutil.rmtree(path, ignore_errors=True)
+    return partial
+
+
 def prune(run_dir: Path, keep_last: int) -> list[Path]:
     """Delete all but the newest `keep_last` checkpoints (0: keep all); the newest intact one
-    is always kept, even when newer ones are damaged. Returns the deleted folders."""
+    is always kept, even when newer ones are damaged, and the half-written folders a killed
+    writer left (remove_partial_checkpoints: a checkpoint's writer calls prune under the run
+    lock, after its own folder is in place). Returns the deleted folders."""
     if keep_last <= 0:
         return []
+    remove_partial_checkpoints(run_dir)
     ordered = checkpoints_newest_first(run_dir)
     keep = ordered[:keep_last]
     if all(checksum_problems(p) for p in keep):  # none of the kept is intact: keep one that is
@@ -544,20 +558,33 @@ def _write_policy(policy: HVDPolicy, directory: Path, where: dict | None = None,
 
 
 def load_policy(directory: str | Path, policy_class: type[HVDPolicy],
-                expect_adapter: str | None = None, verify: bool = True) -> HVDPolicy:
+                expect_adapter: str | None = None, verify: bool = True,
+                device: str | None = None) -> HVDPolicy:
     """A `policy_class` (HVDPolicy or a subclass) from a run folder (its `last` checkpoint) or a
     checkpoint folder. Only JSON and safetensors are read, after checking every file against
     the checkpoint's checksums (`verify`). `expect_adapter`: refuse a checkpoint of another
-    backbone."""
+    backbone. `device`: where the policy runs; None: the device it was trained on where this
+    machine has it, else the CPU (a policy trained on a GPU deploys anywhere)."""
     directory = resolve(Path(directory)) if verify else Path(directory)
     try:
-        return _read_policy(CheckpointFolder(directory), policy_class, expect_adapter)
+        return _read_policy(CheckpointFolder(directory), policy_class, expect_adapter, device)
     except DamagedFileError as err:  # a checkpoint without checksums, damaged
         raise DamagedFileError(f"{err}; {damage_fix(directory)}") from err
 
 
+def available_device(device: str) -> str:
+    """`device` where this machine has it, else "cpu"."""
+    kind = torch.device(device).type
+    if kind == "cuda" and (not torch.cuda.is_available() or (
+            torch.device(device).index or 0) >= torch.cuda.device_count()):
+        return "cpu"
+    if kind == "mps" and not torch.backends.mps.is_available():
+        return "cpu"
+    return device
+
+
 def _read_policy(folder: CheckpointFolder, policy_class: type[HVDPolicy],
-                 expect_adapter: str | None) -> HVDPolicy:
+                 expect_adapter: str | None, device: str | None = None) -> HVDPolicy:
     meta = read_json(folder.hvd_json)
     if meta.get("format_version") != CHECKPOINT_FORMAT:
         raise CheckpointError(
@@ -575,8 +602,10 @@ def _read_policy(folder: CheckpointFolder, policy_class: type[HVDPolicy],
         raise CheckpointError(f"{folder.hvd_json}: adapter {name!r} is not installed "
                               f"({err})") from err
     adapter = load_adapter(adapter_cls, folder.pretrained)
-    policy = policy_class(adapter, HVDConfig.from_checkpoint(meta["config"],
-                                                             where=str(folder.root)))
+    config = HVDConfig.from_checkpoint(meta["config"], where=str(folder.root))
+    config.device = device or available_device(config.device)
+    adapter.to(config.device)
+    policy = policy_class(adapter, config)
     policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
     policy.normalizer = Normalizer.from_dict(meta["normalizer"])
     policy.weight_stats = meta.get("weight_stats", {})
@@ -584,7 +613,8 @@ def _read_policy(folder: CheckpointFolder, policy_class: type[HVDPolicy],
     if meta.get("data_report") is not None:
         policy.data_report = meta["data_report"]
     if meta["has_critics"]:
-        critics = build_critics(policy.config, adapter.features, policy.hierarchy)
+        critics = build_critics(policy.config, adapter.features, policy.hierarchy,
+                                device=config.device)
         policy.q, policy.q_target, policy.v = critics.q, critics.q_target, critics.v
         load_state(policy.q, folder.q)
         load_state(policy.q_target, folder.q_target)
@@ -640,7 +670,10 @@ def resume_run(run_dir: str | Path, policy_class: type[HVDPolicy],
 def _resume_from(last: Path, policy_class: type[HVDPolicy], expect_adapter: str | None
                  ) -> tuple[HVDPolicy, dict]:
     verify_checksums(last)
-    policy = load_policy(last, policy_class, expect_adapter=expect_adapter, verify=False)
+    # a run resumes on the device it trains on (training checks this machine has it)
+    saved = read_json(CheckpointFolder(last).hvd_json).get("config", {}).get("device", "cpu")
+    policy = load_policy(last, policy_class, expect_adapter=expect_adapter, verify=False,
+                         device=saved)
     folder = CheckpointFolder(last)
     state = read_json(folder.state_json)
     if state.get("format_version") != CHECKPOINT_FORMAT:

@@ -267,7 +267,7 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
                               policy_name),
                              ("--dataset", args.dataset or given_dataset.get("root"),
                               dataset_name)):
-        if name and name != kept and Path(name).resolve() != Path(kept).resolve():
+        if name and not _same(flag, name, kept):
             raise ConfigError(f"--resume: {flag} {name!r} differs from the run's {kept!r} "
                               f"({saved_path}); drop {flag} or start a new run")
     saved_fields = {**saved, "device": run_policy["device"]}
@@ -283,6 +283,20 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
         raise ConfigError(f"--resume: settings {changed} differ from the run's "
                           f"({saved_path}); a resumed run keeps its settings")
     return resumed
+
+
+def _same(flag: str, given: str, kept: str) -> bool:
+    """Whether --policy / --dataset `given` names what the run was started with, `kept`: the
+    same text or path, or a dataset name (toy, wb50, wb50-sim...) and the folder it resolves
+    to."""
+    if given == kept or Path(given).resolve() == Path(kept).resolve():
+        return True
+    if flag != "--dataset" or Path(given).exists():
+        return False
+    try:
+        return resolve_dataset(given).resolve() == Path(kept).resolve()
+    except DatasetError:
+        return False
 
 
 def run_training(args) -> int:
@@ -414,6 +428,9 @@ def run_list(_args) -> int:
 
 
 def run_explain(args) -> int:
+    for what, path in (("run folder", args.run), ("--compare run folder", args.compare)):
+        if path is not None and not path.strip():  # Path("") is the current folder
+            raise ConfigError(f"explain: the {what} is an empty path (''); name the run folder")
     out = explain(args.run, args.episode, args.compare)
     print(f"wrote {out}/episode_{args.episode}.png, episode_{args.episode}.csv, stage_weights.csv")
     return EXIT_OK

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import torch
 
+from hvd_adapters import checkpoint as ckpt
 from hvd_adapters.data.offline import DatasetError, OfflineData
-from hvd_adapters.extraction import run_level_weights
+from hvd_adapters.extraction import run_level_weights, trains_critics
 from hvd_adapters.frames import training_frames
 from hvd_adapters.objectives import level_credit
 from hvd_adapters.wrap import HVDPolicy
@@ -31,8 +32,14 @@ def run_frames(run_dir: Path, columns: tuple[str, ...] = ()):
     dataset columns to read along."""
     run_dir = Path(run_dir)
     policy = HVDPolicy.from_pretrained(run_dir)
+    if policy.advantages is None and trains_critics(policy.config.method):
+        raise DatasetError(
+            f"{run_dir}: phase 1 is unfinished (its newest checkpoint is "
+            f"{ckpt.resolve(run_dir).name}, before the critics' advantages are cached); "
+            f"continue it with `hvd-wrap --out {run_dir} --resume`, then explain it")
     if policy.advantages is None:
-        raise DatasetError(f"{run_dir} has no critics (an IL run?); explain needs an HVD run")
+        raise DatasetError(f"{run_dir} trains no critics (method {policy.config.method!r}); "
+                           "explain needs a run whose method does (hvd, filtered_bc, ...)")
     frames = training_frames(run_dir, policy.config.tasks, policy.config.critic_chunk_size,
                              num_frames=policy.advantages.shape[0], columns=columns,
                              fingerprint=(policy.data_report or {}).get("fingerprint"))
@@ -50,8 +57,12 @@ def run_credit(run_dir: Path
     """run_weights, and both level credits [N, L] by name ("paper": u_i = Q_i - V,
     "increment": Q_i - Q_{i-1})."""
     policy, data = run_frames(run_dir)
-    weights, _ = run_level_weights(policy.config, policy.advantages, policy.values,
-                                   policy.adapter.factorises_by_part)
+    try:
+        weights, _ = run_level_weights(policy.config, policy.advantages, policy.values,
+                                       policy.adapter.factorises_by_part)
+    except ValueError as err:  # a method whose policy is trained without critic weights
+        raise DatasetError(f"{run_dir}: {err} (its policy is conditioned on advantage "
+                           "indicators; the run summary reports them)") from err
     credit = {mode: level_credit(policy.advantages, mode) for mode in ("paper", "increment")}
     return data, weights, policy.hierarchy.names, credit
 

@@ -9,6 +9,7 @@ a machine that rebooted).
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -137,6 +138,20 @@ def _remove_made(made: list[Path]) -> None:
 def _acquire(run_dir: Path, path: Path) -> None:
     if _take(path):
         return
+    # Taking over a stale lock reads its owner, deletes it and creates our own: two processes
+    # that both read the same dead pid would otherwise both delete and create (the second
+    # deleting the first's new lock). The folder's own flock makes that one step at a time; the
+    # second then reads the first's live pid and is refused.
+    folder = os.open(run_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(folder, fcntl.LOCK_EX)
+        if not _take(path):
+            _take_over_stale(run_dir, path)
+    finally:
+        os.close(folder)  # releases the flock
+
+
+def _take_over_stale(run_dir: Path, path: Path) -> None:
     owner = _lock_owner(path)
     try:
         young = owner is None and time.time() - path.stat().st_mtime < FRESH_LOCK_S

@@ -100,6 +100,8 @@ def train(policy: HVDPolicy, data: OfflineData | str | Path | None = None,
     policy.data_report = data_report
     policy.prepare(data)  # every check (dims, hierarchy) before anything is written
     with _writing(policy, run, resume, restart) as fresh:
+        if run is not None and resume is not None and is_main_process():
+            ckpt.remove_partial_checkpoints(run)  # the lock is ours: no writer is mid-write
         root = Path(data.root).resolve() if data.root else None
         if fresh:
             flat = {"policy": policy.adapter_name, "dataset": str(root) if root else None, **flags,

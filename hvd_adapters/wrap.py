@@ -443,12 +443,13 @@ class HVDPolicy:
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, expect_adapter: str | None = None,
-                        verify: bool = True) -> HVDPolicy:
+                        verify: bool = True, device: str | None = None) -> HVDPolicy:
         """Load a run folder (its `last` checkpoint) or a checkpoint folder
         (checkpoint.load_policy): only JSON and safetensors are read, after checking every
         file against the checkpoint's checksums (`verify`). `expect_adapter`: refuse a
-        checkpoint of another backbone."""
-        return ckpt.load_policy(directory, cls, expect_adapter, verify)
+        checkpoint of another backbone. `device`: where it runs (None: the one it was trained
+        on where this machine has it, else the CPU)."""
+        return ckpt.load_policy(directory, cls, expect_adapter, verify, device)
 
     @classmethod
     def resume(cls, run_dir: str | Path, expect_adapter: str | None = None

@@ -309,6 +309,11 @@ def _unreadable_dataset(root: Path, err: Exception) -> DatasetError:
                         f"{str(err)[:300]}); check it with `hvd-wrap stats {root}`")
 
 
+# the largest sum of |next.reward| over an episode whose chunk returns keep the TD loss finite
+# in float32 (a squared return must stay below 3.4e38)
+MAX_EPISODE_ABS_RETURN = 1e18
+
+
 def validate(data: OfflineData) -> None:
     """Refuse data that would silently corrupt training."""
     root = data.root or "the dataset"
@@ -330,6 +335,19 @@ def validate(data: OfflineData) -> None:
                 f"{_first_bad_dim(tensor[row], bad[row])}; clean those values or drop the "
                 "episode(s) from the dataset"
             )
+    # a chunk return is at most its episode's sum of |r| (gamma <= 1); the TD loss squares it
+    # (Eq. 5), so beyond sqrt(float32's max) it is inf although every reward is finite
+    sums = torch.zeros(data.num_episodes, dtype=torch.float64).index_add_(
+        0, data.episode, data.reward.double().abs())
+    huge = sums > MAX_EPISODE_ABS_RETURN
+    if huge.any():
+        episode = int(huge.nonzero()[0])
+        raise DatasetError(
+            f"{root}: next.reward of {int(huge.sum())} episode(s) sums to |R| up to "
+            f"{float(sums.max()):.3g} (first {data.episode_name(episode)}): chunk returns that "
+            f"large overflow float32 in the TD loss (their squares pass 3.4e38); rescale the "
+            "rewards (the paper's scale: 0 / 0.5 / 1 per stage, -0.001 a step) or fix the "
+            "outliers")
     known = torch.tensor(sorted(SOURCE_NAMES), dtype=data.source.dtype)
     bad_rows = ~torch.isin(data.source, known)
     if bad_rows.any():

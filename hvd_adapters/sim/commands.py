@@ -182,6 +182,8 @@ def cmd_stats(args) -> int:
     from hvd_adapters.data.episodes import parse_expert_episodes
     from hvd_adapters.data.offline import check_local_files
 
+    if not args.dataset.strip():  # Path("") is the current folder: not what was meant
+        return _error("the dataset path is empty (''); pass the dataset's root folder")
     root = Path(args.dataset)
     if not (root / "meta" / "info.json").is_file():
         return _error(f"{root} is not a LeRobotDataset v3 folder (meta/info.json is missing); "

@@ -1,0 +1,95 @@
+"""The defects a hostile probe of main found, each pinned by the case that showed it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hvd_adapters import checkpoint as ckpt
+from hvd_adapters.cli import main
+from hvd_adapters.wrap import HVDPolicy, wrap_policy
+
+TINY = {"critic": "tiny", "critic_steps": 4, "policy_steps": 4, "critic_batch_size": 8,
+        "policy_batch_size": 4, "policy_options": {"preset": "tiny"}, "progress": False}
+CLI_TINY = ["--set", "critic_preset=tiny", "--set", "policy_options.preset=tiny",
+            "--set", "critic_steps=3", "--set", "policy_steps=3", "--set", "progress=false",
+            "--set", "critic_batch_size=8", "--set", "policy_batch_size=4"]
+
+
+@pytest.fixture(scope="module")
+def cuda_checkpoint(toy_data, tmp_path_factory):
+    """A checkpoint as a GPU run writes it: its device fields "cuda", checksums recomputed."""
+    run = tmp_path_factory.mktemp("cuda") / "run"
+    wrap_policy("dp", **TINY).fit(toy_data, run_dir=run)
+    folder = ckpt.CheckpointFolder(ckpt.resolve(run))
+    meta = ckpt.read_json(folder.hvd_json)
+    meta["config"]["device"] = "cuda"
+    ckpt.write_json(folder.hvd_json, meta)
+    ckpt.write_checksums(folder.root)
+    return run
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the CPU-only case")
+def test_a_checkpoint_saved_on_cuda_loads_and_acts_on_the_cpu(cuda_checkpoint, toy_data):
+    policy = HVDPolicy.from_pretrained(cuda_checkpoint)
+    assert policy.config.device == "cpu"
+    policy.reset(seed=0)
+    action = policy.select_action({"observation.state": np.zeros(toy_data.state.shape[1])})
+    assert action.shape == (toy_data.action.shape[1],) and np.isfinite(action).all()
+    assert HVDPolicy.from_pretrained(cuda_checkpoint, device="cpu").config.device == "cpu"
+
+
+def test_resume_with_the_dataset_named_as_at_the_start(tmp_path, capsys, monkeypatch):
+    """`--dataset toy` resolves to a cached folder; the same name on --resume is the same data."""
+    monkeypatch.setattr("hvd_adapters.cli.DATA_HOME", tmp_path / "cache")
+    args = ["--policy", "dp", "--dataset", "toy", "--out", str(tmp_path / "run"), *CLI_TINY]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 0, capsys.readouterr().err
+
+
+def test_explain_of_a_run_killed_in_phase_1_says_to_resume(toy_data, tmp_path, capsys):
+    run = tmp_path / "run"
+    policy = wrap_policy("dp", **{**TINY, "save_freq": 2, "critic_steps": 6})
+    policy.fit(toy_data, run_dir=run, phases=("critics",))
+    # the run as a kill after step 2 leaves it: `last` names a mid-phase-1 checkpoint
+    last = ckpt.RunFolder(run).last
+    mid = sorted(p for p in (run / "checkpoints").iterdir() if p.name.startswith("critics-"))[0]
+    last.unlink()
+    last.symlink_to(mid.name)
+    assert main(["explain", str(run), "--episode", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "phase 1" in err and "--resume" in err and "IL run" not in err
+
+
+@pytest.mark.parametrize("command", [["explain", "", "--episode", "0"], ["stats", ""]])
+def test_an_empty_path_is_refused_not_read_as_the_current_folder(command, capsys):
+    assert main(command) == 2
+    assert "empty" in capsys.readouterr().err
+
+
+def test_rewards_whose_chunk_returns_overflow_float32_are_refused(toy_data):
+    import dataclasses
+
+    from hvd_adapters.data.offline import DatasetError, validate
+
+    reward = toy_data.reward.clone()
+    reward[3] = 1e38  # finite, as float32 holds it; its square is not
+    with pytest.raises(DatasetError, match="overflow float32"):
+        validate(dataclasses.replace(toy_data, reward=reward))
+    validate(toy_data)  # the paper's scale passes
+
+
+def test_resume_removes_half_written_checkpoint_folders(toy_data, tmp_path):
+    run = tmp_path / "run"
+    wrap_policy("dp", **{**TINY, "policy_steps": 2}).fit(toy_data, run_dir=run)
+    stale = run / "checkpoints" / ".critics-000002.tmp.12345"
+    stale.mkdir()
+    (stale / "q.safetensors").write_bytes(b"half")
+    policy, state = HVDPolicy.resume(run)
+    policy.fit(toy_data, run_dir=run, resume=state)
+    assert not stale.exists()
+    assert json.loads((run / "summary.json").read_text())["policy_steps"] == 2
