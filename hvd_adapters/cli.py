@@ -48,6 +48,7 @@ from hvd_adapters.data.toy import make_toy_dataset
 from hvd_adapters.distributed import init as init_distributed
 from hvd_adapters.explain import explain
 from hvd_adapters.extraction import trains_critics
+from hvd_adapters.folders import check_out_folder
 from hvd_adapters.hierarchy import DEFAULT_PRESET, HierarchyError, example_hierarchy
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
 from hvd_adapters.recipes import (
@@ -63,7 +64,6 @@ from hvd_adapters.training import (
     PHASES,
     RESUME_MAY_CHANGE,
     RunFolderWriteError,
-    check_out_folder,
     train,
 )
 from hvd_adapters.wrap import HVDPolicy
@@ -431,7 +431,7 @@ def run_explain(args) -> int:
     for what, path in (("run folder", args.run), ("--compare run folder", args.compare)):
         if path is not None and not path.strip():  # Path("") is the current folder
             raise ConfigError(f"explain: the {what} is an empty path (''); name the run folder")
-    out = explain(args.run, args.episode, args.compare)
+    out = explain(args.run, args.episode, args.compare, args.out)
     print(f"wrote {out}/episode_{args.episode}.png, episode_{args.episode}.csv, stage_weights.csv")
     return EXIT_OK
 
@@ -505,6 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
     explain_p.add_argument("run", help="an HVD run folder")
     explain_p.add_argument("--episode", type=int, default=0, help="episode index in the run's data")
     explain_p.add_argument("--compare", help="a flat-critic run on the same data, drawn beside")
+    explain_p.add_argument("--out", help="where to write (default RUN/explain)")
     explain_p.set_defaults(func=run_explain)
     demo_p = sub.add_parser("demo", help="the main job: on one simulated task's scarce data, DP by "
                             "imitation (expert part), by %%BC and with HVD, side by side")

@@ -68,7 +68,7 @@ GUIDANCE_LEVELS = get_args(GuidanceLevel)
 LOGGERS = ("tensorboard", "wandb")
 ShortEpisodes = Literal["skip", "refuse"]
 # How phase 2 draws its samples: "weighted" (in proportion to each sample's Eq. 10 weight, the
-# same objective in expectation: objectives.sample_weights) or "uniform" (shuffled epochs,
+# same objective in expectation: weights.sample_weights) or "uniform" (shuffled epochs,
 # Eq. 10's weights in the loss)
 PolicySampling = Literal["uniform", "weighted"]
 # Which advantage each level's weight reads (objectives.level_credit): "paper" u_i = Q_i - V(s)

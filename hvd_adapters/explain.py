@@ -21,6 +21,7 @@ import torch
 from hvd_adapters import checkpoint as ckpt
 from hvd_adapters.data.offline import DatasetError, OfflineData
 from hvd_adapters.extraction import run_level_weights, trains_critics
+from hvd_adapters.folders import check_out_folder
 from hvd_adapters.frames import training_frames
 from hvd_adapters.objectives import level_credit
 from hvd_adapters.wrap import HVDPolicy
@@ -81,13 +82,18 @@ def stage_table(data: OfflineData, weights: torch.Tensor, names: tuple[str, ...]
     return rows
 
 
-def explain(run_dir: str | Path, episode: int, compare: str | Path | None = None) -> Path:
+def explain(run_dir: str | Path, episode: int, compare: str | Path | None = None,
+            out: str | Path | None = None) -> Path:
+    """Per frame of `episode`: its weights and credits per level (a CSV and a plot), and the
+    mean weight per (task, stage, level), into `out` (default RUN/explain)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     run_dir = Path(run_dir)
+    out = Path(out) if out is not None else run_dir / "explain"
+    check_out_folder(out, "explain's --out")  # a read-only run folder: before any work
     data, weights, names, credit = run_credit(run_dir)
     if not 0 <= episode < data.num_episodes:
         raise DatasetError(
@@ -100,8 +106,7 @@ def explain(run_dir: str | Path, episode: int, compare: str | Path | None = None
         if flat_data.num_frames != data.num_frames:
             raise DatasetError(f"{compare} was trained on other data than {run_dir}")
         flat = flat_weights[start:end, 0]
-    out = run_dir / "explain"
-    out.mkdir(exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
 
     frames = range(end - start)
     with open(out / f"episode_{episode}.csv", "w", newline="") as f:

@@ -66,6 +66,7 @@ from hvd_adapters.data.normalize import Normalizer
 from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.data.windows import critic_rows_for_policy
 from hvd_adapters.extraction import get_method, run_level_weights
+from hvd_adapters.folders import check_out_folder
 from hvd_adapters.frames import training_frames
 from hvd_adapters.hierarchy import ActionHierarchy
 from hvd_adapters.weights import sample_weights
@@ -281,6 +282,7 @@ def run_export(args) -> int:
 
     try:
         out = Path(args.out)
+        check_out_folder(out)  # a file, or a place that cannot be written: before any work
         if out.exists() and any(out.iterdir()):  # before any work: a retry names it at once
             raise FileExistsError(f"export folder {out} is not empty; choose another --out")
         with tempfile.TemporaryDirectory(prefix="hvd-export-") as staging:

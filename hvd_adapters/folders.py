@@ -166,3 +166,20 @@ def _take_over_stale(run_dir: Path, path: Path) -> None:
     if not _take(path):
         raise FolderLockedError(f"run folder {run_dir}: another process took its lock "
                                 f"({path}) at the same moment; try again when it is done")
+
+
+def check_out_folder(out: Path, what: str = "--out") -> None:
+    """Refuse an output folder (a run's, an export's, explain's) that cannot become one: it or
+    a parent is a file, or the nearest existing parent is not writable (a read-only
+    filesystem, no permission). ConfigError naming `what`, before any work is done."""
+    from hvd_adapters.config import ConfigError
+
+    existing = out.absolute()
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        where = "is a file" if existing == out.absolute() else f"lies under the file {existing}"
+        raise ConfigError(f"{what} {out} {where}, not a folder; choose another {what}")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"{what} {out}: {existing} is not writable (a read-only filesystem "
+                          f"or no permission); choose an {what} where you can write")

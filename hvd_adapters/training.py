@@ -38,7 +38,14 @@ from hvd_adapters.data.select import frames_fingerprint, training_data
 from hvd_adapters.distributed import dist_info, is_main_process
 from hvd_adapters.engine import Trainer
 from hvd_adapters.extraction import trains_critics
-from hvd_adapters.folders import BOOKKEEPING, MARKER, FolderLockedError, holds_files, run_lock
+from hvd_adapters.folders import (
+    BOOKKEEPING,
+    MARKER,
+    FolderLockedError,
+    check_out_folder,
+    holds_files,
+    run_lock,
+)
 from hvd_adapters.report import write_summary
 from hvd_adapters.stopping import Interrupted, stop_on_signals
 
@@ -173,20 +180,6 @@ def check_device_available(device: str) -> None:
                           "policy.device=cpu")
     if kind not in ("cpu", "cuda", "mps"):
         raise ConfigError(f"device {device!r}: hvd-wrap trains on cpu, cuda or mps")
-
-
-def check_out_folder(out: Path) -> None:
-    """Refuse a run folder that cannot become a folder: it or a parent is a file, or the
-    nearest existing parent is not writable (a read-only filesystem, no permission)."""
-    existing = out.absolute()
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        where = "is a file" if existing == out.absolute() else f"lies under the file {existing}"
-        raise ConfigError(f"--out {out} {where}, not a folder; choose another --out")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise ConfigError(f"--out {out}: {existing} is not writable (a read-only filesystem or "
-                          "no permission); choose an --out where you can write")
 
 
 def _read_data(data: OfflineData | str | Path | None, config: HVDConfig,

@@ -93,3 +93,34 @@ def test_resume_removes_half_written_checkpoint_folders(toy_data, tmp_path):
     policy.fit(toy_data, run_dir=run, resume=state)
     assert not stale.exists()
     assert json.loads((run / "summary.json").read_text())["policy_steps"] == 2
+
+
+@pytest.fixture(scope="module")
+def hvd_run(toy_data, tmp_path_factory):
+    run = tmp_path_factory.mktemp("explained") / "run"
+    # chunks of 4: every toy episode holds one, so explain re-reads all the frames it trained on
+    wrap_policy("dp", **TINY, critic_chunk_size=4).fit(toy_data, run_dir=run)
+    return run
+
+
+def test_export_to_a_file_is_refused_cleanly(hvd_run, tmp_path, capsys):
+    target = tmp_path / "a_file"
+    target.write_text("mine")
+    assert main(["export", str(hvd_run), "--out", str(target)]) == 2
+    err = capsys.readouterr().err
+    assert "not a folder" in err and "Traceback" not in err
+    assert target.read_text() == "mine"
+
+
+def test_explain_on_a_read_only_run_folder_names_out(hvd_run, tmp_path, capsys, monkeypatch):
+    import os
+
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: (
+        False if str(path).startswith(str(hvd_run)) else real_access(path, mode)))
+    assert main(["explain", str(hvd_run), "--episode", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "not writable" in err and "--out" in err
+    monkeypatch.setattr(os, "access", real_access)
+    assert main(["explain", str(hvd_run), "--episode", "0", "--out", str(tmp_path / "x")]) == 0
+    assert (tmp_path / "x" / "episode_0.csv").is_file()
