@@ -447,13 +447,26 @@ def run_label(args) -> int:
 
 def run_demo(args) -> int:
     """The README's main job (hvd_adapters/sim/demo.py): one task's scarce data, DP trained by
-    imitation on the expert part, by %BC and with HVD, rolled out side by side."""
+    imitation on the expert part and with HVD, rolled out side by side. Every argument is
+    checked before the data are generated."""
     from hvd_adapters.sim import evidence_cell as cell
     from hvd_adapters.sim.demo import run_demo as demo
+    from hvd_adapters.sim.tasks import TASKS
 
     def given(value, default):
         return default if value is None else value
 
+    if args.task not in TASKS:
+        raise ConfigError(f"demo: --task {args.task!r} is not a WB-Sim task; one of "
+                          f"{sorted(TASKS)}")
+    counts = {"--expert-episodes": (args.expert_episodes, 1),
+              "--imperfect-episodes": (args.imperfect_episodes, 0),
+              "--rollout-episodes": (args.rollout_episodes, 0),
+              "--critic-steps": (args.critic_steps, 1), "--policy-steps": (args.policy_steps, 1),
+              "--eval-episodes": (args.eval_episodes, 1), "--workers": (args.workers, 1)}
+    for flag, (value, least) in counts.items():
+        if value is not None and value < least:
+            raise ConfigError(f"demo: {flag} must be >= {least}, got {value}")
     episodes = {source: given(n, cell.SCARCE_EPISODES[source]) for source, n in
                 enumerate((args.expert_episodes, args.imperfect_episodes, args.rollout_episodes))}
     try:
@@ -508,7 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     explain_p.add_argument("--out", help="where to write (default RUN/explain)")
     explain_p.set_defaults(func=run_explain)
     demo_p = sub.add_parser("demo", help="the main job: on one simulated task's scarce data, DP by "
-                            "imitation (expert part), by %%BC and with HVD, side by side")
+                            "imitation (expert part) and with HVD, side by side")
     # left out, each count is the evidence benchmark's cell's (hvd_adapters/sim/evidence_cell.py,
     # read when the demo runs: importing WB-Sim here would slow every command)
     cell = "default: the evidence benchmark's cell's, hvd_adapters/sim/evidence_cell.py"

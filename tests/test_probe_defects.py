@@ -124,3 +124,12 @@ def test_explain_on_a_read_only_run_folder_names_out(hvd_run, tmp_path, capsys, 
     monkeypatch.setattr(os, "access", real_access)
     assert main(["explain", str(hvd_run), "--episode", "0", "--out", str(tmp_path / "x")]) == 0
     assert (tmp_path / "x" / "episode_0.csv").is_file()
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--task", "Bogus"], "--task 'Bogus'"), (["--expert-episodes", "-3"], "--expert-episodes"),
+    (["--critic-steps", "-5"], "--critic-steps"), (["--workers", "0"], "--workers")])
+def test_demo_checks_its_arguments_before_any_work(flags, named, tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path / "demo"), *flags]) == 2
+    assert named in capsys.readouterr().err
+    assert not (tmp_path / "demo").exists()
