@@ -250,6 +250,15 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
             "(policy, dataset and every HVDConfig field, also in "
             "checkpoints/<step>/algorithm/hvd.json under 'config'): restore it from a copy, or "
             "start the run again in a new --out") from err
+    nested = RunFolder(out).train_config_json
+    try:
+        json.loads(nested.read_text())
+    except FileNotFoundError:
+        pass  # a run folder older than it
+    except (OSError, ValueError) as err:
+        print(f"hvd-wrap: warning: {nested} is damaged ({type(err).__name__}: {err}); the run "
+              f"resumes from {saved_path.name}, which holds every setting, but "
+              f"{nested.name} no longer records them: restore it from a copy", file=sys.stderr)
     saved = saved_settings(saved)
     # config.json is flat (HVDConfig's fields and the dataset's flags): nested as parsed
     run_policy = {"type": policy_name, "device": saved.pop("device", "cpu")}

@@ -15,6 +15,7 @@ import dataclasses
 import json
 import os
 import shutil
+import signal
 import sys
 import time
 import warnings
@@ -118,8 +119,15 @@ def train(policy: HVDPolicy, data: OfflineData | str | Path | None = None,
         _fit(policy, data, run, resume, phases)
         summary = None
         if run is not None and is_main_process():
-            summary = write_summary(run, policy, data, policy.adapter_name, root,
-                                    time.perf_counter() - started)
+            # a stop asked for while the summary is written waits for it (seconds): the run
+            # has finished, and the lock is released on the way out as after any run
+            with stop_on_signals() as received:
+                summary = write_summary(run, policy, data, policy.adapter_name, root,
+                                        time.perf_counter() - started)
+            if received["signal"] is not None:
+                print(f"hvd-wrap: {signal.Signals(received['signal']).name} came while the "
+                      f"summary of the finished run {run} was written; it is complete",
+                      file=sys.stderr)
     return TrainedRun(policy, run, summary, data_report)
 
 

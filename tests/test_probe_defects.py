@@ -16,7 +16,8 @@ TINY = {"critic": "tiny", "critic_steps": 4, "policy_steps": 4, "critic_batch_si
         "policy_batch_size": 4, "policy_options": {"preset": "tiny"}, "progress": False}
 CLI_TINY = ["--set", "critic_preset=tiny", "--set", "policy_options.preset=tiny",
             "--set", "critic_steps=3", "--set", "policy_steps=3", "--set", "progress=false",
-            "--set", "critic_batch_size=8", "--set", "policy_batch_size=4"]
+            "--set", "critic_batch_size=8", "--set", "policy_batch_size=4",
+            "--set", "critic_chunk_size=4"]
 
 
 @pytest.fixture(scope="module")
@@ -133,3 +134,47 @@ def test_demo_checks_its_arguments_before_any_work(flags, named, tmp_path, capsy
     assert main(["demo", "--out", str(tmp_path / "demo"), *flags]) == 2
     assert named in capsys.readouterr().err
     assert not (tmp_path / "demo").exists()
+
+
+SIGTERM_IN_SUMMARY = """
+import os, signal, sys
+import hvd_adapters.training as training
+from hvd_adapters.data.offline import load_lerobot_dataset
+from hvd_adapters.wrap import wrap_policy
+
+real = training.write_summary
+
+def summary_then_sigterm(*args, **kwargs):
+    os.kill(os.getpid(), signal.SIGTERM)  # a scheduler's stop, mid-summary
+    return real(*args, **kwargs)
+
+training.write_summary = summary_then_sigterm
+policy = wrap_policy("dp", critic="tiny", critic_steps=2, policy_steps=2, critic_batch_size=8,
+                     policy_batch_size=4, policy_options={"preset": "tiny"}, progress=False)
+policy.fit(load_lerobot_dataset(sys.argv[1]), run_dir=sys.argv[2])
+"""
+
+
+def test_sigterm_while_the_summary_is_written_finishes_it_and_releases_the_lock(toy_root,
+                                                                               tmp_path):
+    import subprocess
+    import sys
+
+    from hvd_adapters.folders import LOCK
+
+    run = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-c", SIGTERM_IN_SUMMARY, str(toy_root), str(run)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "SIGTERM came while the summary" in done.stderr
+    assert (run / "summary.json").is_file() and not (run / LOCK).exists()
+
+
+def test_resume_warns_of_a_damaged_train_config(tmp_path, capsys, toy_root):
+    args = ["--policy", "dp", "--dataset", str(toy_root), "--out", str(tmp_path / "run"),
+            *CLI_TINY]
+    assert main(args) == 0
+    (tmp_path / "run" / "train_config.json").write_text("{not json")
+    capsys.readouterr()
+    assert main(["--out", str(tmp_path / "run"), "--resume"]) == 0
+    assert "train_config.json is damaged" in capsys.readouterr().err
