@@ -9,14 +9,17 @@ run uses is its extraction method's choice (hvd_adapters/extraction/).
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 
 from hvd_adapters import objectives
-from hvd_adapters.config import HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork
 from hvd_adapters.data.offline import SOURCE_NAMES
 from hvd_adapters.data.windows import BatchMaker
+
+if TYPE_CHECKING:  # the settings' type only: config reads the extraction registry
+    from hvd_adapters.config import HVDConfig
 
 
 def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: ValueNetwork,

@@ -2,9 +2,9 @@
 
 A method is one file here, `hvd_adapters/extraction/<name>.py`, holding one subclass of
 `ExtractionMethod` whose `name` is the file's name; the setting `method: <name>` selects it.
-The registry finds the files (`method_names`) and imports a method's module only when it is
-used (`get_method`), as LeRobot's policy factory finds a policy by its folder. Adding a method is
-adding a file and its test: nothing else names methods.
+Adding a method is adding a file, its import below and its test: nothing else names methods
+(the package imports no module by a name computed at run time: a setting can never choose
+code to import).
 
     il_expert     IL on the expert part: weights 1 on D^E only
     il_all        IL on all data: weights 1 everywhere
@@ -25,11 +25,18 @@ weighted drawing) is hvd_adapters/weights.py's.
 
 from __future__ import annotations
 
-import importlib
 import pkgutil
 from functools import cache
 from pathlib import Path
 
+from hvd_adapters.extraction import (  # every method module, so that each registers its class
+    conditioned,
+    filtered_bc,
+    hvd,
+    il_all,
+    il_expert,
+    pct_bc,
+)
 from hvd_adapters.extraction.base import (
     ExtractionContext,
     ExtractionMethod,
@@ -41,29 +48,42 @@ __all__ = ["ExtractionContext", "ExtractionMethod", "PolicyTargets", "get_method
 
 _HERE = Path(__file__).resolve().parent
 _NOT_METHODS = {"base"}
+_MODULES = (conditioned, filtered_bc, hvd, il_all, il_expert, pct_bc)
 
 
 @cache
 def method_names() -> tuple[str, ...]:
-    """Every extraction method: the modules of this package (base aside), sorted."""
+    """Every extraction method: the modules of this package (base aside), sorted. A module
+    left out of the imports above is named here but refused by get_method (a test holds the
+    two equal)."""
     return tuple(sorted(m.name for m in pkgutil.iter_modules([str(_HERE)])
                         if m.name not in _NOT_METHODS and not m.name.startswith("_")))
 
 
 @cache
+def _registry() -> dict[str, type[ExtractionMethod]]:
+    found: dict[str, type[ExtractionMethod]] = {}
+    for module in _MODULES:
+        name = module.__name__.rsplit(".", 1)[1]
+        classes = [obj for obj in vars(module).values()
+                   if isinstance(obj, type) and issubclass(obj, ExtractionMethod)
+                   and obj is not ExtractionMethod and obj.name == name]
+        if len(classes) != 1:
+            raise TypeError(f"hvd_adapters/extraction/{name}.py must define one "
+                            f"ExtractionMethod subclass with name = {name!r}; found "
+                            f"{len(classes)}")
+        found[name] = classes[0]
+    return found
+
+
+@cache
 def get_method(name: str) -> ExtractionMethod:
-    """The method `name` (its module imported on first use); ValueError naming the methods."""
-    if name not in method_names():
-        raise ValueError(f"method {name!r} is not one of {method_names()} "
+    """The method `name`; ValueError naming the methods."""
+    registry = _registry()
+    if name not in registry:
+        raise ValueError(f"method {name!r} is not one of {tuple(sorted(registry))} "
                          "(hvd_adapters/extraction/<name>.py)")
-    module = importlib.import_module(f"{__name__}.{name}")
-    found = [obj for obj in vars(module).values()
-             if isinstance(obj, type) and issubclass(obj, ExtractionMethod)
-             and obj is not ExtractionMethod and obj.name == name]
-    if len(found) != 1:
-        raise TypeError(f"hvd_adapters/extraction/{name}.py must define one ExtractionMethod "
-                        f"subclass with name = {name!r}; found {len(found)}")
-    return found[0]()
+    return registry[name]()
 
 
 def trains_critics(name: str) -> bool:
