@@ -147,11 +147,31 @@ def parse_cells(text: str) -> list[tuple[str, str, str, int]]:
     return cells
 
 
+def result_records(data: dict) -> list[dict]:
+    """The finished runs of a results JSON. A grid's file (grid_payload) keeps each run's
+    episodes in its cells, not in its run record: they are put back as the record's
+    episode_records, as job_result wrote them."""
+    runs = [r for r in data.get("runs", []) if r.get("tasks")]
+    if data.get("benchmark") != "evidence_grid":
+        return runs
+    episodes = {(c["backbone"], c["task"], c["row"], int(seed)): records
+                for c in data.get("cells", []) for seed, records in c["episodes"].items()}
+    out = []
+    for r in runs:
+        labels = r.get("labels") or {}
+        tasks = {}
+        for task, t in r["tasks"].items():
+            found = episodes.get((labels.get("backbone"), task, labels.get("method"), r["seed"]))
+            tasks[task] = {**t, "episode_records": found} if found else t
+        out.append({**r, "tasks": tasks})
+    return out
+
+
 def included_results(jobs, paths) -> dict[str, dict]:
     """{job key: an earlier run's record} for the jobs that a run in the results JSONs at `paths`
     trained (Job.trains_as), the record relabelled as the job's row."""
     records = [(str(p), r) for p in paths
-               for r in json.loads(Path(p).read_text()).get("runs", []) if r.get("tasks")]
+               for r in result_records(json.loads(Path(p).read_text()))]
     out = {}
     for job in jobs:
         match = next(((p, r) for p, r in records if job.trains_as(r)), None)
@@ -353,6 +373,14 @@ GRID_GROUPS = {"all": ("dp", "wbvima_state"), "dp": ("dp",), "wbvima": ("wbvima_
 GRID_REGIME = "scarce"
 # every grid row's paired differences are against these rows (named so in the grid's table)
 GRID_MINUS = {"il_expert": "IL", "hvd_flat": "flat critic"}
+# the grid's names of rows whose tables.METHODS label speaks of an earlier default ("default
+# weighting" was per part before awr_weights followed the policy's factorisation)
+GRID_LABELS = {"hvd": "HVD, per-part weights (increment credit)",
+               "hvd_u_credit": "HVD, per-part weights, paper credit (u_i = Q_i - V)"}
+
+
+def grid_label(row: str) -> str:
+    return GRID_LABELS.get(row) or METHODS[row][0]
 
 
 def grid_jobs(group: str = "all", seeds=SEEDS["report"], tasks=None, rows=None,
@@ -382,7 +410,7 @@ def grid_cells(jobs, results, reps: int = 4000) -> list[dict]:
         backbone, task, row = j.labels["backbone"], j.labels["task"], j.labels["method"]
         cell = cells.setdefault((backbone, task, row), {
             "backbone": backbone, "task": task, "regime": j.labels["regime"], "row": row,
-            "label": METHODS[row][0], "seeds_trained": [], "seeds_reevaluated": [],
+            "label": grid_label(row), "seeds_trained": [], "seeds_reevaluated": [],
             "episodes": {}})
         res = results.get(j.key) or {}
         t = (res.get("tasks") or {}).get(task) or {}
@@ -446,6 +474,70 @@ def grid_differences(cells: list[dict], reps: int = 4000) -> list[dict]:
     return out
 
 
+# What `method: hvd` trains by default on each grid backbone (awr_weights auto follows the
+# policy's factorisation: whole-body on a joint denoiser, per part on one that decodes by part)
+GRID_DEFAULT = {"dp": "hvd_whole", "wbvima_state": "hvd"}
+# the extraction rows rule 3 chooses among, simplest first (a tie keeps the earlier)
+GRID_SIMPLER = ("hvd_flat", "hvd_whole", "hvd", "hvd_u_credit", "cond_flat", "cond_part")
+
+
+def grid_choice(cells: list[dict], backbone: str, reps: int = 4000) -> dict:
+    """Rule 3 of the grid on one backbone's cells: among the extraction rows (GRID_SIMPLER)
+    measured on every task of the backbone, drop each whose success is below another's beyond
+    the interval (the paired success difference's 95 % interval below 0); of the rest, the
+    highest stage score on the mean over the tasks, unless a simpler row's paired stage
+    difference from it includes 0 (a tie keeps the simpler). "complete": every candidate row
+    measured on every task at the same training seeds; otherwise the choice reads only what
+    ran and stays provisional."""
+    mine = [c for c in cells if c["backbone"] == backbone]
+    every_task = _grid_tasks(mine, backbone)
+    by = {(c["task"], c["row"]): c for c in mine}
+    rows = [r for r in GRID_SIMPLER if any(c["row"] == r for c in mine)]
+    # the tasks some candidate ran; a candidate must have run every one of them
+    tasks = [t for t in every_task if any(by.get((t, r)) and by[(t, r)]["episodes"]
+                                          for r in rows)]
+    measured = [r for r in rows if tasks and all(by.get((t, r)) and by[(t, r)]["episodes"]
+                                                 for t in tasks)]
+    seeds = {tuple(sorted(by[(t, r)]["episodes"])) for r in measured for t in tasks}
+    out = {"backbone": backbone, "tasks": tasks, "candidates": measured,
+           "unmeasured": [r for r in rows if r not in measured],
+           "complete": (bool(measured) and len(measured) == len(rows)
+                        and tasks == every_task and len(seeds) == 1),
+           "default": GRID_DEFAULT.get(backbone), "excluded": {}, "chosen": None,
+           "ties": {}, "stage_score": {}, "success": {}}
+    if not measured:
+        return out
+
+    def diff(a: str, b: str) -> dict | None:
+        return paired_differences([(by[(t, a)]["episodes"], by[(t, b)]["episodes"])
+                                   for t in tasks], reps)
+
+    for r in measured:
+        st = row_statistics([by[(t, r)]["episodes"] for t in tasks], reps)
+        out["stage_score"][r] = [st["stage_score"], st["stage_score_ci95"]]
+        out["success"][r] = [st["success_rate"], st["success_rate_ci95"]]
+    for r in measured:
+        for other in measured:
+            d = diff(r, other) if other != r else None
+            if d and d["success_difference_ci95"][1] < 0:
+                out["excluded"][r] = {"below": other,
+                                      "success_difference": d["success_difference"],
+                                      "ci95": d["success_difference_ci95"]}
+                break
+    kept = [r for r in measured if r not in out["excluded"]]
+    best = max(kept, key=lambda r: out["stage_score"][r][0])
+    chosen = best
+    for r in kept[:kept.index(best)]:  # simpler than the best: a tie keeps it
+        d = diff(best, r)
+        if d and d["stage_score_difference_ci95"][0] <= 0:
+            out["ties"][r] = {"stage_score_difference": d["stage_score_difference"],
+                              "ci95": d["stage_score_difference_ci95"]}
+            chosen = r
+            break
+    out["best_stage_score"], out["chosen"] = best, chosen
+    return out
+
+
 def grid_layout(jobs) -> dict:
     """{backbone: {"label", "tasks", "rows"}} of `jobs`, in their order: what the grid's table
     lays out, a cell not run included."""
@@ -478,6 +570,8 @@ def grid_payload(jobs, results, preset_name: str, seeds: tuple[int, ...],
             "preset": preset_name, "config": PRESETS[preset_name], "regime": GRID_REGIME,
             "grid": grid_layout(jobs), "minus": list(GRID_MINUS), "cells": cells,
             "means": grid_means(cells, reps), "differences": grid_differences(cells, reps),
+            "choices": [grid_choice(cells, b, reps) for b in dict.fromkeys(
+                j.labels["backbone"] for j in jobs)],
             "runs": runs}
 
 
@@ -513,7 +607,7 @@ def grid_table(data: dict) -> str:
                 stats = (means.get((backbone, row)) if task == "mean"
                          else cells.get((backbone, task, row)))
                 line = [task if task != "mean" else "mean of " + ", ".join(layout["tasks"]),
-                        METHODS[row][0]]
+                        grid_label(row)]
                 if stats:
                     seeds = stats["seeds"]
                     line += [_with_interval(stats["stage_score"], stats["stage_score_ci95"]),
@@ -646,8 +740,7 @@ def run_grid(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """`--grid GROUP`: run the group's cells (grid_jobs), `--jobs` at a time, and rewrite the
     grid's results file as each finishes, over the whole grid of the seed range: a cell not run
     here counts where --work holds its finished run."""
-    given = {"--cells": args.cells, "--regimes": args.regimes, "--order": args.order,
-             "--include": args.include or None}
+    given = {"--cells": args.cells, "--regimes": args.regimes, "--order": args.order}
     if any(v is not None for v in given.values()):
         p.error(f"--grid runs its cells in its own order, {GRID_REGIME} regime; drop "
                 f"{', '.join(k for k, v in given.items() if v is not None)}")
@@ -671,10 +764,16 @@ def run_grid(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
                     + chosen + wider}.values())
     out = Path(args.out) if args.out else RESULTS / f"{args.preset}_grid_{seeds_name}.json"
     earlier = {j.key: r for j in covered if (r := job_result(j, work)) is not None}
+    # a finished run in --work wins over the same cell of an included file
+    included = {k: r for k, r in included_results(covered, args.include).items()
+                if k not in earlier}
+    earlier.update(included)
     preset = PRESETS[args.preset]
 
     def write(results):
         data = grid_payload(covered, {**earlier, **results}, args.preset, full)
+        data["included"] = [{"key": r["key"], "from": r["included_from"]}
+                            for r in included.values()]
         write_results(out, {**data, "command": command_line()})
         text = grid_table(data)
         out.with_suffix(".md").write_text(

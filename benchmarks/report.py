@@ -623,10 +623,11 @@ def section_batched_rollouts() -> str:
 
 # ---- the extraction grid (evidence.py --grid) ------------------------------------------------
 GRID_REPORT = "evidence_grid_report.json"
-# results files still being measured, whose section is not generated yet: neither refused by
-# unread_results nor indexed (a Section's files, once its text is in a page)
-PENDING = (GRID_REPORT,)
-GRID_COMMAND = "python benchmarks/evidence.py --grid all --jobs 2"
+# earlier grid results whose runs the report counts (evidence.py --include): cells trained
+# before their run folders were lost, each record matched to its cell by Job.trains_as
+GRID_INCLUDED = ("evidence_grid_cup_s1_a.json", "evidence_grid_cup_s1_b.json")
+GRID_COMMAND = ("python benchmarks/evidence.py --grid all --jobs 2 "
+                + " ".join(f"--include benchmarks/results/{n}" for n in GRID_INCLUDED))
 
 
 def grid_budget_text(data: dict) -> str:
@@ -666,6 +667,94 @@ def grid_section(data: dict, name: str = GRID_REPORT) -> str:
             + f"\n\n{provenance(name, data)}\n\n{evidence.grid_table(data)}")
 
 
+def _row(row: str) -> str:
+    return evidence.grid_label(row)
+
+
+def _named(row: str) -> str:  # a row's name in a sentence, which lists and commas surround
+    return f'"{_row(row)}"'
+
+
+def grid_choice_text(choice: dict) -> str:
+    """Rule 3's reading of one backbone (evidence.grid_choice): what it compared, what it
+    dropped and why, what it chose, and whether the code's default is that row."""
+    label = evidence.GRID[choice["backbone"]].label
+    default = choice["default"]
+    if not choice["candidates"]:
+        return (f"{label}: no extraction row measured yet; the default stays what the "
+                f"factorisation rule gives ({_named(default)}).")
+
+    def figure(r: str) -> str:
+        (st, st_ci), (su, su_ci) = choice["stage_score"][r], choice["success"][r]
+        return f"{_named(r)} stage score {fig(st, st_ci)}, success {fig(su, su_ci)}"
+
+    parts = [f"{label}, on {', '.join(choice['tasks'])}: " + "; ".join(
+        figure(r) for r in choice["candidates"]) + "."]
+    for r, why in choice["excluded"].items():
+        parts.append(f"{_named(r)} is dropped: success below {_named(why['below'])} by "
+                     f"{signed(why['success_difference'], why['ci95'])} (paired).")
+    best, chosen = choice["best_stage_score"], choice["chosen"]
+    if chosen != best:
+        tie = choice["ties"][chosen]
+        parts.append(f"The highest stage score is {_named(best)}'s, but its paired difference "
+                     f"from the simpler {_named(chosen)}, "
+                     f"{signed(tie['stage_score_difference'], tie['ci95'])}, "
+                     f"includes 0: the tie keeps {_named(chosen)}.")
+    else:
+        parts.append(f"The highest stage score, with no simpler row tied, is {_named(best)}'s.")
+    if choice["complete"]:
+        parts.append(f"Rule 3 chooses {_named(chosen)}; the code's default trains "
+                     f"{_named(default)}" + (" (the same row)." if chosen == default else
+                                           ": they differ."))
+    else:
+        missing = ", ".join(_named(r) for r in choice["unmeasured"]) or "none"
+        parts.append(f"Provisional: the grid is not complete here (rows not measured on these "
+                     f"tasks: {missing}; other tasks or seeds missing as the table shows), so "
+                     f"the default stays what the factorisation rule gives: {_named(default)}"
+                     + (", the row the measured cells choose too." if chosen == default else
+                        f", not the {_named(chosen)} the measured cells would choose."))
+    return " ".join(parts)
+
+
+def grid_headline(data: dict) -> str:
+    """The README's and docs/EVIDENCE.md's first paragraph: each grid backbone's default
+    extraction against IL on the expert part and against the flat critic, stage score and
+    success paired, on the cells measured (the mean over the tasks where both ran)."""
+    from hvd_adapters.sim.dataset import GENERATOR_VERSION
+
+    scarce = dict(evidence.REGIMES["scarce"])
+    diffs = {(d["backbone"], d["task"], d["row"], d["minus"]): d for d in data["differences"]}
+    sentences = []
+    for choice in data["choices"]:
+        backbone, row = choice["backbone"], choice["default"]
+        layout = data["grid"][backbone]
+        said = []
+        for minus, name in (("il_expert", "IL on the expert part"),
+                            ("hvd_flat", "one flat critic")):
+            task = "mean" if (backbone, "mean", row, minus) in diffs else next(
+                (t for t in layout["tasks"] if (backbone, t, row, minus) in diffs), None)
+            if task is None:
+                said.append(f"against {name}: not run yet")
+                continue
+            d = diffs[(backbone, task, row, minus)]
+            where = ("mean over " + ", ".join(layout["tasks"]) if task == "mean" else task)
+            said.append(
+                f"against {name}, stage score "
+                f"{signed(d['stage_score_difference'], d['stage_score_difference_ci95'])}, "
+                f"success {signed(d['success_difference'], d['success_difference_ci95'])} "
+                f"({where}, {seeds_phrase(d['seeds'][0])})")
+        sentences.append(f"{layout['label'].split(' (')[0]}, HVD's default ({_named(row)}) "
+                         + "; ".join(said) + ".")
+    measured = sum(len(c["episodes"]) for c in data["cells"])
+    wanted = len(data["cells"]) * len(data["seed_list"])
+    return (f"In simulation (WB-Sim data of generator version {GENERATOR_VERSION}, "
+            f"{grid_budget_text(data)}, {scarce[0]} expert episodes per task among "
+            f"{sum(scarce.values())}), differences paired by scene and training seed with "
+            "95 % hierarchical bootstrap intervals: " + " ".join(sentences)
+            + f" The grid behind these is {measured} of its {wanted} runs; the rest and the "
+            "command that runs them: docs/EVIDENCE.md, \"The extraction grid\".")
+
+
 def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
     """The README's table for one backbone's default extraction `row`: per task (and the mean
     over the tasks), stage score and success [95 %] of IL on the expert part, the default and
@@ -684,11 +773,11 @@ def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
     body = []
     for r in ("il_expert", row, "hvd_flat"):
         for measure, key in (("stage score", "stage_score"), ("success", "success_rate")):
-            body.append([f"{METHODS[r][0]}: {measure}"] + [
+            body.append([f"{_row(r)}: {measure}"] + [
                 fig(st[key], st[f"{key}_ci95"]) if (st := stats(t, r)) else "-" for t in tasks])
     for minus in ("il_expert", "hvd_flat"):
         for measure, key in (("stage score", "stage_score"), ("success", "success")):
-            body.append([f"**{METHODS[row][0]} - {METHODS[minus][0]}**, {measure}, paired"] + [
+            body.append([f"**{_row(row)} - {_row(minus)}**, {measure}, paired"] + [
                 signed(d[f"{key}_difference"], d[f"{key}_difference_ci95"])
                 if (d := diffs.get((t, minus))) else "-" for t in tasks])
     header = ["row"] + [t if t != "mean" else "mean of " + ", ".join(layout["tasks"])
@@ -697,6 +786,25 @@ def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
             f"{seeds_phrase(data['seed_list'])}; [95 %] hierarchical bootstrap (training seeds, "
             f"then scenes); -: not run (`benchmarks/results/{GRID_REPORT}`):\n\n"
             + _md_table(header, body))
+
+
+def grid_default_tables(data: dict) -> str:
+    """grid_default_table for each grid backbone, its default row (evidence.GRID_DEFAULT)."""
+    return "\n\n".join(grid_default_table(data, c["backbone"], c["default"])
+                       for c in data["choices"])
+
+
+def section_grid() -> str:
+    data = load(GRID_REPORT)
+    return (grid_section(data) + "\n\n### Defaults chosen by the grid\n\nRule: for each "
+            "factorisation, the default extraction is the row with the highest stage score "
+            "on the mean over the tasks, among the rows whose success is not lower than "
+            "another's beyond the paired interval; a tie (a simpler row's paired stage "
+            "difference from it includes 0) keeps the simpler, in the order "
+            + ", ".join(_named(r) for r in evidence.GRID_SIMPLER)
+            + " (`evidence.grid_choice`).\n\n"
+            + "\n\n".join(grid_choice_text(c) for c in data["choices"]))
+
 
 def main_job_text() -> str:
     """What the main job printed from a fresh clone (main_job_cpu.json): the README's block."""
@@ -793,6 +901,7 @@ SECTIONS = (
             ("cost_dp.json", "cost_pi0.json", "cost_wbvima.json", "scale_cpu.json",
              "optimizer_cpu.json", *BATCHED_ROLLOUTS), section_cost),
     Section("Where an evidence cell's time goes", ("profile_cpu.json",), None, page=PERFORMANCE),
+    Section("The extraction grid", (GRID_REPORT, *GRID_INCLUDED), section_grid),
     Section("What each extraction converges to: a toy", EXTRACTION_TOY, section_extraction_toy),
     Section("The main job from a fresh clone", ("main_job_cpu.json",),
             lambda: main_job_text() + "\n\n" + main_job_context()),
@@ -800,12 +909,14 @@ SECTIONS = (
 
 
 def evidence_page() -> str:
-    today = todays_report()
+    today, grid = todays_report(), load(GRID_REPORT)
     parts = [f"# Evidence\n\nGenerated by `{COMMAND}` from `benchmarks/results/*.json`; do not "
              "edit by hand. Each table names the results file, command and commit it comes "
              "from ([benchmarks/results/INDEX.md](../benchmarks/results/INDEX.md) lists them). "
              "Speed profile: [PERFORMANCE.md](PERFORMANCE.md).\n\n"
-             f"{headline(today, 'below')}\n\n{readme_table(today, GENERATOR3_REPORT)}"]
+             f"{grid_headline(grid)}\n\n{grid_default_tables(grid)}\n\n"
+             f"Earlier, on 30 unpaired rollouts per run: {headline(today, 'below')}\n\n"
+             f"{readme_table(today, GENERATOR3_REPORT)}"]
     parts += [f"## {s.title}\n\n{s.write()}" for s in SECTIONS if s.write is not None]
     return "\n\n".join(parts) + "\n"
 
@@ -829,10 +940,9 @@ def credit_page() -> str:
 
 
 def readme_blocks() -> dict[str, str]:
-    today = todays_report()
-    return {"headline": headline(today, "[docs/EVIDENCE.md](docs/EVIDENCE.md)"),
-            "evidence": readme_table(today, GENERATOR3_REPORT) + "\n\n"
-            + credit_sentence(),
+    grid = load(GRID_REPORT)
+    return {"headline": grid_headline(grid),
+            "evidence": grid_default_tables(grid) + "\n\n" + credit_sentence(),
             "main-job": main_job_text()}
 
 
@@ -851,7 +961,7 @@ def with_blocks(text: str, blocks: dict[str, str]) -> str:
 
 
 def unread_results() -> list[str]:
-    read = {n for s in SECTIONS for n in s.files} | set(PENDING)
+    read = {n for s in SECTIONS for n in s.files}
     return sorted(p.name for p in RESULTS.glob("*.json") if p.name not in read)
 
 

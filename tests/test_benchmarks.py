@@ -484,6 +484,84 @@ def test_the_grid_report_pairs_scenes_and_marks_cells_not_run():
     assert "stage - flat critic" in text
 
 
+def test_rule_3_keeps_the_simpler_row_on_a_tie_and_drops_a_row_of_lower_success():
+    import evidence
+
+    jobs = evidence.grid_jobs("dp", seeds=(1, 2, 3))
+    scores = [0.1 * (k % 5) for k in range(100)]
+    won = [k % 10 == 0 for k in range(100)]
+    lost = [False] * 100
+    records = {}
+    for task in ("CupUpright", "WipeBoard"):
+        for s in (1, 2, 3):
+            noise = [0.3 * ((k * 7 + s) % 3 - 1) for k in range(100)]  # a spread: no tie is sure
+            records["hvd_flat", task, s] = _episodes(s, won, scores)
+            records["hvd_whole", task, s] = _episodes(s, won, [x + 0.01 + n for x, n in
+                                                               zip(scores, noise, strict=True)])
+            records["hvd", task, s] = _episodes(s, won, [x + 0.3 for x in scores])
+            records["cond_part", task, s] = _episodes(s, lost, [x + 0.5 for x in scores])
+    data = evidence.grid_payload(jobs, _grid_results(jobs, records), "evidence", (1, 2, 3))
+    (dp,) = [c for c in data["choices"] if c["backbone"] == "dp"]
+    assert dp["tasks"] == ["CupUpright", "WipeBoard"] and not dp["complete"]
+    assert dp["unmeasured"] == ["hvd_u_credit", "cond_flat"]
+    # per-part conditioning scores highest but never succeeds where the others do
+    assert set(dp["excluded"]) == {"cond_part"} and dp["excluded"]["cond_part"]["ci95"][1] < 0
+    # per part beats the flat critic beyond the interval; whole-body's lead over it is noise
+    assert dp["best_stage_score"] == "hvd" and dp["chosen"] == "hvd"
+    assert dp["ties"] == {}
+    for s in (1, 2, 3):
+        records.pop(("cond_part", "CupUpright", s))
+    for task in ("CupUpright", "WipeBoard"):  # per part now ahead of whole-body by noise only
+        for s in (1, 2, 3):
+            records["hvd", task, s] = _episodes(s, won, [x + 0.02 for x in scores])
+    data = evidence.grid_payload(jobs, _grid_results(jobs, records), "evidence", (1, 2, 3))
+    (dp,) = [c for c in data["choices"] if c["backbone"] == "dp"]
+    assert "cond_part" in dp["unmeasured"]  # not run on one task: not a candidate
+    # per part leads the flat critic by 0.02 on every scene (beyond the interval), whole-body by
+    # noise only: the tie keeps whole-body weights
+    assert dp["best_stage_score"] == "hvd" and dp["chosen"] == "hvd_whole"
+    assert list(dp["ties"]) == ["hvd_whole"] and dp["ties"]["hvd_whole"]["ci95"][0] <= 0
+
+
+def test_the_grid_counts_an_earlier_grid_files_runs_with_their_episodes(tmp_path):
+    """A grid results file keeps episodes in its cells, not its runs: --include puts them back
+    and counts each run for the cell whose settings it trained (Job.trains_as)."""
+    from dataclasses import asdict
+
+    import evidence
+
+    jobs = evidence.grid_jobs("dp", seeds=(1,), tasks=("CupUpright",), rows=("il_expert", "hvd"))
+    records = {("il_expert", "CupUpright", 1): _episodes(1, [True] * 3, [1.0] * 3),
+               ("hvd", "CupUpright", 1): _episodes(1, [False] * 3, [0.5] * 3)}
+    results = _grid_results(jobs, records)
+    for j in jobs:  # what job_result records beside the tasks
+        results[j.key].update({
+            "policy": j.policy, "settings": j.settings, "data": asdict(j.data), "seed": j.seed,
+            "labels": j.labels, "eval_tasks": list(j.eval_tasks), "eval_episodes": j.eval_episodes,
+            "eval_max_steps": j.eval_max_steps, "eval_batch_size": j.eval_batch_size,
+            "defaults": common.defaults_digest(), "data_version": common.data_version()})
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps(evidence.grid_payload(jobs, results, "evidence", (1, 2, 3))))
+    back = evidence.result_records(json.loads(earlier.read_text()))
+    assert [r["tasks"]["CupUpright"]["episode_records"] for r in back] == [
+        [{k: e[k] for k in ("seed", "success", "score")} for e in records[k]]
+        for k in (("il_expert", "CupUpright", 1), ("hvd", "CupUpright", 1))]
+    every = evidence.grid_jobs("all")
+    found = evidence.included_results(every, [earlier])
+    assert sorted(found) == sorted(j.key for j in jobs)
+    data = evidence.grid_payload(every, found, "evidence", (1, 2, 3))
+    cells = {(c["backbone"], c["task"], c["row"]): c for c in data["cells"]}
+    assert cells["dp", "CupUpright", "il_expert"]["statistics"]["success_rate"] == 1.0
+    assert cells["dp", "CupUpright", "hvd"]["statistics"]["stage_score"] == 0.5
+    assert cells["dp", "CupUpright", "hvd_whole"]["statistics"] is None
+    # a run under other package defaults is not counted
+    stale = json.loads(earlier.read_text())
+    for r in stale["runs"]:
+        r["defaults"] = "0" * 12
+    earlier.write_text(json.dumps(stale))
+    assert evidence.included_results(every, [earlier]) == {}
+
+
 def test_the_grid_writes_every_cell_and_takes_no_grid_option_it_would_ignore(
         tmp_path, monkeypatch, capsys):
     import evidence

@@ -21,8 +21,8 @@ repository), in order, sharing one Python namespace, on a user's own dataset
 (tests/first_hour_data.py: LeRobot's own writer, state 10, action 7, 6 episodes, no `source`
 column). What the test changes in a block, and only this:
 - the dataset placeholders (`path/to/your_dataset`, `PATH/TO/LEROBOT_V3_DATASET`, ...) name that
-  dataset, `/abs/path/to/pretrained_model` a LeRobot ACT checkpoint saved with LeRobot's own
-  `save_pretrained`, `/path/to/hvd-adapters` this repository;
+  dataset, `/abs/path/to/pretrained_model` a LeRobot Diffusion Policy checkpoint saved with
+  LeRobot's own `save_pretrained`, `/path/to/hvd-adapters` this repository;
 - training is cut to tiny sizes: every `hvd-wrap` training command gets TINY appended (later
   `--set`s win), and in Python `critic_steps=` / `policy_steps=` become TINY_STEPS.
 `hvd-wrap` commands run in this process (`hvd_adapters.cli.main`, their exit code checked, no
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import os
 import re
 import shlex
@@ -139,21 +140,28 @@ def test_the_docs_have_runnable_blocks():
         assert any(b.mark and b.mark.startswith("run") for b in doc_blocks(doc)), doc
     quick = [b for b in doc_blocks("README.md") if "runs/quick" in b.text]
     assert quick and quick[0].mark == "run"
+    # the first command retrains the user's own LeRobot checkpoint; from scratch comes second
+    first = next(b for b in doc_blocks("README.md") if b.mark == "run")
+    assert first.line == quick[0].line
+    assert "--policy lerobot:/abs/path/to/pretrained_model" in first.text
 
 
 # ---- running the blocks ------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def user_world(tmp_path_factory):
-    """The user's dataset and a LeRobot checkpoint of their own, made once for every file."""
+    """The user's dataset and a LeRobot checkpoint of their own (a tiny Diffusion Policy, the
+    policy most LeRobot users train first), made once for every file."""
     from hvd_adapters.adapter import DatasetFeatures
-    from policies.lerobot_generic.adapter import ACTAdapter
+    from policies.dp.adapter import DiffusionPolicyAdapter
 
     root = tmp_path_factory.mktemp("user")
     dataset = make_user_dataset(root / "my_robot")
-    act = ACTAdapter.build(DatasetFeatures(action_dim=ACTION_DIM, state_dim=STATE_DIM),
-                           {"preset": "tiny"})
-    act.policy.save_pretrained(root / "lerobot_act" / "pretrained_model")  # LeRobot's format
-    return {"dataset": dataset, "checkpoint": root / "lerobot_act" / "pretrained_model"}
+    dp = DiffusionPolicyAdapter.build(DatasetFeatures(action_dim=ACTION_DIM, state_dim=STATE_DIM),
+                                      {"preset": "tiny"})
+    checkpoint = root / "lerobot_diffusion" / "pretrained_model"
+    dp.policy.save_pretrained(checkpoint)  # LeRobot's own format: config.json + model.safetensors
+    assert json.loads((checkpoint / "config.json").read_text())["type"] == "diffusion"
+    return {"dataset": dataset, "checkpoint": checkpoint}
 
 
 def substitute(text: str, world: dict) -> str:
