@@ -44,7 +44,6 @@ import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 from safetensors import SafetensorError
@@ -57,9 +56,7 @@ from hvd_adapters.critics.build import build_critics
 from hvd_adapters.data.normalize import EPS, Normalizer
 from hvd_adapters.distributed import is_main_process
 from hvd_adapters.hierarchy import ActionHierarchy
-
-if TYPE_CHECKING:  # annotations only: wrap.py builds on this module
-    from hvd_adapters.wrap import HVDPolicy
+from hvd_adapters.policy_state import PolicyState, PolicyT
 
 CHECKPOINT_FORMAT = 1  # algorithm/hvd.json's and training_state/state.json's format_version
 
@@ -480,7 +477,7 @@ def holds_run(folder: Path) -> bool:
     return bool(checkpoints_newest_first(folder)) or (logs.is_dir() and any(logs.iterdir()))
 
 
-def save_checkpoint(policy: HVDPolicy, run_dir: Path, phase: str, step: int,
+def save_checkpoint(policy: PolicyState, run_dir: Path, phase: str, step: int,
                     complete: bool = False, training=None) -> Path | None:
     """Write checkpoints/<phase>-<step>/ (atomically), then point `checkpoints/last` at it (a
     relative symlink) and prune to `keep_last`; only rank 0 writes (others return None).
@@ -501,12 +498,12 @@ def save_checkpoint(policy: HVDPolicy, run_dir: Path, phase: str, step: int,
     return path
 
 
-def save_policy(policy: HVDPolicy, directory: str | Path) -> Path:
+def save_policy(policy: PolicyState, directory: str | Path) -> Path:
     """A checkpoint folder of `policy` without training state (HVDPolicy.save_pretrained)."""
     return atomic_dir(Path(directory), lambda folder: _write_policy(policy, folder))
 
 
-def _write_policy(policy: HVDPolicy, directory: Path, where: dict | None = None,
+def _write_policy(policy: PolicyState, directory: Path, where: dict | None = None,
                   training=None) -> None:
     """pretrained_model/ (the adapter's folder: for a LeRobot-based backbone a LeRobot
     checkpoint, with LeRobot's processors carrying this run's statistics), algorithm/,
@@ -557,9 +554,9 @@ def _write_policy(policy: HVDPolicy, directory: Path, where: dict | None = None,
     write_checksums(directory)  # last: it covers every file written above
 
 
-def load_policy(directory: str | Path, policy_class: type[HVDPolicy],
+def load_policy(directory: str | Path, policy_class: type[PolicyT],
                 expect_adapter: str | None = None, verify: bool = True,
-                device: str | None = None) -> HVDPolicy:
+                device: str | None = None) -> PolicyT:
     """A `policy_class` (HVDPolicy or a subclass) from a run folder (its `last` checkpoint) or a
     checkpoint folder. Only JSON and safetensors are read, after checking every file against
     the checkpoint's checksums (`verify`). `expect_adapter`: refuse a checkpoint of another
@@ -583,8 +580,8 @@ def available_device(device: str) -> str:
     return device
 
 
-def _read_policy(folder: CheckpointFolder, policy_class: type[HVDPolicy],
-                 expect_adapter: str | None, device: str | None = None) -> HVDPolicy:
+def _read_policy(folder: CheckpointFolder, policy_class: type[PolicyT],
+                 expect_adapter: str | None, device: str | None = None) -> PolicyT:
     meta = read_json(folder.hvd_json)
     if meta.get("format_version") != CHECKPOINT_FORMAT:
         raise CheckpointError(
@@ -635,8 +632,8 @@ def load_state(module: torch.nn.Module, path: Path) -> None:
             "it written by another version?") from err
 
 
-def resume_run(run_dir: str | Path, policy_class: type[HVDPolicy],
-               expect_adapter: str | None = None) -> tuple[HVDPolicy, dict]:
+def resume_run(run_dir: str | Path, policy_class: type[PolicyT],
+               expect_adapter: str | None = None) -> tuple[PolicyT, dict]:
     """The policy (a `policy_class`) and training state of a run folder's `checkpoints/last`,
     for `training.train(..., resume=state)`: the run continues bit-identically.
 
@@ -667,8 +664,8 @@ def resume_run(run_dir: str | Path, policy_class: type[HVDPolicy],
         "again in a new --out")
 
 
-def _resume_from(last: Path, policy_class: type[HVDPolicy], expect_adapter: str | None
-                 ) -> tuple[HVDPolicy, dict]:
+def _resume_from(last: Path, policy_class: type[PolicyT], expect_adapter: str | None
+                 ) -> tuple[PolicyT, dict]:
     verify_checksums(last)
     # a run resumes on the device it trains on (training checks this machine has it)
     saved = read_json(CheckpointFolder(last).hvd_json).get("config", {}).get("device", "cpu")

@@ -24,6 +24,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
+from hvd_adapters.errors import ConfigError
+
 # How HVD's AWR weights reach the policy (hvd_adapters/extraction/hvd.py): per part (Eq. 8), one
 # whole-body weight per sample (Q_L - V), or "auto": per part where the backbone factorises its
 # action by part (WB-VIMA), whole-body on a joint denoiser (DP, pi0, most LeRobot policies)
@@ -74,10 +76,6 @@ PolicySampling = Literal["uniform", "weighted"]
 # Which advantage each level's weight reads (objectives.level_credit): "paper" u_i = Q_i - V(s)
 # (Eq. 7's input) or "increment" delta_i = Q_i - Q_{i-1}, Q_0 = V (the level's own share)
 LevelAdvantage = Literal["paper", "increment"]
-
-
-class ConfigError(ValueError):
-    """A setting that does not exist or has the wrong type or value."""
 
 
 @dataclass

@@ -18,6 +18,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from hvd_adapters.errors import ConfigError
+
 MARKER = ".hvd-adapters.json"  # {"kind": "dataset" | "run", "made_by": command}
 LOCK = ".hvd-lock"  # the pid of the process writing the run folder
 # files of the project itself, not of the run: a folder holding only these is empty to a run
@@ -172,8 +174,6 @@ def check_out_folder(out: Path, what: str = "--out") -> None:
     """Refuse an output folder (a run's, an export's, explain's) that cannot become one: it or
     a parent is a file, or the nearest existing parent is not writable (a read-only
     filesystem, no permission). ConfigError naming `what`, before any work is done."""
-    from hvd_adapters.config import ConfigError
-
     existing = out.absolute()
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent

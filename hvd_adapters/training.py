@@ -23,7 +23,6 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 
@@ -47,11 +46,9 @@ from hvd_adapters.folders import (
     holds_files,
     run_lock,
 )
+from hvd_adapters.policy_state import PolicyState, PolicyT
 from hvd_adapters.report import write_summary
 from hvd_adapters.stopping import Interrupted, stop_on_signals
-
-if TYPE_CHECKING:  # annotations only: wrap.py builds on this module (HVDPolicy.fit calls train)
-    from hvd_adapters.wrap import HVDPolicy
 
 PHASES = ("critics", "policy")
 RESUME_MAY_CHANGE = ("progress", "keep_last")  # settings a resumed run may set anew
@@ -68,13 +65,13 @@ class RunFolderWriteError(OSError):
 
 @dataclass
 class TrainedRun:
-    policy: HVDPolicy  # the trained policy (with resume=True: the one the run folder continued)
+    policy: PolicyState  # the trained policy (with resume=True: the one the run folder continued)
     run_dir: Path | None
     summary: dict | None  # summary.json's content; None where nothing was written
     data_report: dict  # what reading the dataset skipped, its fingerprint
 
 
-def train(policy: HVDPolicy, data: OfflineData | str | Path | None = None,
+def train(policy: PolicyState, data: OfflineData | str | Path | None = None,
           run_dir: str | Path | None = None, *, settings: HVDTrainConfig | None = None,
           resume: dict | bool | None = None, phases: tuple[str, ...] = PHASES,
           started_by: str = "HVDPolicy.fit") -> TrainedRun:
@@ -131,7 +128,7 @@ def train(policy: HVDPolicy, data: OfflineData | str | Path | None = None,
     return TrainedRun(policy, run, summary, data_report)
 
 
-def _fit(policy: HVDPolicy, data: OfflineData, run: Path | None, resume: dict | None,
+def _fit(policy: PolicyState, data: OfflineData, run: Path | None, resume: dict | None,
          phases: tuple[str, ...]) -> None:
     """engine.Trainer's two phases, SIGINT and SIGTERM asking it to stop at a checkpoint."""
     try:
@@ -213,7 +210,7 @@ def _read_data(data: OfflineData | str | Path | None, config: HVDConfig,
     return frames, report, flags
 
 
-def _check_same_data(policy: HVDPolicy, data: OfflineData, data_report: dict,
+def _check_same_data(policy: PolicyState, data: OfflineData, data_report: dict,
                      run: Path | None) -> None:
     """A resumed run trains on the frames it started on (the fingerprint its checkpoint keeps;
     a checkpoint that predates fingerprints is not checked)."""
@@ -225,8 +222,8 @@ def _check_same_data(policy: HVDPolicy, data: OfflineData, data_report: dict,
                            "on the run's own dataset, or start a new run")
 
 
-def _continue_run(policy: HVDPolicy, run: Path, data: OfflineData, data_report: dict
-                  ) -> tuple[HVDPolicy, dict | None, bool]:
+def _continue_run(policy: PolicyT, run: Path, data: OfflineData, data_report: dict
+                  ) -> tuple[PolicyT, dict | None, bool]:
     """`--resume`: the policy and training state of `run`'s newest intact checkpoint, which
     must hold the settings `policy.config` gives (but RESUME_MAY_CHANGE) and have trained on
     `data`; (policy, None, True) for a run killed before its first checkpoint (it restarts)."""
@@ -253,7 +250,7 @@ def _continue_run(policy: HVDPolicy, run: Path, data: OfflineData, data_report: 
 
 
 # ---- the run folder -----------------------------------------------------------------------
-def _refuse_other_run(policy: HVDPolicy, run: Path, resume: dict | None, restart: bool) -> None:
+def _refuse_other_run(policy: PolicyState, run: Path, resume: dict | None, restart: bool) -> None:
     """Refuse a run folder that holds a run this policy neither started nor resumes, or other
     files: its checkpoints and logs would mix with the new run's, and `last` would name a model
     of other settings."""
@@ -271,7 +268,7 @@ def _refuse_other_run(policy: HVDPolicy, run: Path, resume: dict | None, restart
 
 
 @contextmanager
-def _writing(policy: HVDPolicy, run: Path | None, resume: dict | None, restart: bool
+def _writing(policy: PolicyState, run: Path | None, resume: dict | None, restart: bool
              ) -> Iterator[bool]:
     """Hold `run`'s lock (one writer) from the moment the run folder is written until its
     summary is; yields whether the run folder is to be started (a new run: its settings are
@@ -305,7 +302,7 @@ def _writing(policy: HVDPolicy, run: Path | None, resume: dict | None, restart: 
         yield fresh
 
 
-def _train_settings(policy: HVDPolicy, settings: HVDTrainConfig | None, root: Path | None,
+def _train_settings(policy: PolicyState, settings: HVDTrainConfig | None, root: Path | None,
                     run: Path) -> HVDTrainConfig:
     """train_config.json's content: the command line's resolved settings with the run folder
     and dataset root as resolved, or (from Python) the same built from policy.config."""

@@ -9,7 +9,7 @@ run uses is its extraction method's choice (hvd_adapters/extraction/).
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import torch
 
@@ -18,12 +18,20 @@ from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork
 from hvd_adapters.data.offline import SOURCE_NAMES
 from hvd_adapters.data.windows import BatchMaker
 
-if TYPE_CHECKING:  # the settings' type only: config reads the extraction registry
-    from hvd_adapters.config import HVDConfig
+
+class WeightSettings(Protocol):
+    """What the weighting maths reads of a run's settings (HVDConfig is one). A protocol, not
+    HVDConfig itself: config.py reads the extraction registry, which builds on this module."""
+
+    alpha: float
+    mc_return_mix: float
+    weight_clip: float
+
+    def weighting_settings(self) -> dict: ...
 
 
 def critic_losses(q: HierarchicalQNetwork, q_target: HierarchicalQNetwork, v: ValueNetwork,
-                  batch: dict, cfg: HVDConfig) -> tuple[torch.Tensor, dict]:
+                  batch: dict, cfg: WeightSettings) -> tuple[torch.Tensor, dict]:
     """L_Q (Eq. 5) against the chunk target (Eq. 4) + L_V (Eq. 6) against the target copy.
 
     `u_clipped` is the share of alpha*u above objectives.U_CLIP, where Eq. 6 continues as its
@@ -75,7 +83,7 @@ def compute_advantages(q_target: HierarchicalQNetwork, v: ValueNetwork, batches:
     return advantages * batches.windows.has_target.unsqueeze(1), values
 
 
-def level_weights(advantages: torch.Tensor, cfg: HVDConfig,
+def level_weights(advantages: torch.Tensor, cfg: WeightSettings,
                   values: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """Per-level weights [N, L] of every sample (paper Eq. 8's W per part), once (critics are
     frozen in phase 2), by the run's weighting settings (HVDConfig.weighting_settings), + their
@@ -85,7 +93,7 @@ def level_weights(advantages: torch.Tensor, cfg: HVDConfig,
     return credit_weights(u, cfg, values, settings)
 
 
-def whole_body_weights(advantages: torch.Tensor, cfg: HVDConfig,
+def whole_body_weights(advantages: torch.Tensor, cfg: WeightSettings,
                        values: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """One weight per sample, on every level [N, L]: `credit_weights` of the hierarchical
     critic's whole-body credit u_L = Q_L - V(s) (the sum of the increments) on every level,
@@ -96,7 +104,7 @@ def whole_body_weights(advantages: torch.Tensor, cfg: HVDConfig,
     return credit_weights(whole, cfg, values, cfg.weighting_settings())
 
 
-def credit_weights(u: torch.Tensor, cfg: HVDConfig, values: torch.Tensor | None,
+def credit_weights(u: torch.Tensor, cfg: WeightSettings, values: torch.Tensor | None,
                    settings: dict) -> tuple[torch.Tensor, dict]:
     """Weights [N, C] of credits u [N, C] (one column per level, or one for the whole body) by
     the weighting `settings`, + their stats.

@@ -4,7 +4,9 @@ the package's own modules, the module it is imported from.
 The graph is read from the source (`ast`), nothing is imported. Two graphs: the imports a module
 runs when it is imported (module level, class bodies, top-level `if`/`try`), and those plus the
 imports inside its functions (a lazy import closes a circle as soon as the function runs).
-Imports under `if TYPE_CHECKING:` never run and are left out.
+Imports under `if TYPE_CHECKING:` count too: they never run, but a module that names another's
+type for its annotations depends on it as much as one that calls it (a shared type belongs in a
+module below both, or in a Protocol).
 """
 
 from __future__ import annotations
@@ -25,11 +27,6 @@ def _module_names(package: Path) -> dict[str, Path]:
     return names
 
 
-def _is_type_checking(test: ast.expr) -> bool:
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
-
-
 def _import_statements(body: list[ast.stmt], in_functions: bool) -> list[ast.stmt]:
     found: list[ast.stmt] = []
     for node in body:
@@ -37,19 +34,11 @@ def _import_statements(body: list[ast.stmt], in_functions: bool) -> list[ast.stm
             found.append(node)
         elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
             if in_functions:
-                found += [n for n in ast.walk(node) if isinstance(n, (ast.Import, ast.ImportFrom))
-                          and not _under_type_checking(node, n)]
-        elif isinstance(node, ast.If) and _is_type_checking(node.test):
-            found += _import_statements(node.orelse, in_functions)
+                found += [n for n in ast.walk(node) if isinstance(n, (ast.Import, ast.ImportFrom))]
         else:
             for block in ("body", "orelse", "finalbody", "handlers"):
                 found += _import_statements(getattr(node, block, []), in_functions)
     return found
-
-
-def _under_type_checking(function: ast.AST, target: ast.stmt) -> bool:
-    return any(isinstance(n, ast.If) and _is_type_checking(n.test)
-               and any(m is target for m in ast.walk(n)) for n in ast.walk(function))
 
 
 def import_graph(package: Path, in_functions: bool) -> dict[str, set[str]]:
@@ -136,15 +125,19 @@ def test_imports_inside_functions_form_no_cycle_either():
 
 def test_a_lazy_import_that_closes_a_circle_is_found(tmp_path):
     """The checker itself: `a` imports `b` at module level, `b` imports `a` inside a function,
-    `c` imports `a` only for type checking."""
+    `c` imports `a` only for type checking, and `a` imports `c` for type checking too."""
     pkg = tmp_path / "pkg"
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
-    (pkg / "a.py").write_text("from pkg import b\n")
+    (pkg / "a.py").write_text("from typing import TYPE_CHECKING\n"
+                              "from pkg import b\n"
+                              "if TYPE_CHECKING:\n    from pkg import c\n")
     (pkg / "b.py").write_text("def f():\n    from pkg.a import x\n    return x\n")
     (pkg / "c.py").write_text("from typing import TYPE_CHECKING\n"
                               "if TYPE_CHECKING:\n    from pkg import a\n"
                               "from . import b\n")
-    assert cycles(import_graph(pkg, in_functions=False)) == []
-    assert cycles(import_graph(pkg, in_functions=True)) == [["pkg.a", "pkg.b", "pkg.a"]]
-    assert import_graph(pkg, in_functions=True)["pkg.c"] == {"pkg.b"}
+    # the type-only imports a <-> c close a circle at module level already
+    assert cycles(import_graph(pkg, in_functions=False)) == [["pkg.a", "pkg.c", "pkg.a"]]
+    assert cycles(import_graph(pkg, in_functions=True)) == [["pkg.a", "pkg.b", "pkg.a"],
+                                                            ["pkg.a", "pkg.c", "pkg.a"]]
+    assert import_graph(pkg, in_functions=True)["pkg.c"] == {"pkg.a", "pkg.b"}

@@ -5,13 +5,22 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 
 from hvd_adapters.adapter import DatasetFeatures
-from hvd_adapters.config import HVDConfig
 from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork, critic_config
 from hvd_adapters.hierarchy import ActionHierarchy
+
+
+class CriticSettings(Protocol):
+    """What building the critics reads of a run's settings (HVDConfig is one; config.py sits
+    above this package)."""
+
+    critic_preset: str
+    critic: dict  # overrides of the preset's fields
+    critic_chunk_size: int
 
 
 @dataclass
@@ -23,7 +32,7 @@ class Critics:
     v: ValueNetwork | None
 
 
-def build_critics(config: HVDConfig, features: DatasetFeatures, hierarchy: ActionHierarchy, *,
+def build_critics(config: CriticSettings, features: DatasetFeatures, hierarchy: ActionHierarchy, *,
                   seed: int | None = None, device: str | torch.device | None = None,
                   value: bool = True) -> Critics:
     """Q for `hierarchy` over `features` (config.critic_chunk_size actions per chunk, the critic

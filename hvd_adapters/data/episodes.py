@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 
-from hvd_adapters.config import ConfigError
+from hvd_adapters.errors import ConfigError
 
 
 def parse_expert_episodes(text: str | None, flag: str = "--expert-episodes",

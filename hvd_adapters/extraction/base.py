@@ -3,13 +3,32 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import torch
 
-if TYPE_CHECKING:
-    from hvd_adapters.config import HVDConfig
-    from hvd_adapters.data.offline import OfflineData
+from hvd_adapters.data.offline import OfflineData
+from hvd_adapters.weights import WeightSettings
+
+
+class ExtractionSettings(WeightSettings, Protocol):
+    """What the extraction methods read of a run's settings (HVDConfig is one; its fields say
+    what each means). A protocol: config.py reads this package's registry, so the methods do
+    not import config."""
+
+    method: str
+    beta: float
+    awr_weights: str
+    level_credit: str | None
+    state_value_share: float | None
+    pct_bc_fraction: float
+    condition_levels: str
+    condition_positive_share: float
+    condition_dropout: float
+    condition_expert_positive: bool
+    condition_guidance: float
+
+    def preset_weighting_settings(self) -> dict: ...
 
 
 @dataclass
@@ -21,7 +40,7 @@ class ExtractionContext:
     the critic chunk of the actions it trains (BatchMaker.critic_rows); `factorises_by_part`
     is the backbone's (BackboneAdapter.factorises_by_part)."""
 
-    cfg: HVDConfig
+    cfg: ExtractionSettings
     data: OfflineData
     num_levels: int
     factorises_by_part: bool
@@ -59,19 +78,19 @@ class ExtractionMethod:
     trains_critics: ClassVar[bool] = False
     summary: ClassVar[str] = ""
 
-    def check(self, cfg: HVDConfig) -> None:
+    def check(self, cfg: ExtractionSettings) -> None:
         """Refuse settings this method cannot run with (ConfigError), before a run starts."""
 
-    def weighting_settings(self, cfg: HVDConfig) -> dict:
+    def weighting_settings(self, cfg: ExtractionSettings) -> dict:
         """The weighting settings its weights use: the run's preset, overridden by explicit
         settings (HVDConfig.preset_weighting_settings)."""
         return cfg.preset_weighting_settings()
 
-    def condition_dim(self, cfg: HVDConfig, num_levels: int) -> int:
+    def condition_dim(self, cfg: ExtractionSettings, num_levels: int) -> int:
         """How many advantage indicators the policy is conditioned on (0: none)."""
         return 0
 
-    def level_weights(self, cfg: HVDConfig, advantages: torch.Tensor,
+    def level_weights(self, cfg: ExtractionSettings, advantages: torch.Tensor,
                       values: torch.Tensor | None, factorises_by_part: bool
                       ) -> tuple[torch.Tensor, dict]:
         """Per-level weights [N, L] of every critic chunk, and their statistics; only for a
@@ -81,7 +100,7 @@ class ExtractionMethod:
     def targets(self, ctx: ExtractionContext) -> PolicyTargets:
         raise NotImplementedError
 
-    def describe(self, cfg: HVDConfig, factorises_by_part: bool) -> dict[str, Any]:
+    def describe(self, cfg: ExtractionSettings, factorises_by_part: bool) -> dict[str, Any]:
         """What the run summary says of the extraction: the method, and how its weights or
         indicators reach the policy and why."""
         return {"method": self.name, "summary": self.summary}

@@ -6,14 +6,40 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
-from hvd_adapters.sim.scene import KObj, quat_mul, yaw_quat
+from hvd_adapters.sim.scene import KObj, Support, quat_mul, yaw_quat
 
-if TYPE_CHECKING:  # annotations only: env.py imports this package
-    from hvd_adapters.sim.env import WBSimEnv
+
+class TaskEnv(Protocol):
+    """What a task reads and calls of its environment (sim/env.py's WBSimEnv is the one): a
+    Protocol here, since env.py builds each episode's task from this package's registry."""
+
+    objects: dict[str, KObj]
+    supports: list[Support]
+    stage: int
+    rng: np.random.Generator
+    perturbations: frozenset[str]
+    grasp_attempts: dict[str, int]
+
+    def add_object(self, name: str, pos, quat=(1, 0, 0, 0), **kw) -> KObj: ...
+    def place_body(self, name: str, pos, quat=(1, 0, 0, 0)) -> None: ...
+    def place_support(self, name: str, xy, half, top: float) -> Support: ...
+    def support_below(self, xy: np.ndarray, z: float, margin: float = 0.0
+                      ) -> Support | None: ...
+    def drop_to_support(self, obj: KObj, bottom_offset: float = 0.0,
+                        lay_flat: Callable[[KObj], None] | None = None) -> Support | None: ...
+    def site_pos(self, side: str) -> np.ndarray: ...
+    def base_pose(self) -> np.ndarray: ...
+    def world_to_base(self, p_world: np.ndarray) -> np.ndarray: ...
+    def grasp_distance(self, side: str, obj: KObj) -> float: ...
+    def try_grasp(self, side: str, candidates: list[KObj]) -> KObj | None: ...
+    def detach(self, obj: KObj) -> None: ...
+    def end_stage(self, score: float) -> None: ...
+    def fail(self, reason: str) -> None: ...
 
 
 FURN = 'contype="0" conaffinity="1"'
@@ -63,7 +89,7 @@ def axis_of(obj: KObj) -> np.ndarray:
 class Region:
     """Nominal ranges widened (and shifted) by the 'object' perturbation."""
 
-    def __init__(self, env: WBSimEnv, rng: np.random.Generator):
+    def __init__(self, env: TaskEnv, rng: np.random.Generator):
         self.wide = "object" in env.perturbations
         self.rng = rng
 
@@ -87,40 +113,40 @@ class Task(ABC):
         """The task's bodies (MJCF), added to the robot's world."""
 
     @abstractmethod
-    def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
+    def reset(self, env: TaskEnv, rng: np.random.Generator) -> None:
         """Place the objects (and apply the object-region perturbation) for a new episode."""
 
-    def on_close(self, env: WBSimEnv, side: str) -> None:
+    def on_close(self, env: TaskEnv, side: str) -> None:
         env.try_grasp(side, [o for o in env.objects.values() if o.graspable])
 
-    def on_open(self, env: WBSimEnv, side: str) -> None:
+    def on_open(self, env: TaskEnv, side: str) -> None:
         for obj in list(env.objects.values()):
             if obj.held == side:
                 env.detach(obj)
                 self.on_release(env, obj, side)
 
-    def on_release(self, env: WBSimEnv, obj: KObj, side: str) -> None:
+    def on_release(self, env: TaskEnv, obj: KObj, side: str) -> None:
         env.drop_to_support(obj)
 
-    def on_slip(self, env: WBSimEnv, obj: KObj, side: str) -> None:
+    def on_slip(self, env: TaskEnv, obj: KObj, side: str) -> None:
         self.on_release(env, obj, side)
 
-    def update(self, env: WBSimEnv) -> None:
+    def update(self, env: TaskEnv) -> None:
         """Per-step stage logic; call env.end_stage(score) / env.fail(reason)."""
         # Default: nothing to do; tasks without per-step state need not override it.
         return None
 
-    def partial_score(self, env: WBSimEnv) -> float:
+    def partial_score(self, env: TaskEnv) -> float:
         """Score of the current (unfinished) stage when the episode ends during it."""
         return 0.0
 
-    def task_points(self, env: WBSimEnv) -> list[np.ndarray]:
+    def task_points(self, env: TaskEnv) -> list[np.ndarray]:
         return []
 
-    def object_axis(self, env: WBSimEnv) -> np.ndarray:
+    def object_axis(self, env: TaskEnv) -> np.ndarray:
         return np.zeros(3)
 
-    def task_scalars(self, env: WBSimEnv) -> list[float]:
+    def task_scalars(self, env: TaskEnv) -> list[float]:
         return []
 
     def is_success(self, scores: list[float]) -> bool:

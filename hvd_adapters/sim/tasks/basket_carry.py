@@ -4,15 +4,11 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hvd_adapters.sim.scene import KObj, mat_to_quat, yaw_quat
-from hvd_adapters.sim.tasks.base import Region, Task, box_body, distractors_xml, lying_quat
-
-if TYPE_CHECKING:  # annotations only: env.py imports this package
-    from hvd_adapters.sim.env import WBSimEnv
+from hvd_adapters.sim.tasks.base import Region, Task, TaskEnv, box_body, distractors_xml, lying_quat
 
 
 class BasketCarry(Task):
@@ -75,7 +71,7 @@ class BasketCarry(Task):
             ]
         )
 
-    def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
+    def reset(self, env: TaskEnv, rng: np.random.Generator) -> None:
         r = Region(env, rng)
         bx, by = r.u(1.2, 1.3, 0.15), r.u(-0.08, 0.08, 0.12)
         yaw = r.u(-0.15, 0.15, 0.15)
@@ -110,7 +106,7 @@ class BasketCarry(Task):
             "right": b.pos + m @ [0, -self.HALF[1] + 0.008, hz],
         }
 
-    def _hand_frame(self, env: WBSimEnv):
+    def _hand_frame(self, env: TaskEnv):
         pl, pr = env.site_pos("left"), env.site_pos("right")
         y = pl - pr
         y = y / np.linalg.norm(y)
@@ -127,7 +123,7 @@ class BasketCarry(Task):
         return math.atan2(m[1, 0], m[0, 0])
 
     # -------------------------------------------------------------- events
-    def on_close(self, env: WBSimEnv, side: str) -> None:
+    def on_close(self, env: TaskEnv, side: str) -> None:
         b = env.objects["basket"]
         if env.stage == 0:
             env.end_stage(self._approach_score(env))
@@ -144,7 +140,7 @@ class BasketCarry(Task):
             markers = [env.objects["marker_left"], env.objects["marker_right"]]
             env.try_grasp(side, [mk for mk in markers if mk.held is None])
 
-    def on_open(self, env: WBSimEnv, side: str) -> None:
+    def on_open(self, env: TaskEnv, side: str) -> None:
         b = env.objects["basket"]
         self.rims.pop(side, None)
         if b.held == "both":
@@ -154,7 +150,7 @@ class BasketCarry(Task):
             return
         super().on_open(env, side)
 
-    def _release_basket(self, env: WBSimEnv, b: KObj) -> None:
+    def _release_basket(self, env: TaskEnv, b: KObj) -> None:
         yaw = self._basket_yaw(b)
         bottom = b.pos[2]
         footprint = [
@@ -177,7 +173,7 @@ class BasketCarry(Task):
         if env.stage == 2:
             env.end_stage(1.0 if (drop < 0.04 and inside and aligned) else 0.5)
 
-    def on_release(self, env: WBSimEnv, obj: KObj, side: str) -> None:
+    def on_release(self, env: TaskEnv, obj: KObj, side: str) -> None:
         b = env.objects["basket"]
         local = b.mat.T @ (obj.pos - b.pos)
         if (
@@ -192,7 +188,7 @@ class BasketCarry(Task):
         env.drop_to_support(obj, 0.01)  # onto the table, or lost on the floor
         obj.quat = lying_quat(math.atan2(m[1], m[0]))
 
-    def _approach_score(self, env: WBSimEnv) -> float:
+    def _approach_score(self, env: TaskEnv) -> float:
         b = env.objects["basket"]
         yaw = self._basket_yaw(b)
         x, y, ryaw = env.base_pose
@@ -205,7 +201,7 @@ class BasketCarry(Task):
             return 0.5
         return 0.0
 
-    def update(self, env: WBSimEnv) -> None:
+    def update(self, env: TaskEnv) -> None:
         b = env.objects["basket"]
         for side in list(self.rims):
             if b.held != "both" and np.linalg.norm(env.site_pos(side) - self.rims[side]) > 0.04:
@@ -228,7 +224,7 @@ class BasketCarry(Task):
         if env.stage == 3 and all(self.in_basket.values()):
             env.end_stage(1.0)
 
-    def partial_score(self, env: WBSimEnv) -> float:
+    def partial_score(self, env: TaskEnv) -> float:
         if env.stage == 0:
             return self._approach_score(env)
         if env.stage == 3:

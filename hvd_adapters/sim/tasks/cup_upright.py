@@ -4,15 +4,19 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hvd_adapters.sim.scene import KObj, yaw_quat
-from hvd_adapters.sim.tasks.base import Region, Task, axis_of, box_body, distractors_xml, lying_quat
-
-if TYPE_CHECKING:  # annotations only: env.py imports this package
-    from hvd_adapters.sim.env import WBSimEnv
+from hvd_adapters.sim.tasks.base import (
+    Region,
+    Task,
+    TaskEnv,
+    axis_of,
+    box_body,
+    distractors_xml,
+    lying_quat,
+)
 
 
 class CupUpright(Task):
@@ -45,7 +49,7 @@ class CupUpright(Task):
             ]
         )
 
-    def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
+    def reset(self, env: TaskEnv, rng: np.random.Generator) -> None:
         r = Region(env, rng)
         tx, ty = r.u(1.35, 1.45, 0.15), r.u(0.45, 0.6, 0.15)
         env.place_support("table", (tx, ty), self.TABLE_HALF, self.TABLE_TOP)
@@ -65,7 +69,7 @@ class CupUpright(Task):
         self.upright = False
         self.on_coaster = False
 
-    def on_release(self, env: WBSimEnv, obj: KObj, side: str) -> None:
+    def on_release(self, env: TaskEnv, obj: KObj, side: str) -> None:
         if obj.name != "cup":
             return
         ax = axis_of(obj)
@@ -82,7 +86,7 @@ class CupUpright(Task):
             return
         self._fall(env, obj)
 
-    def _fall(self, env: WBSimEnv, obj: KObj) -> None:
+    def _fall(self, env: TaskEnv, obj: KObj) -> None:
         ax = axis_of(obj)
         yaw = (
             math.atan2(ax[1], ax[0])
@@ -95,18 +99,18 @@ class CupUpright(Task):
         if sup is None:
             env.fail("cup fell to the floor")
 
-    def on_slip(self, env: WBSimEnv, obj: KObj, side: str) -> None:
+    def on_slip(self, env: TaskEnv, obj: KObj, side: str) -> None:
         self._fall(env, obj)
 
-    def on_close(self, env: WBSimEnv, side: str) -> None:
+    def on_close(self, env: TaskEnv, side: str) -> None:
         if env.try_grasp(side, [env.objects["cup"]]) is not None:
             self.upright = self.on_coaster = False
 
-    def update(self, env: WBSimEnv) -> None:
+    def update(self, env: TaskEnv) -> None:
         if self.upright and self.on_coaster:
             env.end_stage(1.0)
 
-    def partial_score(self, env: WBSimEnv) -> float:
+    def partial_score(self, env: TaskEnv) -> float:
         return 0.5 if env.objects["cup"].ever_lifted else 0.0
 
     def task_points(self, env):

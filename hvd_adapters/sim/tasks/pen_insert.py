@@ -4,15 +4,19 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hvd_adapters.sim.scene import KObj
-from hvd_adapters.sim.tasks.base import Region, Task, axis_of, box_body, distractors_xml, lying_quat
-
-if TYPE_CHECKING:  # annotations only: env.py imports this package
-    from hvd_adapters.sim.env import WBSimEnv
+from hvd_adapters.sim.tasks.base import (
+    Region,
+    Task,
+    TaskEnv,
+    axis_of,
+    box_body,
+    distractors_xml,
+    lying_quat,
+)
 
 
 class PenInsert(Task):
@@ -46,7 +50,7 @@ class PenInsert(Task):
             ]
         )
 
-    def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
+    def reset(self, env: TaskEnv, rng: np.random.Generator) -> None:
         r = Region(env, rng)
         tx, ty = r.u(1.40, 1.50, 0.15), r.u(-0.05, 0.05, 0.15)
         env.place_support("table", (tx, ty), self.TABLE_HALF, self.TABLE_TOP)
@@ -71,7 +75,7 @@ class PenInsert(Task):
             ax = -ax
         return pen.pos + ax * self.PEN_HALF
 
-    def on_release(self, env: WBSimEnv, obj: KObj, side: str) -> None:
+    def on_release(self, env: TaskEnv, obj: KObj, side: str) -> None:
         if obj.name != "pen":
             return
         ax = axis_of(obj)
@@ -88,7 +92,7 @@ class PenInsert(Task):
             return
         self._fall(env, obj)
 
-    def _fall(self, env: WBSimEnv, obj: KObj) -> None:
+    def _fall(self, env: TaskEnv, obj: KObj) -> None:
         ax = axis_of(obj)
         yaw = (
             math.atan2(ax[1], ax[0])
@@ -100,10 +104,10 @@ class PenInsert(Task):
         if sup is None:
             env.fail("pen fell to the floor")
 
-    def on_slip(self, env: WBSimEnv, obj: KObj, side: str) -> None:
+    def on_slip(self, env: TaskEnv, obj: KObj, side: str) -> None:
         self._fall(env, obj)
 
-    def update(self, env: WBSimEnv) -> None:
+    def update(self, env: TaskEnv) -> None:
         pen = env.objects["pen"]
         if pen.held is not None:
             # the pen hits the holder's rim when lowered beside the opening
@@ -118,7 +122,7 @@ class PenInsert(Task):
         if self.inserted:
             env.end_stage(1.0)
 
-    def partial_score(self, env: WBSimEnv) -> float:
+    def partial_score(self, env: TaskEnv) -> float:
         return 0.5 if env.objects["pen"].ever_lifted else 0.0
 
     def task_points(self, env):

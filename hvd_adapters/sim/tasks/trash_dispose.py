@@ -4,15 +4,11 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hvd_adapters.sim.scene import KObj
-from hvd_adapters.sim.tasks.base import Region, Task, box_body, distractors_xml
-
-if TYPE_CHECKING:  # annotations only: env.py imports this package
-    from hvd_adapters.sim.env import WBSimEnv
+from hvd_adapters.sim.tasks.base import Region, Task, TaskEnv, box_body, distractors_xml
 
 
 class TrashDispose(Task):
@@ -64,7 +60,7 @@ class TrashDispose(Task):
             ]
         )
 
-    def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
+    def reset(self, env: TaskEnv, rng: np.random.Generator) -> None:
         r = Region(env, rng)
         tx, ty = r.u(1.45, 1.55, 0.1), r.u(-0.05, 0.05, 0.1)
         env.place_support("table", (tx, ty), self.TABLE_HALF, self.TABLE_TOP)
@@ -94,7 +90,7 @@ class TrashDispose(Task):
         self.towel_attempts = 0
         self.towel_in_bin = False
 
-    def _set_lid(self, env: WBSimEnv) -> None:
+    def _set_lid(self, env: TaskEnv) -> None:
         a = self.angle
         centre = self.hinge + self.BIN_R * np.array([-math.cos(a), 0.0, math.sin(a)])
         env.place_body("lid", centre, [math.cos(a / 2), 0.0, math.sin(a / 2), 0.0])
@@ -107,13 +103,13 @@ class TrashDispose(Task):
         return self.hinge + 2 * self.BIN_R * np.array([-math.cos(a), 0.0, math.sin(a)])
 
     # -------------------------------------------------------------- events
-    def on_close(self, env: WBSimEnv, side: str) -> None:
+    def on_close(self, env: TaskEnv, side: str) -> None:
         towel = env.objects["towel"]
         if env.stage == 1 and towel.held is None and env.grasp_distance(side, towel) < 0.15:
             self.towel_attempts += 1
         env.try_grasp(side, [towel])
 
-    def on_release(self, env: WBSimEnv, obj: KObj, side: str) -> None:
+    def on_release(self, env: TaskEnv, obj: KObj, side: str) -> None:
         r = float(np.linalg.norm(obj.pos[:2] - self.bin[:2]))
         above = obj.pos[2] > self.rim
         if self.state == "open" and above and r < self.BIN_R - 0.03:
@@ -129,7 +125,7 @@ class TrashDispose(Task):
         if env.stage == 2:
             env.end_stage(score)
 
-    def update(self, env: WBSimEnv) -> None:
+    def update(self, env: TaskEnv) -> None:
         towel = env.objects["towel"]
         if env.stage == 1 and towel.held is not None:
             env.end_stage(1.0 if self.towel_attempts <= 1 else 0.5)
@@ -176,7 +172,7 @@ class TrashDispose(Task):
                 self.failed_presses += 1
             self.in_zone = False
 
-    def partial_score(self, env: WBSimEnv) -> float:
+    def partial_score(self, env: TaskEnv) -> float:
         if env.stage == 3:
             return 0.5 if self.state == "unlatched" else 0.0
         return 0.0

@@ -4,15 +4,11 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hvd_adapters.sim.scene import KObj, Support, yaw_quat
-from hvd_adapters.sim.tasks.base import FURN, Region, Task, distractors_xml
-
-if TYPE_CHECKING:  # annotations only: env.py imports this package
-    from hvd_adapters.sim.env import WBSimEnv
+from hvd_adapters.sim.tasks.base import FURN, Region, Task, TaskEnv, distractors_xml
 
 
 class WipeBoard(Task):
@@ -59,7 +55,7 @@ class WipeBoard(Task):
             ]
         )
 
-    def reset(self, env: WBSimEnv, rng: np.random.Generator) -> None:
+    def reset(self, env: TaskEnv, rng: np.random.Generator) -> None:
         r = Region(env, rng)
         bx, by = r.u(2.05, 2.15, 0.15), r.u(-0.05, 0.05, 0.1)
         self.board = np.array([bx, by])
@@ -104,7 +100,7 @@ class WipeBoard(Task):
         h = er.pos[2] - self.ER_HALF[2] - self.TRAY_TOP
         return bool(aligned and face_down and d < 0.03 and h < 0.04)
 
-    def _release_score(self, env: WBSimEnv, er: KObj) -> float:
+    def _release_score(self, env: TaskEnv, er: KObj) -> float:
         if self._in_slot(er):
             er.pos = self.slot + [0, 0, self.ER_HALF[2]]
             er.quat = yaw_quat(math.pi / 2)
@@ -125,7 +121,7 @@ class WipeBoard(Task):
         return 0.5 if (n > 0 or self.tilted) else 0.0
 
     # -------------------------------------------------------------- events
-    def on_release(self, env: WBSimEnv, obj: KObj, side: str) -> None:
+    def on_release(self, env: TaskEnv, obj: KObj, side: str) -> None:
         if obj.name != "eraser":
             return
         if env.stage == 0:
@@ -136,7 +132,7 @@ class WipeBoard(Task):
         if env.stage == 2:
             env.end_stage(self._release_score(env, obj))
 
-    def update(self, env: WBSimEnv) -> None:
+    def update(self, env: TaskEnv) -> None:
         er = env.objects["eraser"]
         base = env.base_pose
         if self.front - base[0] < 1.0 and abs(base[1] - self.board[1]) < 0.6:
@@ -170,7 +166,7 @@ class WipeBoard(Task):
         if env.stage == 1 and self.erased.all():
             env.end_stage(self._wipe_score())
 
-    def partial_score(self, env: WBSimEnv) -> float:
+    def partial_score(self, env: TaskEnv) -> float:
         if env.stage == 0:
             return 0.5 if self.reached_board else 0.0
         if env.stage == 1:
