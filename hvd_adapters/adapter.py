@@ -125,6 +125,9 @@ class BackboneAdapter(torch.nn.Module, ABC):
     # Whether the adapter reads "condition" when built with features.condition_dim > 0 (the
     # advantage indicators of method conditioned); the contract suite then checks it does
     accepts_condition: ClassVar[bool] = False
+    # Where the exported policy reads the indicators, for `hvd-wrap export`'s note to a user
+    # who deploys it outside hvd-adapters ("{dim}": their number); "" where it is not exported
+    condition_deploy: ClassVar[str] = ""
     # Whether guided_sample_actions implements classifier-free guidance over "condition"
     supports_condition_guidance: ClassVar[bool] = False
 

@@ -109,6 +109,18 @@ def lerobot_policy_of(adapter: BackboneAdapter):
     return policy
 
 
+def condition_note(adapter) -> str:
+    """What a user must add to deploy an advantage-conditioned policy outside hvd-adapters (its
+    indicators, all positive), from the adapter's condition_deploy."""
+    dim = adapter.features.condition_dim
+    where = type(adapter).condition_deploy.format(dim=dim) or (
+        f"feed its {dim} advantage indicators, every one +1, as the {adapter.name!r} adapter's "
+        "'condition' input")
+    return (f"this policy was trained by advantage conditioning ({dim} indicators): to sample "
+            f"the good behaviour, {where}; LeRobot's own select_action samples without "
+            "classifier-free guidance")
+
+
 def export_lerobot(run_or_checkpoint_dir: str | Path, out_dir: str | Path) -> Path:
     """Write the trained backbone as one plain LeRobot checkpoint (see the module docstring);
     returns `out_dir/pretrained_model`, the folder LeRobot's `from_pretrained` takes."""
@@ -135,6 +147,7 @@ def export_lerobot(run_or_checkpoint_dir: str | Path, out_dir: str | Path) -> Pa
             "lerobot_policy_type": policy.config.type,
             "inputs": sorted(policy.config.input_features),
             "features": adapter.features.to_dict(),  # the critic's build (guided.GuidedPolicy)
+            **({"condition": condition_note(adapter)} if adapter.features.condition_dim else {}),
         })
 
     ckpt.atomic_dir(out, write)
@@ -295,6 +308,9 @@ def run_export(args) -> int:
                     parse_expert_episodes(getattr(args, "expert_episodes", None)))
             pretrained = export_lerobot(args.run, out)
             print(f"wrote {pretrained} (load it with LeRobot's from_pretrained / make_policy)")
+            note = ckpt.read_json(out / EXPORT_INFO).get("condition")
+            if note:
+                print(f"note: {note}")
             if weights is not None:
                 weights = Path(shutil.move(weights, out / WEIGHTS_FILE))
                 print(f"wrote {weights} (python -m hvd_adapters.export lerobot-train "

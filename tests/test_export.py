@@ -92,6 +92,36 @@ def test_exported_dp_loads_in_lerobot_and_acts_like_the_hvd_policy(dp_run, toy_d
                   steps=3)
 
 
+def test_a_conditioned_export_says_what_to_feed_and_acts_so_in_lerobot(toy_data, tmp_path,
+                                                                       capsys):
+    """An advantage-conditioned DP run exports as any other; the export names the input its
+    indicators take, and LeRobot's own policy fed them so acts as HVDPolicy does."""
+    run = tmp_path / "run"
+    wrap_policy("dp", method="conditioned", **FAST).fit(toy_data, run_dir=run)
+    out = tmp_path / "export"
+    assert main(["export", str(run), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    info = json.loads((out / "hvd_export.json").read_text())
+    dim = info["features"]["condition_dim"]
+    assert dim == 3  # one indicator per level of r1_21dof
+    assert f"observation.environment_state to torch.ones({dim})" in info["condition"]
+    assert f"note: {info['condition']}" in printed
+    pretrained = out / "pretrained_model"
+    cfg = PreTrainedConfig.from_pretrained(pretrained)
+    policy = get_policy_class(cfg.type).from_pretrained(pretrained)
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(pretrained))
+
+    def lerobot_fed_ones(state: np.ndarray, steps: int) -> np.ndarray:
+        policy.reset()
+        obs = {STATE: torch.from_numpy(state), "observation.environment_state": torch.ones(dim)}
+        return np.stack([post(policy.select_action(pre(obs)))[0].numpy() for _ in range(steps)])
+
+    _same_actions(_hvd_actor(run), lerobot_fed_ones, toy_data.state[5].numpy(), steps=3)
+    # --weights: the policy takes indicators, not weights
+    assert main(["export", str(run), "--out", str(tmp_path / "w"), "--weights"]) == 2
+    assert "advantage conditioning" in capsys.readouterr().err
+
+
 def test_make_policy_loads_the_export_with_the_datasets_features(dp_run, toy_root, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 

@@ -97,6 +97,8 @@ def use_sampler(policy: DiffusionPolicy, inference: dict[str, Any]) -> None:
 class DiffusionPolicyAdapter(BackboneAdapter):
     name = "dp"
     accepts_condition = True
+    condition_deploy = ("set observation.environment_state to torch.ones({dim}) (every indicator "
+                        "positive) in each observation")
     supports_condition_guidance = True  # over features.condition_dim > 0 (module docstring)
 
     def __init__(self, policy: DiffusionPolicy, spec: AdapterSpec, features: DatasetFeatures,

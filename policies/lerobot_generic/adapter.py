@@ -140,6 +140,8 @@ class LeRobotAdapter(BackboneAdapter):
 
     name = "lerobot"
     accepts_condition = True  # as extra state dims (append_condition)
+    condition_deploy = ("append {dim} ones (every indicator positive) to observation.state, after "
+                        "the robot's state; the saved pre-processor passes them through")
     policy_type: ClassVar[str | None] = None  # bound by `bind`
     bound_path: ClassVar[str | None] = None
     _bound: ClassVar[dict[str, type[LeRobotAdapter]]] = {}

@@ -109,6 +109,8 @@ class _ConfigOnly:
 class Pi0Adapter(BackboneAdapter):
     name = "pi0"
     accepts_condition = True
+    condition_deploy = ("append {dim} ones (every indicator positive) to observation.state, after "
+                        "the robot's state; the saved pre-processor passes them through")
     supports_condition_guidance = True  # over features.condition_dim > 0 (module docstring)
 
     def __init__(self, net: PeftModel, tokenizer: Any, spec: AdapterSpec,
