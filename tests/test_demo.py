@@ -46,11 +46,19 @@ def test_demo_trains_il_and_hvd_rolls_them_out_on_the_same_scenes_and_prints_pai
     assert "too short to tell the methods apart" in printed
 
 
-def test_demo_names_the_log_of_a_run_that_failed(tmp_path, capsys):
+def test_demo_names_the_log_of_a_run_that_failed(tmp_path, capsys, monkeypatch):
+    from hvd_adapters.sim import demo
+
     out = tmp_path / "demo"
-    # a step count the config refuses makes the child `hvd-wrap train` exit 2
-    assert main(["demo", "--out", str(out), *SMALL, "--critic-steps", "-1",
-                 "--workers", "1"]) == 1
+    commands = demo.commands
+
+    def refused(*args, **kwargs):  # a setting the child's config refuses: it exits 2
+        train, evaluate = commands(*args, **kwargs)
+        return [*train, "--set", "critic_lr=-1"], evaluate
+
+    # (the demo's own counts are checked before any data are made: tests/test_probe_defects.py)
+    monkeypatch.setattr(demo, "commands", refused)
+    assert main(["demo", "--out", str(out), *SMALL, "--workers", "1"]) == 1
     err = capsys.readouterr().err
     assert "exited 2" in err and ".train.log" in err
 
