@@ -92,6 +92,23 @@ def test_kill_in_both_phases_then_resume_is_bit_identical(toy_root, tmp_path):
     assert not list((run / "checkpoints").glob(".*tmp*"))
 
 
+def test_a_conditioned_run_killed_in_phase_2_resumes_bit_identically(toy_root, tmp_path):
+    """Advantage conditioning drops each sample's indicators at random in phase 2: a resumed
+    run draws the same drops as one that was never stopped."""
+    args = ["--policy", "dp", "--dataset", str(toy_root), *TINY, "--set", "critic_steps=4",
+            "--set", "policy_steps=6", "--set", "save_freq=3", "--set", "method=conditioned"]
+    ref = _cli([*args, "--out", str(tmp_path / "ref")])
+    assert ref.returncode == 0, ref.stderr[-2000:]
+    run = tmp_path / "killed"
+    first = _cli([*args, "--out", str(run)], HVD_STOP_AFTER_STEP="policy:5")
+    assert first.returncode == 137
+    assert (run / "checkpoints" / "last").resolve().name == "policy-000003"
+    second = _cli(["--out", str(run), "--resume"])
+    assert second.returncode == 0, second.stderr[-2000:]
+    _assert_bit_identical(tmp_path / "ref" / "checkpoints" / "policy-000006",
+                          run / "checkpoints" / "policy-000006")
+
+
 @pytest.mark.slow  # ~45 s; test_kill_in_both_phases_then_resume_is_bit_identical is the CI one
 def test_real_sigkill_mid_phase_1_resumes_bit_identically(toy_root, tmp_path):
     """SIGKILL at an arbitrary moment (not a chosen step), then --resume."""
