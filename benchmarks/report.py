@@ -626,8 +626,11 @@ GRID_REPORT = "evidence_grid_report.json"
 # earlier grid results whose runs the report counts (evidence.py --include): cells trained
 # before their run folders were lost, each record matched to its cell by Job.trains_as
 GRID_INCLUDED = ("evidence_grid_cup_s1_a.json", "evidence_grid_cup_s1_b.json")
+# the grid's results file counts its own earlier runs too: a clone that lacks their run folders
+# runs only the cells still missing
 GRID_COMMAND = ("python benchmarks/evidence.py --grid all --jobs 2 "
-                + " ".join(f"--include benchmarks/results/{n}" for n in GRID_INCLUDED))
+                + " ".join(f"--include benchmarks/results/{n}"
+                           for n in (GRID_REPORT, *GRID_INCLUDED)))
 
 
 def grid_budget_text(data: dict) -> str:
