@@ -746,8 +746,18 @@ def grid_headline(data: dict) -> str:
                 f"{signed(d['stage_score_difference'], d['stage_score_difference_ci95'])}, "
                 f"success {signed(d['success_difference'], d['success_difference_ci95'])} "
                 f"({where}, {seeds_phrase(d['seeds'][0])})")
-        sentences.append(f"{layout['label'].split(' (')[0]}, HVD's default ({_named(row)}) "
-                         + "; ".join(said) + ".")
+        sentence = (f"{layout['label'].split(' (')[0]}, HVD's default ({_named(row)}) "
+                    + "; ".join(said) + ".")
+        chosen = choice["chosen"]
+        if chosen == "hvd_flat":
+            sentence += (" Here the hierarchy loses: on the cells measured, rule 3 chooses one "
+                         "flat critic")
+        elif chosen and chosen != row:
+            sentence += f" On the cells measured, rule 3 chooses {_named(chosen)}"
+        if chosen and chosen != row:
+            sentence += (" (provisional until the grid is complete; the default stays the "
+                         "factorisation rule's, and `hierarchy: flat` is a setting).")
+        sentences.append(sentence)
     measured = sum(len(c["episodes"]) for c in data["cells"])
     wanted = len(data["cells"]) * len(data["seed_list"])
     return (f"In simulation (WB-Sim data of generator version {GENERATOR_VERSION}, "
