@@ -119,3 +119,14 @@ def require_critics(ctx: ExtractionContext, name: str) -> tuple[torch.Tensor, to
     if ctx.advantages.shape[0] != ctx.data.num_frames:
         raise ValueError("fit_policy got another dataset than the critics were fitted on")
     return ctx.advantages, ctx.values
+
+
+def critic_weighted_targets(method: ExtractionMethod, ctx: ExtractionContext,
+                            beta: float) -> PolicyTargets:
+    """Every sample, weighted by `method`'s level_weights of the critics' credit and drawn in
+    proportion to them (policy_sampling "weighted"), with BC weight `beta`."""
+    advantages, values = require_critics(ctx, method.name)
+    critic_weights, _ = method.level_weights(ctx.cfg, advantages, values, ctx.factorises_by_part)
+    # policy sample h trains the window from h + action_offset: the critic chunk there
+    return PolicyTargets(torch.arange(ctx.data.num_frames), critic_weights[ctx.critic_rows],
+                         beta, weighted_draw=True)

@@ -10,7 +10,7 @@ from hvd_adapters.extraction.base import (
     ExtractionContext,
     ExtractionMethod,
     PolicyTargets,
-    require_critics,
+    critic_weighted_targets,
 )
 
 
@@ -32,9 +32,4 @@ class FilteredBC(ExtractionMethod):
         return weights.level_weights(advantages, cfg, values)
 
     def targets(self, ctx: ExtractionContext) -> PolicyTargets:
-        advantages, values = require_critics(ctx, self.name)
-        critic_weights, _ = self.level_weights(ctx.cfg, advantages, values,
-                                               ctx.factorises_by_part)
-        # policy sample h trains the window from h + action_offset: the critic chunk there
-        return PolicyTargets(torch.arange(ctx.data.num_frames), critic_weights[ctx.critic_rows],
-                             0.0, weighted_draw=True)  # the kept ones only: no BC term
+        return critic_weighted_targets(self, ctx, 0.0)  # the kept ones only: no BC term

@@ -28,7 +28,7 @@ from hvd_adapters.extraction.base import (
     ExtractionContext,
     ExtractionMethod,
     PolicyTargets,
-    require_critics,
+    critic_weighted_targets,
 )
 
 
@@ -52,12 +52,7 @@ class HVD(ExtractionMethod):
         return weights.level_weights(advantages, cfg, values)
 
     def targets(self, ctx: ExtractionContext) -> PolicyTargets:
-        advantages, values = require_critics(ctx, self.name)
-        critic_weights, _ = self.level_weights(ctx.cfg, advantages, values,
-                                               ctx.factorises_by_part)
-        # policy sample h trains the window from h + action_offset: the critic chunk there
-        return PolicyTargets(torch.arange(ctx.data.num_frames), critic_weights[ctx.critic_rows],
-                             ctx.cfg.beta, weighted_draw=True)
+        return critic_weighted_targets(self, ctx, ctx.cfg.beta)
 
     def describe(self, cfg, factorises_by_part: bool) -> dict:
         mode = weight_mode(cfg.awr_weights, factorises_by_part)
