@@ -768,6 +768,17 @@ def grid_headline(data: dict) -> str:
             "command that runs them: docs/EVIDENCE.md, \"The extraction grid\".")
 
 
+def seeds_ran(data: dict, backbone: str) -> str:
+    """"report seeds 1-3" or, where some cell lacks some, "of report seeds 1-3, run: seed 1"."""
+    full = data["seed_list"]
+    ran = sorted({int(s) for c in data["cells"] if c["backbone"] == backbone
+                  for s in c["episodes"]})
+    if ran == full:
+        return f"report {seeds_phrase(full)}"
+    return (f"of report {seeds_phrase(full)}, run: " + (seeds_phrase(ran) if ran else "none")
+            + " (per cell: docs/EVIDENCE.md's grid)")
+
+
 def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
     """The README's table for one backbone's default extraction `row`: per task (and the mean
     over the tasks), stage score and success [95 %] of IL on the expert part, the default and
@@ -796,7 +807,7 @@ def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
     header = ["row"] + [t if t != "mean" else "mean of " + ", ".join(layout["tasks"])
                         for t in tasks]
     return (f"{layout['label']}, WB-Sim, {grid_budget_text(data)}, "
-            f"{seeds_phrase(data['seed_list'])}; [95 %] hierarchical bootstrap (training seeds, "
+            f"{seeds_ran(data, backbone)}; [95 %] hierarchical bootstrap (training seeds, "
             f"then scenes); -: not run (`benchmarks/results/{GRID_REPORT}`):\n\n"
             + _md_table(header, body))
 
