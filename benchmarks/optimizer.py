@@ -20,7 +20,7 @@ import torch
 from common import command_line, write_results
 from tables import RESULTS
 
-from policies.dp.config import PRESETS
+from hvd_policies.dp.config import PRESETS
 
 
 def unet():

@@ -120,7 +120,7 @@ def worker_lerobot(root: str, workers: int, steps: int) -> dict:
 
     from hvd_adapters.adapter import DatasetFeatures
     from hvd_adapters.optim import make_optimizer
-    from policies.dp.adapter import DiffusionPolicyAdapter
+    from hvd_policies.dp.adapter import DiffusionPolicyAdapter
 
     torch.manual_seed(0)
     root = Path(root)

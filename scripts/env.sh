@@ -24,6 +24,6 @@ stamp=.venv/.hvd-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
   .venv/bin/python -m pip install -q -e ".[test]" 2>&1 | grep -v "^WARNING: Location" || true
-  .venv/bin/python -c "import hvd_adapters, policies, lerobot, torch" 
+  .venv/bin/python -c "import hvd_adapters, hvd_policies, lerobot, torch" 
   touch "$stamp"
 fi

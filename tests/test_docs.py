@@ -152,7 +152,7 @@ def user_world(tmp_path_factory):
     """The user's dataset and a LeRobot checkpoint of their own (a tiny Diffusion Policy, the
     policy most LeRobot users train first), made once for every file."""
     from hvd_adapters.adapter import DatasetFeatures
-    from policies.dp.adapter import DiffusionPolicyAdapter
+    from hvd_policies.dp.adapter import DiffusionPolicyAdapter
 
     root = tmp_path_factory.mktemp("user")
     dataset = make_user_dataset(root / "my_robot")

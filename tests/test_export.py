@@ -144,8 +144,8 @@ def test_exported_lerobot_act_acts_like_the_hvd_policy(toy_data, tmp_path):
 
 
 def test_exported_pi0_has_its_lora_merged(tmp_path):
-    from policies.pi0.adapter import Pi0Adapter
-    from policies.pi0.model import SizedPI0Policy
+    from hvd_policies.pi0.adapter import Pi0Adapter
+    from hvd_policies.pi0.model import SizedPI0Policy
 
     torch.manual_seed(0)
     features = Pi0Adapter.contract_features()
@@ -175,7 +175,7 @@ def test_exported_pi0_has_its_lora_merged(tmp_path):
 
 
 def test_an_adapter_without_a_lerobot_policy_is_refused(toy_data, tmp_path):
-    from policies.wbvima.adapter import WBVIMAAdapter
+    from hvd_policies.wbvima.adapter import WBVIMAAdapter
 
     features = DatasetFeatures(action_dim=21, state_dim=24)
     if hasattr(WBVIMAAdapter, "contract_features"):

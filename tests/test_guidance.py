@@ -314,7 +314,7 @@ def test_guided_lerobot_pi0_plans_once_and_executes_the_highest_q_chunk(toy_root
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     from hvd_adapters.data.offline import load_lerobot_dataset
-    from policies.pi0.model import char_tokenizer
+    from hvd_policies.pi0.model import char_tokenizer
 
     head = "observation.images.head"
     data = load_lerobot_dataset(toy_root_rgb_pcd, load_images=True)

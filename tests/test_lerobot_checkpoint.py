@@ -122,10 +122,10 @@ def test_a_run_whose_last_is_a_text_file_still_loads_and_resumes(dp_run, tmp_pat
 
 def test_tiny_pi0_checkpoint_loads_in_lerobot_and_acts_the_same(toy_root_rgb_pcd, tmp_path):
     """pi0 (tiny): LoRA on a random-initialised base, so the checkpoint is LeRobot's plain
-    layout with the LoRA merged; the sized type is LeRobot's once policies.pi0.model (its
+    layout with the LoRA merged; the sized type is LeRobot's once hvd_policies.pi0.model (its
     plug-in module) is imported; its character tokenizer is passed to the processors."""
     from hvd_adapters.data.offline import load_lerobot_dataset
-    from policies.pi0.model import SIZED_PI0_TYPE, char_tokenizer
+    from hvd_policies.pi0.model import SIZED_PI0_TYPE, char_tokenizer
 
     data = load_lerobot_dataset(toy_root_rgb_pcd, load_images=True)
     run = tmp_path / "run"
@@ -160,8 +160,8 @@ def test_pi0_on_a_base_checkpoint_is_lerobots_peft_layout_that_make_policy_loads
     from lerobot.policies.factory import make_policy
 
     from hvd_adapters.data.offline import load_lerobot_dataset
-    from policies.pi0.adapter import Pi0Adapter
-    from policies.pi0.model import char_tokenizer
+    from hvd_policies.pi0.adapter import Pi0Adapter
+    from hvd_policies.pi0.model import char_tokenizer
 
     data = load_lerobot_dataset(toy_root_rgb_pcd, load_images=True)
     fresh = {"preset": "tiny", "pi0": {"max_state_dim": data.features().state_dim}}
@@ -198,7 +198,7 @@ def test_a_dp_folder_saved_before_it_was_a_lerobot_checkpoint_still_loads(tmp_pa
     """The earlier layout: hvd's config.json, the adapter's own state dict, and a state-only DP
     that fed the state twice (an environment state as wide as the state)."""
     from hvd_adapters.adapter import BackboneAdapter, DatasetFeatures, example_batch
-    from policies.dp.adapter import DiffusionPolicyAdapter
+    from hvd_policies.dp.adapter import DiffusionPolicyAdapter
 
     features = DatasetFeatures(action_dim=21, state_dim=24)
     torch.manual_seed(0)

@@ -37,3 +37,26 @@ def test_import_alone_loads_no_torch():
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_the_backbones_import_under_the_projects_name():
+    """policies/<name>/ installs as hvd_policies.<name> (pyproject's package-dir), which no
+    other package's top-level `policies` shadows; the entry points name it so."""
+    import re
+    from importlib.metadata import entry_points
+    from pathlib import Path
+
+    import hvd_policies.dp.adapter
+
+    repo = Path(__file__).resolve().parents[1]
+    assert Path(hvd_policies.dp.adapter.__file__).resolve() == repo / "policies/dp/adapter.py"
+    for group in ("hvd_adapters.backbones", "hvd_adapters.families"):
+        found = entry_points(group=group)
+        assert found and all(ep.value.startswith("hvd_policies.") for ep in found), group
+    stale = re.compile(r"(?<![\w.])(from|import) policies\b|(?<![\w./])policies\.(dp|wbvima|pi0|"
+                       r"lerobot_generic)\b")
+    hits = [f"{p.relative_to(repo)}:{i}" for folder in ("hvd_adapters", "policies", "tests",
+                                                         "benchmarks", "docs")
+            for p in (repo / folder).rglob("*.*") if p.suffix in (".py", ".md")
+            for i, line in enumerate(p.read_text().splitlines(), 1) if stale.search(line)]
+    assert not hits, hits

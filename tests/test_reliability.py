@@ -178,7 +178,7 @@ def _nan_after(monkeypatch, owner, name: str, good_calls: int) -> None:
 
 def test_nan_policy_loss_stops_with_the_last_good_checkpoint(toy_root, tmp_path, capsys,
                                                              monkeypatch):
-    from policies.dp.adapter import DiffusionPolicyAdapter
+    from hvd_policies.dp.adapter import DiffusionPolicyAdapter
 
     _nan_after(monkeypatch, DiffusionPolicyAdapter, "per_element_loss", 3)
     out = tmp_path / "run"

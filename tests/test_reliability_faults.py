@@ -393,7 +393,7 @@ def test_out_on_a_read_only_filesystem_is_refused(toy_root, tmp_path, capsys, mo
 # ---- the generic LeRobot adapter given another backbone's checkpoint ------------------------
 def test_generic_adapter_names_the_backbone_a_checkpoint_holds(saved_run):
     from hvd_adapters.adapter import AdapterError
-    from policies.lerobot_generic.adapter import LeRobotAdapter
+    from hvd_policies.lerobot_generic.adapter import LeRobotAdapter
 
     folder = saved_run / "checkpoints" / "policy-000004" / "pretrained_model"
     with pytest.raises(AdapterError) as info:

@@ -43,15 +43,15 @@ from hvd_adapters.adapter import (
     DatasetFeatures,
     read_adapter_config,
 )
-from policies.dp.config import OPTIMIZER, PRESETS, default_crop_shape
-from policies.lerobot_generic.checkpoint import (
+from hvd_policies.dp.config import OPTIMIZER, PRESETS, default_crop_shape
+from hvd_policies.lerobot_generic.checkpoint import (
     align_normalization,
     default_processors,
     empty_env_state_feature,
     load_lerobot_weights,
     save_lerobot_checkpoint,
 )
-from policies.lerobot_generic.recorders import ELEMENT_LOSSES
+from hvd_policies.lerobot_generic.recorders import ELEMENT_LOSSES
 
 STATE = "observation.state"
 ENV_STATE = "observation.environment_state"

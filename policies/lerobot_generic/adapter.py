@@ -71,13 +71,13 @@ from hvd_adapters.adapter import (
     read_adapter_config,
 )
 from hvd_adapters.data.normalize import EPS as NORMALIZER_EPS
-from policies.lerobot_generic.checkpoint import (
+from hvd_policies.lerobot_generic.checkpoint import (
     default_processors,
     derived_env_state_width,
     empty_env_state_feature,
     save_lerobot_checkpoint,
 )
-from policies.lerobot_generic.config import (
+from hvd_policies.lerobot_generic.config import (
     CONTRACT_FEATURES,
     CONTRACT_TYPES,
     LOSS_MODES,
@@ -86,7 +86,7 @@ from policies.lerobot_generic.config import (
     PRESETS,
     ZERO_WIDTH_ENV_STATE,
 )
-from policies.lerobot_generic.recorders import ELEMENT_LOSSES, element_loss_for
+from hvd_policies.lerobot_generic.recorders import ELEMENT_LOSSES, element_loss_for
 
 STATE = "observation.state"
 ENV_STATE = "observation.environment_state"
@@ -402,7 +402,7 @@ def _preset_fields(policy_type: str, preset: str) -> dict[str, Any]:
                 "lerobot:smolvla: SmolVLA's processor (transformers' SmolVLMProcessor) needs "
                 "num2words; install LeRobot's smolvla extra: pip install 'lerobot[smolvla]'"
             )
-        from policies.lerobot_generic.tiny_vlm import tiny_smolvlm_dir
+        from hvd_policies.lerobot_generic.tiny_vlm import tiny_smolvlm_dir
 
         fields["vlm_model_name"] = str(tiny_smolvlm_dir())
     return fields
@@ -459,7 +459,7 @@ def _register_hvd_types(policy_type: str | None) -> None:
     """LeRobot policy types that hvd-adapters registers itself (policies/pi0/model.py's sized
     pi0) are known to LeRobot once their module is imported."""
     if policy_type in set(PRESET_TYPES.values()):
-        import policies.pi0.model  # noqa: F401  (registers the type with LeRobot)
+        import hvd_policies.pi0.model  # noqa: F401  (registers the type with LeRobot)
 
 
 def _replace(config: PreTrainedConfig, fields: dict[str, Any], policy_type: str):

@@ -62,10 +62,10 @@ from hvd_adapters.adapter import (
     DatasetFeatures,
     read_adapter_config,
 )
-from policies.lerobot_generic.adapter import append_condition, condition_stats
-from policies.lerobot_generic.checkpoint import save_lerobot_checkpoint
-from policies.lerobot_generic.recorders import ELEMENT_LOSSES
-from policies.pi0.config import (
+from hvd_policies.lerobot_generic.adapter import append_condition, condition_stats
+from hvd_policies.lerobot_generic.checkpoint import save_lerobot_checkpoint
+from hvd_policies.lerobot_generic.recorders import ELEMENT_LOSSES
+from hvd_policies.pi0.config import (
     CAMERA_ORDER,
     LORA_DEFAULTS,
     MAX_CAMERAS,
@@ -73,7 +73,7 @@ from policies.pi0.config import (
     PRESETS,
     SIZED_PRESETS,
 )
-from policies.pi0.model import (
+from hvd_policies.pi0.model import (
     SizedPI0Config,
     char_tokenizer,
     check_lerobot_version,

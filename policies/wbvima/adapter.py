@@ -22,8 +22,8 @@ import torch
 
 from hvd_adapters.adapter import AdapterError, AdapterSpec, BackboneAdapter, DatasetFeatures
 from hvd_adapters.hierarchy import ActionHierarchy, HierarchyError, resolve_hierarchy
-from policies.wbvima.config import OPTIMIZER, PRESETS, WBVIMAConfig
-from policies.wbvima.model import WBVIMA
+from hvd_policies.wbvima.config import OPTIMIZER, PRESETS, WBVIMAConfig
+from hvd_policies.wbvima.model import WBVIMA
 
 STATE = "observation.state"
 POINT_CLOUD = "observation.point_cloud"

@@ -32,8 +32,8 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
 from hvd_adapters.critics.point_cloud import PointNet
-from policies.wbvima.config import WBVIMAConfig
-from policies.wbvima.point_cloud import downsample
+from hvd_policies.wbvima.config import WBVIMAConfig
+from hvd_policies.wbvima.point_cloud import downsample
 
 
 def relu_mlp(in_dim: int, hidden_dim: int, hidden_depth: int, out_dim: int) -> nn.Sequential:

@@ -12,7 +12,7 @@ from lerobot.configs import NormalizationMode
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
 from hvd_adapters.adapter import HVD_ADAPTER_NAME, AdapterError, DatasetFeatures, example_batch
-from policies.dp.adapter import ENV_STATE, STATE, DiffusionPolicyAdapter
+from hvd_policies.dp.adapter import ENV_STATE, STATE, DiffusionPolicyAdapter
 
 C = 3
 FEATURES = DatasetFeatures(action_dim=21, state_dim=24, tasks=["t"], condition_dim=C)

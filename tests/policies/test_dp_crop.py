@@ -8,7 +8,7 @@ import json
 import torch
 
 from hvd_adapters.adapter import HVD_ADAPTER_NAME, DatasetFeatures, example_batch
-from policies.dp.adapter import DiffusionPolicyAdapter
+from hvd_policies.dp.adapter import DiffusionPolicyAdapter
 
 CAMERAS = ("observation.images.head", "observation.images.left_wrist")
 

@@ -11,7 +11,7 @@ import torch
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler
 
 from hvd_adapters.adapter import AdapterError, DatasetFeatures, example_batch
-from policies.dp.adapter import DiffusionPolicyAdapter
+from hvd_policies.dp.adapter import DiffusionPolicyAdapter
 
 FEATURES = DatasetFeatures(action_dim=4, state_dim=5)
 DDIM_5 = {"noise_scheduler_type": "DDIM", "num_inference_steps": 5}

@@ -14,7 +14,7 @@ from hvd_adapters.cli import main
 from hvd_adapters.hierarchy import PRESETS
 from hvd_adapters.objectives import per_element_weights, policy_loss
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
-from policies.lerobot_generic.adapter import ACTAdapter, LeRobotAdapter, SmolVLAAdapter
+from hvd_policies.lerobot_generic.adapter import ACTAdapter, LeRobotAdapter, SmolVLAAdapter
 
 STATE_ONLY = DatasetFeatures(action_dim=21, state_dim=24, tasks=["reach"])
 TINY = {"preset": "tiny"}
@@ -148,8 +148,8 @@ def test_an_adapter_folder_saved_with_its_lerobot_checkpoint_in_lerobot_still_lo
 def test_diffusion_and_pi0_run_in_element_mode_through_the_recorder_registry():
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-    from policies.lerobot_generic.recorders import ELEMENT_LOSSES, element_loss_for
-    from policies.pi0.model import SizedPI0Policy
+    from hvd_policies.lerobot_generic.recorders import ELEMENT_LOSSES, element_loss_for
+    from hvd_policies.pi0.model import SizedPI0Policy
 
     diffusion = get_adapter_class("lerobot:diffusion").build(STATE_ONLY, TINY)
     assert diffusion.loss_mode == "element"
@@ -164,7 +164,7 @@ def test_diffusion_and_pi0_run_in_element_mode_through_the_recorder_registry():
 
 def test_the_dp_adapter_and_lerobot_diffusion_record_the_same_element_loss():
     """One recorder for both: the same LeRobot network and batch give the same elements."""
-    from policies.dp.adapter import DiffusionPolicyAdapter
+    from hvd_policies.dp.adapter import DiffusionPolicyAdapter
 
     torch.manual_seed(0)
     dp = DiffusionPolicyAdapter.build(STATE_ONLY, {"preset": "tiny"})

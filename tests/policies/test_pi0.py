@@ -18,9 +18,9 @@ from peft import PeftModel
 from safetensors.torch import load_file
 
 from hvd_adapters.adapter import AdapterError, example_batch
-from policies.pi0.adapter import Pi0Adapter
-from policies.pi0.config import PRESETS
-from policies.pi0.model import SizedPI0Config, SizedPI0Policy, UnsupportedLeRobotVersion
+from hvd_policies.pi0.adapter import Pi0Adapter
+from hvd_policies.pi0.config import PRESETS
+from hvd_policies.pi0.model import SizedPI0Config, SizedPI0Policy, UnsupportedLeRobotVersion
 
 FEATURES = Pi0Adapter.contract_features()
 EXPERT_ATTENTION = r".*\.gemma_expert\..*\.self_attn\.(q|k|v|o)_proj"

@@ -14,8 +14,8 @@ import torch
 
 from hvd_adapters.adapter import AdapterError, example_batch
 from hvd_adapters.objectives import policy_loss
-from policies.pi0.adapter import Pi0Adapter
-from policies.pi0.model import SizedPI0Policy
+from hvd_policies.pi0.adapter import Pi0Adapter
+from hvd_policies.pi0.model import SizedPI0Policy
 
 BASE = Pi0Adapter.contract_features()
 C = 2

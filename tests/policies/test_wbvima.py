@@ -12,8 +12,8 @@ from hvd_adapters.adapter import AdapterError, DatasetFeatures, example_batch
 from hvd_adapters.critics.point_cloud import PointCloudTokenizer
 from hvd_adapters.hierarchy import PRESETS, ActionHierarchy
 from hvd_adapters.objectives import policy_loss
-from policies.wbvima.adapter import WBVIMAAdapter
-from policies.wbvima.point_cloud import (
+from hvd_policies.wbvima.adapter import WBVIMAAdapter
+from hvd_policies.wbvima.point_cloud import (
     crop_to_workspace,
     farthest_point_indices,
     farthest_point_sample,

@@ -14,7 +14,7 @@ import torch
 
 from hvd_adapters.adapter import CONFIG_NAME, AdapterError, example_batch
 from hvd_adapters.objectives import policy_loss
-from policies.wbvima.adapter import WBVIMAAdapter
+from hvd_policies.wbvima.adapter import WBVIMAAdapter
 
 C = 3
 PLAIN = WBVIMAAdapter.contract_features()
