@@ -842,22 +842,18 @@ def main_job_text() -> str:
 
 
 def main_job_context() -> str:
-    """Which evidence cells the main job ran, and where the same cell stands at the evidence
-    preset's budget (docs/EVIDENCE.md, after main_job_text)."""
-    task = load("main_job_cpu.json")["demo"]["task"]
-
-    def at_16k(name: str, row: str) -> str:
-        c = cell_of(load(name), task, "scarce", row)
-        return fig(c["success_rate"], c["ci95"])
-
-    return ("These are the cells of `python benchmarks/evidence.py --preset "
-            f"evidence_demo_3k --seeds tuning --tasks {task} --regimes scarce --rows "
-            "il_expert,pct_bc,hvd` (the demo runs the harness's commands). At 3,000 policy steps "
-            "the policies are undertrained: at the evidence preset's 16,000 the same task, "
-            "regime and tuning seed gave IL on the expert part "
-            f"{at_16k('evidence_generator2_tuning.json', 'il_expert')} and HVD "
-            f"{at_16k('evidence_credit_tuning.json', 'hvd')} (\"The settings behind the "
-            "defaults\").")
+    """What the main job trained, how long each part took, and the 45-minute target."""
+    data = load("main_job_cpu.json")
+    demo, minutes = data["demo"], data["wall_s"] / 60
+    trained = " and ".join(f"{r['label']} {r['train_s']:,.0f} s"
+                           for r in demo["rows"].values())
+    return (f"The demo trains the evidence cell on {demo['task']}'s scarce data at training seed "
+            f"{demo['seed']} (the grid's tuning seed), the two trainings side by side, one core "
+            f"each: {trained}; then {demo['eval_episodes']} paired scenes each. "
+            f"{minutes:.1f} minutes is "
+            + ("within" if minutes <= 45 else "over")
+            + " the 45-minute target for the main job on this machine: the two trainings of "
+            "2,000 critic + 16,000 policy steps take most of it.")
 
 
 EXTRACTION_TOY = ("extraction_toy.json", "extraction_toy_seed1.json", "extraction_toy_seed2.json")
