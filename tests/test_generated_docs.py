@@ -157,7 +157,7 @@ def _partial_grid() -> dict:
     return {**common.provenance(), **evidence.grid_payload(jobs, results, "evidence", (1, 2, 3))}
 
 
-def test_the_grid_renders_with_cells_not_run_and_is_not_yet_a_page(tmp_path, monkeypatch):
+def test_the_grid_renders_with_cells_not_run_and_is_a_section_of_the_evidence_page():
     data = _partial_grid()
     section = report.grid_section(data)
     assert "### The extraction grid" in section and report.GRID_COMMAND in section
@@ -165,14 +165,11 @@ def test_the_grid_renders_with_cells_not_run_and_is_not_yet_a_page(tmp_path, mon
     assert "dp WipeBoard hvd (seeds 1-3)" in section
     assert "| CupUpright | advantage-conditioned, per part | - | - | - |" in section
     table = report.grid_default_table(data, "dp")
-    assert "| **HVD, default weighting (normalized) - IL (expert part)**, stage score, paired " \
-           "| +0.10 [+0.10, +0.10] | - | - |" in table
+    assert "| **HVD, per-part weights (increment credit) - IL (expert part)**, stage score, " \
+           "paired | +0.10 [+0.10, +0.10] | - | - |" in table
     assert "| mean of CupUpright, WipeBoard |" in table
     assert "WB-VIMA" in report.grid_default_table(data, "wbvima_state")
-    # a grid results file being written is read by no page yet, and refused by none
-    results = tmp_path / "results"
-    shutil.copytree(report.RESULTS, results)
-    (results / report.GRID_REPORT).write_text(json.dumps(data, default=str))
-    monkeypatch.setattr(report, "RESULTS", results)
+    # the committed grid file is a section's: the evidence page and the index read it
     assert report.GRID_REPORT not in report.unread_results()
-    assert report.GRID_REPORT not in report.index_page()
+    assert f"`{report.GRID_REPORT}`" in report.index_page()
+    assert "### Defaults chosen by the grid" in report.section_grid()
