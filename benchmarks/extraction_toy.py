@@ -247,7 +247,7 @@ def simulate(steps: int = 2000, seed: int = 0,
     try:
         return _simulate(steps, seed, samples)
     finally:
-        torch.set_num_threads(threads)  # a test calling run() leaves its session as it found it
+        torch.set_num_threads(threads)  # the caller's thread count, as it was
 
 
 def _simulate(steps: int, seed: int, samples: int) -> tuple[dict, dict[str, np.ndarray]]:

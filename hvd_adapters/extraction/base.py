@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol
 
@@ -68,7 +69,7 @@ class PolicyTargets:
     condition_dropout: float = 0.0
 
 
-class ExtractionMethod:
+class ExtractionMethod(ABC):
     """One way of training the policy from the data (and the critics' values).
 
     Subclasses set `name` (their module's name), `trains_critics`, `summary` (the method in
@@ -80,6 +81,7 @@ class ExtractionMethod:
 
     def check(self, cfg: ExtractionSettings) -> None:
         """Refuse settings this method cannot run with (ConfigError), before a run starts."""
+        return  # a method with no settings of its own takes any
 
     def weighting_settings(self, cfg: ExtractionSettings) -> dict:
         """The weighting settings its weights use: the run's preset, overridden by explicit
@@ -97,8 +99,9 @@ class ExtractionMethod:
         method whose weights come from the critics."""
         raise ValueError(f"method {self.name!r} has no critic weights")
 
+    @abstractmethod
     def targets(self, ctx: ExtractionContext) -> PolicyTargets:
-        raise NotImplementedError
+        """What phase 2 trains on: every method's own (its file's one required method)."""
 
     def describe(self, cfg: ExtractionSettings, factorises_by_part: bool) -> dict[str, Any]:
         """What the run summary says of the extraction: the method, and how its weights or
