@@ -96,9 +96,21 @@ def _digest(obj) -> str:
     return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
+def package_defaults() -> dict:
+    """HVDConfig's defaults as a record names them: the settings a Job sets (flat names),
+    with the device beside them, not the run's blocks (policy, dataset, output_dir, wandb:
+    each Job sets its own). Records and run folders written while these values were the
+    defaults keep matching them (defaults_digest, Job.fingerprint)."""
+    config = HVDConfig()
+    out = asdict(config)
+    for block in ("policy", "dataset", "output_dir", "wandb"):
+        out.pop(block)
+    return {**out, "device": config.policy.device}
+
+
 def defaults_digest() -> str:
     """The package's config defaults, digested: recorded with each finished run."""
-    return _digest(asdict(HVDConfig()))
+    return _digest(package_defaults())
 
 
 @dataclass
@@ -124,7 +136,7 @@ class Job:
         d.pop("labels")
         if d["eval_batch_size"] == 1:  # the one-env rollouts every earlier run was evaluated by
             d.pop("eval_batch_size")
-        d["defaults"] = asdict(HVDConfig())
+        d["defaults"] = package_defaults()
         d["data_version"] = data_version()  # a run on another WB-Sim generator's data is stale
         return _digest(d)
 
@@ -137,7 +149,7 @@ class Job:
         def plain(x):
             return json.loads(json.dumps(x, sort_keys=True, default=str))
 
-        defaults = asdict(HVDConfig())
+        defaults = package_defaults()
 
         def effective(settings: dict) -> dict:  # a setting at its default is the same run
             return {k: v for k, v in settings.items() if k not in defaults or defaults[k] != v}

@@ -4,8 +4,9 @@ policy's checkpoint written and read (`save_checkpoint`, `save_policy`, `load_po
 pickle.
 
 Layout of a run folder (LeRobot's, `lerobot/common/train_utils.py`'s `save_checkpoint`):
-    config.json                    the run's settings, flat (HVDConfig's fields, policy, dataset)
-    train_config.json              the same, nested as `hvd-wrap train` parses them
+    config.json                    the run's settings (HVDConfig.to_dict, nested as parsed;
+                                   a run folder of the earlier flat layout also has
+                                   train_config.json, no longer read)
     logs/metrics.jsonl, logs/<phase>.csv   the training log (engine.RunLog)
     summary.json, summary.md, curves.png   the run summary (report.py)
     checkpoints/<phase>-<step>/    one checkpoint (`<step>` below):
@@ -51,7 +52,7 @@ from safetensors.torch import load_file, save_file
 
 from hvd_adapters import objectives
 from hvd_adapters.adapter import AdapterError, get_adapter_class
-from hvd_adapters.config import HVDConfig
+from hvd_adapters.config import HVDConfig, saved_tree
 from hvd_adapters.critics.build import build_critics
 from hvd_adapters.data.normalize import EPS, Normalizer
 from hvd_adapters.distributed import is_main_process
@@ -62,7 +63,6 @@ CHECKPOINT_FORMAT = 1  # algorithm/hvd.json's and training_state/state.json's fo
 
 # ---- the layout: every name in a run folder, its checkpoints and an export's HVD files ------
 CONFIG_JSON = "config.json"
-TRAIN_CONFIG_JSON = "train_config.json"
 SUMMARY_JSON = "summary.json"
 SUMMARY_MD = "summary.md"
 EVAL_REPORT_JSON = "eval_report.json"  # `hvd-wrap eval` of a run, beside its summary
@@ -89,7 +89,6 @@ class RunFolder:
         self.root = Path(root)
 
     config_json = property(lambda self: self.root / CONFIG_JSON)
-    train_config_json = property(lambda self: self.root / TRAIN_CONFIG_JSON)
     summary_json = property(lambda self: self.root / SUMMARY_JSON)
     summary_md = property(lambda self: self.root / SUMMARY_MD)
     curves_png = property(lambda self: self.root / CURVES_PNG)
@@ -600,8 +599,8 @@ def _read_policy(folder: CheckpointFolder, policy_class: type[PolicyT],
                               f"({err})") from err
     adapter = load_adapter(adapter_cls, folder.pretrained)
     config = HVDConfig.from_checkpoint(meta["config"], where=str(folder.root))
-    config.device = device or available_device(config.device)
-    adapter.to(config.device)
+    config.policy.device = device or available_device(config.policy.device)
+    adapter.to(config.policy.device)
     policy = policy_class(adapter, config)
     policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
     policy.normalizer = Normalizer.from_dict(meta["normalizer"])
@@ -611,7 +610,7 @@ def _read_policy(folder: CheckpointFolder, policy_class: type[PolicyT],
         policy.data_report = meta["data_report"]
     if meta["has_critics"]:
         critics = build_critics(policy.config, adapter.features, policy.hierarchy,
-                                device=config.device)
+                                device=config.policy.device)
         policy.q, policy.q_target, policy.v = critics.q, critics.q_target, critics.v
         load_state(policy.q, folder.q)
         load_state(policy.q_target, folder.q_target)
@@ -668,7 +667,8 @@ def _resume_from(last: Path, policy_class: type[PolicyT], expect_adapter: str | 
                  ) -> tuple[PolicyT, dict]:
     verify_checksums(last)
     # a run resumes on the device it trains on (training checks this machine has it)
-    saved = read_json(CheckpointFolder(last).hvd_json).get("config", {}).get("device", "cpu")
+    saved = saved_tree(read_json(CheckpointFolder(last).hvd_json).get("config", {})
+                       )["policy"].get("device", "cpu")
     policy = load_policy(last, policy_class, expect_adapter=expect_adapter, verify=False,
                          device=saved)
     folder = CheckpointFolder(last)

@@ -36,8 +36,6 @@ from hvd_adapters.checkpoint import CheckpointError, RunFolder
 from hvd_adapters.config import (
     ConfigError,
     HVDConfig,
-    HVDTrainConfig,
-    saved_settings,
     settings_help,
 )
 from hvd_adapters.critics.networks import CRITIC_PRESETS
@@ -56,7 +54,7 @@ from hvd_adapters.recipes import (
     load_recipe,
     merge_settings,
     parse_overrides,
-    resolve_train_config,
+    resolve_config,
 )
 from hvd_adapters.report import summary_text
 from hvd_adapters.stopping import Interrupted, NonFiniteLoss
@@ -149,7 +147,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.lists_settings = True
 
 
-def _settings_names(cls: type = HVDTrainConfig, prefix: str = "") -> set[str]:
+def _settings_names(cls: type = HVDConfig, prefix: str = "") -> set[str]:
     """Every setting's dotted name (policy.type, critic_steps, ...)."""
     names = set()
     for name, hint in get_type_hints(cls).items():
@@ -169,7 +167,7 @@ def parse_long_forms(items: list[str]) -> tuple[dict, dict]:
     from draccus import cfgparsing, utils
 
     class TreeParser(draccus.argparsing.ArgumentParser):
-        """draccus's parser of HVDTrainConfig, giving back what was written as a tree (not
+        """draccus's parser of HVDConfig, giving back what was written as a tree (not
         yet a config), to lay over a recipe and --set."""
 
         def _postprocessing(self, parsed_args):
@@ -195,7 +193,7 @@ def parse_long_forms(items: list[str]) -> tuple[dict, dict]:
         else:  # a key of a mapping setting (critic.width, policy_options.preset): as --set
             #      reads it, then checked against its schema; or no setting at all: named
             loose.append(f"{name}={value}")
-    parser = TreeParser(HVDTrainConfig, exit_on_error=False)
+    parser = TreeParser(HVDConfig, exit_on_error=False)
     for action in parser.parser._actions:
         action.choices = None  # a value's choices are checked with the settings' types
     try:
@@ -205,7 +203,7 @@ def parse_long_forms(items: list[str]) -> tuple[dict, dict]:
     return merge_settings(tree, parse_overrides(loose)), words
 
 
-def train_config_from_args(args) -> HVDTrainConfig:
+def config_from_args(args) -> HVDConfig:
     """The run's config from --recipe, --set, --name=value and the short flags (--policy,
     --dataset, --out, --expert-episodes, --short-episodes), later ones winning; with --resume,
     from the run folder."""
@@ -222,12 +220,13 @@ def train_config_from_args(args) -> HVDTrainConfig:
     extra = [(long_forms, "command line"), (flags, "command line")]
     if args.resume:
         return _resume_settings(args, extra)
-    return resolve_train_config(args.recipe, args.overrides, args.policy, args.dataset, extra)
+    return resolve_config(args.recipe, args.overrides, args.policy, args.dataset, extra)
 
 
-def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
-    """The train config of `--out RUN --resume`: the run folder's settings, with what may
-    change (RESUME_MAY_CHANGE) taken from the command line; anything else given must agree."""
+def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDConfig:
+    """The config of `--out RUN --resume`: the run folder's settings (its config.json), with
+    what may change (RESUME_MAY_CHANGE) taken from the command line; anything else given must
+    agree."""
     where = args.recipe or "settings"
     given, shown = layer_settings([(load_recipe(args.recipe), where),
                                    (parse_overrides(args.overrides), "--set"), *extra])
@@ -242,56 +241,47 @@ def _resume_settings(args, extra: list[tuple[dict, str]]) -> HVDTrainConfig:
         raise CheckpointError(f"{saved_path} is missing: {out} is not an hvd-wrap run "
                               f"folder to resume ({fix})")
     try:
-        saved = json.loads(saved_path.read_text())
-        policy_name, dataset_name = saved.pop("policy"), saved.pop("dataset")
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, AttributeError, TypeError) as err:
+        run_config = HVDConfig.from_checkpoint(json.loads(saved_path.read_text()),
+                                               where=str(saved_path))
+        if run_config.policy.type is None or run_config.dataset.root is None:
+            raise KeyError("policy.type" if run_config.policy.type is None else "dataset.root")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, TypeError, KeyError,
+            ConfigError) as err:
         raise CheckpointError(
             f"{saved_path} is damaged ({type(err).__name__}: {err}); it holds the run's settings "
-            "(policy, dataset and every HVDConfig field, also in "
-            "checkpoints/<step>/algorithm/hvd.json under 'config'): restore it from a copy, or "
-            "start the run again in a new --out") from err
-    nested = RunFolder(out).train_config_json
-    try:
-        json.loads(nested.read_text())
-    except FileNotFoundError:
-        pass  # a run folder older than it
-    except (OSError, ValueError) as err:
-        print(f"hvd-wrap: warning: {nested} is damaged ({type(err).__name__}: {err}); the run "
-              f"resumes from {saved_path.name}, which holds every setting, but "
-              f"{nested.name} no longer records them: restore it from a copy", file=sys.stderr)
-    saved = saved_settings(saved)
-    # config.json is flat (HVDConfig's fields and the dataset's flags): nested as parsed
-    run_policy = {"type": policy_name, "device": saved.pop("device", "cpu")}
-    run_dataset = {"root": dataset_name}
-    for key in ("expert_episodes", "short_episodes"):
-        value = saved.pop(key, None)
-        if value is not None:
-            run_dataset[key] = value
-    experts = run_dataset.get("expert_episodes")
-    if isinstance(experts, str):  # written as "0,3,7"
-        run_dataset["expert_episodes"] = parse_expert_episodes(experts)
+            "(also in checkpoints/<step>/algorithm/hvd.json under 'config'): restore it from a "
+            "copy, or start the run again in a new --out") from err
+    saved = run_config.to_dict()
     given_policy = dict(given.pop("policy", None) or {})
     given_dataset = dict(given.pop("dataset", None) or {})  # its flags are the run's
     for flag, name, kept in (("--policy", args.policy or given_policy.pop("type", None),
-                              policy_name),
+                              run_config.policy.type),
                              ("--dataset", args.dataset or given_dataset.get("root"),
-                              dataset_name)):
+                              run_config.dataset.root)):
         if name and not _same(flag, name, kept):
             raise ConfigError(f"--resume: {flag} {name!r} differs from the run's {kept!r} "
                               f"({saved_path}); drop {flag} or start a new run")
-    saved_fields = {**saved, "device": run_policy["device"]}
-    saved_tree = {**saved, "policy": run_policy, "dataset": run_dataset, "output_dir": str(out)}
-    tree, _ = layer_settings([(saved_tree, str(saved_path)),
+    tree, _ = layer_settings([({**saved, "output_dir": str(out)}, str(saved_path)),
                               ({**given, "policy": given_policy}, where)])
-    resumed = HVDTrainConfig.from_dict(tree, where=where, shown=shown)
-    new, defaults = resumed.algorithm().to_dict(), HVDConfig().to_dict()
-    # settings a run folder predates take their defaults; progress and keep_last may change
-    changed = sorted(k for k in new if k not in RESUME_MAY_CHANGE
-                     and new[k] != saved_fields.get(k, defaults.get(k)))
+    resumed = HVDConfig.from_dict(tree, where=where, shown=shown)
+    changed = sorted(k for k, v in _leaves(resumed.to_dict()).items()
+                     if k not in (*RESUME_MAY_CHANGE, "output_dir")
+                     and v != _leaves(saved).get(k))
     if changed:
         raise ConfigError(f"--resume: settings {changed} differ from the run's "
                           f"({saved_path}); a resumed run keeps its settings")
     return resumed
+
+
+def _leaves(tree: dict, prefix: str = "") -> dict:
+    """{dotted name: value} of a config's tree (its blocks' settings as block.name)."""
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and key in ("policy", "dataset", "wandb"):
+            out.update(_leaves(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
 
 
 def _same(flag: str, given: str, kept: str) -> bool:
@@ -315,22 +305,20 @@ def run_training(args) -> int:
     rank, world = _init_distributed()
     args.resume = getattr(args, "resume", False)
     phases = getattr(args, "phases", PHASES)
-    train_config = train_config_from_args(args)  # every setting checked: nothing written yet
-    config = train_config.algorithm()
+    config = config_from_args(args)  # every setting checked: nothing written yet
     _check_steps(config, phases)
     if rank == 0 and not args.resume:
         _note_the_scale(config)
-    safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", train_config.policy.type).strip("_")
-    out = Path(train_config.output_dir
+    safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", config.policy.type).strip("_")
+    out = Path(config.output_dir
                or f"runs/{safe_name}-{config.method}-{time.strftime('%Y%m%d-%H%M%S')}")
     check_out_folder(out)  # before a dataset name is resolved: that may build the dataset
-    root = resolve_dataset(train_config.dataset.root)
-    train_config = dataclasses.replace(
-        train_config, output_dir=str(out),
-        dataset=dataclasses.replace(train_config.dataset, root=str(root)))
+    root = resolve_dataset(config.dataset.root)
+    config = dataclasses.replace(config, output_dir=str(out),
+                                 dataset=dataclasses.replace(config.dataset, root=str(root)))
     try:
-        run = train(HVDPolicy(train_config.policy.type, config), settings=train_config,
-                    resume=args.resume or None, phases=phases, started_by="hvd-wrap")
+        run = train(config, HVDPolicy(config.policy.type, config), resume=args.resume or None,
+                    phases=phases, started_by="hvd-wrap")
     except Interrupted as err:
         if err.signal == signal.SIGTERM:
             print(f"hvd-wrap: stopped by SIGTERM: {err}", file=sys.stderr)
@@ -381,7 +369,7 @@ def _note_the_scale(config) -> None:
     """The defaults are the paper's scale (30,000 + 50,000 steps, its critic): hours to days on
     a CPU (README, "Full scale", measured there). Say so before the run starts, with the line
     that checks the whole path first (README's quick start)."""
-    if config.device != "cpu" or config.critic_steps + config.policy_steps < 20_000:
+    if config.policy.device != "cpu" or config.critic_steps + config.policy_steps < 20_000:
         return
     print(f"hvd-wrap: note: {config.critic_steps:,} critic + {config.policy_steps:,} policy "
           f"steps (critic_preset {config.critic_preset}) on the CPU are the paper's scale: hours "

@@ -1,12 +1,11 @@
 """The settings of an HVD run, typed, with the paper's defaults (Table 10).
 
-Two dataclasses, one set of algorithm fields (HVDSettings):
-- HVDConfig: the algorithm block the engine, checkpoints and exports read (cfg.critic_steps,
-  cfg.weighting_settings(), ...); saved in every checkpoint's hvd.json and in a run's
-  config.json, so its field names do not change.
-- HVDTrainConfig: what `hvd-wrap train` parses (draccus, as LeRobot's `lerobot-train`), with
-  LeRobot's names where the meaning is the same: `policy.{type,path,device}`, `dataset.root`,
-  `output_dir`, `save_freq`, `log_freq`, `wandb.enable`. `.algorithm()` is its HVDConfig.
+One dataclass, HVDConfig: the algorithm's settings (cfg.critic_steps, cfg.weighting_settings(),
+...) and the run's blocks in LeRobot's names (policy.{type,path,device}, dataset.root,
+output_dir, save_freq, log_freq, wandb.enable). `hvd-wrap train` parses it as LeRobot's
+`lerobot-train` parses its config (draccus), wrap_policy builds it, a run folder saves it in one
+file (config.json) and every checkpoint in its hvd.json; a run folder or checkpoint written with
+earlier names or the earlier flat layout reads back through saved_tree.
 
 A recipe, `--set key=value` or `--key=value` fills them; every value is checked against its
 field's type (typing.get_type_hints, not the annotation's text), every preset name against the
@@ -78,9 +77,39 @@ PolicySampling = Literal["uniform", "weighted"]
 LevelAdvantage = Literal["paper", "increment"]
 
 
+
 @dataclass
-class HVDSettings:
-    """The algorithm's settings, shared by HVDConfig and HVDTrainConfig."""
+class PolicyConfig:
+    type: str | None = None  # a registered adapter: dp, pi0, wbvima, lerobot:<type>, a plug-in
+    path: str | None = None  # a pretrained checkpoint folder to start from (lerobot:*, pi0)
+    device: str = "cpu"  # cpu | cuda | cuda:N | mps
+
+
+@dataclass
+class DatasetConfig:
+    root: str | None = None  # a LeRobot v3 dataset folder, or wb50 / wb50-sim / toy
+    expert_episodes: list[int] | None = None  # expert episode indices (no 'source' column)
+    short_episodes: ShortEpisodes = "skip"  # episodes shorter than one chunk: skip | refuse
+
+
+@dataclass
+class WandBConfig:
+    enable: bool = False  # log to Weights & Biases too (the same as loggers: [wandb])
+
+
+# The options that hold a pretrained checkpoint to start from, by adapter family
+# (policy.path, as LeRobot's --policy.path); other adapters train from scratch.
+START_FROM_OPTION = {"lerobot": "path", "pi0": "checkpoint"}
+
+
+@dataclass
+class HVDConfig:
+    """Every setting of a run: the algorithm's (the paper's defaults, Table 10), then the
+    run's blocks in LeRobot's names (policy.{type,path,device}, dataset.root, output_dir,
+    save_freq, log_freq, wandb.enable). `hvd-wrap train` parses it (draccus, as
+    `lerobot-train`), wrap_policy builds it, every run folder saves it once (config.json)
+    and every checkpoint in hvd.json."""
+
 
     # --- method: the policy extraction, one file of hvd_adapters/extraction/ each ---
     # hvd (AWR + BC, Eq. 8-10) | conditioned (advantage-conditioned BC) | il_expert (weights 1,
@@ -177,15 +206,16 @@ class HVDSettings:
     keep_last: int = 0  # keep only the newest N checkpoints (0: all); the newest intact one stays
     progress: bool = True  # a progress bar per phase
     loggers: list[str] = field(default_factory=list)  # tensorboard, wandb (CSV/JSONL always)
-
-
-@dataclass
-class HVDConfig(HVDSettings):
-    device: str = "cpu"  # cpu | cuda | cuda:N | mps
-    log_freq: int = 50  # log the losses every N steps
+    # --- the run: the policy, its data, where and how it is saved (LeRobot's names) ---
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    output_dir: str | None = None  # the run folder; None: runs/<policy>-<method>-<time>
     save_freq: int = 0  # checkpoint every N steps; 0: only at the end of each phase
+    log_freq: int = 50  # log the losses every N steps
+    wandb: WandBConfig = field(default_factory=WandBConfig)
 
     def validate(self) -> HVDConfig:
+        """Every setting's check, each in this one place (tests/test_config.py lists them)."""
         _check_types(self)
         from hvd_adapters.extraction import method_names
 
@@ -230,7 +260,8 @@ class HVDConfig(HVDSettings):
         self._validate_optimisation()
         check_critic_settings(self.critic_preset, self.critic)
         check_hierarchy_setting(self.hierarchy, self.level_order)
-        _check_device(self.device)
+        _check_device(self.policy.device)
+        self._validate_run_blocks()
         if self.keep_last < 0:
             raise ConfigError(f"keep_last must be >= 0 (0 keeps every checkpoint), got "
                               f"{self.keep_last}")
@@ -272,6 +303,34 @@ class HVDConfig(HVDSettings):
         if self.log_freq < 1:
             raise ConfigError(f"log_freq must be >= 1 (log the losses every N steps), got "
                               f"{self.log_freq}")
+
+    def _validate_run_blocks(self) -> None:
+        if any(e < 0 for e in self.dataset.expert_episodes or ()):
+            raise ConfigError(f"dataset.expert_episodes must be episode indices >= 0, got "
+                              f"{self.dataset.expert_episodes}")
+        if self.policy.path is not None:
+            option = START_FROM_OPTION.get((self.policy.type or "").split(":")[0])
+            if option is None:
+                raise ConfigError(
+                    f"policy.path: the {self.policy.type!r} policy does not start from a "
+                    f"checkpoint; policy.path is read by {sorted(START_FROM_OPTION)} "
+                    "(e.g. --policy lerobot --policy.path=FOLDER), or drop it")
+            if self.policy_options.get(option) not in (None, self.policy.path):
+                raise ConfigError(f"policy.path {self.policy.path!r} and policy_options."
+                                  f"{option} {self.policy_options[option]!r} differ; give one")
+
+    def adapter_options(self) -> dict:
+        """The options the adapter is built with: policy_options, with policy.path as the
+        option that names the checkpoint to start from (START_FROM_OPTION)."""
+        options = dict(self.policy_options)
+        if self.policy.path is not None:
+            options[START_FROM_OPTION[(self.policy.type or "").split(":")[0]]] = self.policy.path
+        return options
+
+    def logger_names(self) -> list[str]:
+        """The loggers beside CSV/JSONL: `loggers`, and wandb where wandb.enable asks for it."""
+        return [*self.loggers, *(["wandb"] if self.wandb.enable
+                                 and "wandb" not in self.loggers else [])]
 
     def _validate_guidance(self) -> None:
         if self.guidance_samples < 1:
@@ -317,26 +376,35 @@ class HVDConfig(HVDSettings):
         return out
 
     def to_dict(self) -> dict:
+        """The settings as a tree, nested as parsed (a run's config.json, hvd.json's
+        "config")."""
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: Mapping, where: str = "config",
+    def from_dict(cls, data: Mapping, where: str = "settings",
+                  shown: Mapping[str, str] | None = None,
                   also_allowed: tuple[str, ...] = ()) -> HVDConfig:
-        """`also_allowed`: keys the caller reads itself (a recipe's policy, dataset): never
-        passed here, but offered as the close match of a misspelt key. Every mistyped value
-        and every unknown key is reported in one message, the mistyped values first."""
-        if isinstance(data.get("loggers"), str):  # loggers=tensorboard: one logger
-            data = {**data, "loggers": [data["loggers"]]}
-        return cls(**typed_fields(cls, data, where, also_allowed)).validate()
+        """From a recipe's / --set's / config.json's tree; the short forms `policy: NAME` and
+        `dataset: NAME` are read as policy.type and dataset.root. `shown`: {nested name: the
+        name the user wrote}, for messages; `also_allowed`: keys the caller reads itself,
+        offered as the close match of a misspelt key. Every mistyped value and every unknown
+        key is reported in one message, the mistyped values first."""
+        data, names = normalize_settings(data, where)
+        values = typed_fields(cls, data, where, also_allowed, shown={**names, **(shown or {})})
+        for name, block in (("policy", PolicyConfig), ("dataset", DatasetConfig),
+                            ("wandb", WandBConfig)):
+            values[name] = block(**values.get(name, {}))
+        return cls(**values).validate()
 
     @classmethod
     def from_checkpoint(cls, data: Mapping, where: str) -> HVDConfig:
-        """A checkpoint's saved settings (hvd.json's "config", every field written), under
-        their present names (saved_settings). One saved before the level credit was a setting
-        weighted each level by u_i = Q_i - V: it is read back as level_credit "paper"; one
-        saved before awr_weights was a setting weighted every backbone per part: it is read
-        back as awr_weights "per_part"; so its phase 2 goes on with the weights it began."""
-        data = saved_settings(data)
+        """A run's saved settings (config.json, hvd.json's "config"), under their present
+        names and layout (saved_tree: a run folder written with the flat layout loads too).
+        One saved before the level credit was a setting weighted each level by
+        u_i = Q_i - V: it is read back as level_credit "paper"; one saved before awr_weights
+        was a setting weighted every backbone per part: it is read back as awr_weights
+        "per_part"; so its phase 2 goes on with the weights it began."""
+        data = saved_tree(data)
         if "level_credit" not in data:
             data = {**data, "level_credit": "paper"}
         if "awr_weights" not in data:
@@ -366,93 +434,10 @@ class HVDConfig(HVDSettings):
                 raise ConfigError(f"wrap_policy: critic must be a critic preset name "
                                   f"({critic_preset_names()}) or a mapping of CriticConfig "
                                   f"overrides, got {critic!r}")
-        return cls.from_dict({"hierarchy": hierarchy, **settings}, where="wrap_policy")
-
-
-# ---- the training command's config: LeRobot's names, nested as lerobot-train's ------------
-@dataclass
-class PolicyConfig:
-    type: str | None = None  # a registered adapter: dp, pi0, wbvima, lerobot:<type>, a plug-in
-    path: str | None = None  # a pretrained checkpoint folder to start from (lerobot:*, pi0)
-    device: str = "cpu"  # cpu | cuda | cuda:N | mps
-
-
-@dataclass
-class DatasetConfig:
-    root: str | None = None  # a LeRobot v3 dataset folder, or wb50 / wb50-sim / toy
-    expert_episodes: list[int] | None = None  # expert episode indices (no 'source' column)
-    short_episodes: ShortEpisodes = "skip"  # episodes shorter than one chunk: skip | refuse
-
-
-@dataclass
-class WandBConfig:
-    enable: bool = False  # log to Weights & Biases too (the same as loggers: [wandb])
-
-
-# The options that hold a pretrained checkpoint to start from, by adapter family
-# (policy.path, as LeRobot's --policy.path); other adapters train from scratch.
-START_FROM_OPTION = {"lerobot": "path", "pi0": "checkpoint"}
-
-
-@dataclass
-class HVDTrainConfig(HVDSettings):
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
-    dataset: DatasetConfig = field(default_factory=DatasetConfig)
-    output_dir: str | None = None  # the run folder; None: runs/<policy>-<method>-<time>
-    save_freq: int = 0  # checkpoint every N steps; 0: only at the end of each phase
-    log_freq: int = 50  # log the losses every N steps
-    wandb: WandBConfig = field(default_factory=WandBConfig)
-
-    def algorithm(self) -> HVDConfig:
-        """The HVDConfig of this run (what the engine and the checkpoints read)."""
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(HVDSettings)}
-        loggers = list(self.loggers)
-        if self.wandb.enable and "wandb" not in loggers:
-            loggers.append("wandb")
-        policy_options = dict(self.policy_options)
-        if self.policy.path is not None:
-            family = (self.policy.type or "").split(":")[0]
-            option = START_FROM_OPTION.get(family)
-            if option is None:
-                raise ConfigError(
-                    f"policy.path: the {self.policy.type!r} policy does not start from a "
-                    f"checkpoint; policy.path is read by {sorted(START_FROM_OPTION)} "
-                    "(e.g. --policy lerobot --policy.path=FOLDER), or drop it")
-            if policy_options.get(option) not in (None, self.policy.path):
-                raise ConfigError(f"policy.path {self.policy.path!r} and policy_options."
-                                  f"{option} {policy_options[option]!r} differ; give one")
-            policy_options[option] = self.policy.path
-        values.update(loggers=loggers, policy_options=policy_options)
-        return HVDConfig(**values, device=self.policy.device, log_freq=self.log_freq,
-                         save_freq=self.save_freq)
-
-    def validate(self) -> HVDTrainConfig:
-        _check_types(self)
-        self.algorithm().validate()
-        if any(e < 0 for e in self.dataset.expert_episodes or ()):
-            raise ConfigError(f"dataset.expert_episodes must be episode indices >= 0, got "
-                              f"{self.dataset.expert_episodes}")
-        return self
-
-    def to_dict(self) -> dict:
-        """The resolved config, nested as it is parsed (train_config.json)."""
-        import draccus
-
-        return draccus.encode(self)
-
-    @classmethod
-    def from_dict(cls, data: Mapping, where: str = "settings",
-                  shown: Mapping[str, str] | None = None) -> HVDTrainConfig:
-        """From a recipe's / --set's / train_config.json's tree; the short forms `policy: NAME`
-        and `dataset: NAME` are read as policy.type and dataset.root. `shown`: {nested name:
-        the name the user wrote}, for messages."""
-        data, names = normalize_settings(data, where)
-        shown = {**names, **(shown or {})}
-        values = typed_fields(cls, data, where, shown=shown)
-        for name, block in (("policy", PolicyConfig), ("dataset", DatasetConfig),
-                            ("wandb", WandBConfig)):
-            values[name] = block(**values.get(name, {}))
-        return cls(**values).validate()
+        tree = {"hierarchy": hierarchy, **settings}
+        if "device" in tree:  # wrap_policy(device=...): where the policy trains and acts
+            tree["policy"] = {**tree.get("policy", {}), "device": tree.pop("device")}
+        return cls.from_dict(tree, where="wrap_policy")
 
 
 # Settings a run folder written before their present names holds under their earlier ones
@@ -466,9 +451,27 @@ RENAMED = {"chunk_size": "critic_chunk_size", "value_baseline": "state_value_sha
            "warmup_steps": "policy_warmup_steps"}
 
 
-def saved_settings(data: Mapping) -> dict:
-    """A run folder's saved HVDConfig fields under their present names (RENAMED)."""
-    return {RENAMED.get(k, k): v for k, v in data.items()}
+def saved_tree(data: Mapping) -> dict:
+    """A saved config (a run folder's config.json, hvd.json's "config") as HVDConfig's tree:
+    earlier names under their present ones (RENAMED), and the earlier flat layout (the device,
+    expert episodes and short-episode rule beside the algorithm's fields; policy and dataset
+    as names) nested as HVDConfig holds them. The keys of the earlier run folders' second file
+    (train_config.json) are HVDConfig's own."""
+    out = {RENAMED.get(k, k): (dict(v) if isinstance(v, Mapping) else v) for k, v in data.items()}
+    for key, inner in (("policy", "type"), ("dataset", "root")):
+        if not isinstance(out.get(key), Mapping):
+            out[key] = {inner: out[key]} if key in out else {}
+    if "device" in out:
+        out["policy"].setdefault("device", out.pop("device"))
+    for key in ("expert_episodes", "short_episodes"):
+        if key in out:
+            value = out.pop(key)
+            if value is not None:
+                out["dataset"].setdefault(key, value)
+    experts = out["dataset"].get("expert_episodes")
+    if isinstance(experts, str):  # the flat layout wrote the flag as typed: "0,3,7"
+        out["dataset"]["expert_episodes"] = [int(x) for x in experts.split(",") if x]
+    return out
 
 
 def normalize_settings(data: Mapping, where: str) -> tuple[dict, dict]:
@@ -713,7 +716,7 @@ def _check_device(device: object) -> None:
 
 # ---- --help and docs/SETTINGS.md: every setting with its type and default -----------------
 def setting_rows() -> list[tuple[str, str, str, str]]:
-    """(name, type, default, what it is) for each setting of HVDTrainConfig (nested ones as
+    """(name, type, default, what it is) for each setting of HVDConfig (nested ones as
     block.name), then the critic's fields (critic.*, at the paper preset's defaults); the
     text is the field's comment in this file."""
     from draccus.wrappers.docstring import get_attribute_docstring
@@ -741,7 +744,7 @@ def setting_rows() -> list[tuple[str, str, str, str]]:
             rows.append((f"{prefix}{f.name}", type_name, repr(getattr(defaults, f.name)),
                          text.strip()))
 
-    describe(HVDTrainConfig, "", HVDTrainConfig())
+    describe(HVDConfig, "", HVDConfig())
     describe(CriticConfig, "critic.", CriticConfig())
     return rows
 

@@ -121,7 +121,7 @@ class RunLog:
 
 
 def _external_sink(name: str, log_dir: Path):
-    """TensorBoard or Weights & Biases, beside the CSV/JSONL logs (HVDConfig.loggers; the
+    """TensorBoard or Weights & Biases, beside the CSV/JSONL logs (HVDConfig.logger_names(); the
     config checked that the package is installed before the run started)."""
     if name == "tensorboard":
         from torch.utils.tensorboard import SummaryWriter
@@ -329,7 +329,7 @@ def policy_phase(adapter, batches: BatchMaker, pool: torch.Tensor, element_weigh
         batch = batches.policy_batch(idx)
         if condition is not None:
             kept = (torch.rand(len(idx)) >= condition_dropout).to(condition.dtype)
-            batch["condition"] = (condition[idx] * kept.unsqueeze(1)).to(cfg.device)
+            batch["condition"] = (condition[idx] * kept.unsqueeze(1)).to(cfg.policy.device)
         elements = model(batch)
         mask = adapter.loss_mask(batch)
         expert = is_expert[idx].to(elements.device)
@@ -395,7 +395,7 @@ def batch_maker(policy, data: OfflineData) -> BatchMaker:
     """The batches of both phases over `data`, normalised by the policy's normaliser."""
     cfg = policy.config
     windows = build_chunk_windows(data, cfg.critic_chunk_size, cfg.gamma, cfg.reward_scale)
-    return BatchMaker(data, policy.normalizer, windows, policy.adapter.spec, cfg.device)
+    return BatchMaker(data, policy.normalizer, windows, policy.adapter.spec, cfg.policy.device)
 
 
 def fresh_critics(policy, data: OfflineData) -> None:
@@ -403,7 +403,7 @@ def fresh_critics(policy, data: OfflineData) -> None:
     (seeded from seed + 1), set on the policy."""
     cfg = policy.config
     critics = build_critics(cfg, data.features(), policy.hierarchy, seed=cfg.seed + 1,
-                            device=cfg.device)
+                            device=cfg.policy.device)
     policy.q, policy.q_target, policy.v = critics.q, critics.q_target, critics.v
 
 
@@ -432,7 +432,7 @@ class Trainer:
     @property
     def log(self) -> RunLog:
         if self._log is None:
-            self._log = RunLog(self.run, self.cfg.loggers)
+            self._log = RunLog(self.run, self.cfg.logger_names())
         return self._log
 
     def fit(self, resume: dict | None = None,

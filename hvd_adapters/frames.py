@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from hvd_adapters.checkpoint import CheckpointError, RunFolder
+from hvd_adapters.config import saved_tree
 from hvd_adapters.data.offline import DatasetError, OfflineData
 from hvd_adapters.data.select import frames_fingerprint, training_data
 
@@ -42,10 +43,11 @@ class TrainingFrames:
         return self.data.is_expert
 
 
-def run_settings(checkpoint: Path) -> dict:
-    """The settings hvd-wrap saved for the run of `checkpoint` (a run folder or one of its
-    checkpoints): its config.json, {} for a checkpoint outside a run folder (a save_pretrained
-    folder) or a run folder without one."""
+def run_dataset(checkpoint: Path) -> dict:
+    """The dataset block hvd-wrap saved for the run of `checkpoint` (a run folder or one of its
+    checkpoints; config.json's "dataset", config.saved_tree: root, expert_episodes,
+    short_episodes), {} for a checkpoint outside a run folder (a save_pretrained folder) or a
+    run folder without one."""
     checkpoint = Path(checkpoint)
     for folder in (checkpoint, checkpoint.parent.parent):
         run = RunFolder(folder)
@@ -60,19 +62,10 @@ def run_settings(checkpoint: Path) -> dict:
                        else f"it holds a {type(settings).__name__}, not the settings mapping")
                 raise CheckpointError(
                     f"{path} is damaged ({why}); it holds the run's settings (policy, dataset "
-                    "and every HVDConfig field, also in checkpoints/<step>/algorithm/hvd.json "
+                    "and every setting, also in checkpoints/<step>/algorithm/hvd.json "
                     "under 'config'): restore it from a copy")
-            return settings
+            return saved_tree(settings)["dataset"]
     return {}
-
-
-def episode_list(value) -> list[int] | None:
-    """A run's saved expert episodes: "0,3,7" (the flag as typed) or [0, 3, 7]."""
-    if value is None or value == "" or value == []:
-        return None
-    if isinstance(value, str):
-        return [int(x) for x in value.split(",")]
-    return [int(x) for x in value]
 
 
 def training_frames(checkpoint: str | Path, tasks: list | None, chunk_size: int,
@@ -86,14 +79,14 @@ def training_frames(checkpoint: str | Path, tasks: list | None, chunk_size: int,
     of the run's cached advantages; a dataset giving another count is refused, naming both.
     `fingerprint`: the run's data_report one (data.select.frames_fingerprint); a dataset whose
     frames differ from it is refused too."""
-    settings = run_settings(Path(checkpoint))
-    root = dataset_root if dataset_root is not None else settings.get("dataset")
+    settings = run_dataset(Path(checkpoint))
+    root = dataset_root if dataset_root is not None else settings.get("root")
     if root is None:
         raise DatasetError(f"which dataset was {checkpoint} trained on? Its run folder has no "
                            "config.json naming it (or it trained on data in memory): pass the "
                            "dataset root (--dataset ROOT)")
-    experts = expert_episodes if expert_episodes is not None else episode_list(
-        settings.get("expert_episodes"))
+    experts = expert_episodes if expert_episodes is not None else settings.get(
+        "expert_episodes")
     short = short_episodes or settings.get("short_episodes") or "skip"
     data, _ = training_data(root, tasks, chunk_size, short, experts,
                             tuple(dict.fromkeys((INDEX, *columns))), load_images=load_images)

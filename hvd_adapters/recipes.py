@@ -1,6 +1,7 @@
-"""Recipes: YAML files of settings (HVDTrainConfig's: HVDConfig's fields, `policy`, `dataset`).
+"""Recipes: YAML files of settings (HVDConfig's, with the short forms `policy: NAME`, `dataset:
+NAME`).
 
-A recipe is data, never code: read with yaml.safe_load, validated by HVDTrainConfig.from_dict
+A recipe is data, never code: read with yaml.safe_load, validated by HVDConfig.from_dict
 (unknown keys and wrong types are refused with the allowed values), overridable from the
 command line with `--set key=value` or `--key=value`. `base: FILE` (or a list of files) names
 recipes it starts from, resolved relative to the recipe's own folder; its own keys then
@@ -18,7 +19,6 @@ from hvd_adapters.adapter import get_adapter_class, registered_adapters
 from hvd_adapters.config import (
     ConfigError,
     HVDConfig,
-    HVDTrainConfig,
     normalize_settings,
     typed_fields,
 )
@@ -137,9 +137,8 @@ def layer_settings(layers: list[tuple[dict, str]]) -> tuple[dict, dict]:
     return tree, shown
 
 
-def resolve_train_config(recipe: str | None, overrides: list[str], policy_flag: str | None,
-                         dataset_flag: str | None, extra: list[tuple[dict, str]] = ()
-                         ) -> HVDTrainConfig:
+def resolve_config(recipe: str | None, overrides: list[str], policy_flag: str | None,
+                   dataset_flag: str | None, extra: list[tuple[dict, str]] = ()) -> HVDConfig:
     """The run's config from a recipe, --set overrides, `extra` layers (--key=value, --out,
     ...) and the --policy / --dataset flags, in that order of precedence (the last wins)."""
     where = recipe or "settings"
@@ -150,7 +149,7 @@ def resolve_train_config(recipe: str | None, overrides: list[str], policy_flag: 
         layers.append(({"dataset": {"root": dataset_flag}}, "--dataset"))
     tree, shown = layer_settings(layers)
     # every mistyped or unknown key first: a misspelt `polcy:` is named, not "no policy given"
-    typed_fields(HVDTrainConfig, tree, where, also_allowed=RECIPE_KEYS, shown=shown)
+    typed_fields(HVDConfig, tree, where, also_allowed=RECIPE_KEYS, shown=shown)
     policy = tree.get("policy", {})
     if policy.get("path") and not policy.get("type"):
         policy["type"] = f"lerobot:{policy['path']}"  # LeRobot's --policy.path alone
@@ -159,12 +158,4 @@ def resolve_train_config(recipe: str | None, overrides: list[str], policy_flag: 
     get_adapter_class(policy["type"])  # an unknown name fails here, listing the registered ones
     if not tree.get("dataset", {}).get("root"):
         raise ConfigError("no dataset given; pass --dataset PATH (or wb50, wb50-sim, toy)")
-    return HVDTrainConfig.from_dict(tree, where=where, shown=shown)
-
-
-def resolve_settings(recipe: str | None, overrides: list[str], policy_flag: str | None,
-                     dataset_flag: str | None) -> tuple[str, str, HVDConfig, HVDTrainConfig]:
-    """(policy, dataset, the algorithm's config, the whole train config) from a recipe,
-    --set overrides and the CLI flags."""
-    train = resolve_train_config(recipe, overrides, policy_flag, dataset_flag)
-    return train.policy.type, train.dataset.root, train.algorithm(), train
+    return HVDConfig.from_dict(tree, where=where, shown=shown)

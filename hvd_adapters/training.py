@@ -1,11 +1,11 @@
 """One training run into one run folder, the same whatever started it: `hvd-wrap train` (cli.py
 parses the command line and calls `train`) and `HVDPolicy.fit` from Python.
 
-`train` checks what can be checked before anything is written (the settings under several
-processes, the device, the run folder, the dataset, the policy against the dataset), starts the
-run folder (checkpoint.py's layout: config.json, train_config.json, the folder marker), holds
-its lock (folders.py) while engine.Trainer trains, and writes the summary (report.py). A run
-from Python and one from the command line with the same settings write the same files.
+`train(cfg, policy)` reads top to bottom: the checks that need no data (the settings under
+several processes, the device, the run folder), the data (cfg.dataset), the policy against it,
+the run folder (checkpoint.py's layout: config.json, the folder marker) and its lock
+(folders.py), both phases (engine.Trainer), the summary (report.py). A run from Python and one
+from the command line with the same settings write the same files.
 """
 
 from __future__ import annotations
@@ -27,12 +27,7 @@ from pathlib import Path
 import torch
 
 from hvd_adapters import checkpoint as ckpt
-from hvd_adapters.config import (
-    ConfigError,
-    DatasetConfig,
-    HVDConfig,
-    HVDTrainConfig,
-)
+from hvd_adapters.config import ConfigError, HVDConfig
 from hvd_adapters.data.offline import DatasetError, OfflineData
 from hvd_adapters.data.select import frames_fingerprint, training_data
 from hvd_adapters.distributed import dist_info, is_main_process
@@ -71,32 +66,29 @@ class TrainedRun:
     data_report: dict  # what reading the dataset skipped, its fingerprint
 
 
-def train(policy: PolicyState, data: OfflineData | str | Path | None = None,
-          run_dir: str | Path | None = None, *, settings: HVDTrainConfig | None = None,
+def train(cfg: HVDConfig, policy: PolicyState, data: OfflineData | None = None, *,
           resume: dict | bool | None = None, phases: tuple[str, ...] = PHASES,
           started_by: str = "HVDPolicy.fit") -> TrainedRun:
-    """Train `policy` (its adapter and `policy.config`) on `data` into `run_dir` (None: nothing
-    is written). `phases=("critics",)` stops after phase 1, `("policy",)` runs phase 2 alone.
-
-    `data`: an OfflineData, used as it is, or a LeRobot dataset folder, read with the run's
-    tasks, expert episodes and short-episode rule (`data.select.training_data`).
-    `settings`: the HVDTrainConfig the command line resolved (its dataset root and flags, its
-    output_dir, saved as train_config.json); None: built from `policy.config`.
-    `resume`: a checkpoint's training state (`HVDPolicy.resume`), continuing the run it was
-    read from; True: continue `run_dir` from its newest intact checkpoint (`--resume`), or
-    start it again from step 0 where it has none. A run folder holding another run, or other
-    files, is refused unless the run is resumed or is one this policy started."""
+    """Train `policy` (its adapter, or the adapter cfg.policy names) with `cfg` on `data`, or
+    where none is given on cfg.dataset (a LeRobot dataset folder, read with the run's tasks,
+    expert episodes and short-episode rule: `data.select.training_data`), into cfg.output_dir
+    (None: nothing is written). `phases=("critics",)` stops after phase 1, `("policy",)` runs
+    phase 2 alone. `resume`: a checkpoint's training state (`HVDPolicy.resume`), continuing the
+    run it was read from; True: continue cfg.output_dir from its newest intact checkpoint
+    (`--resume`), or start it again from step 0 where it has none. A run folder holding another
+    run, or other files, is refused unless the run is resumed or is one this policy started."""
     started = time.perf_counter()
-    if settings is not None:
-        data = settings.dataset.root if data is None else data
-        run_dir = settings.output_dir if run_dir is None else run_dir
-    run = Path(run_dir) if run_dir is not None else None
-    note_untrained(policy.config, phases)
-    check_world_batches(policy.config)
-    check_device_available(policy.config.device)
+    run = Path(cfg.output_dir) if cfg.output_dir is not None else None
+    note_untrained(cfg, phases)
+    check_world_batches(cfg)
+    check_device_available(cfg.policy.device)
     if run is not None:
         check_out_folder(run)
-    data, data_report, flags = _read_data(data, policy.config, settings)
+    data, data_report = _read_data(data, cfg)
+    policy.config = cfg = dataclasses.replace(  # the run folder's config.json names both
+        cfg, policy=dataclasses.replace(cfg.policy, type=cfg.policy.type or policy.adapter_name),
+        dataset=dataclasses.replace(cfg.dataset, root=str(Path(data.root).resolve())
+                                    if data.root else None))
     restart = False
     if resume is True:
         policy, resume, restart = _continue_run(policy, run, data, data_report)
@@ -107,18 +99,15 @@ def train(policy: PolicyState, data: OfflineData | str | Path | None = None,
     with _writing(policy, run, resume, restart) as fresh:
         if run is not None and resume is not None and is_main_process():
             ckpt.remove_partial_checkpoints(run)  # the lock is ours: no writer is mid-write
-        root = Path(data.root).resolve() if data.root else None
         if fresh:
-            flat = {"policy": policy.adapter_name, "dataset": str(root) if root else None, **flags,
-                    **policy.config.to_dict()}
-            start_run_folder(run, flat, _train_settings(policy, settings, root, run).to_dict(),
-                             started_by)
+            start_run_folder(run, policy.config.to_dict(), started_by)
         _fit(policy, data, run, resume, phases)
         summary = None
         if run is not None and is_main_process():
             # a stop asked for while the summary is written waits for it (seconds): the run
             # has finished, and the lock is released on the way out as after any run
             with stop_on_signals() as received:
+                root = Path(data.root).resolve() if data.root else None
                 summary = write_summary(run, policy, data, policy.adapter_name, root,
                                         time.perf_counter() - started)
             if received["signal"] is not None:
@@ -187,27 +176,20 @@ def check_device_available(device: str) -> None:
         raise ConfigError(f"device {device!r}: hvd-wrap trains on cpu, cuda or mps")
 
 
-def _read_data(data: OfflineData | str | Path | None, config: HVDConfig,
-               settings: HVDTrainConfig | None) -> tuple[OfflineData, dict, dict]:
-    """The frames the run trains on, the data report (skipped episodes, fingerprint) and the
-    dataset flags config.json keeps (expert episodes as "0,3,7", the short-episode rule)."""
-    dataset = settings.dataset if settings is not None else DatasetConfig()
-    experts = dataset.expert_episodes
-    flags = {"expert_episodes": ",".join(map(str, experts)) if experts else None,
-             "short_episodes": dataset.short_episodes}
+def _read_data(data: OfflineData | None, cfg: HVDConfig) -> tuple[OfflineData, dict]:
+    """The frames the run trains on and the data report (skipped episodes, fingerprint)."""
     if isinstance(data, OfflineData):
-        report = {"fingerprint": frames_fingerprint(data)}
-        return data, report, flags
-    if data is None:
+        return data, {"fingerprint": frames_fingerprint(data)}
+    if cfg.dataset.root is None:
         raise DatasetError("no dataset to train on: pass a LeRobot v3 dataset root folder")
-    root = Path(data).resolve()
+    root = Path(cfg.dataset.root).resolve()
     if not root.is_dir():
-        raise DatasetError(f"dataset {str(data)!r} resolves to {root}, which is not a folder; "
-                           "pass a LeRobot v3 dataset root folder")
-    frames, report = training_data(root, config.tasks, config.critic_chunk_size,
-                                   dataset.short_episodes, experts)
+        raise DatasetError(f"dataset {cfg.dataset.root!r} resolves to {root}, which is not a "
+                           "folder; pass a LeRobot v3 dataset root folder")
+    frames, report = training_data(root, cfg.tasks, cfg.critic_chunk_size,
+                                   cfg.dataset.short_episodes, cfg.dataset.expert_episodes)
     report["fingerprint"] = frames_fingerprint(frames)
-    return frames, report, flags
+    return frames, report
 
 
 def _check_same_data(policy: PolicyState, data: OfflineData, data_report: dict,
@@ -233,20 +215,34 @@ def _continue_run(policy: PolicyT, run: Path, data: OfflineData, data_report: di
         return policy, None, True
     config = policy.config
     resumed, state = ckpt.resume_run(run, type(policy), expect_adapter=policy.adapter_name)
-    may_change = {k: getattr(resumed.config, k) for k in RESUME_MAY_CHANGE}
-    if resumed.config.to_dict() != {**config.to_dict(), **may_change}:
+    if _compared(resumed.config) != _compared(config):
         raise ConfigError(f"--resume: {state['checkpoint']} was written with other settings "
                           f"than {ckpt.RunFolder(run).config_json}; the run folder is "
                           "inconsistent")
     _check_same_data(resumed, data, data_report, run)
-    for key in RESUME_MAY_CHANGE:
-        setattr(resumed.config, key, getattr(config, key))
+    resumed.config = dataclasses.replace(
+        resumed.config, output_dir=config.output_dir, dataset=config.dataset,
+        **{key: getattr(config, key) for key in RESUME_MAY_CHANGE})
     if state["damaged"] and is_main_process():
         passed = "; ".join(f"{Path(p).name}: {why}" for p, why in state["damaged"])
         print(f"hvd-wrap: passed over {len(state['damaged'])} damaged checkpoint(s) "
               f"({passed}); resuming from {state['checkpoint']}, the newest intact one",
               file=sys.stderr)
     return resumed, state, False
+
+
+def _compared(config: HVDConfig) -> dict:
+    """The settings a resumed run must share with its checkpoint: all but RESUME_MAY_CHANGE,
+    the run folder (named relative or absolute, it is the same) and the dataset block (the
+    data's identity is its fingerprint, _check_same_data; the adapter's, resume_run's check),
+    with the adapter's options and the loggers as they take effect (a checkpoint of the flat
+    layout holds them so)."""
+    out = config.to_dict()
+    for key in (*RESUME_MAY_CHANGE, "output_dir", "dataset", "policy", "policy_options",
+                "loggers", "wandb"):
+        out.pop(key)
+    return {**out, "adapter_options": config.adapter_options(), "device": config.policy.device,
+            "loggers": config.logger_names()}
 
 
 # ---- the run folder -----------------------------------------------------------------------
@@ -302,31 +298,13 @@ def _writing(policy: PolicyState, run: Path | None, resume: dict | None, restart
         yield fresh
 
 
-def _train_settings(policy: PolicyState, settings: HVDTrainConfig | None, root: Path | None,
-                    run: Path) -> HVDTrainConfig:
-    """train_config.json's content: the command line's resolved settings with the run folder
-    and dataset root as resolved, or (from Python) the same built from policy.config."""
-    if settings is None:
-        fields = policy.config.to_dict()
-        device = fields.pop("device")  # the train config's policy.device
-        return HVDTrainConfig.from_dict({**fields, "policy": {"type": policy.adapter_name,
-                                                              "device": device},
-                                         "dataset": {"root": str(root) if root else None},
-                                         "output_dir": str(run)},
-                                        where="the policy's settings")
-    return dataclasses.replace(settings, output_dir=str(run),
-                               dataset=dataclasses.replace(settings.dataset, root=str(root)))
-
-
-def start_run_folder(out: Path, settings: dict, train_settings: dict, started_by: str) -> None:
-    """Create the run folder with its config.json (the flat HVDConfig fields, policy and
-    dataset: what --resume, explain and export read), train_config.json (the resolved
-    HVDTrainConfig, nested as parsed) and the marker (`started_by` made it), or nothing: a
-    failure (read-only, full disk) removes what was made and is reported as bad --out."""
+def start_run_folder(out: Path, settings: dict, started_by: str) -> None:
+    """Create the run folder with its config.json (every setting, HVDConfig.to_dict: what
+    --resume, explain, eval and export read) and the marker (`started_by` made it), or nothing:
+    a failure (read-only, full disk) removes what was made and is reported as bad --out."""
     run = ckpt.RunFolder(out)
     made = [p for p in [out, *out.parents] if not p.exists()]
-    files = {run.config_json: settings, run.train_config_json: train_settings,
-             out / MARKER: {"kind": "run", "made_by": started_by}}
+    files = {run.config_json: settings, out / MARKER: {"kind": "run", "made_by": started_by}}
     try:
         out.mkdir(parents=True, exist_ok=True)
         for path, content in files.items():

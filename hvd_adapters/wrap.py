@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ from hvd_adapters.data.offline import (
 from hvd_adapters.extraction import get_method
 from hvd_adapters.guided import CriticScorer, choose_chunk, compose, repeat_batch, seeded_rng
 from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
-from hvd_adapters.training import train
+from hvd_adapters.training import PHASES, train
 
 
 class ObservationError(ValueError):
@@ -106,7 +107,7 @@ class HVDPolicy:
                 "use method hvd, or give the adapter a condition input (docs/PLUGINS.md)")
         if self.adapter is None:
             torch.manual_seed(cfg.seed)
-            self.adapter = build_adapter(self.adapter_name, features, cfg.policy_options)
+            self.adapter = build_adapter(self.adapter_name, features, cfg.adapter_options())
         if self.adapter.features.condition_dim != features.condition_dim:
             raise AdapterError(
                 f"method {cfg.method!r} conditions the policy on {features.condition_dim} "
@@ -131,26 +132,33 @@ class HVDPolicy:
                 {"observation.state": data.state[rows], "action": data.action[rows]},
                 spec.normalization,
                 fallback={"observation.state": data.state, "action": data.action})
-        self.adapter.to(cfg.device)
+        self.adapter.to(cfg.policy.device)
 
     # ---- training: training.train, the one path of the command line and Python ------------
     def fit(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
-            resume: dict | None = None, phases: tuple[str, ...] = ("critics", "policy")) -> None:
-        """Both phases (`training.train`); `phases=("critics",)` stops after phase 1 (a later
+            resume: dict | None = None, phases: tuple[str, ...] = PHASES) -> None:
+        """Both phases (`training.train` with this policy's config, `data` as its dataset and
+        `run_dir` as its output_dir); `phases=("critics",)` stops after phase 1 (a later
         `--resume` of the run folder continues with phase 2). `resume`: the training state of
         a checkpoint (`HVDPolicy.resume`). `run_dir` is locked while training (one writer); a
         run folder holding another run is refused unless `resume` continues it."""
-        train(self, data, run_dir, resume=resume, phases=phases)
+        cfg = dataclasses.replace(self.config,
+                                  output_dir=str(run_dir) if run_dir is not None else None)
+        if not isinstance(data, OfflineData):
+            cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset,
+                                                                       root=str(data)))
+        train(cfg, self, data if isinstance(data, OfflineData) else None, resume=resume,
+              phases=phases)
 
     def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                     resume: dict | None = None) -> None:
         """Phase 1 alone (the critics, then every sample's advantages, cached)."""
-        train(self, data, run_dir, resume=resume, phases=("critics",))
+        self.fit(data, run_dir, resume, phases=("critics",))
 
     def fit_policy(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                    resume: dict | None = None) -> None:
         """Phase 2 alone (after fit_critics for the methods with critics)."""
-        train(self, data, run_dir, resume=resume, phases=("policy",))
+        self.fit(data, run_dir, resume, phases=("policy",))
 
     # ---- inference: the backbone's own -------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
@@ -213,7 +221,7 @@ class HVDPolicy:
         if not width:
             return self.adapter.sample_actions(batch)
         rows = len(batch["task"])
-        batch = {**batch, "condition": torch.ones(rows, width, device=self.config.device)}
+        batch = {**batch, "condition": torch.ones(rows, width, device=self.config.policy.device)}
         return self.adapter.guided_sample_actions(batch, self.config.condition_guidance)
 
     def _history_batch(self, histories: list[deque] | None = None) -> dict[str, Any]:
@@ -315,7 +323,7 @@ class HVDPolicy:
         if self._guidance_scorer is None:
             cfg = self.config
             if cfg.guidance_critics is not None:
-                scorer = CriticScorer.from_checkpoint(cfg.guidance_critics, cfg.device)
+                scorer = CriticScorer.from_checkpoint(cfg.guidance_critics, cfg.policy.device)
                 dims = (scorer.q.encoder.state.mlp[0].in_features,
                         sum(len(d) for d in scorer.q.level_dims))
                 spec = self.adapter.spec
@@ -327,7 +335,7 @@ class HVDPolicy:
                         "policy's dataset")
             elif self.q_target is not None:
                 scorer = CriticScorer(self.q_target, self.normalizer, self.adapter.features.tasks,
-                                      cfg.device)
+                                      cfg.policy.device)
             else:
                 raise RuntimeError(
                     f"guidance_samples={cfg.guidance_samples} but this policy has no critics "
@@ -346,7 +354,7 @@ class HVDPolicy:
                 self._guidance_generator = torch.Generator().manual_seed(cfg.seed)
             generator = self._guidance_generator
         critic_obs = scorer.env_observation(obs)  # a missing camera is named before sampling
-        with seeded_rng(generator, cfg.device):
+        with seeded_rng(generator, cfg.policy.device):
             chunks = self._sample(repeat_batch(batch, cfg.guidance_samples))
         choice = choose_chunk(scorer.q, critic_obs,
                               scorer.actions_from(chunks.float(), self.normalizer),
@@ -376,7 +384,7 @@ class HVDPolicy:
         return out
 
     def _frame(self, obs: dict[str, Any]) -> dict[str, Any]:
-        device = self.config.device
+        device = self.config.policy.device
         state = self._observed(obs, "observation.state", (self.adapter.spec.state_dim,))
         frame: dict[str, Any] = {
             "observation.state": self.normalizer.normalize("observation.state", state).to(device),

@@ -504,7 +504,8 @@ def test_a_dataset_changed_in_place_is_told_apart_from_the_run_s(finished_run, t
     run = tmp_path / "run"
     shutil.copytree(finished_run, run, symlinks=True)
     settings = json.loads((run / "config.json").read_text())
-    (run / "config.json").write_text(json.dumps({**settings, "dataset": str(root)}))
+    (run / "config.json").write_text(json.dumps(
+        {**settings, "dataset": {**settings["dataset"], "root": str(root)}}))
     _refused(capsys, ["export", str(run), "--out", str(tmp_path / "exp"), "--weights"],
              "frames hold other values")
     _refused(capsys, ["explain", str(run)], "frames hold other values")

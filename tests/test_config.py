@@ -1,7 +1,7 @@
 """The typed, nested config: LeRobot's names parsed by draccus beside the short
 forms, every setting and preset checked with real types before a run folder exists,
-`hvd-wrap train --help` listing every setting, train_config.json, old run folders, and
-wrap_policy's `critic`."""
+`hvd-wrap train --help` listing every setting, the run folder's one config.json, old run
+folders, and wrap_policy's `critic`."""
 
 from __future__ import annotations
 
@@ -11,12 +11,11 @@ from typing import get_args, get_type_hints
 
 import pytest
 
-from hvd_adapters.cli import _settings_names, build_parser, main, train_config_from_args
+from hvd_adapters.cli import _settings_names, build_parser, config_from_args, main
 from hvd_adapters.config import (
     WEIGHTING_PRESETS,
     ConfigError,
     HVDConfig,
-    HVDTrainConfig,
     Weighting,
     type_text,
 )
@@ -24,13 +23,13 @@ from hvd_adapters.critics.networks import CRITIC_PRESETS, CriticConfig
 from hvd_adapters.hierarchy import HierarchyError
 
 
-def _config(argv: list[str]) -> HVDTrainConfig:
-    """The train config `hvd-wrap ARGV` would run with (nothing is read or written)."""
+def _config(argv: list[str]) -> HVDConfig:
+    """The config `hvd-wrap ARGV` would run with (nothing is read or written)."""
     parser = build_parser()
     args, rest = parser.parse_known_args(["train", *argv])
     args.settings_args = rest
     args.resume = getattr(args, "resume", False)
-    return train_config_from_args(args)
+    return config_from_args(args)
 
 
 # ---- refused before anything is written: the issue's "Done when" -----------------------------
@@ -117,11 +116,10 @@ def test_lerobot_names_and_short_forms_give_the_same_config(tmp_path, monkeypatc
                        "--policy.device=cpu", "--critic.width=64",
                        "--policy_options.preset=tiny", "--dataset.expert_episodes=[0, 3]",
                        "--dataset.short_episodes=refuse", "--wandb.enable=true"])
-    assert short.algorithm() == lerobot.algorithm()
+    assert short.logger_names() == lerobot.logger_names() == ["wandb"]
     assert dataclasses.replace(short, loggers=[], wandb=lerobot.wandb) == lerobot
-    algo = lerobot.algorithm()
-    assert (algo.save_freq, algo.log_freq, algo.device) == (5, 7, "cpu")
-    assert algo.critic == {"width": 64} and algo.loggers == ["wandb"]
+    assert (lerobot.save_freq, lerobot.log_freq, lerobot.policy.device) == (5, 7, "cpu")
+    assert lerobot.critic == {"width": 64}
     assert lerobot.dataset.expert_episodes == [0, 3]
     assert lerobot.output_dir == str(tmp_path / "r")
 
@@ -155,7 +153,7 @@ def test_each_setting_has_one_name_and_an_earlier_name_points_to_it():
     for earlier, present in (("chunk_size", "critic_chunk_size"), ("w_max", "weight_clip"),
                              ("device", None), ("log_every", "log_freq")):
         with pytest.raises(ConfigError) as err:
-            HVDTrainConfig.from_dict({earlier: 1})
+            HVDConfig.from_dict({earlier: 1})
         assert f"unknown setting(s) ['{earlier}']" in str(err.value)
         if present:
             assert f"'{earlier}' -> '{present}'" in str(err.value)
@@ -169,16 +167,16 @@ def test_each_setting_has_one_name_and_an_earlier_name_points_to_it():
 
 def test_policy_path_goes_to_the_adapters_checkpoint_option(tmp_path):
     folder = str(tmp_path)
-    lerobot = HVDTrainConfig.from_dict({"policy": {"type": "lerobot:act", "path": folder}})
-    assert lerobot.algorithm().policy_options["path"] == folder
-    pi0 = HVDTrainConfig.from_dict({"policy": {"type": "pi0", "path": folder}})
-    assert pi0.algorithm().policy_options["checkpoint"] == folder
+    lerobot = HVDConfig.from_dict({"policy": {"type": "lerobot:act", "path": folder}})
+    assert lerobot.adapter_options()["path"] == folder
+    pi0 = HVDConfig.from_dict({"policy": {"type": "pi0", "path": folder}})
+    assert pi0.adapter_options()["checkpoint"] == folder
     with pytest.raises(ConfigError, match="policy.path: the 'dp' policy does not start from "
                                           "a checkpoint"):
-        HVDTrainConfig.from_dict({"policy": {"type": "dp", "path": folder}})
+        HVDConfig.from_dict({"policy": {"type": "dp", "path": folder}})
     with pytest.raises(ConfigError, match="give one"):
-        HVDTrainConfig.from_dict({"policy": {"type": "pi0", "path": folder},
-                                  "policy_options": {"checkpoint": "/elsewhere"}})
+        HVDConfig.from_dict({"policy": {"type": "pi0", "path": folder},
+                             "policy_options": {"checkpoint": "/elsewhere"}})
     # --policy.path alone: a LeRobot checkpoint folder, as `--policy lerobot:FOLDER`
     assert _config([f"--policy.path={folder}", "--dataset", "toy"]).policy.type \
         == f"lerobot:{folder}"
@@ -195,7 +193,7 @@ def test_train_help_lists_every_setting_with_type_and_default(capsys):
         assert flag in text
     lines = {line.split()[0]: line for line in text.splitlines()
              if line.startswith("  --") and "(default: " in line}
-    defaults = HVDTrainConfig()
+    defaults = HVDConfig()
     for name in _settings_names():
         line = lines[f"--{name}"]
         value = defaults
@@ -220,25 +218,28 @@ def test_help_comes_from_the_main_form_too(capsys):
     assert "--critic_steps int (default: 30000)" in capsys.readouterr().out
 
 
-# ---- the run folder: config.json as before, train_config.json beside it ------------------------
+# ---- the run folder: one config.json, nested as parsed; earlier layouts still resume -----------
 FEW = ["--set", "critic_steps=1", "--set", "policy_steps=1", "--set", "critic_preset=tiny",
        "--set", "policy_options.preset=tiny", "--set", "progress=false", "--set",
        "critic_batch_size=8", "--set", "policy_batch_size=4", "--set", "critic_chunk_size=4"]
 
 
-def test_run_saves_train_config_and_config_and_resumes(toy_root, tmp_path, capsys):
+def test_run_saves_one_config_and_resumes_from_it(toy_root, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["critics", "--policy.type=dp", f"--dataset.root={toy_root}",
                  f"--output_dir={out}", "--log_freq=1", "--critic.width=16", *FEW]) == 0
-    saved = json.loads((out / "train_config.json").read_text())
+    assert sorted(p.name for p in out.glob("*.json")) == [".hvd-adapters.json", "config.json",
+                                                          "summary.json"]
+    saved = json.loads((out / "config.json").read_text())
     assert saved["policy"] == {"type": "dp", "path": None, "device": "cpu"}
     assert saved["dataset"]["root"] == str(toy_root.resolve())
     assert saved["log_freq"] == 1 and saved["critic"] == {"width": 16}
-    again = HVDTrainConfig.from_dict(saved, where="train_config.json")
-    flat = json.loads((out / "config.json").read_text())  # what explain/export/--resume read
-    assert flat["policy"] == "dp" and flat["log_freq"] == 1 and flat["critic"] == {"width": 16}
-    assert again.algorithm().to_dict() == {k: v for k, v in flat.items()
-                                           if k in HVDConfig().to_dict()}
+    assert saved["output_dir"] == str(out)
+    again = HVDConfig.from_dict(saved, where="config.json")
+    assert again.to_dict() == saved
+    # every checkpoint's hvd.json holds the same settings
+    hvd = json.loads(next(out.glob("checkpoints/*/algorithm/hvd.json")).read_text())
+    assert hvd["config"] == saved
     # a resumed run takes its settings from the folder; one that differs is refused
     assert main(["--out", str(out), "--resume", "--set", "alpha=2"]) == 2
     assert main([f"--output_dir={out}", "--resume=true", "--alpha=2"]) == 2  # lerobot-train's
@@ -247,20 +248,24 @@ def test_run_saves_train_config_and_config_and_resumes(toy_root, tmp_path, capsy
 
 
 def test_an_old_run_folders_config_json_still_resumes(tmp_path):
-    """A config.json written before the nested config (flat, device/log_freq/save_freq,
-    expert_episodes as "0,3"): --resume reads it into the same settings."""
+    """A config.json of the earlier flat layout (the algorithm's fields with device, log_freq
+    and save_freq beside them, policy and dataset as names, expert_episodes as "0,3", and a
+    train_config.json beside it): --resume reads it into the same settings."""
     run = tmp_path / "old"
     run.mkdir()
+    fields = HVDConfig(critic_steps=7, log_freq=3, save_freq=2, critic={"width": 8}).to_dict()
+    for block in ("policy", "dataset", "output_dir", "wandb"):
+        del fields[block]
     old = {"policy": "dp", "dataset": "/data/x", "expert_episodes": "0,3",
-           "short_episodes": "refuse", **HVDConfig(critic_steps=7, device="cpu", log_freq=3,
-                                                   save_freq=2, critic={"width": 8}).to_dict()}
+           "short_episodes": "refuse", **fields, "device": "cpu"}
     del old["guidance_level"]  # a setting the folder predates: takes its default
     (run / "config.json").write_text(json.dumps(old))
+    (run / "train_config.json").write_text("{no longer read")
     config = _config(["--out", str(run), "--resume", "--set", "keep_last=2"])
-    algo = config.algorithm()
-    assert (algo.critic_steps, algo.log_freq, algo.save_freq, algo.keep_last) == (7, 3, 2, 2)
-    assert algo.critic == {"width": 8} and algo.guidance_level == "whole"
-    assert config.dataset.expert_episodes == [0, 3]
+    assert (config.critic_steps, config.log_freq, config.save_freq, config.keep_last) == (7, 3,
+                                                                                          2, 2)
+    assert config.critic == {"width": 8} and config.guidance_level == "whole"
+    assert config.dataset.expert_episodes == [0, 3] and config.dataset.root == "/data/x"
     assert config.dataset.short_episodes == "refuse" and config.policy.type == "dp"
     with pytest.raises(ConfigError, match=r"settings \['log_freq'\] differ from the run's"):
         _config(["--out", str(run), "--resume", "--log_freq=9"])

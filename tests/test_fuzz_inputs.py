@@ -80,14 +80,14 @@ _BAD_SETTING = st.one_of(
 
 
 def _fields() -> set[str]:
-    """Every top-level key `hvd-wrap train` accepts: HVDTrainConfig's fields (policy, dataset
+    """Every top-level key `hvd-wrap train` accepts: HVDConfig's fields (policy, dataset
     and LeRobot's `output_dir`, `save_freq`, ... included), so that the unknown-key strategy
     never draws a known one."""
     import dataclasses
 
-    from hvd_adapters.config import HVDTrainConfig
+    from hvd_adapters.config import HVDConfig
 
-    return {f.name for f in dataclasses.fields(HVDTrainConfig)}
+    return {f.name for f in dataclasses.fields(HVDConfig)}
 
 
 def _critic_fields() -> set[str]:

@@ -27,7 +27,7 @@ def cuda_checkpoint(toy_data, tmp_path_factory):
     wrap_policy("dp", **TINY).fit(toy_data, run_dir=run)
     folder = ckpt.CheckpointFolder(ckpt.resolve(run))
     meta = ckpt.read_json(folder.hvd_json)
-    meta["config"]["device"] = "cuda"
+    meta["config"]["policy"]["device"] = "cuda"
     ckpt.write_json(folder.hvd_json, meta)
     ckpt.write_checksums(folder.root)
     return run
@@ -36,11 +36,11 @@ def cuda_checkpoint(toy_data, tmp_path_factory):
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the CPU-only case")
 def test_a_checkpoint_saved_on_cuda_loads_and_acts_on_the_cpu(cuda_checkpoint, toy_data):
     policy = HVDPolicy.from_pretrained(cuda_checkpoint)
-    assert policy.config.device == "cpu"
+    assert policy.config.policy.device == "cpu"
     policy.reset(seed=0)
     action = policy.select_action({"observation.state": np.zeros(toy_data.state.shape[1])})
     assert action.shape == (toy_data.action.shape[1],) and np.isfinite(action).all()
-    assert HVDPolicy.from_pretrained(cuda_checkpoint, device="cpu").config.device == "cpu"
+    assert HVDPolicy.from_pretrained(cuda_checkpoint, device="cpu").config.policy.device == "cpu"
 
 
 def test_resume_with_the_dataset_named_as_at_the_start(tmp_path, capsys, monkeypatch):
@@ -170,11 +170,17 @@ def test_sigterm_while_the_summary_is_written_finishes_it_and_releases_the_lock(
     assert (run / "summary.json").is_file() and not (run / LOCK).exists()
 
 
-def test_resume_warns_of_a_damaged_train_config(tmp_path, capsys, toy_root):
+def test_resume_refuses_a_damaged_config_json_naming_it(tmp_path, capsys, toy_root):
+    """A run folder keeps its settings in one file, config.json: damaged, --resume says so and
+    how to recover, and writes nothing."""
     args = ["--policy", "dp", "--dataset", str(toy_root), "--out", str(tmp_path / "run"),
             *CLI_TINY]
     assert main(args) == 0
-    (tmp_path / "run" / "train_config.json").write_text("{not json")
+    assert not (tmp_path / "run" / "train_config.json").exists()
+    (tmp_path / "run" / "config.json").write_text("{not json")
+    before = sorted(p.name for p in (tmp_path / "run").rglob("*"))
     capsys.readouterr()
-    assert main(["--out", str(tmp_path / "run"), "--resume"]) == 0
-    assert "train_config.json is damaged" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "run"), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "config.json is damaged" in err and "restore it from a copy" in err
+    assert sorted(p.name for p in (tmp_path / "run").rglob("*")) == before

@@ -7,7 +7,7 @@ import yaml
 
 from hvd_adapters.cli import main
 from hvd_adapters.config import ConfigError
-from hvd_adapters.recipes import load_recipe, resolve_settings
+from hvd_adapters.recipes import load_recipe, resolve_config
 
 RECIPE_DIR = Path(__file__).resolve().parent.parent / "recipes"
 BASES = sorted((RECIPE_DIR / "base").glob("*.yaml"))  # what the recipes start from
@@ -31,8 +31,9 @@ def test_there_is_a_recipe_per_backbone_dataset_and_variant():
 
 @pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: "/".join(p.parts[-3:]))
 def test_recipe_validates(recipe):
-    policy, dataset, config, _ = resolve_settings(str(recipe), [], None, None)
-    assert policy == recipe.parts[-3] and dataset.startswith(recipe.parts[-2])
+    config = resolve_config(str(recipe), [], None, None)
+    assert config.policy.type == recipe.parts[-3]
+    assert config.dataset.root.startswith(recipe.parts[-2])
     if recipe.stem == "il_expert":
         assert config.method == "il_expert"
     if recipe.stem == "hvd_flat":
@@ -99,7 +100,7 @@ def test_a_bad_base_is_refused(tmp_path, text, message):
 def test_every_base_loads_but_is_no_recipe_alone():
     for base in BASES:
         with pytest.raises(ConfigError, match="no policy given"):
-            resolve_settings(str(base), [], None, None)
+            resolve_config(str(base), [], None, None)
 
 
 @pytest.mark.parametrize("recipe", SMALL, ids=lambda p: "/".join(p.parts[-3:]))
@@ -113,7 +114,7 @@ def test_small_recipe_runs_a_few_steps(recipe, toy_root, toy_root_rgb_pcd, tmp_p
     assert code == 0
     assert (out / "summary.json").is_file() and (out / "config.json").is_file()
     resolved = yaml.safe_load((out / "config.json").read_text())
-    assert resolved["policy_steps"] == 2 and resolved["policy"] == recipe.parts[-3]
+    assert resolved["policy_steps"] == 2 and resolved["policy"]["type"] == recipe.parts[-3]
 
 
 def test_recipe_key_typo_is_refused_and_writes_nothing(tmp_path, toy_root, capsys):
@@ -130,13 +131,12 @@ def test_recipe_wrong_type_names_the_key(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("policy: dp\ndataset: x\ncritic_steps: many\n")
     with pytest.raises(ConfigError, match="critic_steps must be int"):
-        resolve_settings(str(bad), [], None, None)
+        resolve_config(str(bad), [], None, None)
 
 
 def test_set_overrides_nested_keys(tmp_path):
     recipe = RECIPES[0]
-    _, _, config, _ = resolve_settings(str(recipe), ["policy_options.preset=tiny", "alpha=2"],
-                                       None, None)
+    config = resolve_config(str(recipe), ["policy_options.preset=tiny", "alpha=2"], None, None)
     assert config.policy_options["preset"] == "tiny" and config.alpha == 2.0
 
 
@@ -144,7 +144,7 @@ def test_recipe_must_be_a_mapping(tmp_path):
     bad = tmp_path / "list.yaml"
     bad.write_text("- a\n- b\n")
     with pytest.raises(ConfigError, match="must be a mapping"):
-        resolve_settings(str(bad), [], None, None)
+        resolve_config(str(bad), [], None, None)
 
 
 def test_critics_then_policy_subcommands(toy_root, tmp_path):

@@ -16,7 +16,7 @@ from hvd_adapters.cli import main
 from hvd_adapters.config import ConfigError, HVDConfig
 from hvd_adapters.data.offline import DatasetError, validate
 from hvd_adapters.hierarchy import PRESETS
-from hvd_adapters.recipes import resolve_settings
+from hvd_adapters.recipes import resolve_config
 from hvd_adapters.report import _in_hierarchy_order
 
 TINY = ["--set", "critic_preset=tiny", "--set", "critic_chunk_size=4", "--set",
@@ -46,12 +46,12 @@ def test_misspelt_keys_suggest_close_matches_only(tmp_path):
     recipe = _recipe(tmp_path,
                      "policy: dp\ndatset: toy\ncritic_chunk_sise: 4\n_target_: os.system\n")
     with pytest.raises(ConfigError) as err:
-        resolve_settings(str(recipe), [], None, None)
+        resolve_config(str(recipe), [], None, None)
     assert (f"{recipe}: unknown setting(s) ['_target_', 'critic_chunk_sise', 'datset'] "
             "(did you mean: 'critic_chunk_sise' -> 'critic_chunk_size', 'datset' -> "
             "'dataset'?); allowed: [") in str(err.value)
     with pytest.raises(ConfigError, match=r"\['polcy'\] \(did you mean: 'polcy' -> 'policy'\?\)"):
-        resolve_settings(None, ["polcy=dp"], None, "toy")
+        resolve_config(None, ["polcy=dp"], None, "toy")
 
 
 # ---- 2. mistyped values and unknown keys in one message ---------------------------------------
@@ -59,14 +59,14 @@ def test_mistyped_value_is_reported_with_unknown_keys(tmp_path):
     recipe = _recipe(tmp_path, "policy: dp\ndataset: toy\ncritic_steps: many\ncritc_lr: 1\n"
                                "alpha: [1, 2]\n")
     with pytest.raises(ConfigError) as err:
-        resolve_settings(str(recipe), [], None, None)
+        resolve_config(str(recipe), [], None, None)
     text = str(err.value)
     assert text.startswith(f"{recipe}: critic_steps must be int, got 'many' (str); alpha must be "
                            "float, got [1, 2] (list); unknown setting(s) ['critc_lr'] (did you "
                            "mean: 'critc_lr' -> 'critic_lr'?); allowed: [")
     with pytest.raises(ConfigError, match=r"^settings: seed must be int, got 'x' \(str\); "
                                           r"unknown setting\(s\) \['sed'\]"):
-        resolve_settings(None, ["seed=x", "sed=1"], "dp", "toy")
+        resolve_config(None, ["seed=x", "sed=1"], "dp", "toy")
 
 
 def test_from_dict_still_reports_one_problem_alone():

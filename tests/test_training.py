@@ -40,17 +40,14 @@ def test_python_and_cli_runs_write_the_same_run_folder(cli_run, toy_root, toy_da
     policy = wrap_policy("dp", policy_options={"preset": "tiny"}, **SETTINGS)
     policy.fit(toy_root if given == "folder" else toy_data, run_dir=run)
     assert _files(run) == _files(cli_run)
-    for name in (ckpt.CONFIG_JSON, ckpt.SUMMARY_JSON, ckpt.TRAIN_CONFIG_JSON):
+    for name in (ckpt.CONFIG_JSON, ckpt.SUMMARY_JSON):
         assert (run / name).is_file(), name
-    # the same settings, policy and dataset in config.json; train_config.json differs only in
-    # the run folder it names
-    assert json.loads((run / ckpt.CONFIG_JSON).read_text()) == \
-        json.loads((cli_run / ckpt.CONFIG_JSON).read_text())
-    python_train, cli_train = (json.loads((r / ckpt.TRAIN_CONFIG_JSON).read_text())
-                               for r in (run, cli_run))
-    assert python_train.pop("output_dir") == str(run)
-    assert cli_train.pop("output_dir") == str(cli_run)
-    assert python_train == cli_train
+    # the same settings, policy and dataset in config.json, but for the run folder it names
+    python_config, cli_config = (json.loads((r / ckpt.CONFIG_JSON).read_text())
+                                 for r in (run, cli_run))
+    assert python_config.pop("output_dir") == str(run)
+    assert cli_config.pop("output_dir") == str(cli_run)
+    assert python_config == cli_config
     if given == "folder":  # the same frames read the same way: the same training
         python_cached, cli_cached = (ckpt.load_tensors(ckpt.CheckpointFolder(
             ckpt.last_checkpoint(r)).advantages) for r in (run, cli_run))
