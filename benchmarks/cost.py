@@ -101,8 +101,8 @@ def main() -> None:
                          policy_steps=0, policy_options=BACKBONES[args.backbone]["options"],
                          progress=False)
     policy.prepare(data)
-    fresh_critics(policy, data)
-    batches = batch_maker(policy, data)
+    fresh_critics(policy.state, data)
+    batches = batch_maker(policy.state, data)
     adapter = policy.adapter
     b = p["batch"]
     gen = torch.Generator().manual_seed(0)

@@ -48,7 +48,7 @@ def build(backbone: str, critic: str, chunk: int):
                          policy_steps=0, policy_options=BACKBONES[backbone]["options"],
                          progress=False)
     policy.prepare(data)
-    fresh_critics(policy, data)
+    fresh_critics(policy.state, data)
     obs = {"observation.state": data.state[0].numpy(), "task": data.tasks[0]}
     obs.update({k: v[0].permute(1, 2, 0).numpy() for k, v in data.images.items()})
     return policy, obs

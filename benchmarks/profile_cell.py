@@ -240,13 +240,14 @@ def _get(key: str):
 
 
 def profile_phase1(policy: HVDPolicy, trainer: engine.Trainer, warmup: int) -> dict:
-    engine.fresh_critics(policy, trainer.data)
+    engine.fresh_critics(policy.state, trainer.data)
     batches, sec = trainer.batches, Sections()
     with ExitStack() as stack:
         _loop_steps(stack, sec)
         stack.enter_context(mock.patch.object(
             batches, "critic_batch", sec.timed("batch gather", batches.critic_batch)))
-        for name, module in (("Q", policy.q), ("Q target", policy.q_target), ("V", policy.v)):
+        state = policy.state
+        for name, module in (("Q", state.q), ("Q target", state.q_target), ("V", state.v)):
             stack.enter_context(sec.module(name, module))
         for target, name, label in ((engine, "critic_losses", "losses"),
                                     (engine, "_grad_norm", "gradient norm"),
@@ -480,11 +481,13 @@ def flops(policy: HVDPolicy, trainer: engine.Trainer) -> dict:
     idx = torch.arange(cfg.critic_batch_size)
     batch = batches.critic_batch(idx)
     with FlopCounterMode(display=False) as forward:
-        loss, _ = engine.critic_losses(policy.q, policy.q_target, policy.v, batch, cfg)
+        state = policy.state
+        loss, _ = engine.critic_losses(state.q, state.q_target, state.v, batch, cfg)
     with FlopCounterMode(display=False) as backward:
         loss.backward()
     out["critic_per_sample"] = _per_sample(forward, backward, cfg.critic_batch_size)
-    for p in [*adapter.trainable_parameters(), *policy.q.parameters(), *policy.v.parameters()]:
+    for p in [*adapter.trainable_parameters(), *policy.state.q.parameters(),
+              *policy.state.v.parameters()]:
         p.grad = None
     env = WBSimEnv(TASK)
     obs, _ = env.reset(seed=0)
@@ -551,7 +554,7 @@ def run(size_name: str, work: Path) -> dict:
     data_s = time.perf_counter() - t0
     cfg = cell_config(size["warmup"] + size["critic_steps"], size["warmup"] + size["policy_steps"])
     policy = HVDPolicy("dp", cfg)
-    trainer = engine.Trainer(policy, load_lerobot_dataset(root))
+    trainer = engine.Trainer(policy.state, load_lerobot_dataset(root))
     phase1 = profile_phase1(policy, trainer, size["warmup"])
     phase2 = profile_phase2(policy, trainer, size)
     rollout = profile_rollout(policy, size)

@@ -57,7 +57,7 @@ from hvd_adapters.critics.build import build_critics
 from hvd_adapters.data.normalize import EPS, Normalizer
 from hvd_adapters.distributed import is_main_process
 from hvd_adapters.hierarchy import ActionHierarchy
-from hvd_adapters.policy_state import PolicyState, PolicyT
+from hvd_adapters.policy_state import PolicyState
 
 CHECKPOINT_FORMAT = 1  # algorithm/hvd.json's and training_state/state.json's format_version
 
@@ -553,17 +553,16 @@ def _write_policy(policy: PolicyState, directory: Path, where: dict | None = Non
     write_checksums(directory)  # last: it covers every file written above
 
 
-def load_policy(directory: str | Path, policy_class: type[PolicyT],
-                expect_adapter: str | None = None, verify: bool = True,
-                device: str | None = None) -> PolicyT:
-    """A `policy_class` (HVDPolicy or a subclass) from a run folder (its `last` checkpoint) or a
-    checkpoint folder. Only JSON and safetensors are read, after checking every file against
-    the checkpoint's checksums (`verify`). `expect_adapter`: refuse a checkpoint of another
+def load_policy(directory: str | Path, expect_adapter: str | None = None, verify: bool = True,
+                device: str | None = None) -> PolicyState:
+    """The PolicyState of a run folder (its `last` checkpoint) or a checkpoint folder. Only
+    JSON and safetensors are read, after checking every file against the checkpoint's
+    checksums (`verify`). `expect_adapter`: refuse a checkpoint of another
     backbone. `device`: where the policy runs; None: the device it was trained on where this
     machine has it, else the CPU (a policy trained on a GPU deploys anywhere)."""
     directory = resolve(Path(directory)) if verify else Path(directory)
     try:
-        return _read_policy(CheckpointFolder(directory), policy_class, expect_adapter, device)
+        return _read_policy(CheckpointFolder(directory), expect_adapter, device)
     except DamagedFileError as err:  # a checkpoint without checksums, damaged
         raise DamagedFileError(f"{err}; {damage_fix(directory)}") from err
 
@@ -579,8 +578,8 @@ def available_device(device: str) -> str:
     return device
 
 
-def _read_policy(folder: CheckpointFolder, policy_class: type[PolicyT],
-                 expect_adapter: str | None, device: str | None = None) -> PolicyT:
+def _read_policy(folder: CheckpointFolder, expect_adapter: str | None,
+                 device: str | None = None) -> PolicyState:
     meta = read_json(folder.hvd_json)
     if meta.get("format_version") != CHECKPOINT_FORMAT:
         raise CheckpointError(
@@ -601,7 +600,7 @@ def _read_policy(folder: CheckpointFolder, policy_class: type[PolicyT],
     config = HVDConfig.from_checkpoint(meta["config"], where=str(folder.root))
     config.policy.device = device or available_device(config.policy.device)
     adapter.to(config.policy.device)
-    policy = policy_class(adapter, config)
+    policy = PolicyState.new(adapter, config)
     policy.hierarchy = ActionHierarchy.from_dict(meta["hierarchy"])
     policy.normalizer = Normalizer.from_dict(meta["normalizer"])
     policy.weight_stats = meta.get("weight_stats", {})
@@ -631,9 +630,9 @@ def load_state(module: torch.nn.Module, path: Path) -> None:
             "it written by another version?") from err
 
 
-def resume_run(run_dir: str | Path, policy_class: type[PolicyT],
-               expect_adapter: str | None = None) -> tuple[PolicyT, dict]:
-    """The policy (a `policy_class`) and training state of a run folder's `checkpoints/last`,
+def resume_run(run_dir: str | Path, expect_adapter: str | None = None
+               ) -> tuple[PolicyState, dict]:
+    """The PolicyState and training state of a run folder's `checkpoints/last`,
     for `training.train(..., resume=state)`: the run continues bit-identically.
 
     A damaged checkpoint (files that differ from its checksums.json, or cannot be read) is
@@ -648,7 +647,7 @@ def resume_run(run_dir: str | Path, policy_class: type[PolicyT],
     damaged: list[tuple[str, str]] = []
     for checkpoint in candidates:
         try:
-            policy, state = _resume_from(checkpoint, policy_class, expect_adapter)
+            policy, state = _resume_from(checkpoint, expect_adapter)
         except DamagedCheckpointError as err:
             damaged.append((str(checkpoint), err.problems[0]))
             continue
@@ -663,13 +662,12 @@ def resume_run(run_dir: str | Path, policy_class: type[PolicyT],
         "again in a new --out")
 
 
-def _resume_from(last: Path, policy_class: type[PolicyT], expect_adapter: str | None
-                 ) -> tuple[PolicyT, dict]:
+def _resume_from(last: Path, expect_adapter: str | None) -> tuple[PolicyState, dict]:
     verify_checksums(last)
     # a run resumes on the device it trains on (training checks this machine has it)
     saved = saved_tree(read_json(CheckpointFolder(last).hvd_json).get("config", {})
                        )["policy"].get("device", "cpu")
-    policy = load_policy(last, policy_class, expect_adapter=expect_adapter, verify=False,
+    policy = load_policy(last, expect_adapter=expect_adapter, verify=False,
                          device=saved)
     folder = CheckpointFolder(last)
     state = read_json(folder.state_json)

@@ -45,7 +45,6 @@ from hvd_adapters.data.offline import DatasetError
 from hvd_adapters.data.toy import make_toy_dataset
 from hvd_adapters.distributed import init as init_distributed
 from hvd_adapters.explain import explain
-from hvd_adapters.extraction import trains_critics
 from hvd_adapters.folders import check_out_folder
 from hvd_adapters.hierarchy import DEFAULT_PRESET, HierarchyError, example_hierarchy
 from hvd_adapters.hierarchy import PRESETS as HIERARCHY_PRESETS
@@ -62,9 +61,9 @@ from hvd_adapters.training import (
     PHASES,
     RESUME_MAY_CHANGE,
     RunFolderWriteError,
+    check_phase_steps,
     train,
 )
-from hvd_adapters.wrap import HVDPolicy
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_SIGTERM = 128 + signal.SIGTERM  # the shell's code of a process SIGTERM stopped
@@ -306,7 +305,7 @@ def run_training(args) -> int:
     args.resume = getattr(args, "resume", False)
     phases = getattr(args, "phases", PHASES)
     config = config_from_args(args)  # every setting checked: nothing written yet
-    _check_steps(config, phases)
+    check_phase_steps(config, phases)  # before a dataset name may build the dataset
     if rank == 0 and not args.resume:
         _note_the_scale(config)
     safe_name = re.sub(r"[^A-Za-z0-9_.-]+", "_", config.policy.type).strip("_")
@@ -317,8 +316,7 @@ def run_training(args) -> int:
     config = dataclasses.replace(config, output_dir=str(out),
                                  dataset=dataclasses.replace(config.dataset, root=str(root)))
     try:
-        run = train(config, HVDPolicy(config.policy.type, config), resume=args.resume or None,
-                    phases=phases, started_by="hvd-wrap")
+        run = train(config, resume=args.resume or None, phases=phases, started_by="hvd-wrap")
     except Interrupted as err:
         if err.signal == signal.SIGTERM:
             print(f"hvd-wrap: stopped by SIGTERM: {err}", file=sys.stderr)
@@ -342,19 +340,6 @@ def run_training(args) -> int:
               f"({run.data_report['frames_skipped']} frames; --short-episodes refuse to stop "
               "instead)")
     return EXIT_OK
-
-
-def _check_steps(config, phases: tuple[str, ...]) -> None:
-    """A phase the command runs with 0 steps would save an untrained model as if trained."""
-    if trains_critics(config.method) and config.critic_steps < 1:
-        raise ConfigError(f"critic_steps must be >= 1 for method {config.method!r} (its "
-                          f"weights come from the critics), got {config.critic_steps}")
-    if "policy" in phases and config.policy_steps < 1:
-        raise ConfigError(f"policy_steps must be >= 1, got {config.policy_steps} (the policy "
-                          "would be saved untrained); to train the critics alone: "
-                          "`hvd-wrap critics ...`")
-
-
 
 
 def _init_distributed() -> tuple[int, int]:

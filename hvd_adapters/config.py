@@ -434,10 +434,7 @@ class HVDConfig:
                 raise ConfigError(f"wrap_policy: critic must be a critic preset name "
                                   f"({critic_preset_names()}) or a mapping of CriticConfig "
                                   f"overrides, got {critic!r}")
-        tree = {"hierarchy": hierarchy, **settings}
-        if "device" in tree:  # wrap_policy(device=...): where the policy trains and acts
-            tree["policy"] = {**tree.get("policy", {}), "device": tree.pop("device")}
-        return cls.from_dict(tree, where="wrap_policy")
+        return cls.from_dict({"hierarchy": hierarchy, **settings}, where="wrap_policy")
 
 
 # Settings a run folder written before their present names holds under their earlier ones

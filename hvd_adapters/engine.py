@@ -408,7 +408,7 @@ def fresh_critics(policy, data: OfflineData) -> None:
 
 
 class Trainer:
-    """Trains an HVDPolicy on one dataset, into `run_dir` (None: nothing is written).
+    """Trains a PolicyState on one dataset, into `run_dir` (None: nothing is written).
 
     `resume`: the training state of a checkpoint (`checkpoint.resume_run`); the run then continues
     bit-identically: the phase's optimiser, schedule and RNG are restored, the log is cut back to

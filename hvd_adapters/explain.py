@@ -24,15 +24,14 @@ from hvd_adapters.extraction import run_level_weights, trains_critics
 from hvd_adapters.folders import check_out_folder
 from hvd_adapters.frames import training_frames
 from hvd_adapters.objectives import level_credit
-from hvd_adapters.wrap import HVDPolicy
 
 
 def run_frames(run_dir: Path, columns: tuple[str, ...] = ()):
     """A trained HVD run and its training frames, in the rows of its cached advantages:
-    (HVDPolicy, OfflineData) (hvd_adapters.frames.training_frames). `columns`: extra per-frame
+    (PolicyState, OfflineData) (hvd_adapters.frames.training_frames). `columns`: extra per-frame
     dataset columns to read along."""
     run_dir = Path(run_dir)
-    policy = HVDPolicy.from_pretrained(run_dir)
+    policy = ckpt.load_policy(run_dir)
     if policy.advantages is None and trains_critics(policy.config.method):
         raise DatasetError(
             f"{run_dir}: phase 1 is unfinished (its newest checkpoint is "

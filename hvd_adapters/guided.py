@@ -204,6 +204,9 @@ class CriticScorer:
         """The target critic of a run folder, a checkpoint folder or an `hvd-wrap export`
         folder (its algorithm/ and the features hvd_export.json records)."""
         path = Path(path)
+        if not path.is_dir():
+            raise ckpt.CheckpointError(f"guidance critics {str(path)!r}: no such folder; name "
+                                       "a run folder, checkpoint or export of a run with critics")
         if (path / ckpt.EXPORT_INFO).is_file():
             folder = ckpt.CheckpointFolder(path)
             info = ckpt.read_json(path / ckpt.EXPORT_INFO)

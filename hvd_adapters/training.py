@@ -18,7 +18,6 @@ import shutil
 import signal
 import sys
 import time
-import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -41,16 +40,12 @@ from hvd_adapters.folders import (
     holds_files,
     run_lock,
 )
-from hvd_adapters.policy_state import PolicyState, PolicyT
+from hvd_adapters.policy_state import PolicyState
 from hvd_adapters.report import write_summary
 from hvd_adapters.stopping import Interrupted, stop_on_signals
 
 PHASES = ("critics", "policy")
 RESUME_MAY_CHANGE = ("progress", "keep_last")  # settings a resumed run may set anew
-
-
-class UntrainedWarning(UserWarning):
-    """A phase asked to run with 0 steps: its model stays as initialised."""
 
 
 class RunFolderWriteError(OSError):
@@ -60,61 +55,65 @@ class RunFolderWriteError(OSError):
 
 @dataclass
 class TrainedRun:
-    policy: PolicyState  # the trained policy (with resume=True: the one the run folder continued)
+    state: PolicyState  # what it trained (with resume=True: the run folder's, continued)
     run_dir: Path | None
     summary: dict | None  # summary.json's content; None where nothing was written
     data_report: dict  # what reading the dataset skipped, its fingerprint
 
 
-def train(cfg: HVDConfig, policy: PolicyState, data: OfflineData | None = None, *,
+def train(cfg: HVDConfig, state: PolicyState | None = None, data: OfflineData | None = None, *,
           resume: dict | bool | None = None, phases: tuple[str, ...] = PHASES,
           started_by: str = "HVDPolicy.fit") -> TrainedRun:
-    """Train `policy` (its adapter, or the adapter cfg.policy names) with `cfg` on `data`, or
-    where none is given on cfg.dataset (a LeRobot dataset folder, read with the run's tasks,
-    expert episodes and short-episode rule: `data.select.training_data`), into cfg.output_dir
-    (None: nothing is written). `phases=("critics",)` stops after phase 1, `("policy",)` runs
-    phase 2 alone. `resume`: a checkpoint's training state (`HVDPolicy.resume`), continuing the
-    run it was read from; True: continue cfg.output_dir from its newest intact checkpoint
-    (`--resume`), or start it again from step 0 where it has none. A run folder holding another
-    run, or other files, is refused unless the run is resumed or is one this policy started."""
+    """Train cfg.policy (or `state`, an adapter and what it learnt so far) with `cfg` on
+    `data`, or where none is given on cfg.dataset (a LeRobot dataset folder, read with the run's
+    tasks, expert episodes and short-episode rule: `data.select.training_data`), into
+    cfg.output_dir (None: nothing is written). `phases=("critics",)` stops after phase 1,
+    `("policy",)` runs phase 2 alone. `resume`: a checkpoint's training state
+    (`checkpoint.resume_run`), continuing the run it was read from; True: continue
+    cfg.output_dir from its newest intact checkpoint (`--resume`), or start it again from step
+    0 where it has none. A run folder holding another run, or other files, is refused unless
+    the run is resumed or is one this state started."""
     started = time.perf_counter()
     run = Path(cfg.output_dir) if cfg.output_dir is not None else None
-    note_untrained(cfg, phases)
+    check_phase_steps(cfg, phases)
     check_world_batches(cfg)
     check_device_available(cfg.policy.device)
     if run is not None:
         check_out_folder(run)
+    # ---- the data, the policy against it
     data, data_report = _read_data(data, cfg)
-    policy.config = cfg = dataclasses.replace(  # the run folder's config.json names both
-        cfg, policy=dataclasses.replace(cfg.policy, type=cfg.policy.type or policy.adapter_name),
+    state = state or PolicyState.new(cfg.policy.type, cfg)
+    state.config = cfg = dataclasses.replace(  # the run folder's config.json names both
+        cfg, policy=dataclasses.replace(cfg.policy, type=cfg.policy.type or state.adapter_name),
         dataset=dataclasses.replace(cfg.dataset, root=str(Path(data.root).resolve())
                                     if data.root else None))
     restart = False
     if resume is True:
-        policy, resume, restart = _continue_run(policy, run, data, data_report)
+        state, resume, restart = _continue_run(state, run, data, data_report)
     elif resume is not None:
-        _check_same_data(policy, data, data_report, run)
-    policy.data_report = data_report
-    policy.prepare(data)  # every check (dims, hierarchy) before anything is written
-    with _writing(policy, run, resume, restart) as fresh:
+        _check_same_data(state, data, data_report, run)
+    state.data_report = data_report
+    state.prepare(data)  # every check (dims, hierarchy) before anything is written
+    # ---- the run folder, phase 1, phase 2, the summary
+    with _writing(state, run, resume, restart) as fresh:
         if run is not None and resume is not None and is_main_process():
             ckpt.remove_partial_checkpoints(run)  # the lock is ours: no writer is mid-write
         if fresh:
-            start_run_folder(run, policy.config.to_dict(), started_by)
-        _fit(policy, data, run, resume, phases)
+            start_run_folder(run, cfg.to_dict(), started_by)
+        _fit(state, data, run, resume, phases)
         summary = None
         if run is not None and is_main_process():
             # a stop asked for while the summary is written waits for it (seconds): the run
             # has finished, and the lock is released on the way out as after any run
             with stop_on_signals() as received:
-                root = Path(data.root).resolve() if data.root else None
-                summary = write_summary(run, policy, data, policy.adapter_name, root,
+                summary = write_summary(run, state, data, state.adapter_name,
+                                        cfg.dataset.root and Path(cfg.dataset.root),
                                         time.perf_counter() - started)
             if received["signal"] is not None:
                 print(f"hvd-wrap: {signal.Signals(received['signal']).name} came while the "
                       f"summary of the finished run {run} was written; it is complete",
                       file=sys.stderr)
-    return TrainedRun(policy, run, summary, data_report)
+    return TrainedRun(state, run, summary, data_report)
 
 
 def _fit(policy: PolicyState, data: OfflineData, run: Path | None, resume: dict | None,
@@ -136,16 +135,16 @@ def _fit(policy: PolicyState, data: OfflineData, run: Path | None, resume: dict 
 
 
 # ---- checks before anything is written ----------------------------------------------------
-def note_untrained(config: HVDConfig, phases: tuple[str, ...]) -> None:
-    """Say so when a phase asked for has 0 steps: its model stays as initialised (the command
-    line refuses this; from Python it measures costs or checks the plumbing)."""
-    zero = [name for name, phase, needed in (
-        ("critic_steps", "critics", trains_critics(config.method)),
-        ("policy_steps", "policy", True)) if phase in phases and needed
-        and getattr(config, name) == 0]
-    if zero:
-        warnings.warn(f"{' and '.join(zero)} = 0: that phase trains nothing and its model is "
-                      "saved as initialised", UntrainedWarning, stacklevel=4)
+def check_phase_steps(config: HVDConfig, phases: tuple[str, ...]) -> None:
+    """A phase that runs needs steps: with 0 its model would be saved as initialised, as if
+    trained (settings hold 0 for the phase a run leaves out: `hvd-wrap critics`)."""
+    if "critics" in phases and trains_critics(config.method) and config.critic_steps < 1:
+        raise ConfigError(f"critic_steps must be >= 1 for method {config.method!r} (its "
+                          f"weights come from the critics), got {config.critic_steps}")
+    if "policy" in phases and config.policy_steps < 1:
+        raise ConfigError(f"policy_steps must be >= 1, got {config.policy_steps} (the policy "
+                          "would be saved untrained); to train the critics alone: "
+                          "`hvd-wrap critics ...` (from Python: policy.fit_critics(data))")
 
 
 def check_world_batches(config: HVDConfig) -> None:
@@ -163,8 +162,8 @@ def check_device_available(device: str) -> None:
     if kind == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"device {device!r}: this machine has no CUDA GPU (torch "
                           f"{torch.__version__}, CUDA build {torch.version.cuda}); use "
-                          "--set policy.device=cpu (wrap_policy: device='cpu'), or run where a "
-                          "GPU is")
+                          "--set policy.device=cpu (wrap_policy: policy={'device': 'cpu'}), or "
+                          "run where a GPU is")
     if kind == "cuda" and torch.device(device).index is not None \
             and torch.device(device).index >= torch.cuda.device_count():
         raise ConfigError(f"device {device!r}: this machine has {torch.cuda.device_count()} "
@@ -204,8 +203,8 @@ def _check_same_data(policy: PolicyState, data: OfflineData, data_report: dict,
                            "on the run's own dataset, or start a new run")
 
 
-def _continue_run(policy: PolicyT, run: Path, data: OfflineData, data_report: dict
-                  ) -> tuple[PolicyT, dict | None, bool]:
+def _continue_run(policy: PolicyState, run: Path, data: OfflineData, data_report: dict
+                  ) -> tuple[PolicyState, dict | None, bool]:
     """`--resume`: the policy and training state of `run`'s newest intact checkpoint, which
     must hold the settings `policy.config` gives (but RESUME_MAY_CHANGE) and have trained on
     `data`; (policy, None, True) for a run killed before its first checkpoint (it restarts)."""
@@ -214,15 +213,15 @@ def _continue_run(policy: PolicyT, run: Path, data: OfflineData, data_report: di
     if not ckpt.checkpoints_newest_first(run):
         return policy, None, True
     config = policy.config
-    resumed, state = ckpt.resume_run(run, type(policy), expect_adapter=policy.adapter_name)
+    resumed, state = ckpt.resume_run(run, expect_adapter=policy.adapter_name)
     if _compared(resumed.config) != _compared(config):
         raise ConfigError(f"--resume: {state['checkpoint']} was written with other settings "
                           f"than {ckpt.RunFolder(run).config_json}; the run folder is "
                           "inconsistent")
     _check_same_data(resumed, data, data_report, run)
-    resumed.config = dataclasses.replace(
+    resumed.config = dataclasses.replace(  # as the run folder's config.json names them
         resumed.config, output_dir=config.output_dir, dataset=config.dataset,
-        **{key: getattr(config, key) for key in RESUME_MAY_CHANGE})
+        policy=config.policy, **{key: getattr(config, key) for key in RESUME_MAY_CHANGE})
     if state["damaged"] and is_main_process():
         passed = "; ".join(f"{Path(p).name}: {why}" for p, why in state["damaged"])
         print(f"hvd-wrap: passed over {len(state['damaged'])} damaged checkpoint(s) "

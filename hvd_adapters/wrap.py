@@ -19,18 +19,11 @@ import numpy as np
 import torch
 
 from hvd_adapters import checkpoint as ckpt
-from hvd_adapters.adapter import AdapterError, BackboneAdapter, build_adapter, get_adapter_class
+from hvd_adapters.adapter import AdapterError, BackboneAdapter
 from hvd_adapters.config import HVDConfig
-from hvd_adapters.critics.networks import HierarchicalQNetwork, ValueNetwork
-from hvd_adapters.data.normalize import Normalizer
-from hvd_adapters.data.offline import (
-    DatasetError,
-    OfflineData,
-    no_expert_frames_message,
-)
-from hvd_adapters.extraction import get_method
+from hvd_adapters.data.offline import OfflineData
 from hvd_adapters.guided import CriticScorer, choose_chunk, compose, repeat_batch, seeded_rng
-from hvd_adapters.hierarchy import ActionHierarchy, resolve_hierarchy
+from hvd_adapters.policy_state import PolicyState
 from hvd_adapters.training import PHASES, train
 
 
@@ -58,81 +51,41 @@ class BatchEpisode:
 
 
 class HVDPolicy:
-    """A backbone adapter with HVD's hierarchical critics, trained in two phases."""
+    """A backbone adapter with HVD's hierarchical critics: trained in two phases
+    (`fit`: training.train), saved and loaded through checkpoint.py, acting as the backbone
+    acts. What training made is its `state` (policy_state.PolicyState); the policy itself
+    holds only what acting needs (the observation histories, queued actions, guidance)."""
 
     def __init__(self, adapter: BackboneAdapter | str, config: HVDConfig):
-        self.config = config.validate()
-        self.adapter_name = adapter if isinstance(adapter, str) else adapter.name
-        self.adapter: BackboneAdapter | None = None if isinstance(adapter, str) else adapter
-        if isinstance(adapter, str):
-            get_adapter_class(adapter)  # fail now on an unknown name, not after loading data
-        self.hierarchy: ActionHierarchy | None = None
-        self.normalizer: Normalizer | None = None
-        self.q: HierarchicalQNetwork | None = None
-        self.q_target: HierarchicalQNetwork | None = None
-        self.v: ValueNetwork | None = None
-        self.advantages: torch.Tensor | None = None  # [N, L], cached for phase 2
-        self.values: torch.Tensor | None = None  # [N]: V(s), cached beside them
-        self.weight_stats: dict = {}
-        self.critic_stats: dict = {}  # phase 1's diagnostics (critic_diagnostics.py)
-        self.generator = torch.Generator().manual_seed(config.seed)
-        self.data_report: dict | None = None  # what loading skipped (short episodes ...)
+        self._start(PolicyState.new(adapter, config))
+
+    @classmethod
+    def from_state(cls, state: PolicyState) -> HVDPolicy:
+        """The policy of a trained (or loaded) state."""
+        policy = cls.__new__(cls)
+        policy._start(state)
+        return policy
+
+    def _start(self, state: PolicyState) -> None:
+        self.state = state
         self._obs_history: deque | None = None
         self._action_queue: deque = deque()
         self._guidance_generator: torch.Generator | None = None  # seeded from config.seed
         self._guidance_scorer = None  # guided.CriticScorer, built on the first guided step
         self.last_guidance = None  # guided.GuidedChoice of the latest guided replan
         self._batch: list[BatchEpisode] | None = None  # the live episodes of reset_batch
-        self.run_dirs: set[Path] = set()  # run folders this policy trains into (started, resumed)
 
-    # ---- set-up from data --------------------------------------------------------------
+    # what acting reads of the state
+    config = property(lambda self: self.state.config, doc="the run's settings (HVDConfig)")
+    adapter_name = property(lambda self: self.state.adapter_name)
+    adapter = property(lambda self: self.state.adapter, doc="the backbone (BackboneAdapter)")
+    hierarchy = property(lambda self: self.state.hierarchy)
+    normalizer = property(lambda self: self.state.normalizer)
+
     def prepare(self, data: OfflineData) -> None:
-        """Build what the dataset decides before training: the adapter (when given by name),
-        the hierarchy, the normaliser; refuse a dataset whose dims the policy does not fit.
-        Idempotent; nothing is written."""
-        features = data.features()
-        cfg = self.config
-        if self.hierarchy is None:
-            hierarchy = resolve_hierarchy(cfg.hierarchy, features.action_dim)
-            if cfg.level_order:
-                hierarchy = hierarchy.reordered(cfg.level_order)
-            self.hierarchy = hierarchy
-        # a conditioned method's advantage indicators are an input the adapter is built with
-        features.condition_dim = get_method(cfg.method).condition_dim(
-            cfg, self.hierarchy.num_levels)
-        if features.condition_dim and not get_adapter_class(self.adapter_name).accepts_condition:
-            raise AdapterError(
-                f"method {cfg.method!r} conditions the policy on advantage indicators, but the "
-                f"{self.adapter_name!r} adapter takes none (BackboneAdapter.accepts_condition); "
-                "use method hvd, or give the adapter a condition input (docs/PLUGINS.md)")
-        if self.adapter is None:
-            torch.manual_seed(cfg.seed)
-            self.adapter = build_adapter(self.adapter_name, features, cfg.adapter_options())
-        if self.adapter.features.condition_dim != features.condition_dim:
-            raise AdapterError(
-                f"method {cfg.method!r} conditions the policy on {features.condition_dim} "
-                f"advantage indicator(s), but the given {self.adapter_name!r} adapter was built "
-                f"with condition_dim {self.adapter.features.condition_dim}; pass the policy by "
-                "name (wrap_policy('dp', ...)) so it is built for the method, or build it with "
-                f"DatasetFeatures(..., condition_dim={features.condition_dim})")
-        spec = self.adapter.spec
-        if spec.action_dim != features.action_dim or spec.state_dim != features.state_dim:
-            raise AdapterError(
-                f"the {self.adapter_name!r} policy expects action dim {spec.action_dim} and state "
-                f"dim {spec.state_dim}, but the dataset {data.root or ''} has "
-                f"{features.action_dim} (feature 'action') and {features.state_dim} (feature "
-                "'observation.state'); use a policy built for this robot, or a checkpoint "
-                "trained on this dataset"
-            )
-        if self.normalizer is None:
-            rows = data.is_expert if cfg.stats_from == "expert" else torch.ones_like(data.is_expert)
-            if not rows.any():
-                raise DatasetError(no_expert_frames_message(data, cfg.critic_chunk_size))
-            self.normalizer = Normalizer.fit(
-                {"observation.state": data.state[rows], "action": data.action[rows]},
-                spec.normalization,
-                fallback={"observation.state": data.state, "action": data.action})
-        self.adapter.to(cfg.policy.device)
+        """Build what the dataset decides before training (PolicyState.prepare: the adapter
+        when given by name, the hierarchy, the normaliser); nothing is written."""
+        self.state.prepare(data)
 
     # ---- training: training.train, the one path of the command line and Python ------------
     def fit(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
@@ -147,8 +100,9 @@ class HVDPolicy:
         if not isinstance(data, OfflineData):
             cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset,
                                                                        root=str(data)))
-        train(cfg, self, data if isinstance(data, OfflineData) else None, resume=resume,
-              phases=phases)
+        self.state = train(cfg, self.state, data if isinstance(data, OfflineData) else None,
+                           resume=resume, phases=phases).state
+        self._guidance_scorer = None  # the critics it scored with may have trained on
 
     def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
                     resume: dict | None = None) -> None:
@@ -312,8 +266,8 @@ class HVDPolicy:
                    "guidance_temperature": temperature, "guidance_level": level,
                    "guidance_critics": critics}
         changes = {k: v for k, v in changes.items() if v is not None}
-        self.config = HVDConfig.from_dict({**self.config.to_dict(), **changes},
-                                          where="guidance settings")
+        self.state.config = HVDConfig.from_dict({**self.config.to_dict(), **changes},
+                                                where="guidance settings")
         self._guidance_generator = None
         self._guidance_scorer = None
         return self
@@ -333,9 +287,9 @@ class HVDPolicy:
                         f"{dims[0]} dims and {dims[1]} action dims, this policy "
                         f"{spec.state_dim} and {spec.action_dim}; name critics trained on this "
                         "policy's dataset")
-            elif self.q_target is not None:
-                scorer = CriticScorer(self.q_target, self.normalizer, self.adapter.features.tasks,
-                                      cfg.policy.device)
+            elif self.state.q_target is not None:
+                scorer = CriticScorer(self.state.q_target, self.normalizer,
+                                      self.adapter.features.tasks, cfg.policy.device)
             else:
                 raise RuntimeError(
                     f"guidance_samples={cfg.guidance_samples} but this policy has no critics "
@@ -447,7 +401,7 @@ class HVDPolicy:
     # ---- checkpoints: checkpoint.py's --------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:
         """A checkpoint folder of this policy, without training state (checkpoint.save_policy)."""
-        return ckpt.save_policy(self, directory)
+        return ckpt.save_policy(self.state, directory)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, expect_adapter: str | None = None,
@@ -457,7 +411,7 @@ class HVDPolicy:
         file against the checkpoint's checksums (`verify`). `expect_adapter`: refuse a
         checkpoint of another backbone. `device`: where it runs (None: the one it was trained
         on where this machine has it, else the CPU)."""
-        return ckpt.load_policy(directory, cls, expect_adapter, verify, device)
+        return cls.from_state(ckpt.load_policy(directory, expect_adapter, verify, device))
 
     @classmethod
     def resume(cls, run_dir: str | Path, expect_adapter: str | None = None
@@ -465,7 +419,8 @@ class HVDPolicy:
         """The policy and training state of a run folder's newest intact checkpoint
         (checkpoint.resume_run), for `policy.fit(data, run_dir, resume=state)`: the run
         continues bit-identically; `state["damaged"]` lists the damaged ones passed over."""
-        return ckpt.resume_run(run_dir, cls, expect_adapter)
+        state, resume = ckpt.resume_run(run_dir, expect_adapter)
+        return cls.from_state(state), resume
 
 
 def wrap_policy(policy_or_adapter: BackboneAdapter | str, hierarchy: Any = "r1_21dof",

@@ -57,10 +57,10 @@ def run_hashes(data, name: str, extra: dict | None = None) -> dict:
         policy = wrap_policy("dp", hierarchy=hierarchy, critic=critic, **settings)
         policy.fit(data)
         out = {"policy": digest(p for p in policy.adapter.state_dict().values())}
-        if policy.advantages is not None:
-            out["advantages"] = digest([policy.advantages])
+        if policy.state.advantages is not None:
+            out["advantages"] = digest([policy.state.advantages])
             out["weights"] = digest([run_level_weights(
-                policy.config, policy.advantages, policy.values,
+                policy.config, policy.state.advantages, policy.state.values,
                 policy.adapter.factorises_by_part)[0]])
         return out
     finally:

@@ -276,16 +276,16 @@ def test_zero_steps_are_refused_only_for_a_phase_that_runs(toy_root, tmp_path):
                  "critic_steps=1", "--set", "policy_steps=0", "--out", str(out)]) == 0
 
 
-def test_python_api_checks_the_same_settings_and_warns_on_zero_steps(toy_data):
+def test_python_api_checks_the_same_settings_and_steps(toy_data):
     from hvd_adapters.config import ConfigError
-    from hvd_adapters.training import UntrainedWarning
 
     for bad in ({"policy_lr": -1}, {"critic_weight_decay": -1e-3}, {"log_freq": 0},
                 {"policy_warmup_steps": -3}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             wrap_policy("dp", **{**FAST, **bad})
-    with pytest.warns(UntrainedWarning, match="policy_steps = 0"):
+    with pytest.raises(ConfigError, match="policy_steps must be >= 1, got 0"):
         wrap_policy("dp", **{**FAST, "policy_steps": 0}).fit(toy_data)
+    wrap_policy("dp", **{**FAST, "policy_steps": 0}).fit_critics(toy_data)  # phase 2 left out
 
 
 # ---- 6. a damaged run config.json is named by export and explain ---------------------------

@@ -271,6 +271,41 @@ def test_an_old_run_folders_config_json_still_resumes(tmp_path):
         _config(["--out", str(run), "--resume", "--log_freq=9"])
 
 
+def _flat_layout(nested: dict) -> dict:
+    """A config in the earlier flat layout: the algorithm's fields with the device, log and
+    save frequencies beside them (no policy, dataset, output_dir or wandb blocks)."""
+    flat = {k: v for k, v in nested.items()
+            if k not in ("policy", "dataset", "output_dir", "wandb")}
+    return {**flat, "device": nested["policy"]["device"]}
+
+
+def test_a_run_folder_of_the_earlier_flat_layout_loads_resumes_and_exports(toy_root, tmp_path):
+    """A run folder as the earlier layout wrote it (a flat config.json with policy and dataset
+    as names, train_config.json beside it, flat settings in every checkpoint's hvd.json):
+    phase 2 continues it, it loads, it exports."""
+    from hvd_adapters import checkpoint as ckpt
+    from hvd_adapters.wrap import HVDPolicy
+
+    run = tmp_path / "run"
+    assert main(["critics", "--policy", "dp", "--dataset", str(toy_root), "--out", str(run),
+                 *FEW]) == 0
+    nested = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({
+        "policy": "dp", "dataset": nested["dataset"]["root"], "expert_episodes": None,
+        "short_episodes": "skip", **_flat_layout(nested)}))
+    (run / "train_config.json").write_text(json.dumps(nested))
+    for hvd_json in {p.resolve() for p in run.glob("checkpoints/*/algorithm/hvd.json")}:
+        meta = ckpt.read_json(hvd_json)
+        meta["config"] = _flat_layout(meta["config"])
+        ckpt.write_json(hvd_json, meta)
+        ckpt.write_checksums(hvd_json.parent.parent)
+    assert main(["policy", "--out", str(run)]) == 0  # phase 2 continues the run
+    policy = HVDPolicy.from_pretrained(run)
+    assert policy.config.dataset.root == str(toy_root.resolve())
+    assert policy.config.critic_steps == 1 and policy.config.policy.type == "dp"
+    assert main(["export", str(run), "--out", str(tmp_path / "exported")]) == 0
+
+
 # ---- wrap_policy(critic=...) --------------------------------------------------------------------
 def test_wrap_policy_critic_is_a_preset_or_overrides():
     from hvd_adapters.wrap import wrap_policy

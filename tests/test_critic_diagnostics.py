@@ -79,16 +79,17 @@ def test_a_run_summary_reports_the_held_out_critic(tmp_path, toy_data):
                          policy_options={"preset": "tiny"}, critic_steps=4, policy_steps=2,
                          critic_chunk_size=4, progress=False)
     policy.fit(toy_data, run_dir=tmp_path / "run")
-    d = policy.critic_stats
+    d = policy.state.critic_stats
     assert d["held_out_episodes"] >= 1 and {"train", "held_out"} <= set(d["splits"])
     # phase 1's pool is the train episodes' frames with a target, none of the held-out ones
     from hvd_adapters import engine
 
     held = holdout_episodes(toy_data, policy.config.critic_holdout, policy.config.seed)
-    batches = engine.batch_maker(policy, toy_data)
-    pool = engine.critic_phase(policy.q, policy.q_target, policy.v, batches, policy.config,
+    batches = engine.batch_maker(policy.state, toy_data)
+    state = policy.state
+    pool = engine.critic_phase(state.q, state.q_target, state.v, batches, policy.config,
                                held).pool
     expected = batches.windows.has_target & ~held[toy_data.episode]
     assert torch.equal(pool, expected.nonzero().squeeze(1)) and int(held.sum()) >= 1
     reloaded = type(policy).from_pretrained(tmp_path / "run")
-    assert reloaded.critic_stats == json.loads(json.dumps(d))
+    assert reloaded.state.critic_stats == json.loads(json.dumps(d))

@@ -28,7 +28,7 @@ def test_wrap_policy_trains_both_phases_and_round_trips(toy_data, tmp_path):
                 "algorithm/q_target.safetensors", "training_state/rng.safetensors"):
         assert (final / rel).is_file(), rel
     assert not list(ckpts.glob(".*tmp*"))  # no half-written checkpoint left over
-    stats = policy.weight_stats
+    stats = policy.state.weight_stats
     assert set(stats["levels"]) == {"base", "torso", "arms"}
     assert set(stats["levels"]["arms"]["weight_mean_by_source"]) == {
         "expert", "imperfect", "rollout"
@@ -49,21 +49,23 @@ def test_wrap_policy_trains_both_phases_and_round_trips(toy_data, tmp_path):
     b = [restored.select_action(obs) for _ in range(5)]
     assert np.allclose(np.stack(a), np.stack(b))
     assert a[0].shape == (21,) and a[0].dtype == np.float32
-    assert torch.allclose(restored.advantages, policy.advantages)
+    assert torch.allclose(restored.state.advantages, policy.state.advantages)
 
 
 def test_critics_learn_the_chunk_return(toy_data):
     """After training, Q of the last level tracks the chunk TD target better than at init."""
     policy = wrap_policy("dp", **{**FAST, "critic_steps": 150, "policy_steps": 0})
     policy.prepare(toy_data)
-    fresh_critics(policy, toy_data)
+    fresh_critics(policy.state, toy_data)
     from hvd_adapters.weights import critic_losses
 
-    batches = batch_maker(policy, toy_data)
+    batches = batch_maker(policy.state, toy_data)
     batch = batches.critic_batch(torch.arange(toy_data.num_frames))
-    before, _ = critic_losses(policy.q, policy.q_target, policy.v, batch, policy.config)
+    state = policy.state
+    before, _ = critic_losses(state.q, state.q_target, state.v, batch, policy.config)
     policy.fit_critics(toy_data)
-    after, _ = critic_losses(policy.q, policy.q_target, policy.v, batch, policy.config)
+    state = policy.state
+    after, _ = critic_losses(state.q, state.q_target, state.v, batch, policy.config)
     assert after.item() < 0.5 * before.item()
 
 
@@ -72,13 +74,14 @@ def test_advantages_are_q_target_minus_v_of_each_samples_own_chunk(toy_data):
 
     policy = wrap_policy("dp", **{**FAST, "policy_steps": 0})
     policy.prepare(toy_data)
-    fresh_critics(policy, toy_data)
-    batches = batch_maker(policy, toy_data)
-    advantages, values = compute_advantages(policy.q_target, policy.v, batches, batch_size=7)
+    fresh_critics(policy.state, toy_data)
+    batches = batch_maker(policy.state, toy_data)
+    advantages, values = compute_advantages(policy.state.q_target, policy.state.v, batches,
+                                            batch_size=7)
     with torch.no_grad():
         batch = batches.critic_batch(torch.arange(toy_data.num_frames))
-        v = policy.v(batch["obs"])
-        expected = policy.q_target(batch["obs"], batch["chunk_actions"]) - v.unsqueeze(-1)
+        v = policy.state.v(batch["obs"])
+        expected = policy.state.q_target(batch["obs"], batch["chunk_actions"]) - v.unsqueeze(-1)
     has_target = batches.windows.has_target
     assert not has_target.all()  # the truncated ends are in the toy data
     assert torch.allclose(advantages, expected * has_target.unsqueeze(1), atol=1e-6)
@@ -88,7 +91,7 @@ def test_advantages_are_q_target_minus_v_of_each_samples_own_chunk(toy_data):
 def test_il_expert_baseline_uses_expert_data_only(toy_data):
     policy = wrap_policy("dp", method="il_expert", **FAST)
     policy.fit(toy_data)
-    assert policy.q is None and policy.weight_stats == {}
+    assert policy.state.q is None and policy.state.weight_stats == {}
 
 
 def test_weighted_sample_stream_resumes_and_follows_the_probabilities():

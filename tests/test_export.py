@@ -155,9 +155,9 @@ def test_exported_pi0_has_its_lora_merged(tmp_path):
             if "lora_B" in name:
                 p.normal_(0, 0.05)
     policy = HVDPolicy(adapter, HVDConfig(method="il_expert"))
-    policy.hierarchy = resolve_hierarchy("r1_21dof", 21)
-    policy.normalizer = Normalizer.fit({STATE: torch.randn(50, 24), "action": torch.randn(50, 21)},
-                                       adapter.spec.normalization)
+    policy.state.hierarchy = resolve_hierarchy("r1_21dof", 21)
+    policy.state.normalizer = Normalizer.fit(
+        {STATE: torch.randn(50, 24), "action": torch.randn(50, 21)}, adapter.spec.normalization)
     policy.save_pretrained(tmp_path / "ckpt")
     pretrained = export_lerobot(tmp_path / "ckpt", tmp_path / "export")
     loaded = SizedPI0Policy.from_pretrained(pretrained)  # LeRobot's PreTrainedPolicy method
@@ -182,9 +182,10 @@ def test_an_adapter_without_a_lerobot_policy_is_refused(toy_data, tmp_path):
         features = WBVIMAAdapter.contract_features()
     adapter = WBVIMAAdapter.build(features, {"preset": "tiny"})
     policy = HVDPolicy(adapter, HVDConfig(method="il_expert"))
-    policy.hierarchy = resolve_hierarchy("r1_21dof", 21)
-    policy.normalizer = Normalizer.fit({STATE: torch.randn(10, features.state_dim),
-                                        "action": torch.randn(10, 21)}, adapter.spec.normalization)
+    policy.state.hierarchy = resolve_hierarchy("r1_21dof", 21)
+    policy.state.normalizer = Normalizer.fit({STATE: torch.randn(10, features.state_dim),
+                                              "action": torch.randn(10, 21)},
+                                             adapter.spec.normalization)
     policy.save_pretrained(tmp_path / "ckpt")
     with pytest.raises(ExportError, match="holds no LeRobot policy"):
         export_lerobot(tmp_path / "ckpt", tmp_path / "export")

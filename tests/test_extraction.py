@@ -98,8 +98,8 @@ def test_per_part_and_whole_body_train_identically_when_every_levels_credit_is_e
     for mode in ("per_part", "whole_body"):
         policy = wrap_policy("dp", **TINY, level_credit="paper", awr_weights=mode)
         policy.fit_critics(toy_data)
-        top = policy.advantages[:, -1:]
-        policy.advantages = top.expand(-1, policy.advantages.shape[1]).contiguous()
+        top = policy.state.advantages[:, -1:]
+        policy.state.advantages = top.expand(-1, policy.state.advantages.shape[1]).contiguous()
         policy.fit_policy(toy_data)
         states.append(policy.adapter.state_dict())
     assert states[0].keys() == states[1].keys()

@@ -56,7 +56,7 @@ def _q_by_forward(policy: HVDPolicy, obs: dict, chunks: torch.Tensor) -> torch.T
     scorer = policy.guidance_scorer()
     critic_obs = repeat_batch(scorer.env_observation(obs), chunks.shape[0])
     with torch.no_grad():
-        return policy.q_target(critic_obs, fit_chunk(chunks, policy.config.critic_chunk_size))
+        return policy.state.q_target(critic_obs, fit_chunk(chunks, policy.config.critic_chunk_size))
 
 
 def test_fit_chunk_pads_with_the_last_action_and_cuts_to_k():
@@ -166,7 +166,7 @@ def test_the_evaluator_resets_each_episode_with_its_seed():
 
 def test_hierarchical_rule_picks_each_part_given_the_parts_before(hvd_run, toy_data):
     policy = HVDPolicy.from_pretrained(hvd_run)
-    q = policy.q_target
+    q = policy.state.q_target
     scorer = policy.guidance_scorer()
     obs = _obs(toy_data, 11)
     critic_obs = scorer.env_observation(obs)
@@ -298,10 +298,11 @@ def test_the_critic_reads_the_cameras_and_point_cloud_a_state_only_policy_does_n
     policy.reset()
     policy.select_action(obs)
     # the critic saw frame 2 as training's BatchMaker.observation builds it
-    batches = batch_maker(policy, data)
+    batches = batch_maker(policy.state, data)
     critic_obs = repeat_batch(batches.observation(torch.tensor([2])), 3)
     with torch.no_grad():
-        q = policy.q_target(critic_obs, fit_chunk(calls[0][1], policy.config.critic_chunk_size))
+        q = policy.state.q_target(critic_obs,
+                                  fit_chunk(calls[0][1], policy.config.critic_chunk_size))
     assert torch.allclose(policy.last_guidance.q, q, atol=1e-5)
 
 

@@ -218,13 +218,14 @@ def test_value_loss_clipping_is_logged(toy_data, tmp_path):
     policy.fit_critics(toy_data, run_dir=tmp_path / "run")
     from hvd_adapters.weights import critic_losses
 
-    batch = batch_maker(policy, toy_data).critic_batch(torch.arange(16))
-    _, stats = critic_losses(policy.q, policy.q_target, policy.v, batch, policy.config)
+    batch = batch_maker(policy.state, toy_data).critic_batch(torch.arange(16))
+    state = policy.state
+    _, stats = critic_losses(state.q, state.q_target, state.v, batch, policy.config)
     assert 0.0 <= stats["u_clipped"] <= 1.0
     with torch.no_grad():  # V far below Q: every alpha*u is beyond U_CLIP
-        _, low = critic_losses(policy.q, policy.q_target, lambda obs: policy.v(obs) - 100.0,
+        _, low = critic_losses(state.q, state.q_target, lambda obs: state.v(obs) - 100.0,
                                batch, policy.config)
-        _, high = critic_losses(policy.q, policy.q_target, lambda obs: policy.v(obs) + 100.0,
+        _, high = critic_losses(state.q, state.q_target, lambda obs: state.v(obs) + 100.0,
                                 batch, policy.config)
     assert low["u_clipped"] == 1.0 and high["u_clipped"] == 0.0
     assert torch.isfinite(torch.tensor(low["loss_v"]))
