@@ -309,7 +309,7 @@ def test_short_episodes_refused_or_skipped_and_reported(toy_root, toy_data, tmp_
     assert report == {"short_episodes": "skip", "min_length": chunk,
                       "episodes_skipped": len(short), "frames_skipped": frames,
                       "skipped": [int(toy_data.episode_index[i]) for i in short]}
-    saved = HVDPolicy.from_pretrained(out).data_report
+    saved = HVDPolicy.from_pretrained(out).state.data_report
     assert {k: v for k, v in saved.items() if k != "fingerprint"} == report
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == toy_data.num_episodes - len(short)

@@ -70,9 +70,9 @@ def test_mistyped_value_is_reported_with_unknown_keys(tmp_path):
 
 
 def test_from_dict_still_reports_one_problem_alone():
-    with pytest.raises(ConfigError, match=r"^config: critic_steps must be int, got 'x' \(str\)$"):
+    with pytest.raises(ConfigError, match=r"^settings: critic_steps must be int, got .x. \(str\)$"):
         HVDConfig.from_dict({"critic_steps": "x"})
-    with pytest.raises(ConfigError, match=r"^config: unknown setting\(s\) \['zzz'\]; allowed:"):
+    with pytest.raises(ConfigError, match=r"^settings: unknown setting\(s\) \[.zzz.\]; allowed:"):
         HVDConfig.from_dict({"zzz": 1})
 
 
