@@ -77,7 +77,6 @@ PolicySampling = Literal["uniform", "weighted"]
 LevelAdvantage = Literal["paper", "increment"]
 
 
-
 @dataclass
 class PolicyConfig:
     type: str | None = None  # a registered adapter: dp, pi0, wbvima, lerobot:<type>, a plug-in
@@ -109,7 +108,6 @@ class HVDConfig:
     save_freq, log_freq, wandb.enable). `hvd-wrap train` parses it (draccus, as
     `lerobot-train`), wrap_policy builds it, every run folder saves it once (config.json)
     and every checkpoint in hvd.json."""
-
 
     # --- method: the policy extraction, one file of hvd_adapters/extraction/ each ---
     # hvd (AWR + BC, Eq. 8-10) | conditioned (advantage-conditioned BC) | il_expert (weights 1,
@@ -215,7 +213,8 @@ class HVDConfig:
     wandb: WandBConfig = field(default_factory=WandBConfig)
 
     def validate(self) -> HVDConfig:
-        """Every setting's check, each in this one place (tests/test_config.py lists them)."""
+        """Every setting's check, each in this one place (tests/test_settings_checks.py lists
+        them, and the few values judged where what they name is read)."""
         _check_types(self)
         from hvd_adapters.extraction import method_names
 

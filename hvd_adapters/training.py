@@ -1,7 +1,7 @@
 """One training run into one run folder, the same whatever started it: `hvd-wrap train` (cli.py
 parses the command line and calls `train`) and `HVDPolicy.fit` from Python.
 
-`train(cfg, policy)` reads top to bottom: the checks that need no data (the settings under
+`train(cfg)` reads top to bottom: the checks that need no data (the settings under
 several processes, the device, the run folder), the data (cfg.dataset), the policy against it,
 the run folder (checkpoint.py's layout: config.json, the folder marker) and its lock
 (folders.py), both phases (engine.Trainer), the summary (report.py). A run from Python and one
