@@ -481,14 +481,15 @@ GRID_DEFAULT = {"dp": "hvd_whole", "wbvima_state": "hvd"}
 GRID_SIMPLER = ("hvd_flat", "hvd_whole", "hvd", "hvd_u_credit", "cond_flat", "cond_part")
 
 
-def grid_choice(cells: list[dict], backbone: str, reps: int = 4000) -> dict:
+def grid_choice(cells: list[dict], backbone: str, reps: int = 4000,
+                seeds: tuple[int, ...] = SEEDS["report"]) -> dict:
     """Rule 3 of the grid on one backbone's cells: among the extraction rows (GRID_SIMPLER)
     measured on every task of the backbone, drop each whose success is below another's beyond
     the interval (the paired success difference's 95 % interval below 0); of the rest, the
     highest stage score on the mean over the tasks, unless a simpler row's paired stage
     difference from it includes 0 (a tie keeps the simpler). "complete": every candidate row
-    measured on every task at the same training seeds; otherwise the choice reads only what
-    ran and stays provisional."""
+    measured on every task at every one of `seeds` (the reported training seeds); otherwise
+    the choice reads only what ran and stays provisional."""
     mine = [c for c in cells if c["backbone"] == backbone]
     every_task = _grid_tasks(mine, backbone)
     by = {(c["task"], c["row"]): c for c in mine}
@@ -498,11 +499,12 @@ def grid_choice(cells: list[dict], backbone: str, reps: int = 4000) -> dict:
                                           for r in rows)]
     measured = [r for r in rows if tasks and all(by.get((t, r)) and by[(t, r)]["episodes"]
                                                  for t in tasks)]
-    seeds = {tuple(sorted(by[(t, r)]["episodes"])) for r in measured for t in tasks}
+    ran = {tuple(sorted(int(s) for s in by[(t, r)]["episodes"]))
+           for r in measured for t in tasks}
     out = {"backbone": backbone, "tasks": tasks, "candidates": measured,
            "unmeasured": [r for r in rows if r not in measured],
            "complete": (bool(measured) and len(measured) == len(rows)
-                        and tasks == every_task and len(seeds) == 1),
+                        and tasks == every_task and ran == {tuple(sorted(seeds))}),
            "default": GRID_DEFAULT.get(backbone), "excluded": {}, "chosen": None,
            "ties": {}, "stage_score": {}, "success": {}}
     if not measured:
@@ -570,7 +572,7 @@ def grid_payload(jobs, results, preset_name: str, seeds: tuple[int, ...],
             "preset": preset_name, "config": PRESETS[preset_name], "regime": GRID_REGIME,
             "grid": grid_layout(jobs), "minus": list(GRID_MINUS), "cells": cells,
             "means": grid_means(cells, reps), "differences": grid_differences(cells, reps),
-            "choices": [grid_choice(cells, b, reps) for b in dict.fromkeys(
+            "choices": [grid_choice(cells, b, reps, seeds) for b in dict.fromkeys(
                 j.labels["backbone"] for j in jobs)],
             "runs": runs}
 

@@ -749,9 +749,14 @@ def grid_headline(data: dict) -> str:
         sentence = (f"{layout['label'].split(' (')[0]}, HVD's default ({_named(row)}) "
                     + "; ".join(said) + ".")
         chosen = choice["chosen"]
+        against_flat = [d for (b, _, r, m), d in diffs.items()
+                        if (b, r, m) == (backbone, row, "hvd_flat")]
+        behind = bool(against_flat) and all(d["stage_score_difference_ci95"][1] < 0
+                                            for d in against_flat)
         if chosen == "hvd_flat":
-            sentence += (" Here the hierarchy loses: on the cells measured, rule 3 chooses one "
-                         "flat critic")
+            sentence += (" Here the hierarchy loses: " if behind else
+                         " Here the hierarchy does not beat one flat critic (a tie keeps the "
+                         "simpler row): ") + "on the cells measured, rule 3 chooses one flat critic"
         elif chosen and chosen != row:
             sentence += f" On the cells measured, rule 3 chooses {_named(chosen)}"
         if chosen and chosen != row:

@@ -523,6 +523,21 @@ def test_rule_3_keeps_the_simpler_row_on_a_tie_and_drops_a_row_of_lower_success(
     assert list(dp["ties"]) == ["hvd_whole"] and dp["ties"]["hvd_whole"]["ci95"][0] <= 0
 
 
+def test_rule_3_is_complete_only_with_every_reported_seed():
+    """Every row of a backbone on one seed of three: the choice reads them and stays
+    provisional; on all three it is complete."""
+    import evidence
+
+    jobs = evidence.grid_jobs("wbvima", seeds=(1, 2, 3))
+    scores, won = [0.1 * (k % 5) for k in range(100)], [k % 10 == 0 for k in range(100)]
+    rows = evidence.GRID["wbvima_state"].rows
+    for seeds, complete in (((1,), False), ((1, 2, 3), True)):
+        records = {(r, "CupUpright", s): _episodes(s, won, scores) for r in rows for s in seeds}
+        data = evidence.grid_payload(jobs, _grid_results(jobs, records), "evidence", (1, 2, 3))
+        (choice,) = data["choices"]
+        assert choice["unmeasured"] == [] and choice["complete"] is complete
+
+
 def test_the_grid_counts_an_earlier_grid_files_runs_with_their_episodes(tmp_path):
     """A grid results file keeps episodes in its cells, not its runs: --include puts them back
     and counts each run for the cell whose settings it trained (Job.trains_as)."""
