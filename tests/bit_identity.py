@@ -1,6 +1,7 @@
-"""What a tiny run of every earlier extraction method trains: the cached advantages, phase 2's
-per-level weights and the final policy's parameters, each summarised by sums of its values (in
-float64: the sum, the sum of squares, and a sum weighted by position, so a permutation shows).
+"""What a tiny run of every extraction method the evidence measures trains: the cached
+advantages, phase 2's per-level weights (for the methods weighted by the critics) and the final
+policy's parameters, each summarised by sums of its values (in float64: the sum, the sum of
+squares, and a sum weighted by position, so a permutation shows).
 
 tests/test_extraction.py compares them with tests/fixtures/bit_identity.json, written by
 `python tests/bit_identity.py --write` from the code the evidence was measured with, to a
@@ -19,8 +20,9 @@ from pathlib import Path
 import torch
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "bit_identity.json"
-# the earlier methods, each with the settings that made it (every backbone was weighted per
-# part before awr_weights followed the backbone's factorisation); one tiny DP run per entry
+# the methods, each with the settings that made it (the grid's rows pin awr_weights: every
+# backbone was weighted per part before it followed the backbone's factorisation); one tiny
+# DP run per entry
 RUNS = {
     "il_expert": {"method": "il_expert"},
     "il_all": {"method": "il_all"},
@@ -30,6 +32,9 @@ RUNS = {
     "hvd_paper": {"method": "hvd", "weighting": "paper", "awr_weights": "per_part"},
     "hvd_uniform": {"method": "hvd", "policy_sampling": "uniform", "awr_weights": "per_part"},
     "hvd_flat": {"method": "hvd", "hierarchy": "flat"},
+    "hvd_whole_body": {"method": "hvd", "awr_weights": "whole_body"},
+    "conditioned_per_part": {"method": "conditioned", "condition_levels": "per_part"},
+    "conditioned_flat": {"method": "conditioned", "condition_levels": "flat"},
 }
 TINY = {"hierarchy": "r1_21dof", "critic": "tiny", "critic_steps": 20,
         "policy_steps": 12, "critic_batch_size": 16, "policy_batch_size": 8,
@@ -45,7 +50,7 @@ def digest(tensors) -> list[float]:
 
 def run_hashes(data, name: str, extra: dict | None = None) -> dict:
     """One tiny run of RUNS[name] (+ `extra` settings) on `data`: its digests."""
-    from hvd_adapters.extraction import run_level_weights
+    from hvd_adapters.extraction import get_method, run_level_weights
     from hvd_adapters.wrap import wrap_policy
 
     threads = torch.get_num_threads()
@@ -57,10 +62,13 @@ def run_hashes(data, name: str, extra: dict | None = None) -> dict:
         policy = wrap_policy("dp", hierarchy=hierarchy, critic=critic, **settings)
         policy.fit(data)
         out = {"policy": digest(p for p in policy.adapter.state_dict().values())}
-        if policy.state.advantages is not None:
-            out["advantages"] = digest([policy.state.advantages])
+        state = policy.state
+        if state.advantages is not None:
+            out["advantages"] = digest([state.advantages])
+        conditioned = get_method(policy.config.method).condition_dim(policy.config, 1) > 0
+        if state.advantages is not None and not conditioned:  # weights from the critics
             out["weights"] = digest([run_level_weights(
-                policy.config, policy.state.advantages, policy.state.values,
+                policy.config, state.advantages, state.values,
                 policy.adapter.factorises_by_part)[0]])
         return out
     finally:
