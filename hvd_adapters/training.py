@@ -106,8 +106,8 @@ def train(cfg: HVDConfig, state: PolicyState | None = None, data: OfflineData | 
             # a stop asked for while the summary is written waits for it (seconds): the run
             # has finished, and the lock is released on the way out as after any run
             with stop_on_signals() as received:
-                summary = write_summary(run, state, data, state.adapter_name,
-                                        cfg.dataset.root and Path(cfg.dataset.root),
+                root = Path(cfg.dataset.root) if cfg.dataset.root else None
+                summary = write_summary(run, state, data, state.adapter_name, root,
                                         time.perf_counter() - started)
             if received["signal"] is not None:
                 print(f"hvd-wrap: {signal.Signals(received['signal']).name} came while the "
@@ -219,9 +219,8 @@ def _continue_run(policy: PolicyState, run: Path, data: OfflineData, data_report
                           f"than {ckpt.RunFolder(run).config_json}; the run folder is "
                           "inconsistent")
     _check_same_data(resumed, data, data_report, run)
-    resumed.config = dataclasses.replace(  # as the run folder's config.json names them
-        resumed.config, output_dir=config.output_dir, dataset=config.dataset,
-        policy=config.policy, **{key: getattr(config, key) for key in RESUME_MAY_CHANGE})
+    resumed.config = config  # the same settings (_compared), as the run folder's config.json
+    #                          names them, with what a resumed run may set anew
     if state["damaged"] and is_main_process():
         passed = "; ".join(f"{Path(p).name}: {why}" for p, why in state["damaged"])
         print(f"hvd-wrap: passed over {len(state['damaged'])} damaged checkpoint(s) "

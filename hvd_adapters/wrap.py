@@ -95,13 +95,12 @@ class HVDPolicy:
         `--resume` of the run folder continues with phase 2). `resume`: the training state of
         a checkpoint (`HVDPolicy.resume`). `run_dir` is locked while training (one writer); a
         run folder holding another run is refused unless `resume` continues it."""
-        cfg = dataclasses.replace(self.config,
-                                  output_dir=str(run_dir) if run_dir is not None else None)
-        if not isinstance(data, OfflineData):
-            cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset,
-                                                                       root=str(data)))
-        self.state = train(cfg, self.state, data if isinstance(data, OfflineData) else None,
-                           resume=resume, phases=phases).state
+        in_memory = data if isinstance(data, OfflineData) else None
+        dataset = self.config.dataset
+        cfg = dataclasses.replace(
+            self.config, output_dir=str(run_dir) if run_dir is not None else None,
+            dataset=dataset if in_memory else dataclasses.replace(dataset, root=str(data)))
+        self.state = train(cfg, self.state, in_memory, resume=resume, phases=phases).state
         self._guidance_scorer = None  # the critics it scored with may have trained on
 
     def fit_critics(self, data: OfflineData | str | Path, run_dir: str | Path | None = None,
