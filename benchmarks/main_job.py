@@ -7,8 +7,8 @@ folder, runs `bash scripts/run.sh` there (the environment's install, then `hvd-w
 its output streamed to the console and timed per line, and records the wall seconds (in all, of
 the install, of the demo), the load average before and after, the table the demo printed,
 verbatim, and its demo.json. README.md's main-job block and docs/EVIDENCE.md read the result
-(`python benchmarks/report.py`). The clone installs its own .venv: pip needs the package
-registries (PyPI), as the README's first command does.
+(`python benchmarks/report.py`). The clone installs its own .venv from a cold package cache
+(a fresh machine's): it needs the package registries (PyPI), as the README's first command does.
 """
 
 from __future__ import annotations
@@ -51,6 +51,8 @@ def main() -> int:
         subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
         env = {k: v for k, v in os.environ.items()  # the full job, as a user's first run
                if k not in ("VIRTUAL_ENV", "PYTHONPATH", "HVD_DEMO_QUICK")}
+        # a cold package cache, as on a fresh machine: this machine's caches would time less
+        env.update(UV_CACHE_DIR=str(Path(tmp) / "uv-cache"), PIP_NO_CACHE_DIR="1")
         started = time.monotonic()
         demo_started = None
         lines = []

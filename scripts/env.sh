@@ -22,8 +22,14 @@ if [ ! -x .venv/bin/python ]; then
 fi
 stamp=.venv/.hvd-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-  .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-  .venv/bin/python -m pip install -q -e ".[test]" 2>&1 | grep -v "^WARNING: Location" || true
+  # uv resolves the same versions as pip from the same index and installs them in a fraction of
+  # pip's time (the main job's install seconds: benchmarks/results/main_job_cpu.json); pip stays
+  # the fallback where uv cannot be had.
+  if .venv/bin/python -m pip install -q uv 2>&1 | grep -v "^WARNING: Location"; [ -x .venv/bin/uv ]; then
+    .venv/bin/uv pip install -q --python .venv/bin/python -e ".[test]"
+  else
+    .venv/bin/python -m pip install -q -e ".[test]" 2>&1 | grep -v "^WARNING: Location" || true
+  fi
   .venv/bin/python -c "import hvd_adapters, hvd_policies, lerobot, torch" 
   touch "$stamp"
 fi
