@@ -113,6 +113,11 @@ def defaults_digest() -> str:
     return _digest(package_defaults())
 
 
+# where a run whose summary names no device trained: every such run of these benchmarks ran on
+# the project's CPU machine, one thread each (run_jobs' OMP_NUM_THREADS=1)
+UNRECORDED_DEVICE = "cpu (1 thread)"
+
+
 @dataclass
 class Job:
     """Train one policy with one method on one dataset, then roll it out on `eval_tasks`."""
@@ -164,11 +169,14 @@ class Job:
         theirs["settings"] = effective(theirs["settings"] or {})
         return record.get("defaults") == _digest(defaults) and plain(mine) == plain(theirs)
 
-    def script(self, work: Path, evaluate_only: bool = False) -> str:
+    def script(self, work: Path, evaluate_only: bool = False, device: str = "cpu") -> str:
         """The job's shell script: train (its wall times to KEY.trained), roll out, then
         KEY.times ("t0 t1 t2": training's start and end, the rollouts' end) and KEY.eval.json.
         `evaluate_only`: roll out the run folder's checkpoint again (trained_checkpoint), the
-        training's times kept and the rollouts' start appended ("t0 t1 t2 s")."""
+        training's times kept and the rollouts' start appended ("t0 t1 t2 s"). `device`: where
+        it trains (policy.device; the rollouts load the checkpoint there too). It is where the
+        job runs, not what it runs, so it is no part of the fingerprint: the run's summary
+        names the device and job_result records it."""
         run = work / "runs" / self.key
         train = [
             str(BIN / "hvd-wrap"),
@@ -180,7 +188,8 @@ class Job:
             "--out",
             str(run),
         ]
-        for k, v in {**self.settings, "seed": self.seed, "progress": False}.items():
+        on_device = {} if device == "cpu" else {"policy.device": device}
+        for k, v in {**self.settings, **on_device, "seed": self.seed, "progress": False}.items():
             train += ["--set", f"{k}={json.dumps(v)}"]
         evaluate = [str(BIN / "hvd-wrap")] + evidence_cell.eval_arguments(
             run, ",".join(self.eval_tasks), self.eval_episodes, evidence_cell.eval_seed(self.seed),
@@ -268,6 +277,7 @@ def job_result(job: Job, work: Path) -> dict | None:
         "eval_wall_s": round(times[2] - rollouts_from, 1),
         "reevaluated": len(times) > 3,  # this checkpoint was trained for an earlier evaluation
         "peak_rss_mb": summary.get("peak_rss_mb"),
+        "device": summary.get("device") or UNRECORDED_DEVICE,  # where it trained
         "weights": _weights(summary),
         "tasks": {},
     }
@@ -321,9 +331,11 @@ def _weights(summary: dict) -> dict | None:
 
 
 def run_jobs(
-    jobs: list[Job], work: Path, parallel: int = 2, deadline: float | None = None, on_result=None
+    jobs: list[Job], work: Path, parallel: int = 2, deadline: float | None = None, on_result=None,
+    device: str = "cpu",
 ) -> dict[str, dict]:
-    """Run `jobs` (in list order, as their datasets become ready); returns {key: result}.
+    """Run `jobs` (in list order, as their datasets become ready) on `device` (Job.script);
+    returns {key: result}.
 
     A job that its estimated duration (the mean of the finished jobs of the same policy) says
     would end after `deadline` (a time.time()) is skipped and reported as such, not started.
@@ -398,7 +410,8 @@ def run_jobs(
                         default=str,
                     )
                 )
-                proc = subprocess.Popen(["bash", "-c", job.script(work, evaluate_only=again)],
+                script = job.script(work, evaluate_only=again, device=device)
+                proc = subprocess.Popen(["bash", "-c", script],
                                         cwd=ROOT, env=env)
                 running.append((proc, job.key, time.time(), job))
                 log(f"{job.key}: started ({job.policy}, {job.labels})"

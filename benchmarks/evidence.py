@@ -9,6 +9,8 @@ success and stage score with 95 % intervals over training seeds x paired scenes.
     python benchmarks/evidence.py --seeds report --report-only \
         --include benchmarks/results/evidence_16k_report.json   # count committed runs too
     python benchmarks/evidence.py --grid dp|wbvima|all [--seeds 1] [--rows ROW,ROW] --jobs 2
+    python benchmarks/evidence.py --grid all --device cuda --jobs 8 \
+        --include benchmarks/results/evidence_grid_report.json   # on a GPU machine
 
 Regimes (same seeds): plentiful = 40 expert episodes per task with WB-50's shares of imperfect
 teleoperation and rollouts (~44 % expert frames); scarce = 10 expert + 30 imperfect + 40
@@ -29,6 +31,9 @@ and WipeBoard, then WB-VIMA on the state on Cup Upright, the most telling cells 
 (training seeds, then scenes) and the paired differences from IL and from the flat critic
 (hvd_adapters/sim/evaluate.py). A run folder that holds a finished training of a cell, rolled
 out on fewer scenes, is rolled out again rather than retrained (common.trained_checkpoint).
+`--device cuda` trains and rolls out every run of the call on the GPU, --jobs of them sharing
+it: one prepared call runs many cells; the device is where a run ran, not part of what it is
+(its fingerprint), and each result names it (the run summary's device), as the grid report does.
 
 Budget (--preset): evidence, the DP cpu U-Net at 16,000 policy steps (IL on plentiful Cup
 Upright's expert part: 0.20-0.27 success at 8,000 steps, 0.43-0.83 at 16,000), 100 rollouts per
@@ -49,6 +54,7 @@ from pathlib import Path
 
 import numpy as np
 from common import (
+    UNRECORDED_DEVICE,
     DataSpec,
     command_line,
     job_result,
@@ -80,6 +86,30 @@ EVIDENCE_PRESETS = tuple(name for name in PRESETS if name.startswith("evidence")
 CORE = ("il_expert", "pct_bc", "hvd_paper", "hvd")
 ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_flat",
        "hvd_uniform", "hvd_arms_first", "hvd_residual", "hvd_u_credit")
+
+
+def parse_device(text: str) -> str:
+    """`cpu` or `cuda[:N]`, checked here before any run starts: a GPU the machine lacks would
+    otherwise fail every run one by one, after its dataset was generated."""
+    import torch
+
+    try:
+        device = torch.device(text)
+    except RuntimeError:
+        raise argparse.ArgumentTypeError(f"device {text!r}: use cpu or cuda[:N]") from None
+    if device.type == "cpu":
+        return "cpu"
+    if device.type != "cuda":
+        raise argparse.ArgumentTypeError(f"device {text!r}: use cpu or cuda[:N]")
+    if not torch.cuda.is_available():
+        raise argparse.ArgumentTypeError(
+            f"device {text!r}: this machine has no CUDA GPU (torch.cuda.is_available() is "
+            "False); run on the GPU machine, or leave --device out for the CPU")
+    if device.index is not None and device.index >= torch.cuda.device_count():
+        raise argparse.ArgumentTypeError(
+            f"device {text!r}: this machine has {torch.cuda.device_count()} GPU(s), "
+            f"cuda:0 to cuda:{torch.cuda.device_count() - 1}")
+    return str(device)
 
 
 def parse_seeds(text: str) -> tuple[int, ...]:
@@ -411,7 +441,7 @@ def grid_cells(jobs, results, reps: int = 4000) -> list[dict]:
         cell = cells.setdefault((backbone, task, row), {
             "backbone": backbone, "task": task, "regime": j.labels["regime"], "row": row,
             "label": grid_label(row), "seeds_trained": [], "seeds_reevaluated": [],
-            "episodes": {}})
+            "devices": [], "episodes": {}})
         res = results.get(j.key) or {}
         t = (res.get("tasks") or {}).get(task) or {}
         if t.get("episode_records"):  # what pairs them and what they measure
@@ -419,6 +449,9 @@ def grid_cells(jobs, results, reps: int = 4000) -> list[dict]:
                                         for e in t["episode_records"]]
             cell["seeds_reevaluated" if res.get("reevaluated") else "seeds_trained"].append(
                 j.seed)
+            device = res.get("device") or UNRECORDED_DEVICE
+            if device not in cell["devices"]:
+                cell["devices"].append(device)
     for cell in cells.values():
         cell["statistics"] = row_statistics([cell["episodes"]], reps) if cell["episodes"] else None
     return list(cells.values())
@@ -647,6 +680,9 @@ def main() -> int:
     p.add_argument("--tasks", help="default " + ",".join(PRESETS["evidence"]["tasks"]))
     p.add_argument("--regimes", help="default scarce,plentiful")
     p.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
+    p.add_argument("--device", type=parse_device, default="cpu",
+                   help="where the runs train and roll out: cpu (default) or cuda[:N], a GPU "
+                   "machine's, --jobs runs sharing it; each result names its device")
     p.add_argument("--budget-min", type=float, help="skip runs that would end after this")
     p.add_argument("--work", default="runs/bench", help="datasets and run folders")
     p.add_argument("--order", choices=("row", "seed"),
@@ -672,6 +708,8 @@ def main() -> int:
     p.add_argument("--report-only", action="store_true",
                    help="write the report from the finished runs; start none")
     args = p.parse_args()
+    if args.device != "cpu" and args.report_only:
+        p.error("--report-only starts no run; drop --device")
     if args.grid:
         return run_grid(p, args)
     args.order = args.order or "row"
@@ -733,7 +771,8 @@ def main() -> int:
         results = {j.key: r for j in jobs if (r := job_result(j, work)) is not None}
     else:
         results = run_jobs([j for j in jobs if j.key not in included], work, parallel=args.jobs,
-                           deadline=parse_deadline(args.budget_min), on_result=write)
+                           deadline=parse_deadline(args.budget_min), on_result=write,
+                           device=args.device)
     print(write(results))
     return 0
 
@@ -791,7 +830,7 @@ def run_grid(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     else:
         results = run_jobs([j for j in chosen if j.key not in earlier], work,
                            parallel=args.jobs, deadline=parse_deadline(args.budget_min),
-                           on_result=write)
+                           on_result=write, device=args.device)
     print(write(results))
     return 0
 

@@ -653,6 +653,18 @@ def grid_missing(data: dict) -> list[str]:
     return out
 
 
+def grid_devices(data: dict) -> str:
+    """Where the grid's runs trained (each run's summary names its device): one sentence."""
+    where: dict[str, list[str]] = {}
+    for c in data["cells"]:
+        if c["episodes"]:
+            for device in c.get("devices") or [evidence.UNRECORDED_DEVICE]:
+                where.setdefault(device, []).append(f"{c['backbone']} {c['task']} {c['row']}")
+    if len(where) <= 1:
+        return "".join(f"Every run trained on {d}. " for d in where)
+    return "Devices: " + "; ".join(f"{d}: {', '.join(cells)}" for d, cells in where.items()) + ". "
+
+
 def grid_section(data: dict, name: str = GRID_REPORT) -> str:
     """The extraction grid's section: evidence.grid_table over the grid's results file (stage
     score and success with intervals; paired differences from IL and from the flat critic;
@@ -665,6 +677,7 @@ def grid_section(data: dict, name: str = GRID_REPORT) -> str:
             "paired by training seed and scene. "
             + (f"Rolled out again from an earlier training (the rest trained for the "
                f"grid): {'; '.join(again)}. " if again else "")
+            + grid_devices(data)
             + (f"Not run yet: {'; '.join(missing)} (`{GRID_COMMAND}` runs them; finished "
                "cells are reused). " if missing else "")
             + f"\n\n{provenance(name, data)}\n\n{evidence.grid_table(data)}")

@@ -50,6 +50,7 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path | None,
                    "policy_window": policy.adapter.spec.horizon,
                    "policy_window_offset": policy.adapter.spec.action_offset},
         "seconds": round(seconds, 1),
+        "device": device_description(policy.config.policy.device),  # where those seconds ran
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "checkpoint": str(run.checkpoints),
         # what reading the dataset skipped (short episodes) and its frames' fingerprint
@@ -60,6 +61,22 @@ def write_summary(out: Path, policy, data, policy_name: str, root: Path | None,
     run.summary_json.write_text(json.dumps(summary, indent=2))
     run.summary_md.write_text(summary_text(summary) + "\n")
     return summary
+
+
+def device_description(device: str) -> str:
+    """Where a run trained, as its summary names it: "cpu (N threads)", or the accelerator's
+    own name ("cuda:0: NVIDIA H100 80GB HBM3"), so that a result read later says which machine
+    its seconds and its floating-point numbers came from."""
+    import torch
+
+    where = torch.device(device)
+    if where.type == "cpu":
+        threads = torch.get_num_threads()
+        return f"cpu ({threads} thread{'' if threads == 1 else 's'})"
+    if where.type == "cuda" and torch.cuda.is_available():
+        index = where.index if where.index is not None else torch.cuda.current_device()
+        return f"cuda:{index}: {torch.cuda.get_device_name(index)}"
+    return str(where)
 
 
 def _in_hierarchy_order(weights: dict, hierarchy) -> dict:
@@ -115,7 +132,8 @@ def summary_text(s: dict) -> str:
                      + (", batch drawn by weight" if weighted else ""))
     if s.get("evaluation"):
         lines.append("- evaluation: " + ", ".join(f"{k} {v}" for k, v in s["evaluation"].items()))
-    lines.append(f"- time {s['seconds']} s, peak memory {s['peak_rss_mb']} MB")
+    lines.append(f"- time {s['seconds']} s on {s.get('device', 'an unrecorded device')}, "
+                 f"peak memory {s['peak_rss_mb']} MB")
     if s.get("curves"):
         lines.append(f"- training curves: ![curves]({Path(s['curves']).name})")
     lines.append(f"- checkpoints: {s['checkpoint']}")

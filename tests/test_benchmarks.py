@@ -735,3 +735,57 @@ def test_evidence_credit_doc_is_generated_from_the_committed_results(tmp_path, m
     monkeypatch.setattr(sys, "argv", ["credit_report.py", *files, "--out", str(out)])
     assert credit_report.main() == 0
     assert out.read_text() == page
+
+
+def test_the_harness_runs_cells_on_a_named_device_and_each_result_names_it(tmp_path, capsys,
+                                                                         monkeypatch):
+    """`--device cuda` trains (and so rolls out) on the GPU without changing what the job is:
+    its fingerprint stays the CPU run's; each result and the grid report name the device; a
+    GPU this machine lacks is refused before anything starts."""
+    import argparse
+
+    import evidence
+    import report
+
+    job = evidence.grid_jobs("dp", (1,), ("CupUpright",), ("hvd",))[0]
+    on_cpu, on_gpu = job.script(tmp_path), job.script(tmp_path, device="cuda:0")
+    assert "policy.device" not in on_cpu
+    assert "--set 'policy.device=\"cuda:0\"'" in on_gpu
+    assert on_gpu.replace(" --set 'policy.device=\"cuda:0\"'", "") == on_cpu
+    assert evidence.parse_device("cpu") == "cpu"
+    for bad in ("tpu", "gpu0"):
+        with pytest.raises(argparse.ArgumentTypeError, match="use cpu or cuda"):
+            evidence.parse_device(bad)
+    if not torch.cuda.is_available():
+        with pytest.raises(argparse.ArgumentTypeError, match="no CUDA GPU"):
+            evidence.parse_device("cuda")
+        monkeypatch.setattr(sys, "argv", ["evidence.py", "--grid", "dp", "--device", "cuda",
+                                          "--work", str(tmp_path)])
+        with pytest.raises(SystemExit):
+            evidence.main()
+        assert "no CUDA GPU" in capsys.readouterr().err
+        assert not (tmp_path / "evidence").exists()  # nothing started
+
+    # job_result reads the run summary's device; a run whose summary names none ran here
+    runs = tmp_path / "runs"
+    (runs / job.key).mkdir(parents=True)
+    (runs / f"{job.key}.job.json").write_text(json.dumps({"fingerprint": job.fingerprint()}))
+    (runs / f"{job.key}.times").write_text("0 10 15\n")
+    (runs / f"{job.key}.eval.json").write_text(json.dumps({"tasks": {"CupUpright": {
+        "success_rate": 0.0, "stage_score": 0.5, "stage_means": [0.5],
+        "episodes": [{"seed": 1, "success": False, "score": 0.5}]}}}))
+    assert common.job_result(job, tmp_path)["device"] == common.UNRECORDED_DEVICE
+    summary = {"device": "cuda:0: NVIDIA H100 80GB HBM3"}
+    (runs / job.key / "summary.json").write_text(json.dumps(summary))
+    assert common.job_result(job, tmp_path)["device"] == summary["device"]
+
+    jobs = evidence.grid_jobs("dp", (1,), ("CupUpright",), ("il_expert", "hvd"))
+    eps = _episodes(1, [False] * 4, [0.1, 0.2, 0.3, 0.4])
+    results = _grid_results(jobs, {("il_expert", "CupUpright", 1): eps,
+                                   ("hvd", "CupUpright", 1): eps})
+    data = evidence.grid_payload(jobs, results, "evidence", (1, 2, 3))
+    assert report.grid_devices(data) == f"Every run trained on {common.UNRECORDED_DEVICE}. "
+    results[jobs[1].key]["device"] = summary["device"]
+    data = evidence.grid_payload(jobs, results, "evidence", (1, 2, 3))
+    text = report.grid_devices(data)
+    assert text.startswith("Devices: ") and f"{summary['device']}: dp CupUpright hvd" in text

@@ -140,6 +140,8 @@ def test_cli_main_form_writes_run_folder(toy_root, tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "hvd" and summary["policy_steps"] == 4
     assert summary["policy_sampling"] == "weighted"  # the default
+    assert summary["device"] == f"cpu ({torch.get_num_threads()} thread" + (
+        "" if torch.get_num_threads() == 1 else "s") + ")"  # where its seconds ran
     text = (out / "summary.md").read_text()
     assert text.startswith("# HVD run: dp / hvd") and "batch drawn by weight" in text
     assert json.loads((out / "config.json").read_text())["critic_steps"] == 6
