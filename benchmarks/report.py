@@ -786,15 +786,26 @@ def grid_headline(data: dict) -> str:
             "command that runs them: docs/EVIDENCE.md, \"The extraction grid\".")
 
 
-def seeds_ran(data: dict, backbone: str) -> str:
-    """"report seeds 1-3" or, where some cell lacks some, "of report seeds 1-3, run: seed 1"."""
+def seeds_ran(data: dict, backbone: str, rows: tuple[str, ...] | None = None) -> str:
+    """"report seeds 1-3" where every cell of `rows` (None: all) that ran ran all of them;
+    else "of report seeds 1-3, run: seed 1" or, where the rows ran different seeds, each row's
+    ("of report seeds 1-3, run: IL (expert part) seed 1; HVD, flat critic (all) seeds 1-3")."""
     full = data["seed_list"]
-    ran = sorted({int(s) for c in data["cells"] if c["backbone"] == backbone
-                  for s in c["episodes"]})
-    if ran == full:
+    per_row: dict[str, set[int]] = {}
+    for c in data["cells"]:
+        if c["backbone"] == backbone and (rows is None or c["row"] in rows):
+            per_row.setdefault(c["row"], set()).update(int(s) for s in c["episodes"])
+    ran = [sorted(seeds) for seeds in per_row.values() if seeds]
+    if ran and all(seeds == full for seeds in ran):
         return f"report {seeds_phrase(full)}"
-    return (f"of report {seeds_phrase(full)}, run: " + (seeds_phrase(ran) if ran else "none")
-            + " (per cell: docs/EVIDENCE.md's grid)")
+    where = " (per cell: docs/EVIDENCE.md's grid)"
+    if len({tuple(seeds) for seeds in ran}) > 1:
+        order = rows or tuple(per_row)
+        return (f"of report {seeds_phrase(full)}, run: "
+                + "; ".join(f"{_row(r)} {seeds_phrase(sorted(per_row[r]))}"
+                            for r in order if per_row.get(r)) + where)
+    return f"of report {seeds_phrase(full)}, run: " + (seeds_phrase(ran[0]) if ran else "none") \
+        + where
 
 
 def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
@@ -825,7 +836,8 @@ def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
     header = ["row"] + [t if t != "mean" else "mean of " + ", ".join(layout["tasks"])
                         for t in tasks]
     return (f"{layout['label']}, WB-Sim, {grid_budget_text(data)}, "
-            f"{seeds_ran(data, backbone)}; [95 %] hierarchical bootstrap (training seeds, "
+            f"{seeds_ran(data, backbone, ('il_expert', row, 'hvd_flat'))}; [95 %] hierarchical "
+            "bootstrap (training seeds, "
             f"then scenes); -: not run (`benchmarks/results/{GRID_REPORT}`):\n\n"
             + _md_table(header, body))
 

@@ -789,3 +789,23 @@ def test_the_harness_runs_cells_on_a_named_device_and_each_result_names_it(tmp_p
     data = evidence.grid_payload(jobs, results, "evidence", (1, 2, 3))
     text = report.grid_devices(data)
     assert text.startswith("Devices: ") and f"{summary['device']}: dp CupUpright hvd" in text
+
+
+def test_the_readme_table_names_each_rows_seeds_where_they_differ():
+    import evidence
+    import report
+
+    jobs = evidence.grid_jobs("dp", (1, 2, 3), ("CupUpright",), ("il_expert", "hvd", "hvd_flat"))
+    eps = {s: _episodes(s, [False] * 4, [0.1, 0.2, 0.3, 0.4]) for s in (1, 2, 3)}
+    records = {("il_expert", "CupUpright", 1): eps[1]}
+    records.update({(row, "CupUpright", s): eps[s] for row in ("hvd", "hvd_flat")
+                    for s in (1, 2, 3)})
+    data = evidence.grid_payload(jobs, _grid_results(jobs, records), "evidence", (1, 2, 3))
+    rows = ("il_expert", "hvd", "hvd_flat")
+    text = report.seeds_ran(data, "dp", rows)
+    assert text.startswith("of report seeds 1-3, run: IL (expert part) seed 1; ")
+    assert text.count("seeds 1-3") == 3  # the range, then each of the two rows that ran it all
+    assert report.seeds_ran(data, "dp", ("hvd", "hvd_flat")) == "report seeds 1-3"
+    records = {k: v for k, v in records.items() if k[2] == 1}
+    data = evidence.grid_payload(jobs, _grid_results(jobs, records), "evidence", (1, 2, 3))
+    assert report.seeds_ran(data, "dp", rows).startswith("of report seeds 1-3, run: seed 1 (")
