@@ -89,26 +89,25 @@ ALL = ("il_expert", "il_all", "pct_bc", "filtered_bc", "hvd_paper", "hvd", "hvd_
 
 
 def parse_device(text: str) -> str:
-    """`cpu` or `cuda[:N]`, checked here before any run starts: a GPU the machine lacks would
-    otherwise fail every run one by one, after its dataset was generated."""
+    """`cpu` or `cuda[:N]`, checked here before any run starts (by the check every training
+    makes, training.check_device_available): a GPU the machine lacks would otherwise fail
+    every run one by one, after its dataset was generated."""
     import torch
+
+    from hvd_adapters.config import ConfigError
+    from hvd_adapters.training import check_device_available
 
     try:
         device = torch.device(text)
     except RuntimeError:
         raise argparse.ArgumentTypeError(f"device {text!r}: use cpu or cuda[:N]") from None
-    if device.type == "cpu":
-        return "cpu"
-    if device.type != "cuda":
+    if device.type not in ("cpu", "cuda"):
         raise argparse.ArgumentTypeError(f"device {text!r}: use cpu or cuda[:N]")
-    if not torch.cuda.is_available():
+    try:
+        check_device_available(text)
+    except ConfigError as err:
         raise argparse.ArgumentTypeError(
-            f"device {text!r}: this machine has no CUDA GPU (torch.cuda.is_available() is "
-            "False); run on the GPU machine, or leave --device out for the CPU")
-    if device.index is not None and device.index >= torch.cuda.device_count():
-        raise argparse.ArgumentTypeError(
-            f"device {text!r}: this machine has {torch.cuda.device_count()} GPU(s), "
-            f"cuda:0 to cuda:{torch.cuda.device_count() - 1}")
+            f"{err} (here: run on the GPU machine, or leave --device out for the CPU)") from None
     return str(device)
 
 

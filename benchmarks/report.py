@@ -804,8 +804,7 @@ def seeds_ran(data: dict, backbone: str, rows: tuple[str, ...] | None = None) ->
         return (f"of report {seeds_phrase(full)}, run: "
                 + "; ".join(f"{_row(r)} {seeds_phrase(sorted(per_row[r]))}"
                             for r in order if per_row.get(r)) + where)
-    return f"of report {seeds_phrase(full)}, run: " + (seeds_phrase(ran[0]) if ran else "none") \
-        + where
+    return f"of report {seeds_phrase(full)}, run: {seeds_phrase(ran[0]) if ran else 'none'}{where}"
 
 
 def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
