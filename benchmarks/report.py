@@ -672,7 +672,7 @@ def grid_section(data: dict, name: str = GRID_REPORT) -> str:
     missing = grid_missing(data)
     again = sorted({f"{c['backbone']} {c['task']} {c['row']}" for c in data["cells"]
                     if c["seeds_reevaluated"]})
-    return (f"### The extraction grid\n\n{grid_budget_text(data)}. Intervals: 95 % "
+    return (f"### Every cell\n\n{grid_budget_text(data)}. Intervals: 95 % "
             "hierarchical bootstrap, training seeds then scenes within each; differences "
             "paired by training seed and scene. "
             + (f"Rolled out again from an earlier training (the rest trained for the "

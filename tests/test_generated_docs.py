@@ -160,7 +160,7 @@ def _partial_grid() -> dict:
 def test_the_grid_renders_with_cells_not_run_and_is_a_section_of_the_evidence_page():
     data = _partial_grid()
     section = report.grid_section(data)
-    assert "### The extraction grid" in section and report.GRID_COMMAND in section
+    assert "### Every cell" in section and report.GRID_COMMAND in section
     assert "dp CupUpright il_expert (seed 3)" in section  # named as not run yet
     assert "dp WipeBoard hvd (seeds 1-3)" in section
     assert "| CupUpright | advantage-conditioned, per part | - | - | - |" in section
