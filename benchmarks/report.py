@@ -822,8 +822,9 @@ def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
     def stats(task: str, r: str) -> dict | None:
         return means.get(r) if task == "mean" else cells.get((task, r))
 
+    shown = ("il_expert", row, "hvd_flat")  # the rows of the table and of its seeds phrase
     body = []
-    for r in ("il_expert", row, "hvd_flat"):
+    for r in shown:
         for measure, key in (("stage score", "stage_score"), ("success", "success_rate")):
             body.append([f"{_row(r)}: {measure}"] + [
                 fig(st[key], st[f"{key}_ci95"]) if (st := stats(t, r)) else "-" for t in tasks])
@@ -835,9 +836,8 @@ def grid_default_table(data: dict, backbone: str, row: str = "hvd") -> str:
     header = ["row"] + [t if t != "mean" else "mean of " + ", ".join(layout["tasks"])
                         for t in tasks]
     return (f"{layout['label']}, WB-Sim, {grid_budget_text(data)}, "
-            f"{seeds_ran(data, backbone, ('il_expert', row, 'hvd_flat'))}; [95 %] hierarchical "
-            "bootstrap (training seeds, "
-            f"then scenes); -: not run (`benchmarks/results/{GRID_REPORT}`):\n\n"
+            f"{seeds_ran(data, backbone, shown)}; [95 %] hierarchical bootstrap (training "
+            f"seeds, then scenes); -: not run (`benchmarks/results/{GRID_REPORT}`):\n\n"
             + _md_table(header, body))
 
 
