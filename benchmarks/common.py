@@ -327,6 +327,11 @@ def _weights(summary: dict) -> dict | None:
             }
             for name, lv in w.get("levels", {}).items()
         },
+        # a conditioned run's: how often inference's condition (every indicator positive)
+        # occurs outside the expert frames
+        **({"indicators": {k: w["indicators"].get(k) for k in (
+            "all_positive_share", "all_positive_share_outside_expert")}}
+           if w.get("indicators") else {}),
     }
 
 

@@ -431,7 +431,8 @@ def grid_jobs(group: str = "all", seeds=SEEDS["report"], tasks=None, rows=None,
 def grid_cells(jobs, results, reps: int = 4000) -> list[dict]:
     """One cell per (backbone, task, row) of `jobs`: every finished run's episodes by training
     seed (their scene's seed, success and stage score), which seeds were trained for it and
-    which earlier checkpoints rolled out again (common.trained_checkpoint), and the row's
+    which earlier checkpoints rolled out again (common.trained_checkpoint), a conditioned
+    row's advantage-indicator shares by seed (common._weights), and the row's
     statistics (evaluate.row_statistics: success and stage score with hierarchical bootstrap
     intervals); "statistics" None: not run."""
     cells: dict[tuple, dict] = {}
@@ -440,7 +441,7 @@ def grid_cells(jobs, results, reps: int = 4000) -> list[dict]:
         cell = cells.setdefault((backbone, task, row), {
             "backbone": backbone, "task": task, "regime": j.labels["regime"], "row": row,
             "label": grid_label(row), "seeds_trained": [], "seeds_reevaluated": [],
-            "devices": [], "episodes": {}})
+            "devices": [], "episodes": {}, "indicators": {}})
         res = results.get(j.key) or {}
         t = (res.get("tasks") or {}).get(task) or {}
         if t.get("episode_records"):  # what pairs them and what they measure
@@ -448,6 +449,8 @@ def grid_cells(jobs, results, reps: int = 4000) -> list[dict]:
                                         for e in t["episode_records"]]
             cell["seeds_reevaluated" if res.get("reevaluated") else "seeds_trained"].append(
                 j.seed)
+            if (res.get("weights") or {}).get("indicators"):
+                cell["indicators"][j.seed] = res["weights"]["indicators"]
             device = res.get("device") or UNRECORDED_DEVICE
             if device not in cell["devices"]:
                 cell["devices"].append(device)

@@ -665,6 +665,32 @@ def grid_devices(data: dict) -> str:
     return "Devices: " + "; ".join(f"{d}: {', '.join(cells)}" for d, cells in where.items()) + ". "
 
 
+def grid_indicators(data: dict) -> str:
+    """How often a conditioned row's inference condition (every indicator positive) occurs
+    outside the expert frames, per seed whose run recorded it (DESIGN.md item 8: the
+    combination sampled must occur in the data): one sentence, "" where none recorded it."""
+    parts = []
+    for c in data["cells"]:
+        shares = c.get("indicators") or {}
+        if not shares:
+            continue
+        seeds = sorted(shares, key=int)
+        figures = ", ".join(f"{shares[s]['all_positive_share_outside_expert']:.3f} "
+                            f"({shares[s]['all_positive_share']:.3f} of all)" for s in seeds)
+        unrecorded = [s for s in (c["statistics"] or {}).get("seeds", [[]])[0]
+                      if str(s) not in shares]
+        parts.append(f"{c['backbone']} {c['task']} {c['row']} {figures} "
+                     f"({seeds_phrase([int(s) for s in seeds])}"
+                     + (f"; {seeds_phrase(unrecorded)} not recorded" if unrecorded else "")
+                     + ")")
+    if not parts:
+        return ""
+    return ("Conditioned rows, the share of the non-expert samples positive on every "
+            "indicator (what inference conditions on; expert frames are all positive) and of "
+            "all samples: "
+            + "; ".join(parts) + ". ")
+
+
 def grid_section(data: dict, name: str = GRID_REPORT) -> str:
     """The extraction grid's section: evidence.grid_table over the grid's results file (stage
     score and success with intervals; paired differences from IL and from the flat critic;
@@ -678,6 +704,7 @@ def grid_section(data: dict, name: str = GRID_REPORT) -> str:
             + (f"Rolled out again from an earlier training (the rest trained for the "
                f"grid): {'; '.join(again)}. " if again else "")
             + grid_devices(data)
+            + grid_indicators(data)
             + (f"Not run yet: {'; '.join(missing)} (`{GRID_COMMAND}` runs them; finished "
                "cells are reused). " if missing else "")
             + f"\n\n{provenance(name, data)}\n\n{evidence.grid_table(data)}")

@@ -171,6 +171,12 @@ def indicator_lines(indicators: dict) -> list[str]:
     if outside is not None:
         lines.append(f"  - every indicator positive: {indicators['all_positive_share']:.2f} of "
                      f"the samples, {outside:.2f} outside the expert frames")
+    if indicators.get("all_positive_rare"):
+        lines.append(f"  - every indicator is positive on only {outside:.2f} of the non-expert "
+                     f"samples, so {indicators['expert_share_of_all_positive']:.0%} of what "
+                     "inference conditions on (all positive) is expert frames: the policy "
+                     "imitates little beyond the experts; try condition_levels=flat (one "
+                     "indicator, from the whole-body credit)")
     return lines
 
 

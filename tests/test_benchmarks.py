@@ -791,6 +791,32 @@ def test_the_harness_runs_cells_on_a_named_device_and_each_result_names_it(tmp_p
     assert text.startswith("Devices: ") and f"{summary['device']}: dp CupUpright hvd" in text
 
 
+def test_the_grid_says_how_often_a_conditioned_rows_condition_occurs_outside_the_experts():
+    """A conditioned run's summary records its indicator shares (conditioned.py
+    indicator_diagnostics); the grid's cell keeps them by seed and docs/EVIDENCE.md's grid
+    section quotes them, naming the seeds whose run did not record them."""
+    import evidence
+    import report
+
+    summary = {"weights": {"indicators": {
+        "levels": {}, "all_positive_share": 0.093, "all_positive_share_outside_expert": 0.017,
+        "expert_share_of_all_positive": 0.83, "all_positive_rare": True}}}
+    recorded = common._weights(summary)["indicators"]
+    assert recorded == {"all_positive_share": 0.093, "all_positive_share_outside_expert": 0.017}
+    assert "indicators" not in common._weights({"weights": {"levels": {}, "x": 1}})
+    jobs = evidence.grid_jobs("dp", (1, 2), ("CupUpright",), ("cond_part", "hvd"))
+    eps = {s: _episodes(s, [False] * 4, [0.1, 0.2, 0.3, 0.4]) for s in (1, 2)}
+    results = _grid_results(jobs, {(row, "CupUpright", s): eps[s]
+                                   for row in ("cond_part", "hvd") for s in (1, 2)})
+    assert report.grid_indicators(evidence.grid_payload(jobs, results, "evidence", (1, 2))) == ""
+    cond_2 = next(j for j in jobs if j.labels["method"] == "cond_part" and j.seed == 2)
+    results[cond_2.key]["weights"] = {"levels": {}, "indicators": recorded}
+    data = json.loads(json.dumps(evidence.grid_payload(jobs, results, "evidence", (1, 2))))
+    text = report.grid_indicators(data)  # read back from the results file, as report.py does
+    assert "dp CupUpright cond_part 0.017 (0.093 of all) (seed 2; seed 1 not recorded)" in text
+    assert text.count("dp CupUpright") == 1  # the hvd row has no indicators
+
+
 def test_the_readme_table_names_each_rows_seeds_where_they_differ():
     import evidence
     import report

@@ -13,7 +13,12 @@ import torch
 
 from hvd_adapters.config import HVDConfig
 from hvd_adapters.extraction import get_method, method_names, run_level_weights, trains_critics
-from hvd_adapters.extraction.conditioned import advantage_indicators, sample_indicators
+from hvd_adapters.extraction.conditioned import (
+    advantage_indicators,
+    indicator_diagnostics,
+    sample_indicators,
+)
+from hvd_adapters.report import indicator_lines
 from hvd_adapters.weights import level_weights, whole_body_weights
 from hvd_adapters.wrap import HVDPolicy, wrap_policy
 
@@ -142,6 +147,28 @@ def test_expert_samples_are_positive_unless_told_otherwise():
     flat = sample_indicators(HVDConfig(method="conditioned", condition_levels="flat"),
                              advantages, data, rows)
     assert flat.shape == (400, 1)
+
+
+def test_diagnostics_say_when_all_positive_is_mostly_expert_frames():
+    # 20 expert frames, positive on every indicator; 80 others with 3 independent-looking
+    # indicators of which every one is positive together on 2 (0.025 < 0.05): inference's
+    # condition is then 20 / 22 expert frames
+    source = torch.cat([torch.zeros(20), torch.ones(40), torch.full((40,), 2)]).long()
+    indicators = -torch.ones(100, 3)
+    indicators[:20] = 1.0
+    indicators[20:22] = 1.0
+    indicators[22:50, 0] = 1.0
+    indicators[50:80, 1] = 1.0
+    rare = indicator_diagnostics(indicators, source, ("base", "torso", "arms"))
+    assert rare["all_positive_share"] == pytest.approx(0.22)
+    assert rare["all_positive_share_outside_expert"] == pytest.approx(0.025)
+    assert rare["expert_share_of_all_positive"] == pytest.approx(20 / 22)
+    assert rare["all_positive_rare"]
+    assert any("91% of what inference conditions on" in line for line in indicator_lines(rare))
+    flat = indicator_diagnostics(indicators[:, :1], source, ("whole_body",))
+    assert flat["all_positive_share_outside_expert"] == pytest.approx(30 / 80)
+    assert not flat["all_positive_rare"]
+    assert not any("try condition_levels=flat" in line for line in indicator_lines(flat))
 
 
 def test_dropout_drops_a_samples_indicators_together_at_its_rate(toy_data, monkeypatch):

@@ -63,10 +63,18 @@ def sample_indicators(cfg, advantages: torch.Tensor, data, critic_rows: torch.Te
     return indicators
 
 
+# Below this share of the non-expert samples, "every indicator positive" (what inference
+# samples) is mostly expert frames: the conditioned policy then imitates little beyond the
+# experts. Measured on DP Cup Upright per part: 0.017 and 0.020 (docs/EVIDENCE.md, the grid).
+RARE_ALL_POSITIVE_SHARE = 0.05
+
+
 def indicator_diagnostics(indicators: torch.Tensor, source: torch.Tensor,
                           names: tuple[str, ...]) -> dict:
-    """Per indicator, the positive share overall and by source; and how often every indicator
-    is positive outside the expert frames (the combination sampled must occur in the data)."""
+    """Per indicator, the positive share overall and by source; how often every indicator is
+    positive outside the expert frames (the combination sampled must occur in the data), what
+    share of those all-positive samples are expert frames, and whether that combination is
+    rare outside them (RARE_ALL_POSITIVE_SHARE)."""
     levels = {}
     for i, name in enumerate(names):
         column = indicators[:, i] > 0
@@ -76,10 +84,13 @@ def indicator_diagnostics(indicators: torch.Tensor, source: torch.Tensor,
                             for sid, sname in SOURCE_NAMES.items() if (source == sid).any()}}
     all_positive = (indicators > 0).all(dim=1)
     others = source != 0
+    outside = all_positive[others].float().mean().item() if others.any() else None
     return {"levels": levels,
             "all_positive_share": all_positive.float().mean().item(),
-            "all_positive_share_outside_expert": (all_positive[others].float().mean().item()
-                                                  if others.any() else None)}
+            "all_positive_share_outside_expert": outside,
+            "expert_share_of_all_positive": ((~others[all_positive]).float().mean().item()
+                                             if all_positive.any() else None),
+            "all_positive_rare": outside is not None and outside < RARE_ALL_POSITIVE_SHARE}
 
 
 class AdvantageConditioned(ExtractionMethod):
