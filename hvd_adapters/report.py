@@ -172,11 +172,16 @@ def indicator_lines(indicators: dict) -> list[str]:
         lines.append(f"  - every indicator positive: {indicators['all_positive_share']:.2f} of "
                      f"the samples, {outside:.2f} outside the expert frames")
     if indicators.get("all_positive_rare"):
-        lines.append(f"  - every indicator is positive on only {outside:.2f} of the non-expert "
-                     f"samples, so {indicators['expert_share_of_all_positive']:.0%} of what "
-                     "inference conditions on (all positive) is expert frames: the policy "
-                     "imitates little beyond the experts; try condition_levels=flat (one "
-                     "indicator, from the whole-body credit)")
+        expert = indicators.get("expert_share_of_all_positive")
+        lines.append(
+            f"  - every indicator is positive on only {outside:.2f} of the non-expert samples, "
+            + (f"so {expert:.0%} of what inference conditions on (all positive) is expert "
+               "frames: the policy imitates little beyond the experts"
+               if expert is not None else "and on no sample at all: inference conditions on "
+               "a combination the data lacks")
+            + ("; try condition_levels=flat (one indicator, from the whole-body credit)"
+               if len(indicators["levels"]) > 1 else
+               "; try a higher condition_positive_share"))
     return lines
 
 

@@ -169,6 +169,12 @@ def test_diagnostics_say_when_all_positive_is_mostly_expert_frames():
     assert flat["all_positive_share_outside_expert"] == pytest.approx(30 / 80)
     assert not flat["all_positive_rare"]
     assert not any("try condition_levels=flat" in line for line in indicator_lines(flat))
+    # no sample positive on every indicator (experts not forced positive): said, not a crash
+    none = indicator_diagnostics(-torch.ones(100, 3), source, ("base", "torso", "arms"))
+    assert none["expert_share_of_all_positive"] is None and none["all_positive_rare"]
+    assert any("a combination the data lacks" in line for line in indicator_lines(none))
+    flat_rare = indicator_diagnostics(-torch.ones(100, 1), source, ("whole_body",))
+    assert any("higher condition_positive_share" in line for line in indicator_lines(flat_rare))
 
 
 def test_dropout_drops_a_samples_indicators_together_at_its_rate(toy_data, monkeypatch):
