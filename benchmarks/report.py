@@ -640,13 +640,17 @@ def grid_budget_text(data: dict) -> str:
             "row of a task and training seed")
 
 
+def cell_seeds(cell: dict) -> list[int]:
+    """The training seeds a grid cell's runs measured ([] where none ran)."""
+    return (cell["statistics"] or {}).get("seeds", [[]])[0]
+
+
 def grid_missing(data: dict) -> list[str]:
     """"backbone task row (seeds ...)" for each grid cell short of its seed range's seeds."""
     full = data["seed_list"]
     out = []
     for c in data["cells"]:
-        ran = (c["statistics"] or {}).get("seeds", [[]])[0]
-        missing = [s for s in full if s not in ran]
+        missing = [s for s in full if s not in cell_seeds(c)]
         if missing:
             out.append(f"{c['backbone']} {c['task']} {c['row']} "
                        f"({seeds_phrase(missing)})")
@@ -677,8 +681,7 @@ def grid_indicators(data: dict) -> str:
         seeds = sorted(shares, key=int)
         figures = ", ".join(f"{shares[s]['all_positive_share_outside_expert']:.3f} "
                             f"({shares[s]['all_positive_share']:.3f} of all)" for s in seeds)
-        unrecorded = [s for s in (c["statistics"] or {}).get("seeds", [[]])[0]
-                      if str(s) not in shares]
+        unrecorded = [s for s in cell_seeds(c) if str(s) not in shares]
         parts.append(f"{c['backbone']} {c['task']} {c['row']} {figures} "
                      f"({seeds_phrase([int(s) for s in seeds])}"
                      + (f"; {seeds_phrase(unrecorded)} not recorded" if unrecorded else "")
